@@ -1,0 +1,373 @@
+"""Batched local quadratic cost-to-go models (eq. 5) and their MaxEnt fit.
+
+A component ``k`` is the quadratic cost-to-go of eq. (5), written as the *normalised* negative
+log-density of a Gaussian,
+
+    J_k(x) = ½ (x - μ_k)ᵀ Λ_k (x - μ_k) + ½ log det(2π Λ_k⁻¹),
+
+so that ``exp(-J_k)`` integrates to one. The constant does not change the controllers (they use
+``∇J_k``) but makes the ensemble of eq. (10) a proper mixture density, comparable across
+components and modes.
+
+Parameters are stored raw, as in gpytorch: the covariance ``S_k = Λ_k⁻¹ = L_k L_kᵀ`` is kept as
+a lower-triangular ``raw_scale_tril`` whose diagonal passes through a softplus plus a floor
+(``diag L_k = softplus(raw) + scale_floor``, so ``det S_k >= scale_floor^(2D)`` and every
+``S_k`` is positive definite), and the mixture weights as ``weight_logits`` through
+``log_softmax``. An optional ``blocks`` partition of the state dimensions constrains every
+covariance (hence every precision) to be block-diagonal, the structure of the task-parameterised
+features of eq. (15).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from torch_eioc._validation import check_finite, check_last_dim, check_tensor
+
+__all__ = ["QuadraticCostToGo", "weighted_moments"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
+    """Inverse of ``softplus`` for ``y > 0``, stable for small and large ``y``."""
+    return y + torch.log(-torch.expm1(-y))
+
+
+def _block_mask(dim: int, blocks: Sequence[int] | None, device: torch.device) -> torch.Tensor:
+    """Boolean ``(D, D)`` mask of the entries allowed by a block partition (all if ``None``)."""
+    if blocks is None:
+        return torch.ones(dim, dim, dtype=torch.bool, device=device)
+    sizes = [int(b) for b in blocks]
+    if any(s <= 0 for s in sizes) or sum(sizes) != dim:
+        raise ValueError(
+            f"blocks must be positive sizes summing to the state dimension {dim}, got {sizes}"
+        )
+    labels = torch.repeat_interleave(
+        torch.arange(len(sizes), device=device), torch.tensor(sizes, device=device)
+    )
+    return labels[:, None] == labels[None, :]
+
+
+def weighted_moments(
+    x: torch.Tensor, weight: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Weighted means and (biased, maximum-likelihood) covariances of ``K`` weightings of data.
+
+    This is the MaxEnt fit of Algorithm 2 before regularisation: for each column ``k`` of
+    ``weight`` it returns the total weight, the weighted mean and the weighted covariance.
+
+    Args:
+        x: Data of shape ``(N, D)``.
+        weight: Non-negative weights of shape ``(N, K)``.
+
+    Returns:
+        ``(total, mean, cov)`` of shapes ``(K,)``, ``(K, D)`` and ``(K, D, D)``. Columns with zero
+        total weight give a zero mean and covariance.
+
+    Raises:
+        ValueError: If shapes disagree or a weight is negative.
+    """
+    check_tensor("x", x)
+    check_tensor("weight", weight)
+    if x.dim() != 2 or weight.dim() != 2 or weight.shape[0] != x.shape[0]:
+        raise ValueError(
+            f"x must be (N, D) and weight (N, K), got {tuple(x.shape)} and {tuple(weight.shape)}"
+        )
+    if bool((weight < 0).any()):
+        raise ValueError("weight must be non-negative")
+    total = weight.sum(0)  # (K,)
+    safe = torch.where(total > 0, total, torch.ones_like(total))
+    mean = (weight.T @ x) / safe[:, None]  # (K, D)
+    # Centred second moment; the einsum keeps the (K, D, D) result without (N, K, D) copies of x.
+    second = torch.einsum("nk,ni,nj->kij", weight, x, x) / safe[:, None, None]  # (K, D, D)
+    cov = second - mean[:, :, None] * mean[:, None, :]
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+    return total, mean, cov
+
+
+class QuadraticCostToGo(nn.Module):
+    """``K`` batched local quadratic cost-to-go models (eq. 5), normalised as Gaussian densities.
+
+    Each component carries a mean ``μ_k``, a covariance ``S_k = Λ_k⁻¹`` (stored as a raw Cholesky
+    factor), a log-weight, the mode it belongs to and the ensemble member (random-subspace tree)
+    that produced it.
+
+    Attributes:
+        mean: Parameter of shape ``(K, D)``.
+        raw_scale_tril: Parameter of shape ``(K, D, D)``; only the lower triangle (within blocks)
+            is used, the diagonal through ``softplus(.) + scale_floor``.
+        weight_logits: Parameter of shape ``(K,)``; ``log_weights = log_softmax(weight_logits)``.
+        mode_index: Long buffer of shape ``(K,)`` with values in ``[0, n_modes)``.
+        member_index: Long buffer of shape ``(K,)`` with values in ``[0, n_members)``.
+        tril_mask: Bool buffer of shape ``(D, D)``: the free entries of the Cholesky factor.
+    """
+
+    mode_index: torch.Tensor
+    member_index: torch.Tensor
+    tril_mask: torch.Tensor
+
+    def __init__(
+        self,
+        mean: torch.Tensor,
+        scale_tril: torch.Tensor,
+        *,
+        log_weights: torch.Tensor | None = None,
+        mode_index: torch.Tensor | None = None,
+        member_index: torch.Tensor | None = None,
+        blocks: Sequence[int] | None = None,
+        scale_floor: float = 1e-6,
+    ) -> None:
+        """Build the components from means and covariance Cholesky factors.
+
+        Args:
+            mean: Means of shape ``(K, D)``.
+            scale_tril: Lower-triangular Cholesky factors of the covariances, ``(K, D, D)``, with
+                diagonal entries greater than ``scale_floor``. Entries outside ``blocks`` are
+                ignored.
+            log_weights: Log mixture weights of shape ``(K,)``; normalised internally. Uniform
+                if ``None``.
+            mode_index: Mode of every component, long ``(K,)``; all zeros if ``None``. Every mode
+                in ``[0, max + 1)`` must own at least one component.
+            member_index: Ensemble member of every component, long ``(K,)``; all zeros if
+                ``None``. Every member in ``[0, max + 1)`` must own at least one component.
+            blocks: Sizes of a partition of the ``D`` state dimensions into consecutive blocks;
+                the covariances are block-diagonal. Full covariances if ``None``.
+            scale_floor: Positive lower bound added to the softplus of the Cholesky diagonal.
+
+        Raises:
+            TypeError: If a tensor argument is not a tensor.
+            ValueError: On wrong shapes, non-finite values, a diagonal not above
+                ``scale_floor``, or an index tensor whose length is not ``K``.
+        """
+        super().__init__()
+        check_tensor("mean", mean)
+        check_tensor("scale_tril", scale_tril)
+        if mean.dim() != 2:
+            raise ValueError(f"mean must have shape (K, D), got {tuple(mean.shape)}")
+        n_comp, dim = mean.shape
+        if scale_tril.shape != (n_comp, dim, dim):
+            raise ValueError(
+                f"scale_tril must have shape (K, D, D) = {(n_comp, dim, dim)}, "
+                f"got {tuple(scale_tril.shape)}"
+            )
+        check_finite("mean", mean)
+        check_finite("scale_tril", scale_tril)
+        if not scale_floor > 0:
+            raise ValueError(f"scale_floor must be positive, got {scale_floor}")
+        self.scale_floor = float(scale_floor)
+        self.blocks = None if blocks is None else tuple(int(b) for b in blocks)
+        mask = torch.tril(_block_mask(dim, blocks, mean.device))
+        self.register_buffer("tril_mask", mask)
+
+        diag = torch.diagonal(scale_tril, dim1=-2, dim2=-1)  # (K, D)
+        if bool((diag <= scale_floor).any()):
+            raise ValueError(
+                f"scale_tril diagonal must exceed scale_floor={scale_floor}, "
+                f"got minimum {diag.min().item():.3g}"
+            )
+        raw = torch.where(mask, torch.tril(scale_tril, -1), torch.zeros_like(scale_tril))
+        raw = raw + torch.diag_embed(_inverse_softplus(diag - scale_floor))
+        self.mean = nn.Parameter(mean.detach().clone())
+        self.raw_scale_tril = nn.Parameter(raw.detach().clone())
+
+        if log_weights is None:
+            log_weights = torch.zeros(n_comp, dtype=mean.dtype, device=mean.device)
+        check_tensor("log_weights", log_weights)
+        if log_weights.shape != (n_comp,):
+            raise ValueError(
+                f"log_weights must have shape (K,) = ({n_comp},), got {tuple(log_weights.shape)}"
+            )
+        if bool(torch.isnan(log_weights).any()) or not bool(torch.isfinite(log_weights).any()):
+            raise ValueError("log_weights must be free of NaN with at least one finite entry")
+        self.weight_logits = nn.Parameter(log_weights.detach().clone().to(mean.dtype))
+
+        self.n_modes = self._register_index("mode_index", mode_index, n_comp, mean.device)
+        self.n_members = self._register_index("member_index", member_index, n_comp, mean.device)
+
+    def _register_index(
+        self, name: str, index: torch.Tensor | None, n_comp: int, device: torch.device
+    ) -> int:
+        if index is None:
+            index = torch.zeros(n_comp, dtype=torch.long, device=device)
+        check_tensor(name, index)
+        if index.shape != (n_comp,):
+            raise ValueError(f"{name} must have shape (K,) = ({n_comp},), got {tuple(index.shape)}")
+        if index.dtype not in (torch.int32, torch.int64) or bool((index < 0).any()):
+            raise ValueError(f"{name} must hold non-negative integers, got {index.dtype}")
+        count = int(index.max()) + 1
+        present = torch.bincount(index.long(), minlength=count) > 0
+        if not bool(present.all()):
+            missing = (~present).nonzero().flatten().tolist()
+            raise ValueError(f"{name} values must be contiguous from 0; missing {missing}")
+        self.register_buffer(name, index.detach().clone().long().to(device))
+        return count
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_moments(
+        cls,
+        mean: torch.Tensor,
+        cov: torch.Tensor,
+        weights: torch.Tensor | None = None,
+        *,
+        reg: float = 0.0,
+        mode_index: torch.Tensor | None = None,
+        member_index: torch.Tensor | None = None,
+        blocks: Sequence[int] | None = None,
+        scale_floor: float = 1e-6,
+    ) -> QuadraticCostToGo:
+        """MaxEnt fit from moments: ``μ_k = mean_k`` and ``Λ_k⁻¹ = cov_k + reg·I``.
+
+        With ``blocks`` the off-block entries of ``cov`` are dropped, which is the
+        maximum-likelihood block-diagonal Gaussian for the same data.
+
+        Args:
+            mean: Means of shape ``(K, D)``.
+            cov: Covariances of shape ``(K, D, D)``.
+            weights: Non-negative weights of shape ``(K,)`` with a positive sum (e.g.
+                ``|D_k| / (|D| M)`` of eq. 10); uniform if ``None``.
+            reg: Non-negative ridge added to every covariance, once.
+            mode_index: See ``__init__``.
+            member_index: See ``__init__``.
+            blocks: See ``__init__``.
+            scale_floor: See ``__init__``.
+
+        Returns:
+            The fitted components.
+
+        Raises:
+            ValueError: If a regularised covariance is not positive definite, ``reg`` is
+                negative, or the weights are negative or do not sum to a positive value.
+        """
+        check_tensor("cov", cov)
+        check_tensor("mean", mean)
+        if mean.dim() != 2 or cov.shape != (*mean.shape, mean.shape[-1]):
+            raise ValueError(
+                f"mean must be (K, D) and cov (K, D, D), got {tuple(mean.shape)} and "
+                f"{tuple(cov.shape)}"
+            )
+        if not reg >= 0:
+            raise ValueError(f"reg must be non-negative, got {reg}")
+        check_finite("cov", cov)
+        dim = mean.shape[-1]
+        mask = _block_mask(dim, blocks, mean.device)
+        cov = torch.where(mask, 0.5 * (cov + cov.transpose(-1, -2)), torch.zeros_like(cov))
+        cov = cov + reg * torch.eye(dim, dtype=cov.dtype, device=cov.device)
+        chol, info = torch.linalg.cholesky_ex(cov)
+        if bool((info > 0).any()):
+            bad = (info > 0).nonzero().flatten().tolist()
+            raise ValueError(
+                f"cov + reg*I must be positive definite (reg={reg}); not so for components {bad}"
+            )
+        log_weights = None
+        if weights is not None:
+            check_tensor("weights", weights)
+            if weights.shape != mean.shape[:1]:
+                raise ValueError(
+                    f"weights must have shape (K,) = ({mean.shape[0]},), got {tuple(weights.shape)}"
+                )
+            if bool((weights < 0).any()) or not float(weights.sum()) > 0:
+                raise ValueError(
+                    f"weights must be non-negative with a positive sum, got sum "
+                    f"{float(weights.sum()):.3g} and minimum {float(weights.min()):.3g}"
+                )
+            log_weights = weights.log()
+        return cls(
+            mean,
+            chol,
+            log_weights=log_weights,
+            mode_index=mode_index,
+            member_index=member_index,
+            blocks=blocks,
+            scale_floor=scale_floor,
+        )
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def n_components(self) -> int:
+        """Number of components ``K``."""
+        return int(self.mean.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """State dimension ``D``."""
+        return int(self.mean.shape[1])
+
+    def scale_tril(self) -> torch.Tensor:
+        """Cholesky factors ``L_k`` of the covariances ``S_k = L_k L_kᵀ``, shape ``(K, D, D)``."""
+        raw = self.raw_scale_tril
+        strict = torch.where(self.tril_mask, torch.tril(raw, -1), torch.zeros_like(raw))
+        diag = F.softplus(torch.diagonal(raw, dim1=-2, dim2=-1)) + self.scale_floor  # (K, D)
+        return strict + torch.diag_embed(diag)
+
+    def covariance(self) -> torch.Tensor:
+        """Covariances ``S_k = Λ_k⁻¹`` of shape ``(K, D, D)``."""
+        chol = self.scale_tril()
+        return chol @ chol.transpose(-1, -2)
+
+    def precision(self) -> torch.Tensor:
+        """Precisions ``Λ_k`` of shape ``(K, D, D)`` (the matrices of eq. 5)."""
+        return torch.cholesky_inverse(self.scale_tril())
+
+    def log_weights(self) -> torch.Tensor:
+        """Normalised log mixture weights of shape ``(K,)`` (sum of weights is one)."""
+        return torch.log_softmax(self.weight_logits, dim=-1)
+
+    def log_normalizer(self) -> torch.Tensor:
+        """``½ log det(2π Λ_k⁻¹)`` of shape ``(K,)``, the constant making ``e^{-J_k}`` a density."""
+        diag = torch.diagonal(self.scale_tril(), dim1=-2, dim2=-1)
+        return diag.log().sum(-1) + 0.5 * self.dim * _LOG_2PI
+
+    # ------------------------------------------------------------------ evaluation
+    def _flat(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
+        check_tensor(name, x)
+        check_last_dim(name, x, self.dim)
+        return x.reshape(-1, self.dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-component cost-to-go ``J_k(x)`` (eq. 5, normalised).
+
+        Args:
+            x: States of shape ``(..., D)``.
+
+        Returns:
+            Costs of shape ``(..., K)``.
+
+        Raises:
+            ValueError: If the last dimension of ``x`` is not ``D``.
+        """
+        flat = self._flat(x)  # (N, D)
+        chol = self.scale_tril()  # (K, D, D)
+        diff = flat.T.unsqueeze(0) - self.mean.unsqueeze(-1)  # (K, D, N)
+        white: torch.Tensor = torch.linalg.solve_triangular(chol, diff, upper=False)  # (K, D, N)
+        maha = white.square().sum(-2)  # (K, N)
+        costs = 0.5 * maha + self.log_normalizer().unsqueeze(-1)  # (K, N)
+        return costs.T.reshape(*x.shape[:-1], self.n_components)
+
+    def grad(self, x: torch.Tensor) -> torch.Tensor:
+        """Closed-form gradient ``∇J_k(x) = Λ_k (x - μ_k)`` of every component.
+
+        Args:
+            x: States of shape ``(..., D)``.
+
+        Returns:
+            Gradients of shape ``(..., K, D)``.
+        """
+        flat = self._flat(x)
+        chol = self.scale_tril()
+        diff = flat.T.unsqueeze(0) - self.mean.unsqueeze(-1)  # (K, D, N)
+        g = torch.cholesky_solve(diff, chol)  # (K, D, N)
+        return g.permute(2, 0, 1).reshape(*x.shape[:-1], self.n_components, self.dim)
+
+    def extra_repr(self) -> str:
+        """Summary shown by ``print(module)``."""
+        return (
+            f"n_components={self.n_components}, dim={self.dim}, n_modes={self.n_modes}, "
+            f"n_members={self.n_members}, blocks={self.blocks}"
+        )

@@ -1,0 +1,1 @@
+"""Simulated tasks: each a system, a ground-truth demonstrator and the paper's metrics."""

@@ -10,7 +10,7 @@ import torch
 from torch_eioc import CostToGoEnsemble, QuadraticCostToGo
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+torch.set_num_threads(1)
 
 
 def random_spd(n: int, dim: int, gen: torch.Generator, dtype=torch.float64, scale=1.0):

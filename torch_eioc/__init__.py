@@ -8,6 +8,8 @@ pytorch-kinematics and matplotlib are imported by the submodules that need them.
 
 from __future__ import annotations
 
+from torch_eioc.belief import ModeBeliefFilter
+from torch_eioc.cluster import adjusted_rand_index, kmeans, spectral_clustering
 from torch_eioc.cost import QuadraticCostToGo, weighted_moments
 from torch_eioc.data import Demonstrations, align_to_phase
 from torch_eioc.dynamics import (
@@ -20,20 +22,38 @@ from torch_eioc.dynamics import (
     transition_moments,
 )
 from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.features import append_phase, phase_augmented_dynamics
+from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
+from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
+from torch_eioc.partition import RandomSubspaceForest
 
 __version__ = "0.1.0"
 
 __all__ = [
     "CostToGoEnsemble",
     "Demonstrations",
+    "EIOCConfig",
+    "EnsembleIOC",
+    "FinetuneReport",
+    "FiniteHorizonLQR",
+    "FitReport",
+    "LQRSolution",
     "LinearDynamics",
+    "ModeBeliefFilter",
     "PassiveDynamics",
     "QuadraticCostToGo",
+    "RandomSubspaceForest",
     "__version__",
+    "adjusted_rand_index",
     "align_to_phase",
+    "append_phase",
+    "kmeans",
     "log_partition",
     "maxent_log_likelihood",
     "maxent_lower_bound",
+    "phase_augmented_dynamics",
+    "solve_lqr",
+    "spectral_clustering",
     "transition_log_likelihood",
     "transition_moments",
     "weighted_moments",

@@ -75,22 +75,34 @@ def check_last_dim(name: str, value: torch.Tensor, size: int) -> torch.Tensor:
 def segment_logsumexp(values: torch.Tensor, index: torch.Tensor, n_groups: int) -> torch.Tensor:
     """Log-sum-exp of the last axis of ``values`` within the groups given by ``index``.
 
+    The entries are gathered into a padded ``(..., G, L)`` layout (``L`` the largest group,
+    padding ``-inf``) and reduced with ``torch.logsumexp``: no scatter, so it is fast on CPU and
+    GPU and differentiable.
+
     Args:
         values: Tensor of shape ``(..., K)``; ``-inf`` entries are allowed.
         index: Long tensor of shape ``(K,)`` with entries in ``[0, n_groups)``.
-        n_groups: Number of groups ``G``; every group must own at least one entry.
+        n_groups: Number of groups ``G``.
 
     Returns:
-        Tensor of shape ``(..., G)`` with ``out[..., g] = logsumexp(values[..., index == g])``.
+        Tensor of shape ``(..., G)`` with ``out[..., g] = logsumexp(values[..., index == g])``
+        (``-inf`` for an empty group).
     """
-    batch = values.shape[:-1]
-    flat = values.reshape(-1, values.shape[-1])  # (N, K)
-    idx = index.expand_as(flat)
-    # The shift is a stabiliser only: the result does not depend on it, so it carries no gradient.
-    shift = torch.full(
-        (flat.shape[0], n_groups), float("-inf"), dtype=flat.dtype, device=flat.device
-    )
-    shift = shift.scatter_reduce(1, idx, flat.detach(), reduce="amax", include_self=True)
-    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))  # (N, G)
-    summed = torch.zeros_like(shift).scatter_add(1, idx, (flat - shift.gather(1, idx)).exp())
-    return (summed.log() + shift).reshape(*batch, n_groups)
+    if n_groups == 1:
+        return torch.logsumexp(values, dim=-1, keepdim=True)
+    padded = _padded_index(index, n_groups)  # (G, L), K marks padding
+    pad = values.new_full((*values.shape[:-1], 1), float("-inf"))
+    return torch.logsumexp(torch.cat([values, pad], dim=-1)[..., padded], dim=-1)
+
+
+def _padded_index(index: torch.Tensor, n_groups: int) -> torch.Tensor:
+    """``(G, L)`` matrix whose row ``g`` lists the positions of group ``g`` (padded with ``K``)."""
+    k = index.shape[0]
+    order = torch.argsort(index, stable=True)  # (K,)
+    counts = torch.bincount(index, minlength=n_groups)  # (G,)
+    starts = torch.cumsum(counts, 0) - counts  # (G,)
+    width = int(counts.max()) if k > 0 else 0
+    slot = torch.arange(k, device=index.device) - starts[index[order]]  # (K,)
+    out = torch.full((n_groups, max(width, 1)), k, dtype=torch.long, device=index.device)
+    out[index[order], slot] = order
+    return out

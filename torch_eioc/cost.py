@@ -60,11 +60,12 @@ def weighted_moments(
     """Weighted means and (biased, maximum-likelihood) covariances of ``K`` weightings of data.
 
     This is the MaxEnt fit of Algorithm 2 before regularisation: for each column ``k`` of
-    ``weight`` it returns the total weight, the weighted mean and the weighted covariance.
+    ``weight`` it returns the total weight, the weighted mean and the weighted covariance. A
+    sparse ``weight`` (e.g. the one-hot leaf memberships of a forest) costs ``O(nnz · D²)``.
 
     Args:
         x: Data of shape ``(N, D)``.
-        weight: Non-negative weights of shape ``(N, K)``.
+        weight: Non-negative weights of shape ``(N, K)``, dense or sparse COO/CSR.
 
     Returns:
         ``(total, mean, cov)`` of shapes ``(K,)``, ``(K, D)`` and ``(K, D, D)``. Columns with zero
@@ -79,13 +80,29 @@ def weighted_moments(
         raise ValueError(
             f"x must be (N, D) and weight (N, K), got {tuple(x.shape)} and {tuple(weight.shape)}"
         )
-    if bool((weight < 0).any()):
-        raise ValueError("weight must be non-negative")
-    total = weight.sum(0)  # (K,)
+    dim = x.shape[1]
+    # Sufficient statistics [1, x, vec(x xᵀ)] per sample; one (K, N) @ (N, 1 + D + D²) product.
+    stats = torch.cat(
+        [x.new_ones(x.shape[0], 1), x, (x[:, :, None] * x[:, None, :]).reshape(-1, dim * dim)], 1
+    )  # (N, 1 + D + D²)
+    if weight.layout == torch.strided:
+        if bool((weight < 0).any()):
+            raise ValueError("weight must be non-negative")
+        sums = weight.T @ stats  # (K, 1 + D + D²)
+    else:
+        coo = (
+            weight
+            if weight.layout == torch.sparse_coo
+            else weight.to_sparse(layout=torch.sparse_coo)
+        )
+        coo = coo.coalesce()
+        if bool((coo.values() < 0).any()):
+            raise ValueError("weight must be non-negative")
+        sums = torch.sparse.mm(coo.t(), stats)  # (K, 1 + D + D²), dense
+    total = sums[:, 0]  # (K,)
     safe = torch.where(total > 0, total, torch.ones_like(total))
-    mean = (weight.T @ x) / safe[:, None]  # (K, D)
-    # Centred second moment; the einsum keeps the (K, D, D) result without (N, K, D) copies of x.
-    second = torch.einsum("nk,ni,nj->kij", weight, x, x) / safe[:, None, None]  # (K, D, D)
+    mean = sums[:, 1 : 1 + dim] / safe[:, None]  # (K, D)
+    second = sums[:, 1 + dim :].reshape(-1, dim, dim) / safe[:, None, None]  # (K, D, D)
     cov = second - mean[:, :, None] * mean[:, None, :]
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     return total, mean, cov

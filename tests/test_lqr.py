@@ -1,0 +1,273 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
+
+DT = torch.float64
+
+
+def _spd(gen: torch.Generator, *shape: int, eps: float = 0.5) -> torch.Tensor:
+    d = shape[-1]
+    M = torch.randn(*shape, generator=gen, dtype=DT)
+    return M @ M.transpose(-1, -2) / d + eps * torch.eye(d, dtype=DT)
+
+
+def _problem(
+    gen: torch.Generator, batch: tuple[int, ...], T: int, n: int, m: int
+) -> dict[str, torch.Tensor]:
+    return {
+        "A": torch.eye(n, dtype=DT) + 0.3 * torch.randn(*batch, T, n, n, generator=gen, dtype=DT),
+        "B": torch.randn(*batch, T, n, m, generator=gen, dtype=DT),
+        "Q": _spd(gen, *batch, T, n, n),
+        "R": _spd(gen, *batch, T, m, m),
+        "r": torch.randn(*batch, T, n, generator=gen, dtype=DT),
+        "c": 0.5 * torch.randn(*batch, T, n, generator=gen, dtype=DT),
+        "Q_T": _spd(gen, *batch, n, n),
+        "r_T": torch.randn(*batch, n, generator=gen, dtype=DT),
+        "x0": torch.randn(*batch, n, generator=gen, dtype=DT),
+    }
+
+
+def _kkt_solution(pr: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Dense QP oracle: stack z = [x_0..x_T, u_0..u_{T-1}] and solve the KKT system."""
+    A, B, Q, R, r, c = pr["A"], pr["B"], pr["Q"], pr["R"], pr["r"], pr["c"]
+    QT, rT, x0 = pr["Q_T"], pr["r_T"], pr["x0"]
+    T, n, m = B.shape
+    nx, nz = (T + 1) * n, (T + 1) * n + T * m
+    H = np.zeros((nz, nz))
+    g = np.zeros(nz)
+    for t in range(T):
+        H[t * n : (t + 1) * n, t * n : (t + 1) * n] = Q[t]
+        g[t * n : (t + 1) * n] = -Q[t] @ r[t]
+        H[nx + t * m : nx + (t + 1) * m, nx + t * m : nx + (t + 1) * m] = R[t]
+    H[T * n : nx, T * n : nx] = QT
+    g[T * n : nx] = -QT @ rT
+    # equality constraints: x_0 = x0; x_{t+1} - A_t x_t - B_t u_t = c_t
+    nc = (T + 1) * n
+    C = np.zeros((nc, nz))
+    d = np.zeros(nc)
+    C[:n, :n] = np.eye(n)
+    d[:n] = x0
+    for t in range(T):
+        rows = slice((t + 1) * n, (t + 2) * n)
+        C[rows, (t + 1) * n : (t + 2) * n] = np.eye(n)
+        C[rows, t * n : (t + 1) * n] = -A[t]
+        C[rows, nx + t * m : nx + (t + 1) * m] = -B[t]
+        d[rows] = c[t]
+    kkt = np.block([[H, C.T], [C, np.zeros((nc, nc))]])
+    sol = np.linalg.solve(kkt, np.concatenate([-g, d]))
+    z = sol[:nz]
+    return z[:nx].reshape(T + 1, n), z[nx:].reshape(T, m)
+
+
+def test_long_horizon_gain_matches_dare() -> None:
+    gen = torch.Generator().manual_seed(0)
+    n, m, T = 4, 2, 400
+    A = torch.eye(n, dtype=DT) + 0.2 * torch.randn(n, n, generator=gen, dtype=DT)
+    B = torch.randn(n, m, generator=gen, dtype=DT)
+    Q = _spd(gen, n, n)
+    R = _spd(gen, m, m)
+    sol = solve_lqr(A, B, Q, R, horizon=T)
+    An, Bn, Qn, Rn = (t.numpy() for t in (A, B, Q, R))
+    P = scipy.linalg.solve_discrete_are(An, Bn, Qn, Rn)
+    K_dare = -np.linalg.solve(Rn + Bn.T @ P @ Bn, Bn.T @ P @ An)
+    torch.testing.assert_close(sol.K[0], torch.from_numpy(K_dare), atol=1e-8, rtol=0)
+    torch.testing.assert_close(sol.P[0], torch.from_numpy(P), atol=1e-7, rtol=1e-9)
+    torch.testing.assert_close(sol.k, torch.zeros(T, m, dtype=DT), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_short_horizon_matches_kkt(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    T, n, m = 5, 3, 2
+    pr = _problem(gen, (), T, n, m)
+    sol = solve_lqr(
+        pr["A"],
+        pr["B"],
+        pr["Q"],
+        pr["R"],
+        r=pr["r"],
+        c=pr["c"],
+        Q_T=pr["Q_T"],
+        r_T=pr["r_T"],
+        x0=pr["x0"],
+    )
+    x_kkt, u_kkt = _kkt_solution({k: v.numpy() for k, v in pr.items()})
+    assert sol.x is not None and sol.u is not None
+    torch.testing.assert_close(sol.u, torch.from_numpy(u_kkt), atol=1e-9, rtol=0)
+    torch.testing.assert_close(sol.x, torch.from_numpy(x_kkt), atol=1e-9, rtol=0)
+    # the feedback law itself (not only the rollout) gives the first control
+    torch.testing.assert_close(
+        sol.K[0] @ pr["x0"] + sol.k[0], torch.from_numpy(u_kkt[0]), atol=1e-9, rtol=0
+    )
+
+
+def test_cost_to_go_matches_brute_force_objective() -> None:
+    # V_0(x0) + const: the optimal objective difference between two initial states
+    gen = torch.Generator().manual_seed(4)
+    T, n, m = 4, 3, 2
+    pr = _problem(gen, (), T, n, m)
+    x0s = torch.randn(2, n, generator=gen, dtype=DT)
+
+    def objective(x: np.ndarray, u: np.ndarray) -> float:
+        val = 0.0
+        for t in range(T):
+            e = x[t] - pr["r"][t].numpy()
+            val += 0.5 * e @ pr["Q"][t].numpy() @ e + 0.5 * u[t] @ pr["R"][t].numpy() @ u[t]
+        e = x[T] - pr["r_T"].numpy()
+        return float(val + 0.5 * e @ pr["Q_T"].numpy() @ e)
+
+    objs = []
+    for x0 in x0s:
+        prn = {k: v.numpy() for k, v in pr.items()} | {"x0": x0.numpy()}
+        objs.append(objective(*_kkt_solution(prn)))
+    sol = solve_lqr(
+        pr["A"], pr["B"], pr["Q"], pr["R"], r=pr["r"], c=pr["c"], Q_T=pr["Q_T"], r_T=pr["r_T"]
+    )
+    V = [0.5 * x @ sol.P[0] @ x + sol.p[0] @ x for x in x0s]
+    torch.testing.assert_close(
+        V[1] - V[0], torch.tensor(objs[1] - objs[0], dtype=DT), atol=1e-9, rtol=0
+    )
+
+
+def test_matches_mpc_pytorch() -> None:
+    pytest.importorskip("mpc")
+    from mpc import mpc as mpc_mod
+
+    gen = torch.Generator().manual_seed(5)
+    T, n, m, nb = 5, 3, 2, 2
+    pr = _problem(gen, (nb,), T, n, m)
+    # mpc.pytorch: T+1 steps of tau = (x, u), cost ½ τᵀCτ + cᵀτ, x_{t+1} = F τ_t + f
+    C = torch.zeros(T + 1, nb, n + m, n + m, dtype=DT)
+    cc = torch.zeros(T + 1, nb, n + m, dtype=DT)
+    Q = pr["Q"].transpose(0, 1)
+    C[:T, :, :n, :n] = Q
+    C[:T, :, n:, n:] = pr["R"].transpose(0, 1)
+    C[T, :, :n, :n] = pr["Q_T"]
+    C[T, :, n:, n:] = pr["R"][:, -1]
+    cc[:T, :, :n] = -(Q @ pr["r"].transpose(0, 1).unsqueeze(-1)).squeeze(-1)
+    cc[T, :, :n] = -(pr["Q_T"] @ pr["r_T"].unsqueeze(-1)).squeeze(-1)
+    F = torch.cat([pr["A"], pr["B"]], dim=-1).transpose(0, 1)
+    f = pr["c"].transpose(0, 1)
+    x_m, u_m, _ = mpc_mod.MPC(n, m, T + 1, lqr_iter=1, backprop=False, exit_unconverged=False)(
+        pr["x0"], mpc_mod.QuadCost(C, cc), mpc_mod.LinDx(F, f)
+    )
+    sol = solve_lqr(**pr)
+    assert sol.x is not None and sol.u is not None
+    torch.testing.assert_close(sol.u, u_m[:T].transpose(0, 1), atol=1e-6, rtol=0)
+    torch.testing.assert_close(sol.x, x_m.transpose(0, 1), atol=1e-6, rtol=0)
+
+
+def test_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(6)
+    T, n, m = 4, 3, 2
+    pr = _problem(gen, (), T, n, m)
+    names = ["Q", "R", "A", "B", "r", "x0"]
+    inputs = tuple(pr[k].clone().requires_grad_(True) for k in names)
+
+    def fn(*args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        kw = dict(zip(names, args, strict=True))
+        sol = solve_lqr(
+            kw["A"],
+            kw["B"],
+            kw["Q"],
+            kw["R"],
+            r=kw["r"],
+            c=pr["c"],
+            Q_T=pr["Q_T"],
+            r_T=pr["r_T"],
+            x0=kw["x0"],
+        )
+        assert sol.x is not None and sol.u is not None
+        return sol.K, sol.k, sol.P, sol.p, sol.x, sol.u
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("batch", [(), (1,), (3, 4)])
+def test_batched_equals_looped(batch: tuple[int, ...]) -> None:
+    gen = torch.Generator().manual_seed(7)
+    T, n, m = 6, 3, 2
+    pr = _problem(gen, batch, T, n, m)
+    sol = solve_lqr(**pr)
+    for idx in np.ndindex(*batch):
+        one = solve_lqr(**{k: v[idx] for k, v in pr.items()})
+        for full, single in zip(sol, one, strict=True):
+            assert full is not None and single is not None
+            torch.testing.assert_close(full[idx], single, atol=1e-12, rtol=1e-12)
+    assert sol.K.shape == (*batch, T, m, n)
+    assert sol.k.shape == (*batch, T, m)
+    assert sol.P.shape == (*batch, T + 1, n, n)
+    assert sol.p.shape == (*batch, T + 1, n)
+    assert sol.x is not None and sol.x.shape == (*batch, T + 1, n)
+    assert sol.u is not None and sol.u.shape == (*batch, T, m)
+
+
+def test_time_invariant_arguments_broadcast() -> None:
+    gen = torch.Generator().manual_seed(8)
+    T, n, m = 5, 3, 2
+    pr = _problem(gen, (), T, n, m)
+    A, B, Q, R = pr["A"][0], pr["B"][0], pr["Q"][0], pr["R"][0]
+    x0 = torch.randn(2, n, generator=gen, dtype=DT)  # batch only on x0
+    sol = solve_lqr(A, B, Q, R, r=pr["r"], x0=x0)
+    ref = solve_lqr(
+        A.expand(T, n, n),
+        B.expand(T, n, m),
+        Q.expand(T, n, n),
+        R.expand(T, m, m),
+        r=pr["r"],
+        c=torch.zeros(T, n, dtype=DT),
+        x0=x0,
+    )
+    for a, b in zip(sol, ref, strict=True):
+        assert a is not None and b is not None
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    assert sol.K.shape == (2, T, m, n)
+    layer = FiniteHorizonLQR(horizon=T)
+    out = layer(A, B, Q, R, x0=x0)
+    assert isinstance(out, LQRSolution) and out.K.shape == (2, T, m, n)
+    assert sol.x is not None and out.x is not None
+
+
+def test_float32_and_no_rollout() -> None:
+    gen = torch.Generator().manual_seed(9)
+    pr = {k: v.float() for k, v in _problem(gen, (2,), 4, 3, 2).items()}
+    sol = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"])
+    assert sol.x is None and sol.u is None
+    assert sol.K.dtype == torch.float32
+    ref = solve_lqr(*(pr[k].double() for k in ("A", "B", "Q", "R")))
+    torch.testing.assert_close(sol.K, ref.K.float(), atol=1e-4, rtol=1e-4)
+
+
+def test_bad_inputs() -> None:
+    gen = torch.Generator().manual_seed(10)
+    pr = _problem(gen, (), 4, 3, 2)
+    A, B, Q, R = pr["A"], pr["B"], pr["Q"], pr["R"]
+    R_bad = R.clone()
+    R_bad[1] = -torch.eye(2, dtype=DT)
+    with pytest.raises(ValueError, match="R must be positive definite"):
+        solve_lqr(A, B, Q, R_bad)
+    with pytest.raises(ValueError, match=r"^B must have shape"):
+        solve_lqr(A, B[..., :2, :], Q, R)
+    with pytest.raises(ValueError, match=r"^Q must have shape"):
+        solve_lqr(A, B, Q[..., :2], R)
+    with pytest.raises(ValueError, match=r"^R must have shape"):
+        solve_lqr(A, B, Q, R[..., :1, :1])
+    with pytest.raises(ValueError, match=r"^r must have shape"):
+        solve_lqr(A, B, Q, R, r=torch.zeros(4, 2, dtype=DT))
+    with pytest.raises(ValueError, match=r"^x0 must have shape"):
+        solve_lqr(A, B, Q, R, x0=torch.zeros(2, dtype=DT))
+    with pytest.raises(ValueError, match="horizons"):
+        solve_lqr(A, B[:3], Q, R)
+    with pytest.raises(ValueError, match="horizon"):
+        solve_lqr(A[0], B[0], Q[0], R[0])
+    with pytest.raises(ValueError, match="batch shapes"):
+        solve_lqr(A.expand(2, 4, 3, 3), B, Q, R, x0=torch.zeros(3, 3, dtype=DT))
+    with pytest.raises(ValueError, match="positive semidefinite"):
+        solve_lqr(A, B, -10.0 * Q, R, Q_T=-10.0 * pr["Q_T"])
+    with pytest.raises(TypeError, match=r"^Q must have the dtype"):
+        solve_lqr(A, B, Q.float(), R)

@@ -1,0 +1,529 @@
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+from torch_eioc import partition
+from torch_eioc.partition import (
+    RandomSubspaceForest,
+    candidate_gains,
+    gaussian_entropy,
+    grouped_gaussian_entropy,
+    weighted_gaussian_moments,
+)
+
+# ----------------------------------------------------------------------------- oracles
+
+
+def _np_entropy(cov: np.ndarray) -> float:
+    return float(multivariate_normal(mean=np.zeros(cov.shape[0]), cov=cov).entropy())
+
+
+def _np_grouped_entropy(cov: np.ndarray, groups: np.ndarray | None) -> float:
+    if groups is None:
+        return _np_entropy(cov)
+    return sum(_np_entropy(cov[np.ix_(groups == g, groups == g)]) for g in np.unique(groups))
+
+
+def _np_fit_entropy(x: np.ndarray, w: np.ndarray, reg: float, groups: np.ndarray | None) -> float:
+    """Entropy of the weighted ML Gaussian fit (+ reg I) of the rows of x."""
+    mean = np.average(x, axis=0, weights=w)
+    xc = x - mean
+    cov = (w[:, None] * xc).T @ xc / w.sum()
+    return _np_grouped_entropy(cov + reg * np.eye(x.shape[1]), groups)
+
+
+def _brute_force_gains(
+    z: np.ndarray,
+    node: np.ndarray,
+    feature: np.ndarray,
+    threshold: np.ndarray,
+    w: np.ndarray,
+    reg: float,
+    groups: np.ndarray | None,
+    min_leaf: int,
+) -> np.ndarray:
+    n_trees, n_nodes, n_cand = feature.shape
+    out = np.full((n_trees, n_nodes, n_cand), -np.inf)
+    for t in range(n_trees):
+        for l in range(n_nodes):  # noqa: E741
+            members = (node[t] == l) & (w > 0)
+            if not members.any():
+                continue
+            zn, wn = z[members], w[members]
+            h_parent = _np_fit_entropy(zn, wn, reg, groups)
+            for c in range(n_cand):
+                right = zn[:, feature[t, l, c]] >= threshold[t, l, c]
+                if right.sum() < min_leaf or (~right).sum() < min_leaf:
+                    continue
+                h_r = _np_fit_entropy(zn[right], wn[right], reg, groups)
+                h_l = _np_fit_entropy(zn[~right], wn[~right], reg, groups)
+                frac = wn[right].sum() / wn.sum()
+                out[t, l, c] = h_parent - ((1 - frac) * h_l + frac * h_r)
+    return out
+
+
+def _random_spd(g: torch.Generator, shape: tuple[int, ...], d: int) -> torch.Tensor:
+    a = torch.randn(*shape, d, d, generator=g, dtype=torch.float64)
+    return a @ a.transpose(-1, -2) + 0.5 * torch.eye(d, dtype=torch.float64)
+
+
+def _forest_inputs(seed: int, n: int = 200, f: int = 3) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, f, generator=g, dtype=torch.float64)
+
+
+# ----------------------------------------------------------------------------- moments
+
+
+@pytest.mark.parametrize("batch", [(), (1,), (3, 4)])
+def test_weighted_gaussian_moments_matches_numpy(batch: tuple[int, ...]) -> None:
+    g = torch.Generator().manual_seed(0)
+    n, d, n_groups = 25, 3, 4
+    x = torch.randn(*batch, n, d, generator=g, dtype=torch.float64)
+    w = torch.rand(*batch, n, n_groups, generator=g, dtype=torch.float64)
+    w[..., :5, 1] = 0.0  # some zero weights
+    counts, mean, cov = weighted_gaussian_moments(x, w)
+    assert counts.shape == (*batch, n_groups)
+    assert mean.shape == (*batch, n_groups, d)
+    assert cov.shape == (*batch, n_groups, d, d)
+    xf = x.reshape(-1, n, d).numpy()
+    wf = w.reshape(-1, n, n_groups).numpy()
+    for b in range(xf.shape[0]):
+        for k in range(n_groups):
+            ref_mean = np.average(xf[b], axis=0, weights=wf[b, :, k])
+            ref_cov = np.cov(xf[b], rowvar=False, aweights=wf[b, :, k], bias=True)
+            idx = (*np.unravel_index(b, batch), k) if batch else (k,)
+            torch.testing.assert_close(
+                mean[idx], torch.from_numpy(ref_mean), rtol=1e-10, atol=1e-12
+            )
+            torch.testing.assert_close(cov[idx], torch.from_numpy(ref_cov), rtol=1e-10, atol=1e-12)
+            torch.testing.assert_close(
+                counts[idx], torch.tensor(wf[b, :, k].sum(), dtype=torch.float64)
+            )
+
+
+def test_weighted_gaussian_moments_empty_group_is_zero_not_nan() -> None:
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(10, 2, generator=g, dtype=torch.float64)
+    w = torch.zeros(10, 2, dtype=torch.float64)
+    w[:, 0] = 1.0
+    counts, mean, cov = weighted_gaussian_moments(x, w)
+    assert counts[1] == 0
+    assert torch.all(mean[1] == 0) and torch.all(cov[1] == 0)
+    torch.testing.assert_close(mean[0], x.mean(0))
+
+
+def test_weighted_gaussian_moments_bad_input() -> None:
+    x = torch.randn(5, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="weight must have shape"):
+        weighted_gaussian_moments(x, torch.ones(4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="non-negative"):
+        weighted_gaussian_moments(x, -torch.ones(5, 3, dtype=torch.float64))
+    with pytest.raises(TypeError, match="floating-point"):
+        weighted_gaussian_moments(torch.ones(5, 2, dtype=torch.long), torch.ones(5, 1))
+
+
+# ----------------------------------------------------------------------------- entropies
+
+
+def test_gaussian_entropy_matches_scipy() -> None:
+    g = torch.Generator().manual_seed(2)
+    cov = _random_spd(g, (3, 2), 4)
+    h = gaussian_entropy(cov, reg=0.1)
+    assert h.shape == (3, 2)
+    ref = torch.tensor(
+        [[_np_entropy(c.numpy() + 0.1 * np.eye(4)) for c in row] for row in cov],
+        dtype=torch.float64,
+    )
+    torch.testing.assert_close(h, ref, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="positive definite"):
+        gaussian_entropy(-torch.eye(2, dtype=torch.float64))
+
+
+def test_grouped_entropy_is_sum_of_group_entropies() -> None:
+    g = torch.Generator().manual_seed(3)
+    cov = _random_spd(g, (2,), 5)
+    groups = torch.tensor([0, 1, 0, 2, 1])
+    h = grouped_gaussian_entropy(cov, groups, reg=0.01)
+    gn = groups.numpy()
+    ref = [_np_grouped_entropy(c.numpy() + 0.01 * np.eye(5), gn) for c in cov]
+    torch.testing.assert_close(h, torch.tensor(ref, dtype=torch.float64), rtol=1e-12, atol=1e-12)
+    # ... which is the entropy of the block-diagonal covariance
+    same = (groups[:, None] == groups[None, :]).to(torch.float64)
+    torch.testing.assert_close(h, gaussian_entropy(cov * same, reg=0.01), rtol=1e-12, atol=1e-12)
+    # one group is the full-covariance entropy
+    torch.testing.assert_close(
+        grouped_gaussian_entropy(cov, torch.zeros(5, dtype=torch.long)), gaussian_entropy(cov)
+    )
+
+
+# ----------------------------------------------------------------------------- split scores
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+@pytest.mark.parametrize("dense", [True, False])
+def test_candidate_gains_match_brute_force(
+    grouped: bool, dense: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not dense:
+        monkeypatch.setattr(partition, "_DENSE_BUDGET", 0)
+    g = torch.Generator().manual_seed(4)
+    n, f, n_trees, n_nodes, n_cand = 40, 4, 2, 3, 4
+    z = torch.randn(n, f, generator=g, dtype=torch.float64)
+    z[:, 1] += 3.0  # away from the origin: exercises the centring
+    node = torch.randint(-1, n_nodes, (n_trees, n), generator=g)
+    node[:, :2] = 2  # node 2 is small; some candidates are invalid there
+    node[:, 2:] = torch.where(node[:, 2:] == 2, 1, node[:, 2:])
+    feature = torch.randint(0, f, (n_trees, n_nodes, n_cand), generator=g)
+    quant = torch.rand(n_trees, n_nodes, n_cand, generator=g, dtype=torch.float64)
+    threshold = torch.quantile(z, 0.2 + 0.6 * quant.reshape(-1), dim=0)  # (TLC, F)
+    threshold = threshold.gather(1, feature.reshape(-1, 1)).reshape(n_trees, n_nodes, n_cand)
+    w = torch.rand(n, generator=g, dtype=torch.float64) + 0.1
+    w[5:8] = 0.0
+    groups = torch.tensor([0, 1, 1, 0]) if grouped else None
+    reg, min_leaf = 1e-2, 3
+    scores = candidate_gains(
+        z,
+        node,
+        feature,
+        threshold,
+        sample_weight=w,
+        reg=reg,
+        feature_groups=groups,
+        min_leaf=min_leaf,
+    )
+    ref = _brute_force_gains(
+        z.numpy(),
+        node.numpy(),
+        feature.numpy(),
+        threshold.numpy(),
+        w.numpy(),
+        reg,
+        None if groups is None else groups.numpy(),
+        min_leaf,
+    )
+    ref_t = torch.from_numpy(ref)
+    assert torch.equal(torch.isinf(scores.gain), torch.isinf(ref_t))
+    assert torch.isfinite(ref_t).sum() > 5 and torch.isinf(ref_t).sum() > 0
+    finite = torch.isfinite(ref_t)
+    torch.testing.assert_close(scores.gain[finite], ref_t[finite], rtol=1e-9, atol=1e-9)
+    # counts of positive-weight samples
+    pos = (w > 0).numpy()
+    for t in range(n_trees):
+        for l in range(n_nodes):  # noqa: E741
+            members = (node[t].numpy() == l) & pos
+            for c in range(n_cand):
+                r = z.numpy()[members, feature[t, l, c]] >= threshold[t, l, c].item()
+                assert scores.count_right[t, l, c] == r.sum()
+                assert scores.count_left[t, l, c] == (~r).sum()
+
+
+def test_candidate_gains_bad_input() -> None:
+    z = torch.randn(10, 2, dtype=torch.float64)
+    node = torch.zeros(1, 10, dtype=torch.long)
+    feat = torch.zeros(1, 1, 2, dtype=torch.long)
+    thr = torch.zeros(1, 1, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="node must"):
+        candidate_gains(z, node[:, :5], feat, thr)
+    with pytest.raises(ValueError, match="feature must have values"):
+        candidate_gains(z, node, feat + 2, thr)
+    with pytest.raises(ValueError, match="threshold must have the shape"):
+        candidate_gains(z, node, feat, thr[..., :1])
+    with pytest.raises(ValueError, match="reg must be"):
+        candidate_gains(z, node, feat, thr, reg=0.0)
+    with pytest.raises(ValueError, match="feature_groups must have shape"):
+        candidate_gains(z, node, feat, thr, feature_groups=torch.zeros(3, dtype=torch.long))
+
+
+# ----------------------------------------------------------------------------- the forest
+
+
+def _leaf_depths(forest: RandomSubspaceForest) -> torch.Tensor:
+    ids = torch.arange(forest.n_nodes_max)
+    depth = torch.floor(torch.log2((ids + 1).double())).long()
+    return depth[None, :].expand_as(forest.leaf_id)[forest.leaf_id >= 0]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("n_candidates", [1, 4])
+def test_forest_structure_invariants(dtype: torch.dtype, n_candidates: int) -> None:
+    z = _forest_inputs(5).to(dtype)
+    forest = RandomSubspaceForest(
+        n_trees=12,
+        n_candidates=n_candidates,
+        min_leaf=7,
+        max_depth=4,
+        generator=torch.Generator().manual_seed(0),
+    ).fit(z)
+    leaves = forest.train_leaves_
+    assert leaves.shape == (200, 12) and leaves.dtype == torch.long
+    # exactly one leaf per tree for each sample, ids in range
+    assert torch.all(leaves >= 0) and torch.all(leaves < forest.n_leaves[None, :])
+    assert torch.equal(forest.apply(z), leaves)
+    # leaf sizes >= min_leaf and every leaf non-empty
+    sizes = torch.bincount(forest.global_leaves(z).reshape(-1), minlength=forest.total_leaves)
+    assert sizes.shape == (forest.total_leaves,)
+    assert int(sizes.min()) >= 7
+    # depth <= max_depth, and most trees actually split
+    assert int(_leaf_depths(forest).max()) <= 4
+    assert float(forest.n_leaves.double().mean()) > 4
+    # consistent tensor layout
+    internal = forest.left >= 0
+    ids = torch.arange(forest.n_nodes_max)[None, :].expand_as(forest.left)
+    assert torch.equal(forest.left[internal], 2 * ids[internal] + 1)
+    assert torch.equal(forest.right[internal], 2 * ids[internal] + 2)
+    assert torch.all(forest.feature[internal] >= 0) and torch.all(forest.feature[~internal] == -1)
+    assert torch.all(forest.leaf_id[internal] == -1)
+    assert forest.threshold.dtype == dtype
+    # the split rule: right iff z[:, feature] >= threshold, at the root
+    root_right = z[:, forest.feature[:, 0].clamp_min(0)] >= forest.threshold[:, 0]
+    leaf_node = torch.stack(
+        [torch.nonzero(forest.leaf_id[t] >= 0).squeeze(1)[leaves[:, t]] for t in range(12)], 1
+    )
+    in_right_subtree = leaf_node.clone()
+    for _ in range(forest.max_depth):
+        in_right_subtree = torch.where(
+            in_right_subtree > 2, (in_right_subtree - 1) // 2, in_right_subtree
+        )
+    split_root = internal[:, 0]
+    assert torch.equal((in_right_subtree == 2)[:, split_root], root_right[:, split_root])
+
+
+def test_forest_min_leaf_counts_positive_weights_only() -> None:
+    z = _forest_inputs(6)
+    w = torch.ones(200, dtype=torch.float64)
+    w[::2] = 0.0
+    forest = RandomSubspaceForest(
+        n_trees=8,
+        n_candidates=2,
+        min_leaf=10,
+        max_depth=5,
+        generator=torch.Generator().manual_seed(1),
+    ).fit(z, sample_weight=w)
+    assert torch.equal(forest.apply(z), forest.train_leaves_)
+    pos_leaves = forest.global_leaves(z)[w > 0].reshape(-1)
+    sizes = torch.bincount(pos_leaves, minlength=forest.total_leaves)
+    assert int(sizes.min()) >= 10
+
+
+def test_forest_splits_two_blobs_at_the_root() -> None:
+    g = torch.Generator().manual_seed(7)
+    n = 100
+    label = torch.arange(2 * n) >= n
+    z = torch.randn(2 * n, 3, generator=g, dtype=torch.float64)
+    z[:, 0] += torch.where(label, 6.0, -6.0)  # separated along feature 0 only
+    forest = RandomSubspaceForest(
+        n_trees=10,
+        n_candidates=100,
+        min_leaf=5,
+        max_depth=2,
+        generator=torch.Generator().manual_seed(2),
+    ).fit(z)
+    assert torch.all(forest.feature[:, 0] == 0)
+    right = z[:, 0][:, None] >= forest.threshold[None, :, 0]  # (N, T)
+    assert torch.equal(right, label[:, None].expand_as(right))
+
+
+def test_fit_picks_the_best_candidate_at_the_root() -> None:
+    # White-box: replay the generator to get the root's candidates (fit draws the features,
+    # then the uniforms, for each depth) and compare the chosen split with a brute-force argmax.
+    z = _forest_inputs(8, n=60, f=3)
+    n_trees, n_cand, reg = 6, 5, 1e-3
+    forest = RandomSubspaceForest(
+        n_trees=n_trees,
+        n_candidates=n_cand,
+        min_leaf=4,
+        max_depth=1,
+        reg=reg,
+        generator=torch.Generator().manual_seed(3),
+    ).fit(z)
+    g = torch.Generator().manual_seed(3)
+    feat = torch.randint(3, (n_trees, 1, n_cand), generator=g)
+    u = torch.rand((n_trees, 1, n_cand, 3), generator=g, dtype=torch.float64)
+    picks = (u[..., :2] * 60).long().clamp_max(59)  # two random members of the root
+    values = z[picks, feat[..., None].expand_as(picks)]  # (T, 1, C, 2)
+    lo, hi = values.min(-1).values, values.max(-1).values
+    thr = lo + u[..., 2] * (hi - lo)
+    ref = _brute_force_gains(
+        z.numpy(),
+        np.zeros((n_trees, 60), dtype=np.int64),
+        feat.numpy(),
+        thr.numpy(),
+        np.ones(60),
+        reg,
+        None,
+        4,
+    )[:, 0, :]
+    best = ref.argmax(-1)
+    valid = np.isfinite(ref).any(-1)
+    assert valid.sum() >= 3
+    for t in range(n_trees):
+        if valid[t]:
+            assert forest.feature[t, 0] == feat[t, 0, best[t]]
+            torch.testing.assert_close(forest.threshold[t, 0], thr[t, 0, best[t]])
+        else:
+            assert forest.feature[t, 0] == -1
+
+
+def test_forest_seeding() -> None:
+    z = _forest_inputs(9)
+
+    def fit(seed: int) -> RandomSubspaceForest:
+        return RandomSubspaceForest(
+            n_trees=5,
+            n_candidates=2,
+            min_leaf=5,
+            max_depth=3,
+            generator=torch.Generator().manual_seed(seed),
+        ).fit(z)
+
+    a, b, c = fit(0), fit(0), fit(1)
+    for name, buf in a.state_dict().items():
+        assert torch.equal(buf, b.state_dict()[name]), name
+    assert not torch.equal(a.threshold, c.threshold)
+
+
+def test_forest_state_dict_round_trip() -> None:
+    z = _forest_inputs(10)
+    groups = torch.tensor([0, 0, 1])
+    forest = RandomSubspaceForest(
+        n_trees=7,
+        n_candidates=3,
+        min_leaf=5,
+        max_depth=3,
+        feature_groups=groups,
+        generator=torch.Generator().manual_seed(4),
+    ).fit(z)
+    buffer = io.BytesIO()
+    torch.save(forest.state_dict(), buffer)
+    buffer.seek(0)
+    fresh = RandomSubspaceForest(n_trees=7, n_candidates=3, min_leaf=5, max_depth=3)
+    assert not fresh.is_fitted
+    fresh.load_state_dict(torch.load(buffer, weights_only=True))
+    assert fresh.is_fitted
+    for name, buf in forest.state_dict().items():
+        loaded = fresh.state_dict()[name]
+        assert loaded.dtype == buf.dtype and torch.equal(loaded, buf), name
+    z_new = _forest_inputs(11, n=50)
+    assert torch.equal(fresh.apply(z_new), forest.apply(z_new))
+    assert torch.equal(fresh.apply(z), forest.train_leaves_)
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        RandomSubspaceForest(n_trees=6, max_depth=3).load_state_dict(forest.state_dict())
+
+
+def test_embedding_affinity_and_offsets() -> None:
+    z = _forest_inputs(12, n=80)
+    forest = RandomSubspaceForest(
+        n_trees=9,
+        n_candidates=1,
+        min_leaf=4,
+        max_depth=3,
+        generator=torch.Generator().manual_seed(5),
+    ).fit(z)
+    offsets = forest.leaf_offsets
+    assert offsets[0] == 0
+    assert torch.equal(offsets[1:], torch.cumsum(forest.n_leaves, 0)[:-1])
+    emb = forest.embedding(z)
+    assert emb.is_sparse and emb.shape == (80, forest.total_leaves)
+    dense = emb.to_dense()
+    assert torch.all(dense.sum(1) == 9)
+    leaves = forest.global_leaves(z)
+    assert torch.equal(dense.nonzero()[:, 1].reshape(80, 9), leaves)
+    aff = forest.affinity(z)
+    ref = (leaves[:, None, :] == leaves[None, :, :]).double().mean(-1)
+    torch.testing.assert_close(aff, ref, rtol=0, atol=1e-15)
+    torch.testing.assert_close(aff.diagonal(), torch.ones(80, dtype=torch.float64))
+    cross = forest.affinity(z[:10], z[10:30])
+    torch.testing.assert_close(cross, ref[:10, 10:30], rtol=0, atol=1e-15)
+
+
+def test_max_depth_zero_and_totally_random_trees() -> None:
+    z = _forest_inputs(13, n=30)
+    root = RandomSubspaceForest(n_trees=3, max_depth=0).fit(z)
+    assert torch.all(root.n_leaves == 1) and torch.all(root.apply(z) == 0)
+    forest = RandomSubspaceForest(
+        n_trees=20,
+        n_candidates=1,
+        min_leaf=3,
+        max_depth=2,
+        generator=torch.Generator().manual_seed(6),
+    ).fit(z)
+    # totally random trees: the root features vary across trees
+    assert len(torch.unique(forest.feature[:, 0][forest.feature[:, 0] >= 0])) > 1
+
+
+def test_forest_module_apply_still_applies_functions() -> None:
+    forest = RandomSubspaceForest(n_trees=2)
+    seen: list[str] = []
+    assert forest.apply(lambda m: seen.append(type(m).__name__)) is forest
+    assert seen == ["RandomSubspaceForest"]
+
+
+def test_forest_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="n_trees"):
+        RandomSubspaceForest(n_trees=0)
+    with pytest.raises(TypeError, match="n_trees"):
+        RandomSubspaceForest(n_trees=2.0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="n_candidates"):
+        RandomSubspaceForest(n_trees=2, n_candidates=0)
+    with pytest.raises(ValueError, match="min_leaf"):
+        RandomSubspaceForest(n_trees=2, min_leaf=0)
+    with pytest.raises(ValueError, match="max_depth"):
+        RandomSubspaceForest(n_trees=2, max_depth=-1)
+    with pytest.raises(ValueError, match="reg"):
+        RandomSubspaceForest(n_trees=2, reg=-1.0)
+    with pytest.raises(ValueError, match="reg"):
+        RandomSubspaceForest(n_trees=2, reg=math.nan)
+    with pytest.raises(ValueError, match="feature_groups"):
+        RandomSubspaceForest(n_trees=2, feature_groups=torch.tensor([0, -1]))
+    with pytest.raises(TypeError, match="feature_groups"):
+        RandomSubspaceForest(n_trees=2, feature_groups=torch.tensor([0.0, 1.0]))
+    with pytest.raises(TypeError, match="generator"):
+        RandomSubspaceForest(n_trees=2, generator=0)  # type: ignore[arg-type]
+    forest = RandomSubspaceForest(n_trees=2, feature_groups=torch.tensor([0, 1]))
+    z = torch.randn(20, 3, dtype=torch.float64)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        forest.apply(z)
+    with pytest.raises(ValueError, match="feature_groups must have shape"):
+        forest.fit(z)
+    forest = RandomSubspaceForest(n_trees=2)
+    with pytest.raises(ValueError, match="z must have shape"):
+        forest.fit(z[0])
+    with pytest.raises(ValueError, match="z must be finite"):
+        forest.fit(torch.full((4, 2), math.nan))
+    with pytest.raises(ValueError, match="sample_weight must have shape"):
+        forest.fit(z, sample_weight=torch.ones(3))
+    with pytest.raises(ValueError, match="sample_weight must be finite and non-negative"):
+        forest.fit(z, sample_weight=-torch.ones(20))
+    with pytest.raises(ValueError, match="at least one positive"):
+        forest.fit(z, sample_weight=torch.zeros(20))
+    forest.fit(z)
+    with pytest.raises(ValueError, match="F = 3"):
+        forest.apply(z[:, :2])
+
+
+def test_fit_dense_and_sparse_accumulation_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    z = _forest_inputs(14, n=120, f=4)
+    groups = torch.tensor([0, 0, 1, 1])
+
+    def fit() -> RandomSubspaceForest:
+        return RandomSubspaceForest(
+            n_trees=6,
+            n_candidates=3,
+            min_leaf=4,
+            max_depth=3,
+            feature_groups=groups,
+            generator=torch.Generator().manual_seed(7),
+        ).fit(z)
+
+    dense = fit()
+    monkeypatch.setattr(partition, "_DENSE_BUDGET", 0)
+    sparse = fit()
+    for name, buf in dense.state_dict().items():
+        assert torch.equal(buf, sparse.state_dict()[name]), name

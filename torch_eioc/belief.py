@@ -1,0 +1,662 @@
+"""Recursive mode (style) belief over the ensemble's modes (Sec. 5, eq. 13), in log space.
+
+The latent task mode evolves as a Markov chain with a row-stochastic transition matrix ``T``
+(``T[i, j] = P(next mode j | current mode i)``) and the per-mode cost-to-go functions act as the
+observation model, ``p(x | s) ∝ exp(-J_s(x))``. :class:`ModeBeliefFilter` keeps the log-belief
+``log s`` ``(..., S)`` and implements the forward (filtering) recursion of eq. (13); it also
+learns ``T`` from demonstrations by Baum–Welch EM or by the gradient of the marginal likelihood,
+which the paper leaves open ("T can be estimated by counting the occurrences of mode
+transition").
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Protocol
+
+import torch
+from torch import nn
+
+__all__ = ["ModeBeliefFilter", "ModeCostModel", "TransitionFitReport"]
+
+_TRANSITION_NAMES = ("uniform", "identity", "sticky")
+
+
+def _log_tiny(dtype: torch.dtype) -> float:
+    """Log of the smallest positive normal number of ``dtype``: the stand-in for ``log 0``."""
+    return math.log(torch.finfo(dtype).tiny)
+
+
+class ModeCostModel(Protocol):
+    """Anything that scores states under each mode, e.g. the cost-to-go ensemble.
+
+    Attributes:
+        n_modes: The number of modes ``S``.
+    """
+
+    @property
+    def n_modes(self) -> int:
+        """The number of modes ``S``."""
+        ...
+
+    def mode_costs(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-mode cost-to-go ``J_s(x)``.
+
+        Args:
+            x: States ``(..., D)``.
+
+        Returns:
+            Costs ``(..., S)``.
+        """
+        ...
+
+
+class TransitionFitReport(NamedTuple):
+    """Result of :meth:`ModeBeliefFilter.fit_transition`.
+
+    Attributes:
+        log_likelihood: Total log marginal likelihood of all sequences ``(iterations + 1,)``,
+            before the first and after every EM update (non-decreasing when
+            ``pseudocount == 0``).
+        objective: The quantity EM increases monotonically ``(iterations + 1,)``: the log
+            likelihood plus the log Dirichlet prior ``pseudocount * Σ_ij log T_ij``.
+        iterations: The number of EM updates performed.
+        converged: Whether the objective improvement fell below the tolerance.
+        transition: The fitted row-stochastic transition matrix ``(S, S)``.
+    """
+
+    log_likelihood: torch.Tensor
+    objective: torch.Tensor
+    iterations: int
+    converged: bool
+    transition: torch.Tensor
+
+
+def _validate_transition(transition: torch.Tensor) -> torch.Tensor:
+    """Check that ``transition`` is a square, non-negative, row-stochastic matrix."""
+    if not isinstance(transition, torch.Tensor) or not transition.is_floating_point():
+        raise TypeError(
+            f"transition must be a floating-point torch.Tensor, got {type(transition).__name__}"
+        )
+    if transition.ndim != 2 or transition.shape[0] != transition.shape[1]:
+        raise ValueError(
+            f"transition must be a square matrix (S, S), got shape {tuple(transition.shape)}"
+        )
+    if not bool(torch.isfinite(transition).all()) or bool((transition < 0).any()):
+        raise ValueError(f"transition must be finite and non-negative, got {transition.tolist()}")
+    sums = transition.sum(-1)
+    tol = 1e-5 if transition.dtype == torch.float64 else 1e-4
+    if bool(((sums - 1).abs() > tol).any()):
+        raise ValueError(
+            f"transition must be row-stochastic (each row summing to 1), got row sums "
+            f"{sums.tolist()}"
+        )
+    return transition
+
+
+def _validate_prior(prior: torch.Tensor, n_modes: int) -> torch.Tensor:
+    """Check that ``prior`` is a probability vector ``(S,)``."""
+    if not isinstance(prior, torch.Tensor) or not prior.is_floating_point():
+        raise TypeError(f"prior must be a floating-point torch.Tensor, got {type(prior).__name__}")
+    if prior.shape != (n_modes,):
+        raise ValueError(f"prior must have shape ({n_modes},), got {tuple(prior.shape)}")
+    if not bool(torch.isfinite(prior).all()) or bool((prior < 0).any()):
+        raise ValueError(f"prior must be finite and non-negative, got {prior.tolist()}")
+    total = float(prior.sum())
+    tol = 1e-5 if prior.dtype == torch.float64 else 1e-4
+    if abs(total - 1.0) > tol:
+        raise ValueError(f"prior must sum to 1, got sum {total}")
+    return prior
+
+
+def _safe_log(p: torch.Tensor) -> torch.Tensor:
+    """``log p`` with zeros mapped to the log of the dtype's tiny number (finite)."""
+    return p.log().clamp_min(_log_tiny(p.dtype))
+
+
+def _predict(log_belief: torch.Tensor, log_transition: torch.Tensor) -> torch.Tensor:
+    """Markov prediction ``log (sᵀ T)_j = logsumexp_i(log s_i + log T_ij)``.
+
+    Maps ``(..., S)`` and ``(S, S)`` to ``(..., S)``.
+    """
+    return torch.logsumexp(log_belief.unsqueeze(-1) + log_transition, dim=-2)
+
+
+def _forward(
+    log_pred: torch.Tensor, log_transition: torch.Tensor, costs: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scaled forward recursion (eq. 13 over a sequence), in log space.
+
+    Args:
+        log_pred: Predicted log-belief of the first observation ``(..., S)``.
+        log_transition: ``log T`` ``(S, S)``.
+        costs: Per-mode costs ``(..., L, S)`` (centred or not).
+
+    Returns:
+        Normalised filtered log-beliefs ``(..., L, S)`` and the per-step log normalisers
+        ``log Σ_j pred_j exp(-J_j)`` ``(..., L)`` (their sum is the log marginal likelihood).
+    """
+    beliefs: list[torch.Tensor] = []
+    norms: list[torch.Tensor] = []
+    for t in range(costs.shape[-2]):
+        if t > 0:
+            log_pred = _predict(beliefs[-1], log_transition)
+        joint = log_pred - costs[..., t, :]  # (..., S)
+        norm = torch.logsumexp(joint, dim=-1, keepdim=True)  # (..., 1)
+        beliefs.append(joint - norm)
+        norms.append(norm.squeeze(-1))
+    return torch.stack(beliefs, dim=-2), torch.stack(norms, dim=-1)
+
+
+def _check_log_belief(log_belief: torch.Tensor, n_modes: int) -> None:
+    """Validate a log-belief argument ``(..., S)``."""
+    if not isinstance(log_belief, torch.Tensor) or not log_belief.is_floating_point():
+        raise TypeError(
+            f"log_belief must be a floating-point torch.Tensor, got {type(log_belief).__name__}"
+        )
+    if log_belief.ndim < 1 or log_belief.shape[-1] != n_modes:
+        raise ValueError(
+            f"log_belief must have shape (..., {n_modes}), got {tuple(log_belief.shape)}"
+        )
+
+
+def _centred_costs(
+    mode_costs: torch.Tensor, n_modes: int, min_ndim: int, expected: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate mode costs ``(..., S)`` and shift them by their per-state minimum ``(..., 1)``.
+
+    Each entry must be finite or ``+inf``, with at least one finite mode per state; that holds
+    exactly when the minimum is finite (``amin`` propagates NaN and ``-inf``), so one reduction
+    both validates and centres. The posterior is invariant to the shift; removing it keeps
+    ``log s - J`` at the scale of the cost *differences*, so far-away states (every
+    ``J ≈ 1e6``) lose no precision.
+    """
+    if not isinstance(mode_costs, torch.Tensor) or not mode_costs.is_floating_point():
+        raise TypeError(
+            f"mode_costs must be a floating-point torch.Tensor, got {type(mode_costs).__name__}"
+        )
+    if mode_costs.ndim < min_ndim or mode_costs.shape[-1] != n_modes:
+        raise ValueError(f"mode_costs must have shape {expected}, got {tuple(mode_costs.shape)}")
+    shift = mode_costs.amin(dim=-1, keepdim=True)  # (..., 1)
+    if not bool(torch.isfinite(shift).all()):
+        raise ValueError(
+            "mode_costs must be finite or +inf, with at least one finite mode per state; got "
+            f"NaN, -inf or all-+inf costs at {int((~torch.isfinite(shift)).sum())} state(s)"
+        )
+    return mode_costs - shift, shift
+
+
+class ModeBeliefFilter(nn.Module):
+    """Bayesian filter of the latent task mode (Sec. 5, eq. 13), in log space.
+
+    The belief over the ``S`` modes evolves as ``s⁺ ∝ (sᵀ T) ⊙ exp(-J(x⁺))``: a Markov
+    prediction with the row-stochastic transition ``T`` followed by a correction with the
+    per-mode cost-to-go ``J_s`` of the new state. The paper writes the prediction ``T s`` (a
+    column-stochastic convention); with our row-stochastic ``T[i, j] = P(j | i)`` it is ``sᵀ T``.
+    Everything is kept in log space and normalised with ``log_softmax``, so the belief stays
+    finite when all costs are huge (far-away states) or when some, not all, are ``+inf``.
+
+    ``T`` is stored as row logits ``transition_logits (S, S)`` (an ``nn.Parameter`` when
+    ``learnable``, else a buffer) and read through :meth:`log_transition` (row ``log_softmax``).
+    Zero transition probabilities (the identity matrix, or zeros passed to :meth:`from_matrix`)
+    are stored as the finite logit ``log(finfo(dtype).tiny)`` (about -87 in float32, -708 in
+    float64) rather than ``-inf``, so logits, ``logsumexp`` and gradients stay finite; the
+    resulting leak (below ``1.2e-38``) is far under any tolerance. A uniform ``T`` gives the
+    instantaneous posterior ``softmax(-J(x_t))`` (the multi-mode behaviour-cloning baseline); the
+    identity gives the Bayes posterior of a static mode, ``softmax(log prior - Σ_t J_t)``.
+
+    Args:
+        n_modes: The number of modes ``S``.
+        transition: ``"uniform"``, ``"identity"``, ``"sticky"`` (diagonal ``stickiness``, the
+            rest spread uniformly), or a row-stochastic matrix ``(S, S)``.
+        stickiness: The diagonal of the ``"sticky"`` transition, in ``[0, 1]``.
+        prior: Initial mode probabilities ``(S,)``; uniform when ``None``. Stored as the
+            buffer ``prior_logits`` (log-probabilities).
+        learnable: Whether ``transition_logits`` is an ``nn.Parameter`` (else a buffer).
+
+    Raises:
+        ValueError: If ``n_modes`` is not positive, ``transition`` is an unknown name or not a
+            row-stochastic ``(S, S)`` matrix, ``stickiness`` is outside ``[0, 1]`` or ``prior``
+            is not a probability vector ``(S,)``.
+        TypeError: If ``transition`` or ``prior`` is not a floating tensor.
+    """
+
+    transition_logits: torch.Tensor
+    prior_logits: torch.Tensor
+
+    def __init__(
+        self,
+        n_modes: int,
+        *,
+        transition: torch.Tensor | str = "uniform",
+        stickiness: float = 0.9,
+        prior: torch.Tensor | None = None,
+        learnable: bool = True,
+    ) -> None:
+        super().__init__()
+        if isinstance(n_modes, bool) or not isinstance(n_modes, int) or n_modes < 1:
+            raise ValueError(f"n_modes must be a positive integer, got {n_modes!r}")
+        self.n_modes = n_modes
+        self.learnable = learnable
+        if isinstance(transition, str):
+            dtype = prior.dtype if isinstance(prior, torch.Tensor) else torch.get_default_dtype()
+            device = prior.device if isinstance(prior, torch.Tensor) else None
+            if transition == "uniform":
+                logits = torch.zeros(n_modes, n_modes, dtype=dtype, device=device)
+            elif transition == "identity":
+                eye = torch.eye(n_modes, dtype=torch.bool, device=device)
+                logits = torch.full(
+                    (n_modes, n_modes), _log_tiny(dtype), dtype=dtype, device=device
+                ).masked_fill(eye, 0.0)
+            elif transition == "sticky":
+                if not 0.0 <= stickiness <= 1.0:
+                    raise ValueError(f"stickiness must lie in [0, 1], got {stickiness}")
+                off = (1.0 - stickiness) / (n_modes - 1) if n_modes > 1 else 0.0
+                eye = torch.eye(n_modes, dtype=dtype, device=device)
+                probs = eye * (stickiness if n_modes > 1 else 1.0) + (1 - eye) * off
+                logits = _safe_log(probs)
+            else:
+                raise ValueError(
+                    f"transition must be one of {_TRANSITION_NAMES} or an (S, S) tensor, "
+                    f"got {transition!r}"
+                )
+        else:
+            _validate_transition(transition)
+            if transition.shape[0] != n_modes:
+                raise ValueError(
+                    f"transition must have shape ({n_modes}, {n_modes}), "
+                    f"got {tuple(transition.shape)}"
+                )
+            logits = _safe_log(transition.detach().clone())
+        if learnable:
+            self.transition_logits = nn.Parameter(logits)
+        else:
+            self.register_buffer("transition_logits", logits)
+        if prior is None:
+            log_prior = torch.full((n_modes,), -math.log(n_modes), dtype=logits.dtype)
+        else:
+            log_prior = _safe_log(_validate_prior(prior, n_modes).detach().clone())
+        self.register_buffer("prior_logits", log_prior.to(logits.device, logits.dtype))
+
+    # ---- constructors --------------------------------------------------------------------------
+    @classmethod
+    def uniform(
+        cls, n_modes: int, *, prior: torch.Tensor | None = None, learnable: bool = True
+    ) -> ModeBeliefFilter:
+        """A filter with the uniform transition ``T_ij = 1/S`` (maximal responsiveness).
+
+        Args:
+            n_modes: The number of modes ``S``.
+            prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
+            learnable: Whether the transition logits are a parameter.
+
+        Returns:
+            The filter.
+        """
+        return cls(n_modes, transition="uniform", prior=prior, learnable=learnable)
+
+    @classmethod
+    def identity(
+        cls, n_modes: int, *, prior: torch.Tensor | None = None, learnable: bool = True
+    ) -> ModeBeliefFilter:
+        """A filter with the identity transition: a static mode (maximal robustness).
+
+        Off-diagonal probabilities are the dtype's tiny number (finite logits), see the class
+        docstring.
+
+        Args:
+            n_modes: The number of modes ``S``.
+            prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
+            learnable: Whether the transition logits are a parameter.
+
+        Returns:
+            The filter.
+        """
+        return cls(n_modes, transition="identity", prior=prior, learnable=learnable)
+
+    @classmethod
+    def sticky(
+        cls,
+        n_modes: int,
+        stay: float = 0.9,
+        *,
+        prior: torch.Tensor | None = None,
+        learnable: bool = True,
+    ) -> ModeBeliefFilter:
+        """A diagonally dominant transition: ``T_ii = stay``, ``T_ij = (1 - stay)/(S - 1)``.
+
+        Args:
+            n_modes: The number of modes ``S``.
+            stay: The probability of keeping the current mode, in ``[0, 1]``.
+            prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
+            learnable: Whether the transition logits are a parameter.
+
+        Returns:
+            The filter.
+
+        Raises:
+            ValueError: If ``stay`` is outside ``[0, 1]``.
+        """
+        return cls(n_modes, transition="sticky", stickiness=stay, prior=prior, learnable=learnable)
+
+    @classmethod
+    def from_matrix(
+        cls, transition: torch.Tensor, *, prior: torch.Tensor | None = None, learnable: bool = True
+    ) -> ModeBeliefFilter:
+        """A filter with a given row-stochastic transition matrix.
+
+        Args:
+            transition: ``T`` ``(S, S)``, non-negative, rows summing to 1; zeros become the
+                dtype's tiny number.
+            prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
+            learnable: Whether the transition logits are a parameter.
+
+        Returns:
+            The filter, in the dtype and on the device of ``transition``.
+
+        Raises:
+            ValueError: If ``transition`` is not square, has negative or non-finite entries or
+                rows not summing to 1 (the row sums are reported).
+            TypeError: If ``transition`` is not a floating tensor.
+        """
+        _validate_transition(transition)
+        return cls(transition.shape[0], transition=transition, prior=prior, learnable=learnable)
+
+    def extra_repr(self) -> str:
+        """Summary shown by ``repr``."""
+        return f"n_modes={self.n_modes}, learnable={self.learnable}"
+
+    # ---- model -----------------------------------------------------------------------------
+    def log_transition(self) -> torch.Tensor:
+        """Row-normalised log transition matrix ``log T`` ``(S, S)`` (``log_softmax`` of logits).
+
+        Returns:
+            ``log T`` ``(S, S)``; ``log T[i, j] = log P(next mode j | current mode i)``.
+        """
+        return torch.log_softmax(self.transition_logits, dim=-1)
+
+    def transition_matrix(self) -> torch.Tensor:
+        """The row-stochastic transition matrix ``T`` ``(S, S)``.
+
+        Returns:
+            ``T`` ``(S, S)``.
+        """
+        return self.log_transition().exp()
+
+    def initial_log_belief(self, batch_shape: tuple[int, ...] | torch.Size = ()) -> torch.Tensor:
+        """The prior log-belief, expanded to a batch.
+
+        Args:
+            batch_shape: Leading batch shape ``(...)``.
+
+        Returns:
+            ``log s_0`` ``(..., S)`` (a fresh tensor).
+        """
+        log_prior = torch.log_softmax(self.prior_logits, dim=-1)
+        return log_prior.expand(*batch_shape, self.n_modes).clone()
+
+    # ---- filtering (eq. 13) -----------------------------------------------------------------
+    def predict(self, log_belief: torch.Tensor) -> torch.Tensor:
+        """Markov prediction ``log (sᵀ T)`` of the next mode.
+
+        Args:
+            log_belief: Current log-belief ``(..., S)``.
+
+        Returns:
+            Predicted log-belief ``(..., S)`` (normalised when the input is).
+
+        Raises:
+            ValueError: If the last dimension of ``log_belief`` is not ``S``.
+        """
+        _check_log_belief(log_belief, self.n_modes)
+        return _predict(log_belief, self.log_transition())
+
+    def correct(self, log_predicted: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
+        """Bayes correction with the cost-to-go evidence: ``log_softmax(log s - J)``.
+
+        Args:
+            log_predicted: Predicted log-belief ``(..., S)``.
+            mode_costs: Per-mode costs ``J_s(x)`` ``(..., S)``, finite or ``+inf`` (not all).
+
+        Returns:
+            Normalised posterior log-belief ``(..., S)`` (batch shapes broadcast).
+
+        Raises:
+            ValueError: If a last dimension is not ``S`` or the costs are NaN, ``-inf`` or all
+                ``+inf`` for some state.
+        """
+        _check_log_belief(log_predicted, self.n_modes)
+        centred, _ = _centred_costs(mode_costs, self.n_modes, 1, f"(..., {self.n_modes})")
+        return torch.log_softmax(log_predicted - centred, dim=-1)
+
+    def step(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
+        """One filter update after observing ``x⁺``.
+
+        Implements eq. (13): ``log s⁺_j = logsumexp_i(log s_i + log T_ij) - J_j(x⁺)``,
+        normalised with ``log_softmax``.
+
+        Args:
+            log_belief: Current log-belief ``(..., S)``.
+            mode_costs: Per-mode costs of the new state ``J_s(x⁺)`` ``(..., S)``, finite or
+                ``+inf`` (not all).
+
+        Returns:
+            Updated, normalised log-belief ``(..., S)`` (batch shapes broadcast).
+
+        Raises:
+            ValueError: If a last dimension is not ``S`` or the costs are NaN, ``-inf`` or all
+                ``+inf`` for some state.
+        """
+        return self.correct(self.predict(log_belief), mode_costs)
+
+    def forward(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
+        """Same as :meth:`step` (eq. 13).
+
+        Args:
+            log_belief: Current log-belief ``(..., S)``.
+            mode_costs: Per-mode costs of the new state ``(..., S)``.
+
+        Returns:
+            Updated, normalised log-belief ``(..., S)``.
+
+        Raises:
+            ValueError: See :meth:`step`.
+        """
+        return self.step(log_belief, mode_costs)
+
+    def _forward_pass(
+        self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validated forward pass: log-beliefs ``(..., L, S)``, log normalisers ``(..., L)``."""
+        centred, shift = _centred_costs(mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})")
+        log_T = self.log_transition()
+        if log_belief0 is None:
+            log_pred = self.initial_log_belief()
+        else:
+            _check_log_belief(log_belief0, self.n_modes)
+            log_pred = _predict(log_belief0, log_T)
+        log_alpha, log_c = _forward(log_pred, log_T, centred)
+        return log_alpha, log_c - shift.squeeze(-1)
+
+    def filter(
+        self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Run the filter (eq. 13) over a sequence of observations.
+
+        Args:
+            mode_costs: Per-mode costs ``J_s(x_t)`` of the observed states ``(..., L, S)``.
+            log_belief0: The filtered log-belief ``(..., S)`` of the time step *before* the
+                first observation; every observation is then preceded by a prediction, i.e.
+                the result equals ``L`` calls of :meth:`step`. When ``None``, the prior is the
+                predicted belief of the first observation (no transition applied before it),
+                the hidden-Markov convention also used by :meth:`log_marginal_likelihood` and
+                :meth:`fit_transition`.
+
+        Returns:
+            Normalised log-beliefs after each observation ``(..., L, S)``.
+
+        Raises:
+            ValueError: If a last dimension is not ``S``, ``mode_costs`` has no time axis, or
+                the costs are NaN, ``-inf`` or all ``+inf`` for some state.
+        """
+        return self._forward_pass(mode_costs, log_belief0)[0]
+
+    def filter_states(
+        self,
+        ensemble: ModeCostModel,
+        states: torch.Tensor,
+        log_belief0: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Filter a state sequence, scoring it with ``ensemble.mode_costs``.
+
+        Args:
+            ensemble: A model with ``n_modes == S`` and ``mode_costs(x (..., D)) -> (..., S)``.
+            states: Observed states ``(..., L, D)``.
+            log_belief0: As in :meth:`filter`, ``(..., S)`` or ``None``.
+
+        Returns:
+            Normalised log-beliefs after each state ``(..., L, S)``.
+
+        Raises:
+            ValueError: If ``ensemble.n_modes`` differs from ``S``, ``states`` has no time axis,
+                or the costs are invalid (see :meth:`filter`).
+        """
+        if ensemble.n_modes != self.n_modes:
+            raise ValueError(
+                f"ensemble must have n_modes={self.n_modes}, got n_modes={ensemble.n_modes}"
+            )
+        if states.ndim < 2:
+            raise ValueError(f"states must have shape (..., L, D), got {tuple(states.shape)}")
+        return self.filter(ensemble.mode_costs(states), log_belief0)
+
+    def log_marginal_likelihood(self, mode_costs: torch.Tensor) -> torch.Tensor:
+        """Log marginal likelihood of sequences by the forward algorithm (differentiable).
+
+        With emissions ``log p(x_t | s) = -J_s(x_t)``, the mode chain started from the prior and
+        moved by ``T`` between observations, returns
+        ``log Σ_{s_0..s_{L-1}} p(s_0) Π_t T_{s_{t-1} s_t} Π_t exp(-J_{s_t}(x_t))``; its gradient
+        w.r.t. ``transition_logits`` fits ``T`` by gradient ascent.
+
+        Args:
+            mode_costs: Per-mode costs ``(..., L, S)``.
+
+        Returns:
+            Log marginal likelihood per sequence ``(...)``.
+
+        Raises:
+            ValueError: If the last dimension is not ``S``, there is no time axis, or the costs
+                are NaN, ``-inf`` or all ``+inf`` for some state.
+        """
+        return self._forward_pass(mode_costs, None)[1].sum(-1)
+
+    # ---- learning T -------------------------------------------------------------------------
+    def _e_step(
+        self, costs: torch.Tensor, log_T: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Forward–backward on centred costs ``(N, L, S)``.
+
+        Returns the summed log likelihood of the shifted costs ``()`` and the log expected
+        transition counts ``(S, S)``.
+        """
+        L = costs.shape[-2]
+        log_alpha, log_c = _forward(torch.log_softmax(self.prior_logits, dim=-1), log_T, costs)
+        betas = [torch.zeros_like(costs[:, 0])]  # scaled backward messages, (N, S)
+        for t in range(L - 2, -1, -1):
+            msg = log_T + (betas[-1] - costs[:, t + 1]).unsqueeze(-2)  # (N, S, S)
+            betas.append(torch.logsumexp(msg, dim=-1) - log_c[:, t + 1].unsqueeze(-1))
+        log_beta = torch.stack(betas[::-1], dim=1)  # (N, L, S)
+        log_xi = (
+            log_alpha[:, :-1, :, None]
+            + log_T
+            + (log_beta[:, 1:] - costs[:, 1:]).unsqueeze(-2)
+            - log_c[:, 1:, None, None]
+        )  # (N, L-1, S, S), posterior of (s_t = i, s_{t+1} = j)
+        return log_c.sum(), torch.logsumexp(log_xi.flatten(0, 1), dim=0)
+
+    def fit_transition(
+        self,
+        mode_costs: torch.Tensor,
+        *,
+        iters: int = 50,
+        tol: float = 1e-8,
+        pseudocount: float = 0.0,
+    ) -> TransitionFitReport:
+        """Fit ``T`` to mode-cost sequences by Baum–Welch EM, in log space.
+
+        The emissions ``log p(x_t | s) = -J_s(x_t)`` and the prior are fixed; only the transition
+        matrix is re-estimated: the E-step runs the (scaled, log-space) forward–backward
+        recursions batched over the sequences, the M-step sets
+        ``T_ij ∝ pseudocount + Σ_{n,t} P(s_t = i, s_{t+1} = j | x^n)``. A positive
+        ``pseudocount`` is a Dirichlet prior (MAP-EM); then ``objective`` rather than the bare
+        log likelihood is monotone. Rows of never-visited modes keep their previous values.
+        Iteration stops after ``iters`` updates or when the objective improves by at most
+        ``tol * max(1, |objective|)``. The module's ``transition_logits`` are overwritten in
+        place (under ``no_grad``) with the fitted ``log T``.
+
+        Args:
+            mode_costs: Per-mode costs of demonstrations ``(N, L, S)`` (or ``(..., L, S)``,
+                flattened to sequences), ``L >= 2``.
+            iters: Maximum number of EM updates (``>= 0``).
+            tol: Relative convergence tolerance on the objective (``>= 0``).
+            pseudocount: Dirichlet pseudocount added to every expected count (``>= 0``).
+
+        Returns:
+            A :class:`TransitionFitReport` with the log-likelihood history ``(iterations + 1,)``.
+
+        Raises:
+            ValueError: If ``mode_costs`` has the wrong shape or invalid values, or an option is
+                out of range.
+        """
+        _centred_costs(mode_costs, self.n_modes, 2, f"(N, L, {self.n_modes})")
+        if mode_costs.shape[-2] < 2:
+            raise ValueError(
+                f"mode_costs must have at least L=2 steps, got shape {tuple(mode_costs.shape)}"
+            )
+        if iters < 0:
+            raise ValueError(f"iters must be >= 0, got {iters}")
+        if tol < 0:
+            raise ValueError(f"tol must be >= 0, got {tol}")
+        if not math.isfinite(pseudocount) or pseudocount < 0:
+            raise ValueError(f"pseudocount must be finite and >= 0, got {pseudocount}")
+        with torch.no_grad():
+            costs = mode_costs.detach().to(self.transition_logits)  # module dtype/device
+            costs = costs.reshape(-1, *costs.shape[-2:])  # (N, L, S)
+            costs, shift = _centred_costs(costs, self.n_modes, 2, "(N, L, S)")
+            offset = shift.sum()
+            log_tiny = _log_tiny(costs.dtype)
+            log_T = self.log_transition().clamp_min(log_tiny)
+
+            def penalty(lt: torch.Tensor) -> torch.Tensor:
+                return pseudocount * lt.sum() if pseudocount > 0 else lt.new_zeros(())
+
+            lls: list[torch.Tensor] = []
+            objs: list[torch.Tensor] = []
+            converged = False
+            n_updates = 0
+            ll, log_counts = self._e_step(costs, log_T)
+            lls.append(ll - offset)
+            objs.append(lls[-1] + penalty(log_T))
+            for _ in range(iters):
+                if pseudocount > 0:
+                    log_counts = torch.logaddexp(
+                        log_counts, log_counts.new_full((), math.log(pseudocount))
+                    )
+                row = torch.logsumexp(log_counts, dim=-1, keepdim=True)  # (S, 1)
+                new = torch.where(torch.isfinite(row), log_counts - row, log_T)
+                log_T = torch.log_softmax(new.clamp_min(log_tiny), dim=-1)
+                n_updates += 1
+                ll, log_counts = self._e_step(costs, log_T)
+                lls.append(ll - offset)
+                objs.append(lls[-1] + penalty(log_T))
+                gain = float(objs[-1] - objs[-2])
+                if gain <= tol * max(1.0, abs(float(objs[-2]))):
+                    converged = True
+                    break
+            self.transition_logits.copy_(log_T)
+        return TransitionFitReport(
+            log_likelihood=torch.stack(lls),
+            objective=torch.stack(objs),
+            iterations=n_updates,
+            converged=converged,
+            transition=log_T.exp(),
+        )

@@ -1,0 +1,590 @@
+"""The EnsembleIOC learner: Algorithm 2 (tree initialisation, EM) and fine-tuning by gradients.
+
+Algorithm 2, as implemented here:
+
+1. **Modes.** A random-subspace forest (Algorithm 1) over whole trajectories — a trajectory's
+   features are its states at every phase, and the entropy of a node is the sum over phases of
+   per-phase Gaussian entropies — partitions the demonstrations. With ``n_modes`` given, the
+   random-trees-embedding affinity (the fraction of trees in which two trajectories share a
+   leaf) is clustered spectrally into that many modes; with ``n_modes=None`` every leaf of every
+   trajectory tree is a mode (the paper's ``D_m``, possibly overlapping); ``n_modes=1`` skips
+   the trajectory level.
+2. **Local models.** Per mode, ``M_x`` random-subspace trees over the next states of the mode's
+   state pairs (optionally with the phase feature) give leaves. Every leaf of every tree gets a
+   MaxEnt fit — weighted mean and covariance plus ``reg·I``, applied once — in one batched,
+   sparse computation, and the weight ``|leaf| / (M_x Σ_s |D_s|)`` (eq. 10's
+   ``card(D_k) / (card(D) M)``; for one mode it is ``|leaf| / (|D| M_x)``).
+3. **EM refinement (eq. 12)** *from that initialisation* (it never re-initialises). Each
+   ensemble member — one tree of one mode — is a mixture over its leaves, fitted to the pairs of
+   its mode. With passive dynamics the exact likelihood of eq. (3) with the member's cost
+   ``-log Σ_k w_k e^{-J_k}`` is a mixture of experts, ``Σ_k π_k(x) P_k(x'|x)`` with gates
+   ``π_k(x) ∝ w_k N(f(x); μ_k, Σ0 + S_k)`` and experts ``P_k`` of eq. (7). The membership of
+   eq. (12) including the gates is the posterior ``I_k ∝ π_k(x) P_k(x'|x) ∝ w_k e^{-J_k(x')}``
+   (the passive term cancels), normalised within the member. Because the gates depend on
+   ``x``, the M-step has no closed form: the weighted MaxEnt fit the paper uses (means,
+   covariances + ``reg·I`` **and** weights) is the *proposal*, and the step is a *generalised*
+   EM step — it is accepted for a member only if that member's exact log-likelihood does not
+   decrease; otherwise it is halved towards the old parameters (convex combinations of means,
+   covariances and weights) up to ``max_backtracks`` times, and the member keeps its old
+   parameters if no step is accepted. The mean exact log-likelihood is therefore
+   non-decreasing. Without dynamics (the MaxEnt, "MEIOC", variant) the proposal is the exact
+   GMM EM step and is always accepted. EM stops when the mean log-likelihood improves by less
+   than ``tol``.
+4. **Fine-tuning by gradients** (:meth:`EnsembleIOC.finetune`): Adam on the raw parameters of
+   the ensemble, on the exact negative log-likelihood of the whole ensemble or on any
+   differentiable loss (e.g. action error through a policy head).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import torch
+
+from torch_eioc._validation import segment_logsumexp
+from torch_eioc.cluster import spectral_clustering
+from torch_eioc.cost import QuadraticCostToGo, weighted_moments
+from torch_eioc.data import Demonstrations
+from torch_eioc.dynamics import (
+    PassiveDynamics,
+    log_partition,
+    maxent_log_likelihood,
+    transition_log_likelihood,
+)
+from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.features import append_phase, phase_augmented_dynamics
+from torch_eioc.partition import RandomSubspaceForest
+
+__all__ = ["EIOCConfig", "EnsembleIOC", "FinetuneReport", "FitReport"]
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+@dataclass(frozen=True)
+class EIOCConfig:
+    """Hyper-parameters of :class:`EnsembleIOC` (Algorithm 2).
+
+    Attributes:
+        n_modes: Number of modes; ``1`` skips trajectory clustering, ``None`` takes every leaf
+            of every trajectory tree as a mode.
+        trajectory_trees: Trajectory-level trees ``M_ζ``.
+        trajectory_candidates: Candidate tests per trajectory-level node ``N_ζ``.
+        trajectory_min_leaf: Minimum trajectories per trajectory-level leaf.
+        trajectory_max_depth: Maximum depth of the trajectory trees.
+        state_trees: State-level trees per mode ``M_x`` (the ensemble members).
+        n_candidates: Candidate tests per state-level node ``N_x``.
+        min_leaf: Minimum state pairs per leaf ``N_D^min``.
+        max_depth: Maximum depth of the state-level trees.
+        reg: Ridge added to every covariance (positive).
+        em_iters: Maximum EM iterations (0: tree initialisation only).
+        tol: EM stops when the mean log-likelihood improves by less than this.
+        max_backtracks: Step halvings of the generalised EM step.
+        phase_feature: Append the phase to the state (finite-horizon tasks).
+        phase_noise: Passive noise variance of the phase when ``phase_feature``.
+        scale_floor: Floor of the covariance Cholesky diagonal (see ``QuadraticCostToGo``).
+        seed: Seed of every random choice.
+        device: Device of the fit (``None``: the demonstrations' device).
+        dtype: ``"float32"`` or ``"float64"``.
+        progress: Show a ``tqdm`` bar over EM iterations.
+    """
+
+    n_modes: int | None = 1
+    trajectory_trees: int = 50
+    trajectory_candidates: int = 5
+    trajectory_min_leaf: int = 3
+    trajectory_max_depth: int = 4
+    state_trees: int = 10
+    n_candidates: int = 5
+    min_leaf: int = 5
+    max_depth: int = 3
+    reg: float = 1e-3
+    em_iters: int = 5
+    tol: float = 1e-6
+    max_backtracks: int = 5
+    phase_feature: bool = False
+    phase_noise: float = 1e-6
+    scale_floor: float = 1e-6
+    seed: int = 0
+    device: str | None = None
+    dtype: str = "float32"
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        """Validate every field; the message names the bad one."""
+        if self.n_modes is not None and self.n_modes < 1:
+            raise ValueError(f"n_modes must be a positive int or None, got {self.n_modes}")
+        for name in ("trajectory_trees", "trajectory_candidates", "trajectory_min_leaf",
+                     "state_trees", "n_candidates", "min_leaf"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("trajectory_max_depth", "max_depth", "em_iters", "max_backtracks"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        for name in ("reg", "phase_noise", "scale_floor"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.tol >= 0:
+            raise ValueError(f"tol must be non-negative, got {self.tol}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        """The ``torch.dtype`` named by :attr:`dtype`."""
+        return _DTYPES[self.dtype]
+
+
+@dataclass
+class FitReport:
+    """What :meth:`EnsembleIOC.fit` did.
+
+    Attributes:
+        log_likelihood: Mean exact (or MaxEnt, without dynamics) log-likelihood per state pair
+            after the initialisation and after every EM iteration.
+        n_iter: EM iterations run.
+        converged: Whether EM stopped on ``tol`` (rather than ``em_iters``).
+        backtracks: Per EM iteration, the number of members whose step was halved at least once.
+        components_per_mode: Number of local models of every mode.
+        mode_membership: ``(N, S)`` bool, which modes each demonstration belongs to.
+        timings: Seconds spent in ``"modes"``, ``"trees"``, ``"init"``, ``"em"``, ``"total"``.
+        trajectory_forest: The trajectory-level forest (``None`` if ``n_modes == 1``).
+        state_forests: The state-level forest of every mode.
+        dynamics: The dynamics the likelihood used (phase-augmented if ``phase_feature``).
+    """
+
+    log_likelihood: list[float]
+    n_iter: int
+    converged: bool
+    backtracks: list[int]
+    components_per_mode: list[int]
+    mode_membership: torch.Tensor
+    timings: dict[str, float]
+    trajectory_forest: RandomSubspaceForest | None
+    state_forests: list[RandomSubspaceForest]
+    dynamics: PassiveDynamics | None
+
+
+@dataclass
+class FinetuneReport:
+    """What :meth:`EnsembleIOC.finetune` did.
+
+    Attributes:
+        loss: Loss before every step and after the last one (``steps + 1`` values).
+        steps: Gradient steps taken.
+        seconds: Wall time.
+    """
+
+    loss: list[float] = field(default_factory=list)
+    steps: int = 0
+    seconds: float = 0.0
+
+
+def _progress(iterable: range, enabled: bool, desc: str) -> Iterator[int]:
+    if enabled:
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:  # pragma: no cover - tqdm is optional
+            return iter(iterable)
+        return iter(tqdm(iterable, desc=desc, leave=False))
+    return iter(iterable)
+
+
+class _EMState:
+    """Pairs, memberships and cached per-component terms shared by the EM iterations."""
+
+    def __init__(
+        self,
+        x: torch.Tensor,
+        x_next: torch.Tensor,
+        pair_member: torch.Tensor,
+        dynamics: PassiveDynamics | None,
+    ) -> None:
+        self.x, self.x_next = x, x_next  # (P, D)
+        self.pair_member = pair_member  # (P, M) bool
+        self.count = pair_member.sum(0).to(x.dtype)  # (M,)
+        self.dynamics = dynamics
+        # Σ_n log P0(x'_n | x_n) over each member's pairs: free of the parameters.
+        if dynamics is None:
+            self.passive = torch.zeros_like(self.count)
+        else:
+            log_p0 = dynamics.passive_log_prob(x, x_next)  # (P,)
+            self.passive = (pair_member * log_p0[:, None]).sum(0)  # (M,)
+
+    def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
+        cost = comps(self.x_next)
+        if self.dynamics is None:
+            return cost, None
+        return cost, log_partition(comps, self.dynamics, self.x)
+
+    def member_log_likelihood(
+        self,
+        cost: torch.Tensor,
+        log_z: torch.Tensor | None,
+        log_within: torch.Tensor,
+        member: torch.Tensor,
+    ) -> torch.Tensor:
+        """Exact log-likelihood summed over each member's pairs.
+
+        Args:
+            cost: ``(P, K')`` costs of a subset of components.
+            log_z: ``(P, K')`` log-partitions, or ``None`` for the MaxEnt likelihood.
+            log_within: ``(K',)`` log-weights normalised within each member.
+            member: ``(K',)`` member of each component (global member ids).
+
+        Returns:
+            ``(M',)`` log-likelihoods of the members present in ``member`` (sorted ids).
+        """
+        ids, local = torch.unique(member, sorted=True, return_inverse=True)
+        ll = segment_logsumexp(log_within - cost, local, ids.numel())  # (P, M')
+        if log_z is not None:
+            ll = ll - segment_logsumexp(log_within + log_z, local, ids.numel())
+        mask = self.pair_member[:, ids]
+        return torch.where(mask, ll, torch.zeros_like(ll)).sum(0) + self.passive[ids]
+
+    def mean(self, member_ll: torch.Tensor) -> float:
+        return float(member_ll.sum() / self.count.sum())
+
+
+class EnsembleIOC:
+    """Learn a :class:`CostToGoEnsemble` from demonstrations (Algorithm 2, see module docs)."""
+
+    def __init__(self, config: EIOCConfig | None = None) -> None:
+        """Create a learner.
+
+        Args:
+            config: Hyper-parameters; defaults to ``EIOCConfig()``.
+
+        Raises:
+            TypeError: If ``config`` is not an :class:`EIOCConfig`.
+        """
+        config = EIOCConfig() if config is None else config
+        if not isinstance(config, EIOCConfig):
+            raise TypeError(f"config must be an EIOCConfig, got {type(config).__name__}")
+        self.config = config
+
+    # ------------------------------------------------------------------ helpers
+    def _prepare(
+        self, demos: Demonstrations, dynamics: PassiveDynamics | None
+    ) -> tuple[torch.Tensor, PassiveDynamics | None]:
+        cfg = self.config
+        if not isinstance(demos, Demonstrations):
+            raise TypeError(f"demos must be Demonstrations, got {type(demos).__name__}")
+        device = demos.states.device if cfg.device is None else torch.device(cfg.device)
+        states = demos.states.to(device=device, dtype=cfg.torch_dtype)  # (N, T+1, D)
+        if dynamics is not None:
+            if not isinstance(dynamics, PassiveDynamics):
+                raise TypeError(
+                    f"dynamics must be a PassiveDynamics or None, got {type(dynamics).__name__}"
+                )
+            if dynamics.state_dim != demos.state_dim:
+                raise ValueError(
+                    f"dynamics.state_dim ({dynamics.state_dim}) must equal the demonstrations' "
+                    f"state dimension ({demos.state_dim})"
+                )
+            dynamics = dynamics.to(device=device, dtype=cfg.torch_dtype)
+        if cfg.phase_feature:
+            assert demos.phase is not None
+            states = append_phase(states, demos.phase.to(states))
+            if dynamics is not None:
+                dynamics = phase_augmented_dynamics(
+                    dynamics, demos.horizon, phase_noise=cfg.phase_noise
+                )
+        return states, dynamics
+
+    def _modes(
+        self, states: torch.Tensor, gen: torch.Generator
+    ) -> tuple[torch.Tensor, RandomSubspaceForest | None]:
+        """``(N, S)`` bool membership of every trajectory in every mode."""
+        cfg = self.config
+        n, t1, dim = states.shape
+        if cfg.n_modes == 1:
+            return torch.ones(n, 1, dtype=torch.bool, device=states.device), None
+        z = states.reshape(n, t1 * dim)  # (N, (T+1) D)
+        groups = torch.arange(t1, device=states.device).repeat_interleave(dim)
+        forest = RandomSubspaceForest(
+            n_trees=cfg.trajectory_trees,
+            n_candidates=cfg.trajectory_candidates,
+            min_leaf=cfg.trajectory_min_leaf,
+            max_depth=cfg.trajectory_max_depth,
+            reg=cfg.reg,
+            feature_groups=groups,
+            generator=gen,
+        ).fit(z)
+        if cfg.n_modes is None:
+            leaves = forest.train_leaves_ + forest.leaf_offsets  # (N, M_ζ)
+            member = torch.zeros(n, forest.total_leaves, dtype=torch.bool, device=states.device)
+            member.scatter_(1, leaves, True)
+            return member, forest
+        labels = spectral_clustering(forest.affinity(z), cfg.n_modes, generator=gen)
+        onehot = torch.nn.functional.one_hot(labels, cfg.n_modes).bool()
+        if bool((onehot.sum(0) == 0).any()):
+            raise ValueError(f"spectral clustering left a mode empty (n_modes={cfg.n_modes})")
+        return onehot, forest
+
+    # ------------------------------------------------------------------ fit
+    def fit(
+        self, demos: Demonstrations, dynamics: PassiveDynamics | None = None
+    ) -> tuple[CostToGoEnsemble, FitReport]:
+        """Run Algorithm 2 on the demonstrations.
+
+        Args:
+            demos: ``N`` phase-aligned demonstrations with states ``(N, T+1, D)``.
+            dynamics: Passive dynamics on the ``D``-dimensional state for the exact likelihood
+                of eq. (7); ``None`` fits the MaxEnt ("MEIOC") variant.
+
+        Returns:
+            ``(ensemble, report)``; the ensemble lives on the configured device and dtype, on
+            ``D`` (or ``D + 1`` with ``phase_feature``) dimensions.
+
+        Raises:
+            TypeError: If an argument has the wrong type.
+            ValueError: If there are fewer trajectories than ``trajectory_min_leaf`` (with
+                trajectory clustering) or fewer state pairs than ``min_leaf`` in a mode, more
+                modes than trajectories, or mismatched dimensions.
+        """
+        cfg = self.config
+        t_start = time.perf_counter()
+        states, dyn = self._prepare(demos, dynamics)
+        n, t1, dim = states.shape
+        if cfg.n_modes is not None and cfg.n_modes > n:
+            raise ValueError(
+                f"n_modes ({cfg.n_modes}) must not exceed the number of trajectories ({n})"
+            )
+        if cfg.n_modes != 1 and n < cfg.trajectory_min_leaf:
+            raise ValueError(
+                f"demos must hold at least trajectory_min_leaf={cfg.trajectory_min_leaf} "
+                f"trajectories, got {n}"
+            )
+        gen = torch.Generator(device=states.device).manual_seed(cfg.seed)
+        membership, traj_forest = self._modes(states, gen)  # (N, S)
+        t_modes = time.perf_counter()
+
+        horizon = t1 - 1
+        x = states[:, :-1].reshape(-1, dim)  # (P, D), P = N T
+        x_next = states[:, 1:].reshape(-1, dim)
+        pair_mode = membership.repeat_interleave(horizon, dim=0)  # (P, S)
+        n_modes = membership.shape[1]
+        pairs_per_mode = pair_mode.sum(0)  # (S,)
+        if bool((pairs_per_mode < cfg.min_leaf).any()):
+            raise ValueError(
+                f"every mode needs at least min_leaf={cfg.min_leaf} state pairs, got "
+                f"{pairs_per_mode.tolist()}"
+            )
+
+        # State-level forests, one per mode; leaves -> sparse (P, K) one-hot memberships.
+        forests: list[RandomSubspaceForest] = []
+        rows, cols, mode_of, member_of = [], [], [], []
+        offset = 0
+        for s in range(n_modes):
+            idx = pair_mode[:, s].nonzero().squeeze(-1)  # (P_s,)
+            forest = RandomSubspaceForest(
+                n_trees=cfg.state_trees,
+                n_candidates=cfg.n_candidates,
+                min_leaf=cfg.min_leaf,
+                max_depth=cfg.max_depth,
+                reg=cfg.reg,
+                generator=gen,
+            ).fit(x_next[idx])
+            forests.append(forest)
+            leaves = forest.train_leaves_ + forest.leaf_offsets + offset  # (P_s, M_x)
+            rows.append(idx[:, None].expand_as(leaves).reshape(-1))
+            cols.append(leaves.reshape(-1))
+            tree_of_leaf = torch.repeat_interleave(
+                torch.arange(cfg.state_trees, device=x.device), forest.n_leaves
+            )
+            member_of.append(tree_of_leaf + s * cfg.state_trees)
+            mode_of.append(torch.full_like(tree_of_leaf, s))
+            offset += forest.total_leaves
+        t_trees = time.perf_counter()
+        n_comp = offset
+        index = torch.stack([torch.cat(rows), torch.cat(cols)])
+        onehot = torch.sparse_coo_tensor(
+            index, torch.ones(index.shape[1], dtype=x.dtype, device=x.device), (x.shape[0], n_comp)
+        )
+        count, mean, cov = weighted_moments(x_next, onehot)
+        mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
+        weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
+        comps = QuadraticCostToGo.from_moments(
+            mean,
+            cov,
+            weights,
+            reg=cfg.reg,
+            mode_index=mode_index,
+            member_index=member_index,
+            scale_floor=cfg.scale_floor,
+        )
+        t_init = time.perf_counter()
+
+        pair_member = pair_mode[
+            :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
+        ]  # (P, M)
+        em = _EMState(x, x_next, pair_member, dyn)
+        comps, history, n_iter, converged, backtracks = self._em(comps, em)
+        t_end = time.perf_counter()
+
+        report = FitReport(
+            log_likelihood=history,
+            n_iter=n_iter,
+            converged=converged,
+            backtracks=backtracks,
+            components_per_mode=torch.bincount(mode_index, minlength=n_modes).tolist(),
+            mode_membership=membership,
+            timings={
+                "modes": t_modes - t_start,
+                "trees": t_trees - t_modes,
+                "init": t_init - t_trees,
+                "em": t_end - t_init,
+                "total": t_end - t_start,
+            },
+            trajectory_forest=traj_forest,
+            state_forests=forests,
+            dynamics=dyn,
+        )
+        return CostToGoEnsemble(comps), report
+
+    # ------------------------------------------------------------------ EM
+    @torch.no_grad()
+    def _em(
+        self, comps: QuadraticCostToGo, em: _EMState
+    ) -> tuple[QuadraticCostToGo, list[float], int, bool, list[int]]:
+        cfg = self.config
+        member_index, n_members = comps.member_index, comps.n_members
+        eye = torch.eye(comps.dim, dtype=comps.mean.dtype, device=comps.mean.device)
+        # Member weights stay fixed; the weights within each member are updated by EM.
+        log_member = segment_logsumexp(comps.log_weights(), member_index, n_members)  # (M,)
+        mean, cov = comps.mean.detach(), comps.covariance().detach()
+        within = (comps.log_weights() - log_member[member_index]).exp().detach()  # (K,)
+        cost, log_z = em.terms(comps)  # (P, K) each
+        ll = em.member_log_likelihood(cost, log_z, within.log(), member_index)  # (M,)
+        history, backtracks = [em.mean(ll)], []
+        converged, n_iter = False, 0
+        for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
+            n_iter += 1
+            # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
+            logits = within.log() - cost  # (P, K)
+            norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
+            resp = (logits - norm[:, member_index]).exp() * em.pair_member[:, member_index]
+            # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights.
+            total, mean_new, cov_new = weighted_moments(em.x_next, resp)
+            cov_new = cov_new + cfg.reg * eye
+            within_new = total / em.count[member_index]  # (K,)
+            # Generalised EM: accept per member if its exact log-likelihood does not decrease,
+            # otherwise halve the step towards the old parameters (only pending members are
+            # re-evaluated).
+            pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
+            alpha, halved = 1.0, 0
+            for attempt in range(cfg.max_backtracks + 1):
+                sel = pending[member_index].nonzero().squeeze(-1)  # (K',)
+                trial_mean = mean[sel] + alpha * (mean_new[sel] - mean[sel])
+                trial_cov = cov[sel] + alpha * (cov_new[sel] - cov[sel])
+                trial_within = within[sel] + alpha * (within_new[sel] - within[sel])
+                trial = QuadraticCostToGo.from_moments(
+                    trial_mean, trial_cov, scale_floor=comps.scale_floor
+                )
+                t_cost, t_log_z = em.terms(trial)
+                t_ll = em.member_log_likelihood(
+                    t_cost, t_log_z, trial_within.log(), member_index[sel]
+                )  # (M',)
+                ids = pending.nonzero().squeeze(-1)
+                slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
+                ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
+                if bool(ok.any()):
+                    won = ok[torch.unique(member_index[sel], return_inverse=True)[1]]  # (K',)
+                    take = sel[won]
+                    mean[take], cov[take] = trial_mean[won], trial_cov[won]
+                    within[take] = trial_within[won]
+                    cost[:, take] = t_cost[:, won]
+                    if log_z is not None and t_log_z is not None:
+                        log_z[:, take] = t_log_z[:, won]
+                    ll[ids[ok]] = t_ll[ok]
+                    pending[ids[ok]] = False
+                if not bool(pending.any()):
+                    break
+                if attempt == 0:
+                    halved = int(pending.sum())
+                alpha *= 0.5
+            backtracks.append(halved)
+            history.append(em.mean(ll))
+            if history[-1] - history[-2] < cfg.tol:
+                converged = True
+                break
+        log_w = within.log() + log_member[member_index]
+        result = QuadraticCostToGo.from_moments(
+            mean,
+            cov,
+            log_w.exp(),
+            mode_index=comps.mode_index,
+            member_index=member_index,
+            scale_floor=comps.scale_floor,
+        )
+        return result, history, n_iter, converged, backtracks
+
+    # ------------------------------------------------------------------ fine-tuning
+    def finetune(
+        self,
+        ensemble: CostToGoEnsemble,
+        demos: Demonstrations,
+        dynamics: PassiveDynamics | None = None,
+        *,
+        loss: str | Callable[[CostToGoEnsemble], torch.Tensor] = "nll",
+        steps: int = 100,
+        lr: float = 1e-2,
+    ) -> FinetuneReport:
+        """Fine-tune the raw parameters of the ensemble in place by Adam.
+
+        Args:
+            ensemble: The ensemble to tune (e.g. from :meth:`fit`).
+            demos: Demonstrations of the fit (the phase is appended if ``phase_feature``).
+            dynamics: Passive dynamics on the ``D``-dimensional state; ``None`` uses the MaxEnt
+                likelihood.
+            loss: ``"nll"`` — the exact negative mean log-likelihood of the whole ensemble
+                (eq. 3/7) — or a callable mapping the ensemble to a scalar loss (e.g. action
+                error through a policy head).
+            steps: Number of Adam steps (non-negative).
+            lr: Learning rate (positive).
+
+        Returns:
+            The loss curve.
+
+        Raises:
+            ValueError: On a bad ``loss``, ``steps`` or ``lr``.
+        """
+        if steps < 0 or not lr > 0:
+            raise ValueError(f"steps must be >= 0 and lr > 0, got steps={steps}, lr={lr}")
+        if isinstance(loss, str) and loss != "nll":
+            raise ValueError(f"loss must be 'nll' or a callable, got {loss!r}")
+        start = time.perf_counter()
+        param = next(ensemble.parameters())
+        cfg = self.config
+        states, dyn = self._prepare(demos, dynamics)
+        states = states.to(device=param.device, dtype=param.dtype)
+        x = states[:, :-1].reshape(-1, states.shape[-1])
+        x_next = states[:, 1:].reshape(-1, states.shape[-1])
+        if dyn is not None:
+            dyn = dyn.to(device=param.device, dtype=param.dtype)
+
+        def objective() -> torch.Tensor:
+            if callable(loss):
+                return loss(ensemble)
+            if dyn is None:
+                return -maxent_log_likelihood(ensemble, x_next).mean()
+            return -transition_log_likelihood(ensemble, dyn, x, x_next).mean()
+
+        optim = torch.optim.Adam(ensemble.parameters(), lr=lr)
+        report = FinetuneReport()
+        for _ in _progress(range(steps), cfg.progress, "fine-tune"):
+            optim.zero_grad()
+            value = objective()
+            if not bool(torch.isfinite(value)):
+                raise ValueError(f"the fine-tuning loss is not finite ({value.item()})")
+            value.backward()  # type: ignore[no-untyped-call]
+            optim.step()
+            report.loss.append(float(value.detach()))
+        with torch.no_grad():
+            report.loss.append(float(objective()))
+        report.steps = steps
+        report.seconds = time.perf_counter() - start
+        return report

@@ -29,7 +29,7 @@ from torch.nn import functional as F
 
 from torch_eioc._validation import check_finite, check_last_dim, check_tensor
 
-__all__ = ["QuadraticCostToGo", "weighted_moments"]
+__all__ = ["QuadraticCostToGo", "mahalanobis", "weighted_moments"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -106,6 +106,49 @@ def weighted_moments(
     cov = second - mean[:, :, None] * mean[:, None, :]
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     return total, mean, cov
+
+
+def mahalanobis(
+    x: torch.Tensor,
+    mean: torch.Tensor,
+    scale_tril: torch.Tensor,
+    *,
+    scale: float = 1.0,
+    offset: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``offset_k + scale · ‖x_n - μ_k‖²_{S_k⁻¹}`` for ``N`` points and ``K`` Gaussians.
+
+    Expands ``(x - μ)ᵀΛ(x - μ) = xᵀΛx - 2 μᵀΛx + μᵀΛμ`` so that all pairs cost one
+    ``(N, D² + D) @ (D² + D, K)`` matrix product (with the offset folded in) instead of ``K``
+    triangular solves with ``N`` right-hand sides. The expansion is computed in float64 about
+    the mean of the ``μ_k`` whatever the input dtype, then cast back, which keeps its
+    cancellation error near ``1e-16 · |x - c|² · ‖Λ‖``.
+
+    Args:
+        x: Points of shape ``(N, D)``.
+        mean: Means of shape ``(K, D)``.
+        scale_tril: Cholesky factors of the covariances, ``(K, D, D)``.
+        scale: Factor of the squared distance.
+        offset: Per-Gaussian constant of shape ``(K,)``; zero if ``None``.
+
+    Returns:
+        Values of shape ``(N, K)`` in the dtype of ``x``.
+    """
+    dtype = x.dtype
+    wide = torch.float64 if dtype in (torch.float16, torch.bfloat16, torch.float32) else dtype
+    centre = mean.detach().mean(0)  # (D,)
+    xc = (x - centre).to(wide)  # (N, D)
+    mc = (mean - centre).to(wide)  # (K, D)
+    prec = torch.cholesky_inverse(scale_tril.to(wide))  # (K, D, D)
+    pm = (prec @ mc.unsqueeze(-1)).squeeze(-1)  # (K, D) = Λ μ
+    dim = x.shape[-1]
+    outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)  # (N, D²)
+    feats = torch.cat([outer, xc], dim=-1)  # (N, D² + D)
+    weights = scale * torch.cat([prec.reshape(-1, dim * dim), -2.0 * pm], dim=-1)  # (K, D²+D)
+    bias = scale * (pm * mc).sum(-1)  # (K,)
+    if offset is not None:
+        bias = bias + offset.to(wide)
+    return torch.addmm(bias, feats, weights.T).to(dtype)  # (N, K)
 
 
 class QuadraticCostToGo(nn.Module):
@@ -361,11 +404,8 @@ class QuadraticCostToGo(nn.Module):
         """
         flat = self._flat(x)  # (N, D)
         chol = self.scale_tril()  # (K, D, D)
-        diff = flat.T.unsqueeze(0) - self.mean.unsqueeze(-1)  # (K, D, N)
-        white: torch.Tensor = torch.linalg.solve_triangular(chol, diff, upper=False)  # (K, D, N)
-        maha = white.square().sum(-2)  # (K, N)
-        costs = 0.5 * maha + self.log_normalizer().unsqueeze(-1)  # (K, N)
-        return costs.T.reshape(*x.shape[:-1], self.n_components)
+        costs = mahalanobis(flat, self.mean, chol, scale=0.5, offset=self.log_normalizer())
+        return costs.reshape(*x.shape[:-1], self.n_components)  # (..., K)
 
     def grad(self, x: torch.Tensor) -> torch.Tensor:
         """Closed-form gradient ``∇J_k(x) = Λ_k (x - μ_k)`` of every component.

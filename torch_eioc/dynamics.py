@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from torch_eioc._validation import check_finite, check_last_dim, check_tensor, segment_logsumexp
-from torch_eioc.cost import QuadraticCostToGo
+from torch_eioc.cost import QuadraticCostToGo, mahalanobis
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = [
@@ -307,11 +307,11 @@ def log_partition(
     f = dynamics.passive(x).reshape(-1, comps.dim)  # (N, D)
     total = dynamics.noise_cov + comps.covariance()  # (K, D, D)
     chol = torch.linalg.cholesky(total)  # (K, D, D)
-    diff = f.T.unsqueeze(0) - comps.mean.unsqueeze(-1)  # (K, D, N)
-    white: torch.Tensor = torch.linalg.solve_triangular(chol, diff, upper=False)  # (K, D, N)
     half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
-    out = -0.5 * white.square().sum(-2) - half_logdet[:, None] - 0.5 * comps.dim * _LOG_2PI
-    return out.T.reshape(*x.shape[:-1], comps.n_components)
+    out = mahalanobis(
+        f, comps.mean, chol, scale=-0.5, offset=-half_logdet - 0.5 * comps.dim * _LOG_2PI
+    )
+    return out.reshape(*x.shape[:-1], comps.n_components)  # (..., K)
 
 
 def _reduce(

@@ -1,0 +1,339 @@
+"""Speed benchmarks with peers measured in the same run; prints a Markdown table of medians.
+
+Run with ``make benchmark`` (or ``python -m recipes.benchmark [--quick] [--threads N]``).
+Rows:
+
+- learner fit on the pendulum set of section 6.1 (150 trajectories x 100 steps, σ = 0.02),
+  M = 75 members, max_depth 3, min_leaf 5, float32: without EM, with 5 EM iterations (MaxEnt and
+  exact passive-dynamics likelihood), beside scikit-learn's ``GaussianMixture`` with as many
+  components (same data, 5 EM iterations);
+- ``J*`` on the 51 x 51 grid;
+- fit time against the number of state pairs (10^3 ... 10^6) and its log-log slope;
+- the LQR layer against mpc.pytorch's LQR (batch 256, T = 100, n = 4, m = 2, float64),
+  forward and forward + backward, with the max abs difference of the controls;
+- the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
+  (median and p99) and 1,024 environments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from torch_eioc import EIOCConfig, EnsembleIOC, solve_lqr
+
+Row = tuple[str, str, str, str]
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """Benchmark settings.
+
+    Attributes:
+        repeats: Timed repetitions per row (the median is reported).
+        threads: ``torch.set_num_threads`` value.
+        quick: Smaller problems (for a smoke run).
+        scaling_max_exponent: Largest ``log10`` of the number of pairs in the scaling row.
+    """
+
+    repeats: int = 5
+    threads: int = 2
+    quick: bool = False
+    scaling_max_exponent: int = 6
+
+    def __post_init__(self) -> None:
+        """Validate the fields."""
+        if self.repeats < 1 or self.threads < 1 or not 3 <= self.scaling_max_exponent <= 7:
+            raise ValueError(f"invalid BenchmarkConfig: {self}")
+
+
+def _median_time(
+    fn: Callable[[], object], repeats: int, warmup: int = 1
+) -> tuple[float, list[float]]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), times
+
+
+def _fmt(seconds: float) -> str:
+    return f"{seconds * 1e3:.1f} ms" if seconds < 1 else f"{seconds:.2f} s"
+
+
+def _pendulum_set(quick: bool):  # type: ignore[no-untyped-def]
+    from torch_eioc.sim.pendulum import (
+        PendulumParams,
+        ValueIterationConfig,
+        generate_demonstrations,
+        pendulum_dynamics,
+        value_iteration,
+    )
+
+    params = PendulumParams()
+    grid = 21 if quick else 51
+    vi = value_iteration(params, ValueIterationConfig(n_theta=grid, n_omega=grid, progress=False))
+    gen = torch.Generator().manual_seed(0)
+    n, t = (40, 50) if quick else (200, 100)
+    train, _ = generate_demonstrations(
+        params, vi, n_trajectories=n, horizon=t, n_train=int(0.75 * n), generator=gen
+    )
+    return train.to(dtype=torch.float32), pendulum_dynamics(params, dtype=torch.float32)
+
+
+def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
+    """Learner rows (issue: fit M=75 <= 0.25 s, 5 EM <= 1.2 s, grid <= 10 ms)."""
+    from sklearn.mixture import GaussianMixture
+
+    train, dyn = _pendulum_set(cfg.quick)
+    members = 10 if cfg.quick else 75
+    base = dict(state_trees=members, n_candidates=5, min_leaf=5, max_depth=3, dtype="float32")
+    n_pairs = train.n_trajectories * train.horizon
+    rows: list[Row] = []
+    fit0 = EnsembleIOC(EIOCConfig(**base, em_iters=0))  # type: ignore[arg-type]
+    t0, _ = _median_time(lambda: fit0.fit(train), cfg.repeats)
+    ens, _ = fit0.fit(train)
+    k = ens.n_components
+    name = f"fit M={members}, no EM ({n_pairs} pairs, K={k})"
+    rows.append((name, _fmt(t0), "", "target 0.25 s"))
+    fit5 = EnsembleIOC(EIOCConfig(**base, em_iters=5, tol=0.0))  # type: ignore[arg-type]
+    t_me, _ = _median_time(lambda: fit5.fit(train), max(1, cfg.repeats // 2))
+    t_ex, _ = _median_time(lambda: fit5.fit(train, dyn), max(1, cfg.repeats // 2))
+    _, x_next = train.state_pairs()
+    data = x_next.double().numpy()
+
+    def sk() -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            GaussianMixture(k, max_iter=5, tol=0.0, reg_covar=1e-3, random_state=0).fit(data)
+
+    t_sk, _ = _median_time(sk, max(1, cfg.repeats // 2))
+    rows.append(
+        (
+            f"fit + 5 EM, MaxEnt (K={k})",
+            _fmt(t_me),
+            f"{t_sk / t_me:.2f}x vs sklearn GMM",
+            "target 1.2 s",
+        )
+    )
+    rows.append(
+        (
+            f"fit + 5 EM, exact eq. (7) (K={k})",
+            _fmt(t_ex),
+            f"{t_sk / t_ex:.2f}x vs sklearn GMM",
+            "target 1.2 s",
+        )
+    )
+    rows.append((f"sklearn GaussianMixture, K={k}, 5 EM", _fmt(t_sk), "1.00x", "peer"))
+    grid = torch.stack(
+        torch.meshgrid(
+            torch.linspace(0, 2 * math.pi, 51), torch.linspace(-10, 10, 51), indexing="ij"
+        ),
+        -1,
+    ).reshape(-1, 2)
+    with torch.no_grad():
+        t_grid, _ = _median_time(lambda: ens.cost(grid), 20)
+    rows.append((f"J* on the 51x51 grid (K={k})", _fmt(t_grid), "", "target 10 ms"))
+    return rows
+
+
+def bench_scaling(cfg: BenchmarkConfig) -> list[Row]:
+    """Fit time (M=75, no EM) against the number of pairs, and the log-log slope."""
+    from torch_eioc import Demonstrations
+
+    members = 10 if cfg.quick else 75
+    gen = torch.Generator().manual_seed(1)
+    sizes, times = [], []
+    for exponent in range(3, cfg.scaling_max_exponent + 1):
+        pairs = 10**exponent
+        n_traj = max(10, pairs // 100)
+        horizon = pairs // n_traj
+        states = torch.randn(n_traj, horizon + 1, 2, generator=gen).cumsum(1) * 0.1
+        demos = Demonstrations(states)
+        learner = EnsembleIOC(
+            EIOCConfig(state_trees=members, n_candidates=5, min_leaf=5, max_depth=3, em_iters=0)
+        )
+        t, _ = _median_time(lambda lrn=learner, dm=demos: lrn.fit(dm), 1 if exponent >= 6 else 3)
+        sizes.append(n_traj * horizon)
+        times.append(t)
+    xs = [math.log(s) for s in sizes]
+    ys = [math.log(t) for t in times]
+    mx, my = statistics.fmean(xs), statistics.fmean(ys)
+    slope = sum((a - mx) * (b - my) for a, b in zip(xs, ys, strict=True)) / sum(
+        (a - mx) ** 2 for a in xs
+    )
+    detail = ", ".join(f"{s:.0e}: {_fmt(t)}" for s, t in zip(sizes, times, strict=True))
+    return [(f"fit time vs pairs (M={members}): {detail}", f"slope {slope:.2f}", "", "target 1.0")]
+
+
+def bench_lqr(cfg: BenchmarkConfig) -> list[Row]:
+    """LQR layer vs mpc.pytorch (one LQR iteration) on the same problem."""
+    batch, horizon, n, m = (32, 20, 4, 2) if cfg.quick else (256, 100, 4, 2)
+    gen = torch.Generator().manual_seed(2)
+    dt = torch.float64
+    A = torch.eye(n, dtype=dt) + 0.05 * torch.randn(n, n, generator=gen, dtype=dt)
+    B = 0.1 * torch.randn(n, m, generator=gen, dtype=dt)
+    Q = torch.eye(n, dtype=dt)
+    R = 0.1 * torch.eye(m, dtype=dt)
+    x0 = torch.randn(batch, n, generator=gen, dtype=dt)
+    At = A.expand(batch, horizon, n, n)
+    Bt = B.expand(batch, horizon, n, m)
+    Qt = Q.expand(batch, horizon, n, n)
+    Rt = R.expand(batch, horizon, m, m)
+
+    def ours(backward: bool) -> torch.Tensor:
+        xi = x0.clone().requires_grad_(backward)
+        qi = Qt.clone().requires_grad_(backward)
+        sol = solve_lqr(At, Bt, qi, Rt, Q_T=Q.expand(batch, n, n), x0=xi)
+        assert sol.u is not None
+        if backward:
+            sol.u.square().sum().backward()  # type: ignore[no-untyped-call]
+        return sol.u.detach()
+
+    t_f, _ = _median_time(lambda: ours(False), cfg.repeats)
+    t_b, _ = _median_time(lambda: ours(True), cfg.repeats)
+    rows: list[Row] = [
+        (f"LQR forward (batch {batch}, T={horizon}, n={n}, m={m})", _fmt(t_f), "", ""),
+        ("LQR forward+backward", _fmt(t_b), "", ""),
+    ]
+    try:
+        from mpc import mpc as mpc_mod
+    except ImportError:
+        rows.append(("mpc.pytorch LQR", "not installed", "", "peer"))
+        return rows
+    # mpc.pytorch: time-major, cost on tau = [x; u]: C = blockdiag(Q, R), terminal weight on
+    # x_T comes from the last stage's C (mpc has T stages with x_0..x_{T-1}); we compare the
+    # T-stage problem with terminal cost Q by giving mpc T+1 stages with a zero-weight last u.
+    big = horizon + 1
+    C = torch.zeros(big, batch, n + m, n + m, dtype=dt)
+    C[:, :, :n, :n] = Q
+    C[:-1, :, n:, n:] = R
+    C[-1, :, n:, n:] = 1e-12 * torch.eye(m, dtype=dt)
+    c = torch.zeros(big, batch, n + m, dtype=dt)
+    F = torch.cat([A, B], 1).expand(big, batch, n, n + m)
+
+    def peer(backward: bool) -> torch.Tensor:
+        xi = x0.clone().requires_grad_(backward)
+        ci = C.clone().requires_grad_(backward)
+        ctrl = mpc_mod.MPC(
+            n,
+            m,
+            big,
+            u_lower=None,
+            u_upper=None,
+            lqr_iter=1,
+            verbose=-1,
+            exit_unconverged=False,
+            detach_unconverged=False,
+            backprop=True,
+            n_batch=batch,
+        )
+        _, u_mpc, _ = ctrl(xi, mpc_mod.QuadCost(ci, c), mpc_mod.LinDx(F))
+        if backward:
+            u_mpc[:-1].square().sum().backward()
+        return u_mpc[:-1].detach().transpose(0, 1)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tp_f, _ = _median_time(lambda: peer(False), max(1, cfg.repeats // 2))
+        tp_b, _ = _median_time(lambda: peer(True), max(1, cfg.repeats // 2))
+        diff = (peer(False) - ours(False)).abs().max().item()
+    rows[0] = (rows[0][0], _fmt(t_f), f"{tp_f / t_f:.1f}x vs mpc.pytorch", "target 10x")
+    rows[1] = (rows[1][0], _fmt(t_b), f"{tp_b / t_b:.1f}x vs mpc.pytorch", "target 5x")
+    rows.append(
+        (
+            "mpc.pytorch LQR forward / forward+backward",
+            f"{_fmt(tp_f)} / {_fmt(tp_b)}",
+            "1.0x",
+            "peer",
+        )
+    )
+    rows.append(("max |u_ours - u_mpc|", f"{diff:.1e}", "", "target 1e-6"))
+    return rows
+
+
+def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
+    """Policy step latency (belief update + LQ control), S=3, K=240, D=18, Du=7."""
+    try:
+        from torch_eioc.policy import EIOCPolicy
+    except ImportError:
+        return [("policy step", "policy module missing", "", "")]
+    from torch_eioc import CostToGoEnsemble, LinearDynamics, QuadraticCostToGo
+
+    gen = torch.Generator().manual_seed(3)
+    s, k, d, du = 3, 240, 18, 7
+    a = torch.randn(k, d, d, generator=gen)
+    cov = a @ a.transpose(-1, -2) / d + 0.1 * torch.eye(d)
+    comps = QuadraticCostToGo.from_moments(
+        torch.randn(k, d, generator=gen), cov, mode_index=torch.arange(k) % s
+    )
+    dyn = LinearDynamics(torch.eye(d), 0.01 * torch.randn(d, du, generator=gen), torch.eye(du))
+    rows: list[Row] = []
+    with torch.no_grad():
+        policy = EIOCPolicy(CostToGoEnsemble(comps), dyn, controller="belief")
+        for batch in (1, 1024):
+            policy.reset(batch_size=batch)
+            obs = torch.randn(batch, d, generator=gen)
+            n_calls = 200 if cfg.quick else (1000 if batch == 1 else 50)
+            median, times = _median_time(lambda o=obs: policy.select_action(o), n_calls, warmup=10)
+            p99 = sorted(times)[int(0.99 * (len(times) - 1))]
+            target = "target p99 1 ms" if batch == 1 else "target 5 ms"
+            ratio = f"{0.182 / median:.0f}x vs original BFGS (182 ms)" if batch == 1 else ""
+            rows.append(
+                (
+                    f"policy step, {batch} env(s)",
+                    f"median {_fmt(median)}, p99 {_fmt(p99)}",
+                    ratio,
+                    target,
+                )
+            )
+    return rows
+
+
+def main(cfg: BenchmarkConfig) -> list[Row]:
+    """Run every benchmark row.
+
+    Args:
+        cfg: Settings.
+
+    Returns:
+        Rows of (what, median time, ratio against the peer, target).
+    """
+    torch.set_num_threads(cfg.threads)
+    rows: list[Row] = []
+    for bench in (bench_fit, bench_scaling, bench_lqr, bench_policy):
+        rows.extend(bench(cfg))
+    return rows
+
+
+def to_markdown(rows: list[Row]) -> str:
+    """Format rows as a Markdown table."""
+    lines = ["| benchmark | median | vs peer | target |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--max-exponent", type=int, default=6)
+    args = parser.parse_args()
+    config = BenchmarkConfig(
+        repeats=args.repeats,
+        threads=args.threads,
+        quick=args.quick,
+        scaling_max_exponent=4 if args.quick else args.max_exponent,
+    )
+    print(to_markdown(main(config)))

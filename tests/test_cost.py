@@ -55,6 +55,21 @@ def test_weighted_moments_match_numpy(gen):
         )
 
 
+def test_weighted_moments_empty_group_offset_data_and_bad_input(gen):
+    # far from the origin: the centring keeps the one-pass moments exact to float64 rounding
+    x = 1e6 + torch.randn(30, 2, generator=gen, dtype=torch.float64)
+    w = torch.zeros(30, 2, dtype=torch.float64)
+    w[:, 0] = 1.0
+    total, mean, cov = weighted_moments(x, w)
+    assert total[1] == 0 and torch.all(mean[1] == 0) and torch.all(cov[1] == 0)
+    torch.testing.assert_close(mean[0], x.mean(0), rtol=0, atol=1e-8)
+    torch.testing.assert_close(cov[0], torch.cov(x.T, correction=0), rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match=r"weight must be non-negative"):
+        weighted_moments(x, -w)
+    with pytest.raises(ValueError, match=r"x must be \(N, D\) and weight \(N, K\)"):
+        weighted_moments(x, w[:5])
+
+
 def test_blocks_give_block_diagonal_precision(gen):
     comps = random_components(3, 5, gen, blocks=(2, 3))
     prec = comps.precision().detach()

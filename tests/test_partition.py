@@ -14,7 +14,6 @@ from torch_eioc.partition import (
     candidate_gains,
     gaussian_entropy,
     grouped_gaussian_entropy,
-    weighted_gaussian_moments,
 )
 
 # ----------------------------------------------------------------------------- oracles
@@ -76,57 +75,6 @@ def _random_spd(g: torch.Generator, shape: tuple[int, ...], d: int) -> torch.Ten
 def _forest_inputs(seed: int, n: int = 200, f: int = 3) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     return torch.randn(n, f, generator=g, dtype=torch.float64)
-
-
-# ----------------------------------------------------------------------------- moments
-
-
-@pytest.mark.parametrize("batch", [(), (1,), (3, 4)])
-def test_weighted_gaussian_moments_matches_numpy(batch: tuple[int, ...]) -> None:
-    g = torch.Generator().manual_seed(0)
-    n, d, n_groups = 25, 3, 4
-    x = torch.randn(*batch, n, d, generator=g, dtype=torch.float64)
-    w = torch.rand(*batch, n, n_groups, generator=g, dtype=torch.float64)
-    w[..., :5, 1] = 0.0  # some zero weights
-    counts, mean, cov = weighted_gaussian_moments(x, w)
-    assert counts.shape == (*batch, n_groups)
-    assert mean.shape == (*batch, n_groups, d)
-    assert cov.shape == (*batch, n_groups, d, d)
-    xf = x.reshape(-1, n, d).numpy()
-    wf = w.reshape(-1, n, n_groups).numpy()
-    for b in range(xf.shape[0]):
-        for k in range(n_groups):
-            ref_mean = np.average(xf[b], axis=0, weights=wf[b, :, k])
-            ref_cov = np.cov(xf[b], rowvar=False, aweights=wf[b, :, k], bias=True)
-            idx = (*np.unravel_index(b, batch), k) if batch else (k,)
-            torch.testing.assert_close(
-                mean[idx], torch.from_numpy(ref_mean), rtol=1e-10, atol=1e-12
-            )
-            torch.testing.assert_close(cov[idx], torch.from_numpy(ref_cov), rtol=1e-10, atol=1e-12)
-            torch.testing.assert_close(
-                counts[idx], torch.tensor(wf[b, :, k].sum(), dtype=torch.float64)
-            )
-
-
-def test_weighted_gaussian_moments_empty_group_is_zero_not_nan() -> None:
-    g = torch.Generator().manual_seed(1)
-    x = torch.randn(10, 2, generator=g, dtype=torch.float64)
-    w = torch.zeros(10, 2, dtype=torch.float64)
-    w[:, 0] = 1.0
-    counts, mean, cov = weighted_gaussian_moments(x, w)
-    assert counts[1] == 0
-    assert torch.all(mean[1] == 0) and torch.all(cov[1] == 0)
-    torch.testing.assert_close(mean[0], x.mean(0))
-
-
-def test_weighted_gaussian_moments_bad_input() -> None:
-    x = torch.randn(5, 2, dtype=torch.float64)
-    with pytest.raises(ValueError, match="weight must have shape"):
-        weighted_gaussian_moments(x, torch.ones(4, 3, dtype=torch.float64))
-    with pytest.raises(ValueError, match="non-negative"):
-        weighted_gaussian_moments(x, -torch.ones(5, 3, dtype=torch.float64))
-    with pytest.raises(TypeError, match="floating-point"):
-        weighted_gaussian_moments(torch.ones(5, 2, dtype=torch.long), torch.ones(5, 1))
 
 
 # ----------------------------------------------------------------------------- entropies

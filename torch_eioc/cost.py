@@ -81,7 +81,10 @@ def weighted_moments(
             f"x must be (N, D) and weight (N, K), got {tuple(x.shape)} and {tuple(weight.shape)}"
         )
     dim = x.shape[1]
-    # Sufficient statistics [1, x, vec(x xᵀ)] per sample; one (K, N) @ (N, 1 + D + D²) product.
+    # Sufficient statistics [1, x, vec(x xᵀ)] of the data centred on its mean (which keeps the
+    # one-pass covariance accurate far from the origin); one (K, N) @ (N, 1 + D + D²) product.
+    centre = x.detach().mean(0)  # (D,)
+    x = x - centre
     stats = torch.cat(
         [x.new_ones(x.shape[0], 1), x, (x[:, :, None] * x[:, None, :]).reshape(-1, dim * dim)], 1
     )  # (N, 1 + D + D²)
@@ -105,6 +108,7 @@ def weighted_moments(
     second = sums[:, 1 + dim :].reshape(-1, dim, dim) / safe[:, None, None]  # (K, D, D)
     cov = second - mean[:, :, None] * mean[:, None, :]
     cov = 0.5 * (cov + cov.transpose(-1, -2))
+    mean = torch.where(total[:, None] > 0, mean + centre, mean)
     return total, mean, cov
 
 

@@ -28,13 +28,11 @@ import torch
 from torch import nn
 
 __all__ = [
-    "GaussianMoments",
     "RandomSubspaceForest",
     "SplitScores",
     "candidate_gains",
     "gaussian_entropy",
     "grouped_gaussian_entropy",
-    "weighted_gaussian_moments",
 ]
 
 _LOG_2PIE = math.log(2.0 * math.pi * math.e)
@@ -45,20 +43,6 @@ _DENSE_BUDGET = 1 << 24
 
 #: Deepest tree supported (the complete layout holds ``2 ** (max_depth + 1) - 1`` nodes).
 _MAX_DEPTH_LIMIT = 20
-
-
-class GaussianMoments(NamedTuple):
-    """Weighted maximum-likelihood Gaussian moments of ``G`` groups.
-
-    Attributes:
-        counts: Total weight of each group, shape ``(..., G)``.
-        mean: Weighted means, shape ``(..., G, D)``.
-        cov: Weighted (biased, divided by the total weight) covariances, shape ``(..., G, D, D)``.
-    """
-
-    counts: torch.Tensor
-    mean: torch.Tensor
-    cov: torch.Tensor
 
 
 class SplitScores(NamedTuple):
@@ -556,49 +540,6 @@ def grouped_gaussian_entropy(
     h = gaussian_entropy(block + pad + reg * torch.diag_embed(layout.mask.to(cov.dtype)))
     n_pad = int((~layout.mask).sum())
     return h.sum(-1) - 0.5 * n_pad * _LOG_2PIE
-
-
-def weighted_gaussian_moments(x: torch.Tensor, weight: torch.Tensor) -> GaussianMoments:
-    """Weighted maximum-likelihood Gaussian moments of several weightings of the same data.
-
-    For each group ``g``: ``count_g = Σ_n w_ng``, ``mean_g = Σ_n w_ng x_n / count_g`` and
-    ``cov_g = Σ_n w_ng (x_n − mean_g)(x_n − mean_g)ᵀ / count_g`` (two-pass, exact centring).
-    These are the MaxEnt Gaussian fits used for split scoring and for leaf models (eq. (7) with
-    ``‖Σ0‖ → ∞``). Groups with zero total weight get zero mean and zero covariance.
-
-    Args:
-        x: Samples, shape ``(..., N, D)``.
-        weight: Non-negative weights of each sample for each group, shape ``(..., N, G)``
-            (e.g. one-hot leaf memberships or responsibilities).
-
-    Returns:
-        :class:`GaussianMoments` with ``counts (..., G)``, ``mean (..., G, D)`` and
-        ``cov (..., G, D, D)``.
-
-    Raises:
-        TypeError: If the inputs are not floating-point tensors.
-        ValueError: If shapes mismatch or weights are negative or non-finite.
-    """
-    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-        raise TypeError("x must be a floating-point torch.Tensor of shape (..., N, D)")
-    if not isinstance(weight, torch.Tensor):
-        raise TypeError(f"weight must be a torch.Tensor, got {type(weight).__name__}")
-    if x.dim() < 2:
-        raise ValueError(f"x must have shape (..., N, D), got {tuple(x.shape)}")
-    if weight.dim() < 2 or weight.shape[-2] != x.shape[-2]:
-        raise ValueError(
-            f"weight must have shape (..., N, G) with N = {x.shape[-2]}, got {tuple(weight.shape)}"
-        )
-    w = weight.to(x.dtype)
-    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
-        raise ValueError("weight must be finite and non-negative")
-    count = w.sum(-2)  # (..., G)
-    safe = torch.where(count > 0, count, torch.ones_like(count))
-    wt = w.transpose(-1, -2)  # (..., G, N)
-    mean = (wt @ x) / safe[..., None]  # (..., G, D)
-    xc = x[..., None, :, :] - mean[..., :, None, :]  # (..., G, N, D)
-    cov = (wt[..., None] * xc).transpose(-1, -2) @ xc / safe[..., None, None]  # (..., G, D, D)
-    return GaussianMoments(count, mean, cov)
 
 
 def _draw_uniform(

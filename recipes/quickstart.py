@@ -1,7 +1,10 @@
-"""Quick start: fit a small two-mode cost-to-go ensemble on the point-mass toy set.
+"""Quick start: learn a two-mode cost-to-go ensemble from point-mass demonstrations.
 
-Run with ``make demo`` (or ``python -m recipes.quickstart``). Prints the mean exact transition
-log-likelihood (eq. 7) and the MaxEnt one of the fitted ensemble on held-out demonstrations.
+Run with ``make demo`` (or ``python -m recipes.quickstart``). The demonstrations pass an
+obstacle on the left or on the right (two latent modes). The learner clusters them into modes
+with a random-subspace forest (Algorithm 1), fits local quadratic cost-to-go models per mode and
+refines them by EM with the exact passive-dynamics likelihood (Algorithm 2, eq. 7). It prints
+how well the modes are recovered and the held-out log-likelihoods.
 """
 
 from __future__ import annotations
@@ -12,11 +15,12 @@ from dataclasses import dataclass
 import torch
 
 from torch_eioc import (
-    CostToGoEnsemble,
-    QuadraticCostToGo,
+    EIOCConfig,
+    EnsembleIOC,
+    adjusted_rand_index,
+    append_phase,
     maxent_log_likelihood,
     transition_log_likelihood,
-    weighted_moments,
 )
 from torch_eioc.sim.point_mass import (
     PointMassConfig,
@@ -31,30 +35,31 @@ class QuickstartConfig:
 
     Attributes:
         n_per_mode: Training demonstrations per mode.
-        n_segments: Components per mode (consecutive phase segments).
-        reg: Covariance ridge of the MaxEnt fits.
-        seed: Random seed.
+        state_trees: Ensemble members per mode (``M_x``).
+        em_iters: EM iterations.
+        seed: Random seed of the data and the learner.
     """
 
     n_per_mode: int = 20
-    n_segments: int = 6
-    reg: float = 1e-4
+    state_trees: int = 10
+    em_iters: int = 5
     seed: int = 0
 
     def __post_init__(self) -> None:
         """Validate the fields."""
-        if self.n_per_mode < 2 or self.n_segments < 1 or not self.reg > 0:
+        if self.n_per_mode < 3 or self.state_trees < 1 or self.em_iters < 0:
             raise ValueError(f"invalid QuickstartConfig: {self}")
 
 
 def main(cfg: QuickstartConfig) -> dict[str, float]:
-    """Fit the ensemble and return its held-out log-likelihoods.
+    """Fit the ensemble and evaluate it on held-out demonstrations.
 
     Args:
         cfg: Settings.
 
     Returns:
-        ``{"exact": ..., "maxent": ..., "n_components": ...}`` mean per-transition values.
+        ``ari`` (mode recovery, adjusted Rand index), ``exact`` and ``maxent`` (held-out mean
+        log-likelihood per transition), ``n_components``, ``seconds`` (fit time).
     """
     gen = torch.Generator().manual_seed(cfg.seed)
     task = PointMassConfig(n_per_mode=cfg.n_per_mode)
@@ -62,25 +67,32 @@ def main(cfg: QuickstartConfig) -> dict[str, float]:
     test, _ = point_mass_demonstrations(task, generator=gen)
     dynamics = point_mass_dynamics(task)
 
-    # One MaxEnt component per (mode, phase segment): weights are the data fractions (eq. 10).
-    x, x_next = train.state_pairs()  # (N T, 2)
-    horizon = train.horizon
-    segment = (torch.arange(horizon) * cfg.n_segments // horizon).repeat(train.n_trajectories)
-    mode = modes.repeat_interleave(horizon)
-    group = mode * cfg.n_segments + segment  # (N T,)
-    weight = torch.nn.functional.one_hot(group, 2 * cfg.n_segments).to(x.dtype)
-    count, mean, cov = weighted_moments(x_next, weight)
-    mode_index = torch.arange(2 * cfg.n_segments) // cfg.n_segments
-    comps = QuadraticCostToGo.from_moments(
-        mean, cov, count / count.sum(), reg=cfg.reg, mode_index=mode_index
+    learner = EnsembleIOC(
+        EIOCConfig(
+            n_modes=2,
+            state_trees=cfg.state_trees,
+            em_iters=cfg.em_iters,
+            phase_feature=True,
+            dtype="float64",
+            seed=cfg.seed,
+        )
     )
-    ensemble = CostToGoEnsemble(comps)
+    ensemble, report = learner.fit(train, dynamics)
+    labels = report.mode_membership.long().argmax(1)
 
-    tx, tx_next = test.state_pairs()
+    assert test.phase is not None and report.dynamics is not None
+    z = append_phase(test.states, test.phase)  # (N, T+1, 3): [x, y, phase]
+    x, x_next = z[:, :-1].reshape(-1, 3), z[:, 1:].reshape(-1, 3)
     with torch.no_grad():
-        exact = transition_log_likelihood(ensemble, dynamics, tx, tx_next).mean().item()
-        maxent = maxent_log_likelihood(ensemble, tx_next).mean().item()
-    return {"exact": exact, "maxent": maxent, "n_components": float(comps.n_components)}
+        exact = transition_log_likelihood(ensemble, report.dynamics, x, x_next).mean().item()
+        maxent = maxent_log_likelihood(ensemble, x_next).mean().item()
+    return {
+        "ari": adjusted_rand_index(labels, modes),
+        "exact": exact,
+        "maxent": maxent,
+        "n_components": float(ensemble.n_components),
+        "seconds": report.timings["total"],
+    }
 
 
 if __name__ == "__main__":
@@ -89,7 +101,8 @@ if __name__ == "__main__":
     args = parser.parse_args()
     result = main(QuickstartConfig(seed=args.seed))
     print(
-        f"point-mass toy set, {int(result['n_components'])} components in 2 modes: "
-        f"held-out mean log-likelihood per transition: exact (eq. 7) {result['exact']:.3f}, "
+        f"point mass, 2 latent modes: recovered with ARI {result['ari']:.2f}; "
+        f"{int(result['n_components'])} local models fitted in {result['seconds']:.2f} s; "
+        f"held-out log-likelihood per transition: exact (eq. 7) {result['exact']:.3f}, "
         f"MaxEnt {result['maxent']:.3f}"
     )

@@ -24,6 +24,7 @@ def test_all_names_exist():
 def test_quickstart_recipe_runs():
     from recipes.quickstart import QuickstartConfig, main
 
-    result = main(QuickstartConfig(n_per_mode=5, n_segments=3))
-    assert result["n_components"] == 6
+    result = main(QuickstartConfig(n_per_mode=6, state_trees=2, em_iters=1))
+    assert result["ari"] == 1.0
+    assert result["n_components"] >= 4
     assert all(abs(v) < 1e6 for v in result.values())

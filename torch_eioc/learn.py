@@ -401,9 +401,13 @@ class EnsembleIOC:
         t_trees = time.perf_counter()
         n_comp = offset
         index = torch.stack([torch.cat(rows), torch.cat(cols)])
-        onehot = torch.sparse_coo_tensor(
-            index, torch.ones(index.shape[1], dtype=x.dtype, device=x.device), (x.shape[0], n_comp)
-        )
+        with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
+            # Indices are built in range above, so the invariant checks are skipped explicitly.
+            onehot = torch.sparse_coo_tensor(
+                index,
+                torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
+                (x.shape[0], n_comp),
+            )
         count, mean, cov = weighted_moments(x_next, onehot)
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))

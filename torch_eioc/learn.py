@@ -203,6 +203,7 @@ class _EMState:
     ) -> None:
         self.x, self.x_next = x, x_next  # (P, D)
         self.pair_member = pair_member  # (P, M) bool
+        self.everywhere = bool(pair_member.all())  # one mode: every member sees every pair
         self.count = pair_member.sum(0).to(x.dtype)  # (M,)
         self.dynamics = dynamics
         # Σ_n log P0(x'_n | x_n) over each member's pairs: free of the parameters.
@@ -241,8 +242,13 @@ class _EMState:
         ll = segment_logsumexp(log_within - cost, local, ids.numel())  # (P, M')
         if log_z is not None:
             ll = ll - segment_logsumexp(log_within + log_z, local, ids.numel())
-        mask = self.pair_member[:, ids]
-        return torch.where(mask, ll, torch.zeros_like(ll)).sum(0) + self.passive[ids]
+        if not self.everywhere:
+            ll = torch.where(self.pair_member[:, ids], ll, torch.zeros_like(ll))
+        return ll.sum(0) + self.passive[ids]
+
+    def mask(self, resp: torch.Tensor, member_index: torch.Tensor) -> torch.Tensor:
+        """Zero the responsibilities ``(P, K)`` of pairs outside each component's mode."""
+        return resp if self.everywhere else resp * self.pair_member[:, member_index]
 
     def mean(self, member_ll: torch.Tensor) -> float:
         return float(member_ll.sum() / self.count.sum())
@@ -470,7 +476,7 @@ class EnsembleIOC:
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
             logits = within.log() - cost  # (P, K)
             norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
-            resp = (logits - norm[:, member_index]).exp() * em.pair_member[:, member_index]
+            resp = em.mask((logits - norm[:, member_index]).exp(), member_index)
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights.
             total, mean_new, cov_new = weighted_moments(em.x_next, resp)
             cov_new = cov_new + cfg.reg * eye

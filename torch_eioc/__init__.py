@@ -10,8 +10,23 @@ from __future__ import annotations
 
 from torch_eioc.belief import ModeBeliefFilter
 from torch_eioc.cluster import adjusted_rand_index, kmeans, spectral_clustering
+from torch_eioc.control import (
+    NextStateTarget,
+    PhaseLQRCosts,
+    PhaseQuadratic,
+    lq_control,
+    next_state_target,
+    phase_lqr_costs,
+    quadratic_at_phase,
+    soft_min_control,
+)
 from torch_eioc.cost import QuadraticCostToGo, weighted_moments
-from torch_eioc.data import Demonstrations, align_to_phase
+from torch_eioc.data import (
+    Demonstrations,
+    align_to_phase,
+    load_demonstrations,
+    save_demonstrations,
+)
 from torch_eioc.dynamics import (
     LinearDynamics,
     PassiveDynamics,
@@ -26,6 +41,7 @@ from torch_eioc.features import append_phase, phase_augmented_dynamics
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
 from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
 from torch_eioc.partition import RandomSubspaceForest
+from torch_eioc.policy import EIOCPolicy
 
 __version__ = "0.1.0"
 
@@ -33,6 +49,7 @@ __all__ = [
     "CostToGoEnsemble",
     "Demonstrations",
     "EIOCConfig",
+    "EIOCPolicy",
     "EnsembleIOC",
     "FinetuneReport",
     "FiniteHorizonLQR",
@@ -40,7 +57,10 @@ __all__ = [
     "LQRSolution",
     "LinearDynamics",
     "ModeBeliefFilter",
+    "NextStateTarget",
     "PassiveDynamics",
+    "PhaseLQRCosts",
+    "PhaseQuadratic",
     "QuadraticCostToGo",
     "RandomSubspaceForest",
     "__version__",
@@ -48,10 +68,17 @@ __all__ = [
     "align_to_phase",
     "append_phase",
     "kmeans",
+    "load_demonstrations",
     "log_partition",
+    "lq_control",
     "maxent_log_likelihood",
     "maxent_lower_bound",
+    "next_state_target",
     "phase_augmented_dynamics",
+    "phase_lqr_costs",
+    "quadratic_at_phase",
+    "save_demonstrations",
+    "soft_min_control",
     "solve_lqr",
     "spectral_clustering",
     "transition_log_likelihood",

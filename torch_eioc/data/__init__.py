@@ -6,5 +6,6 @@ LeRobot readers and writers live in :mod:`torch_eioc.data.lerobot` and import Le
 from __future__ import annotations
 
 from torch_eioc.data.demonstrations import Demonstrations, align_to_phase
+from torch_eioc.data.lerobot import load_demonstrations, save_demonstrations
 
-__all__ = ["Demonstrations", "align_to_phase"]
+__all__ = ["Demonstrations", "align_to_phase", "load_demonstrations", "save_demonstrations"]

@@ -1,0 +1,302 @@
+"""Configuration of the ``eioc`` LeRobot policy (``--policy.type=eioc``).
+
+A LeRobot ``PreTrainedConfig`` registered under the type ``"eioc"``: it carries the
+hyper-parameters of Algorithm 2 (:class:`torch_eioc.learn.EIOCConfig`), the passive dynamics,
+the controller and mode filter of :class:`torch_eioc.policy.EIOCPolicy`, and the fine-tuning
+loss. Every field can be set from the LeRobot command line (``--policy.n_modes=2``) and is
+saved in the policy's ``config.json``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from torch_eioc.learn import EIOCConfig
+
+__all__ = ["LeRobotEIOCConfig"]
+
+_CONTROLLERS = ("belief", "mixture", "fixed")
+_TRANSITIONS = ("uniform", "identity", "sticky")
+_DYNAMICS = ("integrator",)
+
+
+def _identity_mapping() -> dict[str, Any]:
+    return {
+        "STATE": NormalizationMode.IDENTITY,
+        "ACTION": NormalizationMode.IDENTITY,
+        "ENV": NormalizationMode.IDENTITY,
+        "VISUAL": NormalizationMode.IDENTITY,
+    }
+
+
+@PreTrainedConfig.register_subclass("eioc")
+@dataclass
+class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
+    """Configuration of :class:`~torch_eioc.integrations.lerobot.LeRobotEIOCPolicy`.
+
+    The policy reads ``observation.state`` (``D``) and writes ``action`` (``Du``); other inputs
+    (cameras, environment state) are ignored. States and actions must stay in physical units
+    (``IDENTITY`` normalisation), because the cost-to-go ensemble, the passive dynamics and
+    the controller all live in the state space the demonstrations were recorded in.
+
+    Attributes:
+        n_obs_steps: Observation steps per call; must be 1 (the mode filter keeps the history).
+        normalization_mapping: LeRobot normalisation per feature type; ``STATE`` and
+            ``ACTION`` must be ``IDENTITY``.
+        n_modes: Number of modes of Algorithm 2 (``None``: every trajectory-tree leaf).
+        trajectory_trees: Trajectory-level trees ``M_ζ``.
+        trajectory_candidates: Candidate tests per trajectory-level node.
+        trajectory_min_leaf: Minimum trajectories per trajectory-level leaf.
+        trajectory_max_depth: Maximum depth of the trajectory trees.
+        state_trees: State-level trees per mode ``M_x`` (ensemble members).
+        n_candidates: Candidate tests per state-level node.
+        min_leaf: Minimum state pairs per leaf.
+        max_depth: Maximum depth of the state-level trees.
+        reg: Ridge added to every covariance.
+        em_iters: EM iterations (eq. 12) of the initial fit.
+        tol: EM tolerance on the mean log-likelihood.
+        max_backtracks: Step halvings of the generalised EM step.
+        phase_feature: Append the phase ``φ = t / horizon`` to the state (finite-horizon
+            tasks); the policy counts the steps since :meth:`reset`.
+        phase_noise: Passive noise variance of the phase.
+        scale_floor: Floor of the covariance Cholesky diagonals.
+        fit_seed: Seed of every random choice of the initial fit.
+        fit_dtype: ``"float32"`` or ``"float64"``: dtype of the fit and of the policy.
+        fit_episodes: Episodes of the training dataset used by the initial fit (all if
+            ``None``).
+        horizon: Number of transitions ``T`` the demonstrations are phase-aligned to (and the
+            phase denominator); ``None`` before the fit, which sets it to the longest episode's.
+        dynamics: Passive dynamics; ``"integrator"`` is ``x' = x + dt·u`` (``Du == D``).
+        dt: Control period of the dynamics; ``None`` before the fit, which sets it to
+            ``1 / fps`` of the dataset.
+        dataset_fps: Frame rate of the training dataset, set by the fit; the fine-tuning loss
+            recovers frame indices (hence phases) as ``round(timestamp · dataset_fps)``
+            (``1 / dt`` if unset).
+        control_cost: ``R = control_cost · I``.
+        noise_scale: ``σ²`` of the passive noise ``Σ0 = σ² B R⁻¹ Bᵀ + noise_floor · I``.
+        noise_floor: Ridge of ``Σ0``.
+        controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11) or
+            ``"fixed"`` (eq. 6 for ``mode``).
+        mode: Mode of the ``"fixed"`` controller.
+        belief_weighted: Belief-weighted objective in the ``"belief"`` controller.
+        belief_transition: Mode transition of the filter (eq. 13): ``"uniform"``,
+            ``"identity"`` or ``"sticky"``.
+        stickiness: Diagonal of the ``"sticky"`` transition.
+        nll_weight: Weight of the exact negative transition log-likelihood (eq. 7) in the
+            training loss; uses ``(x_t, x_{t+1})`` pairs (``observation_delta_indices = [0, 1]``).
+        action_weight: Weight of the mean squared error between the policy's action at
+            ``x_t`` and the recorded action.
+        optimizer_lr: Adam learning rate of ``lerobot-train`` (larger rates, e.g. ``1e-2``,
+            over-shoot on the point mass and hurt control).
+        optimizer_grad_clip_norm: Gradient clipping norm of ``lerobot-train``.
+    """
+
+    n_obs_steps: int = 1
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=_identity_mapping)
+
+    # Algorithm 2 (torch_eioc.learn.EIOCConfig).
+    n_modes: int | None = 1
+    trajectory_trees: int = 50
+    trajectory_candidates: int = 5
+    trajectory_min_leaf: int = 3
+    trajectory_max_depth: int = 4
+    state_trees: int = 10
+    n_candidates: int = 5
+    min_leaf: int = 5
+    max_depth: int = 3
+    reg: float = 1e-3
+    em_iters: int = 5
+    tol: float = 1e-6
+    max_backtracks: int = 5
+    phase_feature: bool = True
+    phase_noise: float = 1e-6
+    scale_floor: float = 1e-6
+    fit_seed: int = 0
+    fit_dtype: str = "float32"
+    fit_episodes: list[int] | None = None
+    horizon: int | None = None
+
+    # Passive dynamics.
+    dynamics: str = "integrator"
+    dt: float | None = None
+    dataset_fps: float | None = None
+    control_cost: float = 1.0
+    noise_scale: float = 1.0
+    noise_floor: float = 1e-6
+
+    # Controller and mode filter.
+    controller: str = "belief"
+    mode: int | None = None
+    belief_weighted: bool = False
+    belief_transition: str = "sticky"
+    stickiness: float = 0.9
+
+    # Fine-tuning loss and optimiser.
+    nll_weight: float = 1.0
+    action_weight: float = 0.0
+    optimizer_lr: float = 1e-3
+    optimizer_grad_clip_norm: float = 10.0
+
+    def __post_init__(self) -> None:
+        """Validate every field; the message names the bad one."""
+        super().__post_init__()
+        if self.n_obs_steps != 1:
+            raise ValueError(f"n_obs_steps must be 1 for the eioc policy, got {self.n_obs_steps}")
+        for kind in ("STATE", "ACTION"):
+            mode = self.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
+            if NormalizationMode(mode) is not NormalizationMode.IDENTITY:
+                raise ValueError(
+                    f"normalization_mapping[{kind!r}] must be IDENTITY (the cost-to-go and the "
+                    f"dynamics live in physical units), got {mode}"
+                )
+        self.eioc_config()  # validates the Algorithm 2 fields
+        if self.dynamics not in _DYNAMICS:
+            raise ValueError(f"dynamics must be one of {list(_DYNAMICS)}, got {self.dynamics!r}")
+        for name in ("dt", "dataset_fps"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be positive or None, got {value}")
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(f"horizon must be a positive int or None, got {self.horizon}")
+        for name in ("control_cost", "noise_scale", "noise_floor", "optimizer_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.controller not in _CONTROLLERS:
+            raise ValueError(
+                f"controller must be one of {list(_CONTROLLERS)}, got {self.controller!r}"
+            )
+        if self.controller == "fixed" and (self.mode is None or self.mode < 0):
+            raise ValueError(
+                f"mode must be a non-negative int for controller='fixed', got {self.mode}"
+            )
+        if self.belief_transition not in _TRANSITIONS:
+            raise ValueError(
+                f"belief_transition must be one of {list(_TRANSITIONS)}, "
+                f"got {self.belief_transition!r}"
+            )
+        if not 0.0 <= self.stickiness <= 1.0:
+            raise ValueError(f"stickiness must lie in [0, 1], got {self.stickiness}")
+        if (
+            self.nll_weight < 0
+            or self.action_weight < 0
+            or self.nll_weight + self.action_weight == 0
+        ):
+            raise ValueError(
+                "nll_weight and action_weight must be non-negative and not both zero, got "
+                f"{self.nll_weight} and {self.action_weight}"
+            )
+        if not self.optimizer_grad_clip_norm >= 0:
+            raise ValueError(
+                "optimizer_grad_clip_norm must be non-negative, got "
+                f"{self.optimizer_grad_clip_norm}"
+            )
+
+    def eioc_config(self) -> EIOCConfig:
+        """The :class:`~torch_eioc.learn.EIOCConfig` of the initial fit (Algorithm 2).
+
+        Returns:
+            The learner configuration built from this config's fields.
+
+        Raises:
+            ValueError: If a field is out of range (raised by ``EIOCConfig``).
+        """
+        return EIOCConfig(
+            n_modes=self.n_modes,
+            trajectory_trees=self.trajectory_trees,
+            trajectory_candidates=self.trajectory_candidates,
+            trajectory_min_leaf=self.trajectory_min_leaf,
+            trajectory_max_depth=self.trajectory_max_depth,
+            state_trees=self.state_trees,
+            n_candidates=self.n_candidates,
+            min_leaf=self.min_leaf,
+            max_depth=self.max_depth,
+            reg=self.reg,
+            em_iters=self.em_iters,
+            tol=self.tol,
+            max_backtracks=self.max_backtracks,
+            phase_feature=self.phase_feature,
+            phase_noise=self.phase_noise,
+            scale_floor=self.scale_floor,
+            seed=self.fit_seed,
+            dtype=self.fit_dtype,
+        )
+
+    # ------------------------------------------------------------------ LeRobot hooks
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        """``[0, 1]``: the training batch holds ``(x_t, x_{t+1})`` for the eq. (7) likelihood."""
+        return [0, 1] if self.nll_weight > 0 else None
+
+    @property
+    def action_delta_indices(self) -> list[int] | None:
+        """``None``: one action per frame."""
+        return None
+
+    @property
+    def reward_delta_indices(self) -> list[int] | None:
+        """``None``: rewards are not used."""
+        return None
+
+    @property
+    def drop_n_last_frames(self) -> int:
+        """Skip the last frame of every episode when sampling (it has no next state)."""
+        return 1
+
+    def get_optimizer_preset(self) -> Any:
+        """Adam on the raw ensemble parameters (``lerobot-train``'s default optimiser).
+
+        Returns:
+            LeRobot's ``AdamConfig`` with ``optimizer_lr`` and ``optimizer_grad_clip_norm``.
+        """
+        return AdamConfig(lr=self.optimizer_lr, grad_clip_norm=self.optimizer_grad_clip_norm)
+
+    def get_scheduler_preset(self) -> None:
+        """No learning-rate schedule.
+
+        Returns:
+            ``None``.
+        """
+        return None
+
+    def validate_features(self) -> None:
+        """Check that the inputs hold ``observation.state`` and the outputs ``action``.
+
+        Raises:
+            ValueError: If a feature is missing, not a vector, or (``"integrator"``) the action
+                and state dimensions differ.
+        """
+        state = (self.input_features or {}).get(OBS_STATE)
+        action = (self.output_features or {}).get(ACTION)
+        if state is None or action is None:
+            raise ValueError(
+                f"the eioc policy needs the input feature {OBS_STATE!r} and the output feature "
+                f"{ACTION!r}; got inputs {sorted(self.input_features or {})} and outputs "
+                f"{sorted(self.output_features or {})}"
+            )
+        if len(state.shape) != 1 or len(action.shape) != 1:
+            raise ValueError(
+                f"{OBS_STATE!r} and {ACTION!r} must be vectors, got shapes {tuple(state.shape)} "
+                f"and {tuple(action.shape)}"
+            )
+        if self.dynamics == "integrator" and tuple(action.shape) != tuple(state.shape):
+            raise ValueError(
+                f"dynamics='integrator' (x' = x + dt·u) needs {ACTION!r} of the state's shape "
+                f"{tuple(state.shape)}, got {tuple(action.shape)}"
+            )
+
+    @property
+    def state_dim(self) -> int:
+        """State dimension ``D`` (from ``input_features``)."""
+        self.validate_features()
+        return int(self.input_features[OBS_STATE].shape[0])
+
+    @property
+    def action_dim(self) -> int:
+        """Action dimension ``Du`` (from ``output_features``)."""
+        self.validate_features()
+        return int(self.output_features[ACTION].shape[0])

@@ -217,3 +217,25 @@ def test_bad_shapes_rejected():
         QuadraticCostToGo(torch.zeros(1, 3), torch.eye(3)[None], blocks=(1, 1))
     with pytest.raises(TypeError, match=r"mean must be a torch\.Tensor"):
         QuadraticCostToGo([[0.0]], torch.ones(1, 1, 1))  # type: ignore[arg-type]
+
+
+def test_cached_form_follows_parameter_updates(gen):
+    comps = random_components(4, 3, gen)
+    x = torch.randn(6, 3, generator=gen, dtype=torch.float64)
+    with torch.no_grad():
+        first = comps(x)
+        assert torch.equal(comps(x), first)  # cached
+        comps.mean.add_(1.0)  # in-place update: the cache must not be used
+        moved = comps(x)
+        comps.raw_scale_tril.mul_(0.5)
+        shrunk = comps(x)
+    fresh = QuadraticCostToGo(
+        comps.mean.detach(), comps.scale_tril().detach(), log_weights=comps.log_weights().detach()
+    )
+    torch.testing.assert_close(shrunk, fresh(x), rtol=0, atol=1e-12)
+    assert not torch.allclose(moved, first) and not torch.allclose(shrunk, moved)
+    other = random_components(4, 3, torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        other(x)
+        other.load_state_dict(comps.state_dict())
+        torch.testing.assert_close(other(x), shrunk, rtol=0, atol=1e-12)

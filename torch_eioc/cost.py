@@ -29,7 +29,13 @@ from torch.nn import functional as F
 
 from torch_eioc._validation import check_finite, check_last_dim, check_tensor
 
-__all__ = ["QuadraticCostToGo", "mahalanobis", "weighted_moments"]
+__all__ = [
+    "QuadraticCostToGo",
+    "apply_quadratic_form",
+    "mahalanobis",
+    "quadratic_form_weights",
+    "weighted_moments",
+]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -138,21 +144,61 @@ def mahalanobis(
     Returns:
         Values of shape ``(N, K)`` in the dtype of ``x``.
     """
-    dtype = x.dtype
+    centre, weights, bias = quadratic_form_weights(mean, scale_tril, scale=scale, offset=offset)
+    return apply_quadratic_form(x, centre, weights, bias)
+
+
+def quadratic_form_weights(
+    mean: torch.Tensor,
+    scale_tril: torch.Tensor,
+    *,
+    scale: float = 1.0,
+    offset: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The parameter-only half of :func:`mahalanobis` (cacheable while parameters are fixed).
+
+    Args:
+        mean: Means of shape ``(K, D)``.
+        scale_tril: Cholesky factors of the covariances, ``(K, D, D)``.
+        scale: Factor of the squared distance.
+        offset: Per-Gaussian constant of shape ``(K,)``; zero if ``None``.
+
+    Returns:
+        ``(centre (D,), weights (K, D² + D), bias (K,))``, the last two in float64 (or wider).
+    """
+    dtype = mean.dtype
     wide = torch.float64 if dtype in (torch.float16, torch.bfloat16, torch.float32) else dtype
     centre = mean.detach().mean(0)  # (D,)
-    xc = (x - centre).to(wide)  # (N, D)
     mc = (mean - centre).to(wide)  # (K, D)
     prec = torch.cholesky_inverse(scale_tril.to(wide))  # (K, D, D)
     pm = (prec @ mc.unsqueeze(-1)).squeeze(-1)  # (K, D) = Λ μ
-    dim = x.shape[-1]
-    outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)  # (N, D²)
-    feats = torch.cat([outer, xc], dim=-1)  # (N, D² + D)
+    dim = mean.shape[-1]
     weights = scale * torch.cat([prec.reshape(-1, dim * dim), -2.0 * pm], dim=-1)  # (K, D²+D)
     bias = scale * (pm * mc).sum(-1)  # (K,)
     if offset is not None:
         bias = bias + offset.to(wide)
-    return torch.addmm(bias, feats, weights.T).to(dtype)  # (N, K)
+    return centre, weights, bias
+
+
+def apply_quadratic_form(
+    x: torch.Tensor, centre: torch.Tensor, weights: torch.Tensor, bias: torch.Tensor
+) -> torch.Tensor:
+    """Evaluate the expanded quadratic forms of :func:`quadratic_form_weights` at ``x``.
+
+    Args:
+        x: Points of shape ``(N, D)``.
+        centre: ``(D,)`` expansion point.
+        weights: ``(K, D² + D)`` weights.
+        bias: ``(K,)`` constants.
+
+    Returns:
+        Values of shape ``(N, K)`` in the dtype of ``x``.
+    """
+    dim = x.shape[-1]
+    xc = (x - centre).to(weights.dtype)  # (N, D)
+    outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)  # (N, D²)
+    feats = torch.cat([outer, xc], dim=-1)  # (N, D² + D)
+    return torch.addmm(bias, feats, weights.T).to(x.dtype)  # (N, K)
 
 
 class QuadraticCostToGo(nn.Module):
@@ -251,6 +297,8 @@ class QuadraticCostToGo(nn.Module):
             raise ValueError("log_weights must be free of NaN with at least one finite entry")
         self.weight_logits = nn.Parameter(log_weights.detach().clone().to(mean.dtype))
 
+        self._form_key: object = None
+        self._form: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.n_modes = self._register_index("mode_index", mode_index, n_comp, mean.device)
         self.n_members = self._register_index("member_index", member_index, n_comp, mean.device)
 
@@ -407,9 +455,29 @@ class QuadraticCostToGo(nn.Module):
             ValueError: If the last dimension of ``x`` is not ``D``.
         """
         flat = self._flat(x)  # (N, D)
-        chol = self.scale_tril()  # (K, D, D)
-        costs = mahalanobis(flat, self.mean, chol, scale=0.5, offset=self.log_normalizer())
+        costs = apply_quadratic_form(flat, *self._cost_form())
         return costs.reshape(*x.shape[:-1], self.n_components)  # (..., K)
+
+    def _cost_form(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Weights of ``J_k`` as an expanded quadratic form, cached while the parameters are fixed.
+
+        The cache is used only when no gradient can flow to the parameters (no autograd, or
+        parameters that do not require grad); it is keyed on the parameters' storage, version
+        counters, dtype and device, so in-place updates, ``load_state_dict`` and ``.to()``
+        invalidate it.
+        """
+        params = (self.mean, self.raw_scale_tril)
+        cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+        key = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in params)
+        if cacheable and self._form_key == key and self._form is not None:
+            return self._form
+        form = quadratic_form_weights(
+            self.mean, self.scale_tril(), scale=0.5, offset=self.log_normalizer()
+        )
+        if cacheable:
+            centre, weights, bias = form
+            self._form_key, self._form = key, (centre.detach(), weights.detach(), bias.detach())
+        return form
 
     def grad(self, x: torch.Tensor) -> torch.Tensor:
         """Closed-form gradient ``∇J_k(x) = Λ_k (x - μ_k)`` of every component.

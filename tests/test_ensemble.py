@@ -150,3 +150,23 @@ def test_unknown_grouping_rejected(gen):
         ens.responsibilities(torch.zeros(2, dtype=torch.float64), within="tree")
     with pytest.raises(TypeError, match="components must be a QuadraticCostToGo"):
         CostToGoEnsemble(torch.nn.Linear(2, 2))  # type: ignore[arg-type]
+
+
+def test_segment_logsumexp_and_fast_logsumexp_match_torch(gen):
+    from torch_eioc._validation import logsumexp, segment_logsumexp
+
+    v = 30 * torch.randn(7, 11, generator=gen, dtype=torch.float64)
+    v[0, 3] = float("-inf")
+    v[1] = float("-inf")
+    torch.testing.assert_close(logsumexp(v, -1), torch.logsumexp(v, -1), rtol=0, atol=1e-12)
+    index = torch.tensor([2, 0, 0, 1, 2, 2, 0, 1, 1, 0, 2])
+    out = segment_logsumexp(v, index, 3)
+    for g in range(3):
+        torch.testing.assert_close(out[:, g], torch.logsumexp(v[:, index == g], -1))
+    index.copy_(torch.tensor([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2]))  # in place: cache must refresh
+    out = segment_logsumexp(v, index, 3)
+    torch.testing.assert_close(out[:, 0], torch.logsumexp(v[:, :4], -1))
+    x = v[2:].clone().requires_grad_(True)
+    (g_fast,) = torch.autograd.grad(logsumexp(x, -1).sum(), x)
+    (g_ref,) = torch.autograd.grad(torch.logsumexp(x, -1).sum(), x)
+    torch.testing.assert_close(g_fast, g_ref)

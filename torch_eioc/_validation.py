@@ -8,6 +8,7 @@ __all__ = [
     "check_finite",
     "check_last_dim",
     "check_tensor",
+    "logsumexp",
     "segment_logsumexp",
 ]
 
@@ -89,10 +90,67 @@ def segment_logsumexp(values: torch.Tensor, index: torch.Tensor, n_groups: int) 
         (``-inf`` for an empty group).
     """
     if n_groups == 1:
-        return torch.logsumexp(values, dim=-1, keepdim=True)
+        return logsumexp(values, dim=-1).unsqueeze(-1)
+    flat, pad = _padded_layout(index, n_groups)  # (G L,), (G, L)
+    gathered = values.index_select(-1, flat).reshape(*values.shape[:-1], *pad.shape)  # (..., G, L)
+    return logsumexp(gathered.masked_fill(pad, float("-inf")), dim=-1)
+
+
+# Layouts of recently used groupings. Each entry keeps a reference to its index tensor, so no
+# other tensor can reuse that memory while the entry lives; with the version counter (bumped by
+# in-place writes), shape, stride and device the key identifies the index's contents.
+_LAYOUTS: dict[tuple[object, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+
+
+def _padded_layout(index: torch.Tensor, n_groups: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat gather index ``(G L,)`` and padding mask ``(G, L)`` of a grouping (cached)."""
+    key = (
+        index.data_ptr(),
+        index._version,
+        tuple(index.shape),
+        index.stride(),
+        n_groups,
+        index.device,
+    )
+    hit = _LAYOUTS.get(key)
+    if hit is not None:
+        return hit[1], hit[2]
     padded = _padded_index(index, n_groups)  # (G, L), K marks padding
-    pad = values.new_full((*values.shape[:-1], 1), float("-inf"))
-    return torch.logsumexp(torch.cat([values, pad], dim=-1)[..., padded], dim=-1)
+    pad = padded == index.shape[0]
+    flat = torch.where(pad, 0, padded).reshape(-1)
+    if len(_LAYOUTS) >= 32:
+        _LAYOUTS.pop(next(iter(_LAYOUTS)))
+    _LAYOUTS[key] = (index, flat, pad)
+    return flat, pad
+
+
+def logsumexp(values: torch.Tensor, dim: int) -> torch.Tensor:
+    """``torch.logsumexp`` that is 2-3x faster on large CPU tensors, with the same result.
+
+    Terms more than 80 (float32) or 700 (float64) below the maximum are clamped there before
+    the exponential: they change the sum by less than ``1e-34`` (resp. ``1e-304``) relative to
+    the maximum's term, and the clamp keeps the exponential out of its slow subnormal range.
+    Without autograd the intermediate is updated in place, which avoids large temporaries.
+
+    Args:
+        values: Tensor of any shape; ``-inf`` entries are allowed.
+        dim: Dimension to reduce.
+
+    Returns:
+        ``log Σ exp(values)`` over ``dim`` (``-inf`` where every entry is ``-inf``).
+    """
+    peak = values.amax(dim, keepdim=True).detach()
+    finite = torch.isfinite(peak)
+    shift = torch.where(finite, peak, torch.zeros_like(peak))
+    floor = -80.0 if torch.finfo(values.dtype).bits <= 32 else -700.0
+    if torch.is_grad_enabled() and values.requires_grad:
+        terms = (values - shift).clamp(min=floor).exp()
+    else:
+        terms = (values - shift).clamp_(min=floor).exp_()
+    total = terms.sum(dim)
+    out = total.log() + shift.squeeze(dim)
+    # rows that are entirely -inf (or hold +inf) keep torch's semantics
+    return torch.where(finite.squeeze(dim), out, peak.squeeze(dim))
 
 
 def _padded_index(index: torch.Tensor, n_groups: int) -> torch.Tensor:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from torch_eioc._validation import segment_logsumexp
+from torch_eioc._validation import logsumexp, segment_logsumexp
 from torch_eioc.cost import QuadraticCostToGo
 
 __all__ = ["CostToGoEnsemble"]
@@ -121,7 +121,7 @@ class CostToGoEnsemble(nn.Module):
             Costs of shape ``(...)``; ``exp(-J*)`` is a normalised density.
         """
         logits = self.components.log_weights() - self.component_costs(x)  # (..., K)
-        return -torch.logsumexp(logits, dim=-1)
+        return -logsumexp(logits, dim=-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Alias of :meth:`cost`: ``J*(x)`` of shape ``(...)`` for ``x`` of shape ``(..., D)``."""

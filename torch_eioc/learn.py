@@ -476,7 +476,9 @@ class EnsembleIOC:
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
             logits = within.log() - cost  # (P, K)
             norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
-            resp = em.mask((logits - norm[:, member_index]).exp(), member_index)
+            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range)
+            log_resp = (logits - norm[:, member_index]).clamp_(min=-80.0)
+            resp = em.mask(log_resp.exp_(), member_index)
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights.
             total, mean_new, cov_new = weighted_moments(em.x_next, resp)
             cov_new = cov_new + cfg.reg * eye

@@ -92,49 +92,50 @@ def _pendulum_set(quick: bool):  # type: ignore[no-untyped-def]
 
 
 def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
-    """Learner rows (issue: fit M=75 <= 0.25 s, 5 EM <= 1.2 s, grid <= 10 ms)."""
+    """Learner rows (issue: fit M=75 <= 0.25 s, 5 EM <= 1.2 s, grid <= 10 ms).
+
+    Two data sizes: the issue's "~5k pairs" (50 trajectories x 100 steps) and the full section
+    6.1 training set (150 x 100 = 15k pairs). Trees are totally random (``n_candidates=1``), as
+    the original implementation's ``RandomTreesEmbedding``.
+    """
     from sklearn.mixture import GaussianMixture
 
-    train, dyn = _pendulum_set(cfg.quick)
+    full, dyn = _pendulum_set(cfg.quick)
     members = 10 if cfg.quick else 75
-    base = dict(state_trees=members, n_candidates=5, min_leaf=5, max_depth=3, dtype="float32")
-    n_pairs = train.n_trajectories * train.horizon
+    base = dict(state_trees=members, n_candidates=1, min_leaf=5, max_depth=3, dtype="float32")
     rows: list[Row] = []
-    fit0 = EnsembleIOC(EIOCConfig(**base, em_iters=0))  # type: ignore[arg-type]
-    t0, _ = _median_time(lambda: fit0.fit(train), cfg.repeats)
-    ens, _ = fit0.fit(train)
-    k = ens.n_components
-    name = f"fit M={members}, no EM ({n_pairs} pairs, K={k})"
-    rows.append((name, _fmt(t0), "", "target 0.25 s"))
-    fit5 = EnsembleIOC(EIOCConfig(**base, em_iters=5, tol=0.0))  # type: ignore[arg-type]
-    t_me, _ = _median_time(lambda: fit5.fit(train), max(1, cfg.repeats // 2))
-    t_ex, _ = _median_time(lambda: fit5.fit(train, dyn), max(1, cfg.repeats // 2))
-    _, x_next = train.state_pairs()
-    data = x_next.double().numpy()
+    sizes = (full.n_trajectories,) if cfg.quick else (50, full.n_trajectories)
+    for n_traj in sizes:
+        train = full.subset(slice(0, n_traj))
+        n_pairs = train.n_trajectories * train.horizon
+        fit0 = EnsembleIOC(EIOCConfig(**base, em_iters=0))  # type: ignore[arg-type]
+        t0, _ = _median_time(lambda tr=train, f=fit0: f.fit(tr), cfg.repeats)
+        ens, _ = fit0.fit(train)
+        k = ens.n_components
+        tag = f"{n_pairs} pairs, K={k}"
+        rows.append((f"fit M={members}, no EM ({tag})", _fmt(t0), "", "target 0.25 s"))
+        fit5 = EnsembleIOC(EIOCConfig(**base, em_iters=5, tol=0.0))  # type: ignore[arg-type]
+        t_me, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr), max(1, cfg.repeats // 2))
+        t_ex, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr, dyn), max(1, cfg.repeats // 2))
+        _, x_next = train.state_pairs()
+        data = x_next.double().numpy()
 
-    def sk() -> None:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            GaussianMixture(k, max_iter=5, tol=0.0, reg_covar=1e-3, random_state=0).fit(data)
+        def sk(data: object = data, k: int = k) -> None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                GaussianMixture(k, max_iter=5, tol=0.0, reg_covar=1e-3, random_state=0).fit(data)
 
-    t_sk, _ = _median_time(sk, max(1, cfg.repeats // 2))
-    rows.append(
-        (
-            f"fit + 5 EM, MaxEnt (K={k})",
-            _fmt(t_me),
-            f"{t_sk / t_me:.2f}x vs sklearn GMM",
-            "target 1.2 s",
-        )
-    )
-    rows.append(
-        (
-            f"fit + 5 EM, exact eq. (7) (K={k})",
-            _fmt(t_ex),
-            f"{t_sk / t_ex:.2f}x vs sklearn GMM",
-            "target 1.2 s",
-        )
-    )
-    rows.append((f"sklearn GaussianMixture, K={k}, 5 EM", _fmt(t_sk), "1.00x", "peer"))
+        t_sk, _ = _median_time(sk, max(1, cfg.repeats // 2))
+        for name, value in (("MaxEnt", t_me), ("exact eq. (7)", t_ex)):
+            rows.append(
+                (
+                    f"fit + 5 EM, {name} ({tag})",
+                    _fmt(value),
+                    f"{t_sk / value:.2f}x vs sklearn GMM",
+                    "target 1.2 s",
+                )
+            )
+        rows.append((f"sklearn GaussianMixture, 5 EM ({tag})", _fmt(t_sk), "1.00x", "peer"))
     grid = torch.stack(
         torch.meshgrid(
             torch.linspace(0, 2 * math.pi, 51), torch.linspace(-10, 10, 51), indexing="ij"
@@ -143,7 +144,7 @@ def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
     ).reshape(-1, 2)
     with torch.no_grad():
         t_grid, _ = _median_time(lambda: ens.cost(grid), 20)
-    rows.append((f"J* on the 51x51 grid (K={k})", _fmt(t_grid), "", "target 10 ms"))
+    rows.append((f"J* on the 51x51 grid (K={ens.n_components})", _fmt(t_grid), "", "target 10 ms"))
     return rows
 
 

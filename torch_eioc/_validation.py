@@ -6,6 +6,7 @@ import torch
 
 __all__ = [
     "check_finite",
+    "check_int",
     "check_last_dim",
     "check_tensor",
     "logsumexp",
@@ -28,6 +29,30 @@ def check_tensor(name: str, value: object) -> torch.Tensor:
     """
     if not isinstance(value, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    return value
+
+
+def check_int(name: str, value: object, minimum: int, maximum: int | None = None) -> int:
+    """Return ``value`` if it is an int (not a bool) in ``[minimum, maximum]``.
+
+    Args:
+        name: Argument name used in the message.
+        value: The object to check.
+        minimum: Smallest allowed value.
+        maximum: Largest allowed value, or ``None`` for no bound.
+
+    Returns:
+        The int itself.
+
+    Raises:
+        TypeError: If ``value`` is not an int.
+        ValueError: If it is out of range.
+    """
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < minimum or (maximum is not None and value > maximum):
+        upper = "" if maximum is None else f" and <= {maximum}"
+        raise ValueError(f"{name} must be >= {minimum}{upper}, got {value}")
     return value
 
 

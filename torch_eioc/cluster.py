@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import torch
 
+from torch_eioc._validation import check_int
+
 __all__ = ["KMeansResult", "adjusted_rand_index", "kmeans", "spectral_clustering"]
 
 
@@ -30,15 +32,6 @@ class KMeansResult(NamedTuple):
     centers: torch.Tensor
     inertia: torch.Tensor
     n_iter: int
-
-
-def _check_count(name: str, value: object, minimum: int, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < minimum or (maximum is not None and value > maximum):
-        upper = "" if maximum is None else f" and <= {maximum}"
-        raise ValueError(f"{name} must be >= {minimum}{upper}, got {value}")
-    return value
 
 
 def _uniform(
@@ -121,9 +114,9 @@ def kmeans(
     if not bool(torch.isfinite(x).all()):
         raise ValueError("x must be finite")
     n = x.shape[0]
-    k = _check_count("n_clusters", n_clusters, 1, n)
-    n_init = _check_count("n_init", n_init, 1)
-    max_iter = _check_count("max_iter", max_iter, 1)
+    k = check_int("n_clusters", n_clusters, 1, n)
+    n_init = check_int("n_init", n_init, 1)
+    max_iter = check_int("max_iter", max_iter, 1)
     if not math.isfinite(tol) or tol < 0:
         raise ValueError(f"tol must be finite and >= 0, got {tol}")
     threshold = tol * float(x.var(dim=0, unbiased=False).mean())
@@ -188,7 +181,7 @@ def spectral_clustering(
     if float((affinity - affinity.T).abs().max()) > eps:
         raise ValueError("affinity must be symmetric")
     n = affinity.shape[0]
-    k = _check_count("n_clusters", n_clusters, 1, n)
+    k = check_int("n_clusters", n_clusters, 1, n)
     sym = 0.5 * (affinity + affinity.T)
     degree = sym.sum(-1)  # (N,)
     inv_sqrt = torch.where(degree > 0, degree.clamp_min(1e-300).rsqrt(), torch.zeros_like(degree))

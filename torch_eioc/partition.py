@@ -27,6 +27,8 @@ from typing import Any, NamedTuple, Self, overload
 import torch
 from torch import nn
 
+from torch_eioc._validation import check_int
+
 __all__ = [
     "RandomSubspaceForest",
     "SplitScores",
@@ -101,15 +103,6 @@ def _check_reg(reg: float) -> float:
     if not math.isfinite(reg) or reg <= 0:
         raise ValueError(f"reg must be a finite positive float, got {reg}")
     return float(reg)
-
-
-def _check_int(name: str, value: object, minimum: int, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < minimum or (maximum is not None and value > maximum):
-        upper = "" if maximum is None else f" and <= {maximum}"
-        raise ValueError(f"{name} must be >= {minimum}{upper}, got {value}")
-    return value
 
 
 def _check_feature_groups(feature_groups: object, n_features: int | None) -> torch.Tensor:
@@ -459,7 +452,7 @@ def candidate_gains(
     if bool(((feature < 0) | (feature >= n_features)).any()):
         raise ValueError(f"feature must have values in [0, {n_features}), got out-of-range entries")
     reg = _check_reg(reg)
-    min_leaf = _check_int("min_leaf", min_leaf, 1)
+    min_leaf = check_int("min_leaf", min_leaf, 1)
     groups = None if feature_groups is None else _check_feature_groups(feature_groups, n_features)
     weight = _check_sample_weight(sample_weight, z)
     layout = _group_layout(groups, n_features, z.device)
@@ -633,10 +626,10 @@ class RandomSubspaceForest(nn.Module):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
-        self.n_trees = _check_int("n_trees", n_trees, 1)
-        self.n_candidates = _check_int("n_candidates", n_candidates, 1)
-        self.min_leaf = _check_int("min_leaf", min_leaf, 1)
-        self.max_depth = _check_int("max_depth", max_depth, 0, _MAX_DEPTH_LIMIT)
+        self.n_trees = check_int("n_trees", n_trees, 1)
+        self.n_candidates = check_int("n_candidates", n_candidates, 1)
+        self.min_leaf = check_int("min_leaf", min_leaf, 1)
+        self.max_depth = check_int("max_depth", max_depth, 0, _MAX_DEPTH_LIMIT)
         self.reg = _check_reg(reg)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(

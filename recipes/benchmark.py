@@ -285,7 +285,7 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
         for batch in (1, 1024):
             policy.reset(batch_size=batch)
             obs = torch.randn(batch, d, generator=gen)
-            n_calls = 200 if cfg.quick else (1000 if batch == 1 else 50)
+            n_calls = (200 if batch == 1 else 5) if cfg.quick else (1000 if batch == 1 else 50)
             median, times = _median_time(lambda o=obs: policy.select_action(o), n_calls, warmup=10)
             p99 = sorted(times)[int(0.99 * (len(times) - 1))]
             target = "target p99 1 ms" if batch == 1 else "target 5 ms"

@@ -271,3 +271,215 @@ def test_bad_inputs() -> None:
         solve_lqr(A, B, -10.0 * Q, R, Q_T=-10.0 * pr["Q_T"])
     with pytest.raises(TypeError, match=r"^Q must have the dtype"):
         solve_lqr(A, B, Q.float(), R)
+
+
+_NAMES = ("A", "B", "Q", "R", "r", "c", "Q_T", "r_T", "x0")
+
+
+def _solve(kw: dict[str, torch.Tensor], backward: str) -> LQRSolution:
+    return solve_lqr(
+        kw["A"],
+        kw["B"],
+        kw["Q"],
+        kw["R"],
+        r=kw["r"],
+        c=kw["c"],
+        Q_T=kw["Q_T"],
+        r_T=kw["r_T"],
+        x0=kw["x0"],
+        backward=backward,  # type: ignore[arg-type]
+    )
+
+
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_analytic_backward_gradcheck(batch: tuple[int, ...]) -> None:
+    # batch () has dynamics shared by the batch (one mm per step), (2,) batched dynamics
+    gen = torch.Generator().manual_seed(11)
+    T, n, m = 3, 3, 2
+    pr = _problem(gen, batch, T, n, m)
+    inputs = tuple(pr[k].clone().requires_grad_(True) for k in _NAMES)
+
+    def fn(*args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sol = _solve(dict(zip(_NAMES, args, strict=True)), "analytic")
+        assert sol.x is not None and sol.u is not None
+        return sol.x, sol.u
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_autograd_backward_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(12)
+    T, n, m = 3, 2, 1
+    pr = _problem(gen, (2,), T, n, m)
+    inputs = tuple(pr[k].clone().requires_grad_(True) for k in _NAMES)
+
+    def fn(*args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        sol = _solve(dict(zip(_NAMES, args, strict=True)), "autograd")
+        assert sol.x is not None and sol.u is not None
+        return sol.K, sol.k, sol.P, sol.p, sol.x, sol.u
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def _grads(
+    kw: dict[str, torch.Tensor], backward: str, weights: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, ...]:
+    leaves = {k: v.clone().requires_grad_(True) for k, v in kw.items()}
+    sol = _solve(leaves, backward)
+    loss = sum((getattr(sol, k) * w).sum() for k, w in weights.items())
+    assert isinstance(loss, torch.Tensor)
+    return torch.autograd.grad(loss, [leaves[k] for k in _NAMES])
+
+
+def _broadcast_problem(gen: torch.Generator, T: int, n: int, m: int) -> dict[str, torch.Tensor]:
+    """Mixed batch shapes, time-invariant and expanded arguments; x0 adds a batch dim."""
+    pr = _problem(gen, (3, 1), T, n, m)
+    return {
+        "A": pr["A"],  # (3, 1, T, n, n)
+        "B": pr["B"][0, 0],  # (T, n, m)
+        "Q": pr["Q"][:, :, :1].expand(3, 1, T, n, n),  # expanded time axis
+        "R": pr["R"][0, 0, 0],  # (m, m)
+        "r": torch.randn(4, T, n, generator=gen, dtype=DT),
+        "c": pr["c"][0, 0, 0],  # (n,)
+        "Q_T": pr["Q_T"][0, 0],  # (n, n)
+        "r_T": pr["r_T"],  # (3, 1, n)
+        "x0": torch.randn(2, 3, 4, n, generator=gen, dtype=DT),
+    }
+
+
+def _shared_dynamics_problem(
+    gen: torch.Generator, nb: int, T: int, n: int, m: int
+) -> dict[str, torch.Tensor]:
+    """Dynamics shared by the batch (time-varying A, time-invariant B), batched costs."""
+    pr = _problem(gen, (nb,), T, n, m)
+    return pr | {"A": pr["A"][0], "B": pr["B"][0, 0], "c": pr["c"][0], "r_T": pr["r_T"][0]}
+
+
+@pytest.mark.parametrize("case", ["dense", "broadcast", "shared_dynamics"])
+def test_analytic_equals_autograd(case: str) -> None:
+    gen = torch.Generator().manual_seed(13)
+    T, n, m = 6, 4, 2
+    if case == "dense":
+        kw = _problem(gen, (5,), T, n, m)
+    elif case == "shared_dynamics":
+        kw = _shared_dynamics_problem(gen, 5, T, n, m)
+    else:
+        kw = _broadcast_problem(gen, T, n, m)
+    batch = torch.broadcast_shapes(kw["x0"].shape[:-1], kw["A"].shape[:-3], kw["r"].shape[:-2])
+    weights = {
+        "x": torch.randn(*batch, T + 1, n, generator=gen, dtype=DT),
+        "u": torch.randn(*batch, T, m, generator=gen, dtype=DT),
+    }
+    for name, a, b in zip(
+        _NAMES, _grads(kw, "analytic", weights), _grads(kw, "autograd", weights), strict=True
+    ):
+        assert a.shape == kw[name].shape, name
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=0, msg=name)
+
+
+def test_analytic_backward_through_gains_and_cost_to_go() -> None:
+    gen = torch.Generator().manual_seed(14)
+    T, n, m = 5, 3, 2
+    kw = _broadcast_problem(gen, T, n, m)
+    sol = _solve(kw, "autograd")
+    weights = {
+        name: torch.randn(getattr(sol, name).shape, generator=gen, dtype=DT)
+        for name in ("K", "k", "P", "p", "u")
+    }
+    for name, a, b in zip(
+        _NAMES, _grads(kw, "analytic", weights), _grads(kw, "autograd", weights), strict=True
+    ):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=0, msg=name)
+
+
+def test_expanded_arguments_match_materialised() -> None:
+    gen = torch.Generator().manual_seed(15)
+    T, n, m, nb = 5, 3, 2, 4
+    pr = _problem(gen, (), T, n, m)
+    x0 = torch.randn(nb, n, generator=gen, dtype=DT)
+    weights = torch.randn(nb, T, m, generator=gen, dtype=DT)
+    results = []
+    for materialise in (False, True):
+        leaves = [pr[k][0].clone().requires_grad_(True) for k in ("A", "B", "Q", "R")]
+        mats = [t.expand(nb, T, *t.shape) for t in leaves]
+        if materialise:
+            mats = [t.clone() for t in mats]
+        sol = solve_lqr(*mats, Q_T=pr["Q_T"], r_T=pr["r_T"], x0=x0)
+        assert sol.u is not None
+        grads = torch.autograd.grad((sol.u * weights).sum(), leaves)
+        results.append((sol, grads))
+    (sol_e, g_e), (sol_m, g_m) = results
+    for a, b in zip(sol_e, sol_m, strict=True):
+        assert a is not None and b is not None
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    for a, b in zip(g_e, g_m, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+
+
+def test_expanded_leaf_gets_per_entry_gradients() -> None:
+    gen = torch.Generator().manual_seed(19)
+    T, n, m, nb = 4, 3, 2, 3
+    pr = _problem(gen, (), T, n, m)
+    x0 = torch.randn(nb, n, generator=gen, dtype=DT)
+    grads = []
+    for materialise in (False, True):
+        R = pr["R"][0].expand(nb, T, m, m)
+        R = (R.clone() if materialise else R).requires_grad_(True)
+        sol = solve_lqr(pr["A"], pr["B"], pr["Q"], R, Q_T=pr["Q_T"], x0=x0)
+        assert sol.u is not None
+        (g,) = torch.autograd.grad(sol.u.square().sum(), R)
+        grads.append(g)
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-12, rtol=0)
+
+
+def test_cost_to_go_symmetric_and_higher_order_gradients() -> None:
+    gen = torch.Generator().manual_seed(16)
+    T, n, m = 50, 4, 2
+    pr = _problem(gen, (2,), T, n, m)
+    sol = solve_lqr(**pr)
+    torch.testing.assert_close(sol.P, sol.P.transpose(-1, -2), atol=1e-10, rtol=1e-12)
+    x0 = pr["x0"].clone().requires_grad_(True)
+    kw = pr | {"x0": x0}
+    # the analytic backward is first-order only ...
+    out = _solve(kw, "analytic")
+    assert out.u is not None
+    (g,) = torch.autograd.grad(out.u.square().sum(), x0, create_graph=True)
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(g.sum(), x0)
+    # ... autograd gives second derivatives: u is affine in x0, so differences of the
+    # (analytic) gradient at unit steps are exact Hessian columns
+    out = _solve(kw, "autograd")
+    assert out.u is not None
+    (g,) = torch.autograd.grad(out.u.square().sum(), x0, create_graph=True)
+    (h,) = torch.autograd.grad(g[:, 0].sum(), x0)
+    fd = []
+    for j in range(n):
+        x1 = (pr["x0"] + torch.eye(n, dtype=DT)[j]).requires_grad_(True)
+        u1 = _solve(pr | {"x0": x1}, "analytic").u
+        assert u1 is not None
+        (g1,) = torch.autograd.grad(u1.square().sum(), x1)
+        fd.append((g1 - g.detach())[:, 0])
+    torch.testing.assert_close(h, torch.stack(fd, dim=-1), atol=1e-9, rtol=1e-9)
+
+
+def test_bad_backward_option() -> None:
+    gen = torch.Generator().manual_seed(17)
+    pr = _problem(gen, (), 3, 2, 1)
+    with pytest.raises(ValueError, match="backward must be one of"):
+        _solve(pr, "adjoint")
+    with pytest.raises(ValueError, match="backward must be one of"):
+        FiniteHorizonLQR(backward="adjoint")  # type: ignore[arg-type]
+
+
+def test_shared_dynamics_with_batched_costs_match_kkt() -> None:
+    gen = torch.Generator().manual_seed(18)
+    T, n, m, nb = 5, 3, 2, 3
+    pr = _shared_dynamics_problem(gen, nb, T, n, m)
+    sol = solve_lqr(**pr)
+    assert sol.x is not None and sol.u is not None
+    for i in range(nb):
+        one = {k: (v[i] if k in ("Q", "R", "r", "Q_T", "x0") else v) for k, v in pr.items()}
+        one["B"] = one["B"].expand(T, n, m)
+        x_kkt, u_kkt = _kkt_solution({k: v.numpy() for k, v in one.items()})
+        torch.testing.assert_close(sol.u[i], torch.from_numpy(u_kkt), atol=1e-9, rtol=0)
+        torch.testing.assert_close(sol.x[i], torch.from_numpy(x_kkt), atol=1e-9, rtol=0)

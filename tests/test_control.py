@@ -5,11 +5,23 @@ import pytest
 import torch
 from conftest import random_components, random_spd
 
+import torch_eioc.control as control_module
 from torch_eioc import lqr
 from torch_eioc.control import (
+    _FAST_ERROR,
     FiniteHorizonLQR,
     LQRSolution,
     NextStateTarget,
+    _fast_accurate,
+    _fast_decrease,
+    _fast_eval,
+    _fast_features,
+    _fast_lq_model,
+    _fast_lq_solve,
+    _fast_mode_costs,
+    _FastSub,
+    _lq_model,
+    _lq_solve,
     lq_control,
     next_state_target,
     phase_lqr_costs,
@@ -259,6 +271,132 @@ def test_lq_control_reaches_a_local_minimum_from_any_start(n_starts):
         assert float(grad.norm()) < 1e-8
         hess = torch.autograd.functional.hessian(lambda v, obj=obj: obj(v), u[i])
         assert float(torch.linalg.eigvalsh(hess).min()) > -1e-8
+
+
+# ---------------------------------------------------------------------- the fast path of eq. (6)
+def _fast_problem(seed: int, *, k: int = 9, n_modes: int = 3, n: int = 40):
+    gen = torch.Generator().manual_seed(seed)
+    dim, du = 3, 2
+    ens = _ensemble(k, dim, gen, n_modes=n_modes, spread=1.5)
+    dyn = _dynamics(dim, du, gen, scale=1.2)
+    x = 1.5 * torch.randn(n, dim, generator=gen, dtype=F64)
+    mode = torch.randint(0, n_modes, (n,), generator=gen)
+    with torch.no_grad():
+        model = _lq_model(ens, dyn)
+        fm = _fast_lq_model(model, F64)
+        x1, phi = _fast_features(fm, dyn.passive(x))
+    return ens, dyn, x, mode, model, fm, x1, phi
+
+
+def _fast_sub(fm, x1, phi, mode: int) -> _FastSub:
+    kp = fm.lw[mode].shape[0]
+    qs = phi @ fm.w_f[mode]
+    return _FastSub(qs[:, :kp].unsqueeze(1), x1 @ fm.w_a[mode], mode, x1)
+
+
+@pytest.mark.parametrize("n_starts", [0, 1, 4])
+@pytest.mark.parametrize(("k", "n_modes"), [(9, 3), (5, 4)])  # modes of 3 and of 2, 1, 1, 1
+@pytest.mark.parametrize("few_ops", [True, False])
+def test_fast_lq_solve_matches_exact_path(n_starts, k, n_modes, few_ops, monkeypatch):
+    _, dyn, x, mode, model, fm, x1, phi = _fast_problem(22 + k, k=k, n_modes=n_modes)
+    monkeypatch.setattr(control_module, "_FAST_CHUNK", 8)  # several chunks per mode
+    if not few_ops:
+        monkeypatch.setattr(control_module, "_FAST_SMALL", 0)
+    with torch.no_grad():
+        kw = {"max_iter": 50, "tol": 1e-10, "n_starts": n_starts}
+        ref = _lq_solve(model, dyn.passive(x), mode=mode, beta=None, **kw)
+        u = _fast_lq_solve(fm, x1, phi, mode, **kw)
+        single = torch.cat(
+            [
+                _fast_lq_solve(fm, x1[i : i + 1], phi[i : i + 1], mode[i : i + 1], **kw)
+                for i in range(6)
+            ]
+        )
+    torch.testing.assert_close(u, ref, rtol=0, atol=1e-10)
+    torch.testing.assert_close(single, u[:6], rtol=0, atol=1e-12)  # batched equals looped
+
+
+def test_fast_lq_solve_matches_lbfgs():
+    gen = torch.Generator().manual_seed(30)
+    ens, dyn, x, mode, _, fm, x1, phi = _fast_problem(30, k=8, n_modes=2, n=4)
+    with torch.no_grad():
+        u = _fast_lq_solve(fm, x1, phi, mode, max_iter=50, tol=1e-10, n_starts=4)
+    for i in range(4):
+        obj = _one_step_objective(ens, dyn, x[i], mode=int(mode[i]))
+        ref = _lbfgs_min(obj, 2, gen)
+        assert float(obj(u[i]).detach()) <= float(obj(ref).detach()) + 1e-10
+        torch.testing.assert_close(u[i], ref, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("few_ops", [True, False])
+def test_fast_eval_is_the_objective_with_its_derivatives(few_ops, monkeypatch):
+    if not few_ops:
+        monkeypatch.setattr(control_module, "_FAST_SMALL", 0)
+    ens, dyn, x, _, _, fm, x1, phi = _fast_problem(31, n=3)
+    gen = torch.Generator().manual_seed(31)
+    v = torch.randn(3, 2, generator=gen, dtype=F64)
+    for s in range(3):
+        with torch.no_grad():
+            ev = _fast_eval(fm, _fast_sub(fm, x1, phi, s), v)
+        for i in range(3):
+            obj = _one_step_objective(ens, dyn, x[i], mode=s)
+            vi = v[i].clone().requires_grad_(True)
+            (grad,) = torch.autograd.grad(obj(vi), vi)
+            hess = torch.autograd.functional.hessian(lambda w, obj=obj: obj(w), v[i])
+            torch.testing.assert_close(ev.value[i], obj(v[i]).detach(), rtol=0, atol=1e-10)
+            torch.testing.assert_close(ev.grad[i], grad, rtol=0, atol=1e-10)
+            torch.testing.assert_close(ev.hess[i], hess, rtol=0, atol=1e-10)
+
+
+def test_fast_decrease_is_exact_for_tiny_steps():
+    ens, dyn, x, _, _, fm, x1, phi = _fast_problem(32, n=3)
+    gen = torch.Generator().manual_seed(32)
+    v = torch.randn(3, 2, generator=gen, dtype=F64)
+    sub = _fast_sub(fm, x1, phi, 1)
+    with torch.no_grad():
+        ev = _fast_eval(fm, sub, v)
+    for scale in (1e-2, 1e-7):
+        d = scale * torch.randn(3, 2, generator=gen, dtype=F64)
+        with torch.no_grad():
+            dec = _fast_decrease(fm, sub, v, ev, d)
+        for i in range(3):
+            obj = _one_step_objective(ens, dyn, x[i], mode=1)
+            if scale > 1e-3:  # the difference of two objective values is accurate here
+                ref = (obj(v[i] + d[i]) - obj(v[i])).detach()
+                torch.testing.assert_close(dec[i], ref, rtol=1e-9, atol=0)
+            else:  # second-order Taylor expansion, error O(‖d‖³) ~ 1e-21
+                hess = torch.autograd.functional.hessian(lambda w, obj=obj: obj(w), v[i])
+                ref = ev.grad[i] @ d[i] + 0.5 * d[i] @ hess @ d[i]
+                torch.testing.assert_close(dec[i], ref, rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+def test_fast_mode_costs_are_the_ensemble_mode_costs(batch):
+    ens, _, x, _, _, fm, _, _ = _fast_problem(33, n=batch)
+    with torch.no_grad():
+        _, phi = _fast_features(fm, x)
+        costs = _fast_mode_costs(fm, phi)
+    torch.testing.assert_close(costs, ens.mode_costs(x).detach(), rtol=0, atol=1e-10)
+
+
+def test_fast_accuracy_bound_holds_and_flags_far_states():
+    gen = torch.Generator().manual_seed(34)
+    dim = 3
+    ens = _ensemble(9, dim, gen, n_modes=3, spread=1.5)
+    dyn = _dynamics(dim, 2, gen)
+    with torch.no_grad():
+        model32 = _lq_model(ens.to(torch.float32), dyn.to(torch.float32))
+        fm32 = _fast_lq_model(model32, torch.float32)
+        fm64 = _fast_lq_model(model32, F64)
+        for offset, accurate in ((0.0, True), (3e3, False)):
+            x = offset + 2.0 * torch.randn(50, dim, generator=gen, dtype=F64)
+            x1, phi = _fast_features(fm32, x.float())
+            assert _fast_accurate(fm32, x1) is accurate
+            assert _fast_accurate(fm64, _fast_features(fm64, x)[0])  # float64 always is here
+            if accurate:  # the bound holds: the expanded float32 costs are this close
+                ref = ens.to(F64).mode_costs(x.float().double())
+                err = (_fast_mode_costs(fm32, phi).double() - ref).abs().max()
+                assert float(err) <= _FAST_ERROR
 
 
 def test_lq_control_bad_inputs():

@@ -8,7 +8,7 @@ from conftest import random_components, random_spd
 from torch import nn
 
 from torch_eioc.belief import ModeBeliefFilter
-from torch_eioc.control import lq_control, soft_min_control
+from torch_eioc.control import _fast_accurate, _fast_features, lq_control, soft_min_control
 from torch_eioc.dynamics import PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.policy import EIOCPolicy
@@ -224,6 +224,41 @@ def test_feature_map_and_reset_batch_size():
     policy.select_action(obs[:3])
     with pytest.raises(ValueError, match="obs must have the batch shape"):
         policy.select_action(obs[:2])
+
+
+@pytest.mark.parametrize("controller", ["belief", "fixed"])
+def test_select_action_fast_path_equals_the_exact_forward(controller):
+    ens, dyn, gen = _parts(9)
+    policy = EIOCPolicy(ens, dyn, controller=controller, mode=2 if controller == "fixed" else None)
+    obs = 1.5 * torch.randn(4, 12, DIM, generator=gen, dtype=F64)
+    fast = _rollout(policy, obs)  # no autograd: the expanded (fast) solver
+    assert policy._cache is not None and F64 in policy._cache.fast
+    belief = policy.belief.clone()
+    exact = _rollout(policy, obs, grad=True).detach()  # autograd: the exact solver
+    torch.testing.assert_close(fast, exact, rtol=0, atol=1e-12)
+    torch.testing.assert_close(policy.belief.detach(), belief, rtol=0, atol=1e-12)
+
+
+def test_far_observations_fall_back_to_double_or_the_exact_solver():
+    ens, dyn, gen = _parts(10)
+    offset = torch.tensor([300.0, -200.0, 100.0, 0.0], dtype=F64)  # far from every component
+    obs = offset + torch.randn(3, DIM, generator=gen, dtype=F64)
+    ref = lq_control(ens, dyn, obs, mode=1).detach()
+    # float32: the expanded costs would lose too many digits, float64 is used instead
+    policy = EIOCPolicy(ens.to(torch.float32), dyn.to(torch.float32), controller="fixed", mode=1)
+    u = policy.select_action(obs.float())
+    assert u.dtype == torch.float32 and policy._cache is not None
+    assert set(policy._cache.fast) == {torch.float32, F64}
+    torch.testing.assert_close(u.double(), ref, rtol=1e-4, atol=1e-4)
+    # too far even for float64: the exact solver
+    ens64, dyn64, _ = _parts(10)
+    far = 1e7 + obs
+    policy = EIOCPolicy(ens64, dyn64, controller="fixed", mode=1)
+    u = policy.select_action(far)
+    assert policy._cache is not None
+    fm = policy._cache.fast[F64]
+    assert not _fast_accurate(fm, _fast_features(fm, far)[0])
+    torch.testing.assert_close(u, lq_control(ens64, dyn64, far, mode=1).detach(), rtol=1e-9, atol=0)
 
 
 def test_bad_inputs():

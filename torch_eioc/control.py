@@ -38,6 +38,13 @@ is not convex, so:
   taken); only unconverged elements are iterated, so a batch gives the same result as a loop
   over its elements.
 
+Speed without autograd (used by :class:`~torch_eioc.policy.EIOCPolicy`): every ``J_k`` at a
+state is a quadratic in ``[x - c, 1]``, so the costs, the start scores and the ``a_k`` of all
+components are one matrix product each with cached parameter-only weights, the states of each
+mode are solved together on ``(N, Du, K_s)`` tensors, and a step whose Armijo test fails only
+by rounding (a tiny decrease) is re-tested with the decrease computed from the exact cost
+changes. The expansion's rounding error is bounded per call (see ``_fast_accurate``).
+
 Gradients: the iterations run without autograd and one more Newton step is then taken from the
 detached solution with autograd on (the implicit-function-theorem gradient, exact at a
 stationary point), so the controls are differentiable in the ensemble parameters, the belief
@@ -47,12 +54,18 @@ and ``x`` at the cost of a single iteration.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
 from torch.nn import functional as F
 
-from torch_eioc._validation import _padded_index, check_finite, check_last_dim, check_tensor
+from torch_eioc._validation import (
+    _padded_index,
+    check_finite,
+    check_last_dim,
+    check_tensor,
+)
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
@@ -654,6 +667,470 @@ def _lq_solve(
         problem, method="newton", max_iter=max_iter, tol=tol, n_starts=n_starts, needs_grad=needs
     )
     return u
+
+
+# ------------------------------------------------------- eq. (6), fast path without autograd
+# Every per-component quantity of the one-step problem is a quadratic or affine function of the
+# passive next state. With ``x1 = [x - c, 1]`` (``c`` the mean of the component means) and the
+# features ``φ(x) = (x1_i x1_j)_{i <= j}``, the costs ``J_k``, the start scores and ``a_k`` are
+# one matrix product each with parameter-only weights, and the Newton iteration for the states
+# of a mode ``s`` works on ``(N, Du, K_s)`` tensors, without any ``(K, N, D)`` intermediate.
+# The expansion trades the cancellation-free ``(x - μ_k)ᵀ Λ_k (x - μ_k)`` for a rounding error
+# of order ``eps (sqrt(λ_max) ‖x - c‖ + ‖μ_k - c‖_{Λ_k})²``; :func:`_fast_accurate` bounds it
+# for every call, and callers use float64 or the exact path when the bound exceeds
+# ``_FAST_ERROR``.
+_FAST_ERROR = 1e-3  # the largest admitted bound on the rounding error of an expanded cost
+_FAST_CHUNK = 512  # the most states solved together
+_FAST_SMALL = 4096  # up to this many (state, component) pairs: the branches with fewest ops
+
+
+class _FastLQ(NamedTuple):
+    """Parameter-only weights of the expanded one-step problem (no autograd), ``S`` modes.
+
+    ``F = (D+1)(D+2)/2`` state features, ``T = Du(Du+1)/2`` control features. The evidence
+    weights pad every mode to ``Kp`` components (the most of a mode; zero weights, log-weight
+    ``-inf``); the per-mode weights are tuples of ``S`` tensors over the ``K_s`` components.
+    """
+
+    center: torch.Tensor  # (D,)
+    tri: tuple[torch.Tensor, torch.Tensor]  # (F,) long each: pairs i <= j of D+1 features
+    tri_u: tuple[torch.Tensor, torch.Tensor]  # (T,) long each: pairs i <= j of Du controls
+    w_ev: torch.Tensor  # (F, S Kp): J_k(x) = φ(x) · w_ev[:, k]
+    log_w: torch.Tensor  # (S, Kp): log-weights normalised within the mode
+    lw: tuple[torch.Tensor, ...]  # (K_s,): the same per mode
+    w_f: tuple[torch.Tensor, ...]  # (F, 2 K_s): J_k and start scores q - ½ aᵀ(R + M)⁻¹a - log w
+    w_a: tuple[torch.Tensor, ...]  # (D+1, Du K_s): a = x1 @ w_a laid out (Du, K_s)
+    w_v: tuple[torch.Tensor, ...]  # (D+1, K_s Du): optima -(R + M_k)⁻¹ a_k laid out (K_s, Du)
+    m_t: tuple[torch.Tensor, ...]  # (Du, Du K_s): v @ m_t = M_k v laid out (Du, K_s)
+    m_flat: tuple[torch.Tensor, ...]  # (K_s, Du²): M_k = Bᵀ Λ_k B
+    m_sym: tuple[torch.Tensor, ...]  # (T, K_s): pᵀ M_k p = (p_i p_j)_{i <= j} · m_sym[:, k]
+    h_inv: tuple[torch.Tensor, ...]  # (K_s, Du, Du): (R + M_k)⁻¹
+    P: torch.Tensor  # (Du, Du): R
+    p_flat: torch.Tensor  # (Du²,)
+    scale: float  # sqrt of the largest eigenvalue of the Λ_k
+    offset: float  # the largest ‖μ_k - c‖_{Λ_k}
+
+
+class _FastSub(NamedTuple):
+    """Per-state data of the fast solver for the states of one mode."""
+
+    q: torch.Tensor  # (N, 1, K_s): J_k(f)
+    a: torch.Tensor  # (N, Du K_s): Bᵀ Λ_k (f - μ_k) laid out (Du, K_s)
+    mode: int
+    x1: torch.Tensor  # (N, D+1): [f - c, 1]
+
+
+def _fast_lq_model(model: _LQModel, dtype: torch.dtype) -> _FastLQ:
+    """The weights of :class:`_FastLQ` from the parameter-only terms, in ``dtype``."""
+    dev = model.mean.device
+    work = dtype if dev.type == "mps" else torch.float64  # built in double, rounded once
+    mean, lam = model.mean.detach().to(work), model.precision.detach().to(work)
+    log_norm, log_w = model.log_norm.detach().to(work), model.log_w_mode.detach().to(work)
+    M, h_inv = model.M.detach().to(work), model.h_inv.detach().to(work)
+    B = model.B.detach().to(work)
+    n_comp, dim = mean.shape
+    du = B.shape[-1]
+    n_modes = len(model.members)
+    kp = max(int(idx.numel()) for idx in model.members)
+    center = mean.mean(0)
+    m = mean - center
+    lm = (lam @ m.unsqueeze(-1)).squeeze(-1)  # (K, D), Λ_k m_k
+    mlm = (m * lm).sum(-1)  # (K,)
+    q1 = lam.new_zeros(n_comp, dim + 1, dim + 1)  # J_k = ½ x1ᵀ Q1_k x1
+    q1[:, :dim, :dim] = lam
+    q1[:, :dim, dim] = -lm
+    q1[:, dim, :dim] = -lm
+    q1[:, dim, dim] = mlm + 2.0 * log_norm
+    g = B.T @ lam  # (K, Du, D)
+    g1 = torch.cat([g, -(g @ m.unsqueeze(-1))], dim=-1)  # (K, Du, D+1), a_k = g1_k x1
+    hg = h_inv @ g1  # (K, Du, D+1)
+    qs1 = q1 - g1.mT @ hg  # the start score, ½ x1ᵀ Qs1_k x1
+    qs1[:, dim, dim] -= 2.0 * log_w
+    rows, cols = torch.triu_indices(dim + 1, dim + 1, device=dev)
+    half = torch.where(rows == cols, 0.5, 1.0).to(work)
+    wq, ws = q1[:, rows, cols] * half, qs1[:, rows, cols] * half  # (K, F)
+    urows, ucols = torch.triu_indices(du, du, device=dev)
+    m_sym = M[:, urows, ucols] * torch.where(urows == ucols, 1.0, 2.0).to(work)  # (K, T)
+    slot = torch.full((n_modes, kp), n_comp, dtype=torch.long, device=dev)
+    for s, idx in enumerate(model.members):  # a loop over the S modes
+        slot[s, : idx.numel()] = idx
+    log_w_pad = torch.cat([log_w, log_w.new_full((1,), float("-inf"))])[slot]  # (S, Kp)
+    w_ev = torch.cat([wq, wq.new_zeros(1, wq.shape[1])])[slot]  # (S, Kp, F)
+
+    def cast(t: torch.Tensor) -> torch.Tensor:
+        return t.to(dtype).contiguous()
+
+    def per_mode(fn: Callable[[torch.Tensor], torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        return tuple(cast(fn(idx)) for idx in model.members)
+
+    lam_max = float(torch.linalg.eigvalsh(lam)[:, -1].amax().clamp_min(0.0)) if n_comp else 0.0
+    return _FastLQ(
+        center=cast(center),
+        tri=(rows, cols),
+        tri_u=(urows, ucols),
+        w_ev=cast(w_ev.permute(2, 0, 1).reshape(-1, n_modes * kp)),
+        log_w=cast(log_w_pad),
+        lw=per_mode(lambda i: log_w[i]),
+        w_f=per_mode(lambda i: torch.cat([wq[i], ws[i]]).T),
+        w_a=per_mode(lambda i: g1[i].permute(2, 1, 0).reshape(dim + 1, -1)),
+        w_v=per_mode(lambda i: -hg[i].permute(2, 0, 1).reshape(dim + 1, -1)),
+        m_t=per_mode(lambda i: M[i].permute(2, 1, 0).reshape(du, -1)),
+        m_flat=per_mode(lambda i: M[i].reshape(-1, du * du)),
+        m_sym=per_mode(lambda i: m_sym[i].T),
+        h_inv=per_mode(lambda i: h_inv[i]),
+        P=cast(model.R.detach()),
+        p_flat=cast(model.R.detach().reshape(-1)),
+        scale=lam_max**0.5,
+        offset=float(mlm.clamp_min(0.0).amax()) ** 0.5 if n_comp else 0.0,
+    )
+
+
+def _fast_accurate(fm: _FastLQ, x1: torch.Tensor) -> bool:
+    """Whether the expanded costs at ``x1`` ``(N, D+1)`` (:func:`_fast_features`) are accurate.
+
+    The rounding error of ``φ(x) · w_k`` in ``fm``'s dtype is a small multiple of
+    ``eps Σ_ij |x1_i Q_ij x1_j| <= eps (sqrt(λ_max) ‖x1‖ + ‖μ_k - c‖_{Λ_k})²``
+    (``‖x1‖² = ‖x - c‖² + 1``); this bound must not exceed ``_FAST_ERROR``.
+    """
+    radius = float(torch.linalg.vector_norm(x1, dim=-1).amax()) if x1.numel() else 0.0
+    bound = (fm.scale * radius + fm.offset) ** 2
+    return bool(torch.finfo(fm.P.dtype).eps * bound <= _FAST_ERROR)
+
+
+def _pairs(x: torch.Tensor, tri: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """``(x_i x_j)_{i <= j}`` ``(R, T)`` of ``x`` ``(R, n)``."""
+    return x.index_select(1, tri[0]) * x.index_select(1, tri[1])
+
+
+def _fast_features(fm: _FastLQ, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x1 = [x - c, 1]`` ``(N, D+1)`` and the features ``φ`` ``(N, F)`` of ``points``."""
+    x1 = F.pad(points - fm.center, (0, 1), value=1.0)
+    return x1, _pairs(x1, fm.tri)
+
+
+def _fast_floor(dtype: torch.dtype) -> float:
+    """``½ log(tiny)``: exponentials below it are clamped (or zeroed) to avoid subnormals."""
+    return 0.5 * math.log(torch.finfo(dtype).tiny)
+
+
+def _fast_lse(z: torch.Tensor) -> torch.Tensor:
+    """Log-sum-exp over the last axis of ``z`` (a fresh tensor, which is overwritten).
+
+    Terms more than ``-½ log(tiny)`` (44 in float32, 354 in float64) below the maximum are
+    clamped there, which keeps the exponentials out of the slow subnormal range and changes the
+    sum by less than ``K sqrt(tiny)`` relative (``1e-17`` resp. ``1e-152`` for ``K = 100``).
+    """
+    top = z.amax(dim=-1, keepdim=True)
+    return z.sub_(top).clamp_(min=_fast_floor(z.dtype)).exp_().sum(-1).log_().add_(top.squeeze(-1))
+
+
+def _lse_from_softmax(z: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """``logsumexp(z)`` ``(..., 1)`` from ``r = softmax(z)``: ``max z - log max r`` (max r >= 1/K).
+
+    Fewer operations than ``torch.logsumexp`` for small tensors; every row needs a finite entry.
+    """
+    return z.amax(dim=-1, keepdim=True).sub_(r.amax(dim=-1, keepdim=True).log_())
+
+
+def _fast_mode_costs(fm: _FastLQ, phi: torch.Tensor) -> torch.Tensor:
+    """Per-mode costs ``J_s`` ``(N, S)`` from features ``(N, F)`` (as ``ensemble.mode_costs``)."""
+    costs = (phi @ fm.w_ev).reshape(phi.shape[0], fm.log_w.shape[0], -1)  # (N, S, Kp)
+    z = fm.log_w - costs
+    if costs.numel() <= _FAST_SMALL:
+        return _lse_from_softmax(z, torch.softmax(z, dim=-1)).squeeze(-1).neg_()
+    return _fast_lse(z).neg_()
+
+
+def _fast_quad(fm: _FastLQ, sub: _FastSub, pts: torch.Tensor) -> torch.Tensor:
+    """``pᵀ M_k p`` ``(N, C, Kp)`` at points ``p`` ``(N, C, Du)``."""
+    n_batch, n_pts, du = pts.shape
+    pairs = _pairs(pts.reshape(n_batch * n_pts, du), fm.tri_u)
+    return (pairs @ fm.m_sym[sub.mode]).view(n_batch, n_pts, -1)
+
+
+def _fast_costs(fm: _FastLQ, sub: _FastSub, pts: torch.Tensor) -> torch.Tensor:
+    """``J_k(f + B p)`` ``(N, C, Kp)`` at points ``p`` ``(N, C, Du)`` (``q + aᵀp + ½ pᵀ M_k p``)."""
+    n_batch, _, du = pts.shape
+    costs = torch.baddbmm(sub.q, pts, sub.a.view(n_batch, du, -1))
+    return costs.add_(_fast_quad(fm, sub, pts), alpha=0.5)
+
+
+def _fast_values(
+    fm: _FastLQ, sub: _FastSub, costs: torch.Tensor, pts: torch.Tensor
+) -> torch.Tensor:
+    """Objective ``(N, C)`` from component costs ``(N, C, Kp)`` at points ``(N, C, Du)``."""
+    quad: torch.Tensor = torch.linalg.vecdot(pts @ fm.P, pts)  # (N, C)
+    return quad.mul_(0.5).sub_(_fast_lse(fm.lw[sub.mode] - costs))
+
+
+def _fast_eval(fm: _FastLQ, sub: _FastSub, v: torch.Tensor) -> _Eval:
+    """:func:`_evaluate` on the fast layout (``h`` is ``(N, Du, Kp)``, ``costs`` ``(N, Kp)``)."""
+    n_batch, du = v.shape
+    s = sub.mode
+    kp = fm.lw[s].shape[0]
+    v3 = v.unsqueeze(1)
+    h = torch.addmm(sub.a, v, fm.m_t[s]).view(n_batch, du, kp)  # a_k + M_k v
+    if n_batch * kp <= _FAST_SMALL:  # few operations: J_k = q_k + vᵀ(a_k + ½ M_k v)
+        half = torch.addmm(sub.a, v, fm.m_t[s], alpha=0.5).view(n_batch, du, kp)
+        costs = torch.baddbmm(sub.q, v3, half)  # (N, 1, Kp)
+        z = fm.lw[s] - costs
+        r = torch.softmax(z, dim=-1)  # (N, 1, Kp)
+        lse = _lse_from_softmax(z, r)  # (N, 1, 1)
+    else:  # few passes over (N, Du, Kp): J_k = q_k + vᵀh_k - ½ vᵀM_k v
+        vmv = (_pairs(v, fm.tri_u) @ fm.m_sym[s]).unsqueeze(1)  # (N, 1, Kp)
+        costs = torch.baddbmm(sub.q, v3, h).sub_(vmv, alpha=0.5)
+        z = fm.lw[s] - costs
+        top = z.amax(dim=-1, keepdim=True)
+        floor = _fast_floor(z.dtype)
+        r = z.sub_(top).clamp_(min=floor).exp_()
+        # responsibilities below sqrt(tiny) become exact zeros (they change nothing), so that
+        # r_k h_k never lands in the slow subnormal range
+        r = F.threshold(r, 1.5 * math.exp(floor), 0.0, inplace=True)
+        total = r.sum(dim=-1, keepdim=True)
+        r = r.div_(total)  # (N, 1, Kp), the responsibilities
+        lse = total.log_().add_(top)
+    hr = h * r  # (N, Du, Kp)
+    mean_h = hr.sum(-1)  # (N, Du), Σ_k r_k h_k
+    hess_pd = torch.addmm(fm.p_flat, r.view(n_batch, kp), fm.m_flat[s]).view(n_batch, du, du)
+    hess = torch.baddbmm(hess_pd, hr, h.mT, alpha=-1.0)  # P + Σ r M - Σ r h hᵀ
+    hess = hess.baddbmm_(mean_h.unsqueeze(-1), mean_h.unsqueeze(-2))  # + h̄ h̄ᵀ
+    pv = v @ fm.P
+    value = torch.baddbmm(lse, v3, pv.unsqueeze(-1), beta=-1.0, alpha=0.5).view(n_batch)
+    return _Eval(value, pv.add_(mean_h), hess, hess_pd, h, costs.view(n_batch, kp))
+
+
+def _fast_direction(ev: _Eval) -> torch.Tensor:
+    """Newton direction; :func:`_direction` (saddle-free) where the Hessian is not PD."""
+    chol, info = torch.linalg.cholesky_ex(ev.hess)
+    if bool(info) if info.numel() == 1 else bool(info.any()):
+        return _direction(ev, "newton")
+    return torch.cholesky_solve(ev.grad.neg().unsqueeze(-1), chol).squeeze(-1)
+
+
+def _fast_restrict(sub: _FastSub, idx: torch.Tensor) -> _FastSub:
+    """The states ``idx``."""
+    return _FastSub(sub.q[idx], sub.a[idx], sub.mode, sub.x1[idx])
+
+
+def _fast_start(
+    fm: _FastLQ, sub: _FastSub, score: torch.Tensor, n_starts: int
+) -> tuple[torch.Tensor, _Eval]:
+    """:func:`_start` on the fast layout: the best of ``v = 0`` and the best-scored optima.
+
+    Returns the start ``(N, Du)`` and its evaluation. For small problems every candidate is
+    evaluated in full (one evaluation of ``N (1 + m)`` points, fewer operations).
+    """
+    n_batch, kp = score.shape
+    du = fm.P.shape[0]
+    if n_starts <= 1:
+        if n_starts == 0:
+            v = score.new_zeros(n_batch, du)
+        else:
+            v = _fast_optima(fm, sub, score.argmin(-1, keepdim=True))[:, 0]
+        return v, _fast_eval(fm, sub, v)
+    cand = _fast_optima(fm, sub, score.neg().topk(min(n_starts, kp), dim=-1).indices)
+    n_pts = cand.shape[1] + 1
+    pts = torch.cat([cand.new_zeros(n_batch, 1, du), cand], dim=1)  # (N, 1 + m, Du), 0 first
+    if n_batch * n_pts * kp <= _FAST_SMALL:
+        if n_batch == 1:
+            q, a = sub.q.expand(n_pts, -1, -1), sub.a.expand(n_pts, -1)
+        else:
+            q, a = sub.q.repeat_interleave(n_pts, 0), sub.a.repeat_interleave(n_pts, 0)
+        ev = _fast_eval(fm, _FastSub(q, a, sub.mode, sub.x1), pts.view(-1, du))
+        best = ev.value.view(n_batch, n_pts).argmin(1)
+        if n_batch == 1:
+            i = int(best)
+            return pts[0, i : i + 1], _Eval(*(t[i : i + 1] for t in ev))
+        best = best + torch.arange(0, n_batch * n_pts, n_pts, device=best.device)
+        return pts.view(-1, du)[best], _restrict_eval(ev, best)
+    values = torch.cat(  # (N, 1 + m)
+        [
+            _fast_lse(fm.lw[sub.mode] - sub.q).neg_(),
+            _fast_values(fm, sub, _fast_costs(fm, sub, cand), cand),
+        ],
+        dim=1,
+    )
+    best = values.argmin(1).view(n_batch, 1, 1).expand(n_batch, 1, du)
+    v = pts.gather(1, best).squeeze(1)
+    return v, _fast_eval(fm, sub, v)
+
+
+def _fast_optima(fm: _FastLQ, sub: _FastSub, top: torch.Tensor) -> torch.Tensor:
+    """The single-component optima ``-(R + M_k)⁻¹ a_k`` ``(N, m, Du)`` of components ``(N, m)``."""
+    n_batch, m = top.shape
+    du = fm.P.shape[0]
+    if n_batch == 1:  # one state: from all its optima
+        return (sub.x1 @ fm.w_v[sub.mode]).view(-1, du).index_select(0, top.view(-1)).unsqueeze(0)
+    a = sub.a.view(n_batch, du, -1).gather(2, top.unsqueeze(1).expand(n_batch, du, m))
+    h_inv = fm.h_inv[sub.mode].index_select(0, top.view(-1))  # (N m, Du, Du)
+    return torch.bmm(h_inv, a.mT.reshape(-1, du, 1)).view(n_batch, m, du).neg_()
+
+
+def _fast_decrease(
+    fm: _FastLQ, sub: _FastSub, v: torch.Tensor, ev: _Eval, d: torch.Tensor
+) -> torch.Tensor:
+    """``F(v + d) - F(v)`` ``(N,)`` from the exact cost changes ``h_kᵀ d + ½ dᵀ M_k d``.
+
+    Not the difference of two rounded objective values: with the responsibilities ``r`` at
+    ``v``, ``LSE(z - Δ) - LSE(z) = log1p(Σ_k r_k expm1(-Δ_k))`` keeps its relative accuracy
+    when the step is tiny (where the difference is rounding noise).
+    """
+    delta = torch.bmm(d.unsqueeze(1), ev.h).squeeze(1)  # (N, Kp), h_kᵀ d
+    delta = delta.add_(_fast_quad(fm, sub, d.unsqueeze(1)).squeeze(1), alpha=0.5)
+    z = fm.lw[sub.mode] - ev.costs
+    r = torch.softmax(z, dim=-1)
+    small = (r * torch.expm1(-delta)).sum(-1).log1p()
+    large = torch.logsumexp(z - delta, dim=-1) - torch.logsumexp(z, dim=-1)
+    change = torch.where(delta.neg().amax(-1) < 1.0, small, large)  # log1p form without overflow
+    quad: torch.Tensor = torch.linalg.vecdot(v @ fm.P + 0.5 * (d @ fm.P), d)
+    return quad - change  # ½ (v+d)ᵀP(v+d) - ½ vᵀPv - (LSE change)
+
+
+def _fast_backtrack(
+    fm: _FastLQ, sub: _FastSub, v: torch.Tensor, ev: _Eval, d: torch.Tensor
+) -> torch.Tensor:
+    """:func:`_backtrack` on the fast layout."""
+    d_ms, _ = _solve_spd(ev.hess_pd, -ev.grad)
+    steps = v.new_tensor((*_BACKTRACK, 1.0))  # (C,)
+    n_bt = len(_BACKTRACK)
+    dirs = torch.cat([d.unsqueeze(1).expand(-1, n_bt, -1), d_ms.unsqueeze(1)], dim=1)  # (N, C, Du)
+    al = steps[:, None]
+    s1 = torch.bmm(dirs, ev.h)  # (N, C, Kp), h_kᵀ d
+    costs = ev.costs.unsqueeze(1) + al * s1 + 0.5 * al.square() * _fast_quad(fm, sub, dirs)
+    pts = v.unsqueeze(1) + al * dirs  # (N, C, Du)
+    vals = _fast_values(fm, sub, costs, pts)  # (N, C)
+    slope = (ev.grad * d).sum(-1, keepdim=True)  # (N, 1)
+    accept = vals[:, :n_bt] <= ev.value.unsqueeze(-1) + _ARMIJO * steps[:n_bt] * slope
+    accept = torch.cat([accept, torch.ones_like(accept[:, :1])], dim=1)  # mean-shift always
+    first = accept.to(v.dtype).argmax(1)  # (N,), the largest acceptable step
+    return pts[torch.arange(v.shape[0], device=v.device), first]
+
+
+def _fast_minimise(
+    fm: _FastLQ, sub: _FastSub, v: torch.Tensor, ev: _Eval, *, max_iter: int, tol: float
+) -> torch.Tensor:
+    """:func:`_minimise` (Newton) on the fast layout; returns ``v`` ``(N, Du)``.
+
+    A converged state takes its last step and is frozen (its ``d`` is zeroed); the frozen
+    states are dropped from the tensors once they are the majority, so each state's result is
+    independent of the rest of the batch, as in :func:`_minimise`.
+    """
+    n_batch = v.shape[0]
+    if n_batch == 1:
+        return _fast_minimise_one(fm, sub, v, ev, max_iter=max_iter, tol=tol)
+    idx = torch.arange(n_batch, device=v.device)  # rows of v held by sub
+    frozen: torch.Tensor | None = None  # (R,) bool, converged rows still held
+    va = v
+    for it in range(1, max_iter + 1):
+        d = _fast_direction(ev)
+        if frozen is not None:
+            d = d.masked_fill_(frozen.unsqueeze(-1), 0.0)
+        vn = torch.linalg.vector_norm
+        small = vn(d, dim=-1) <= vn(va, dim=-1).mul_(tol).add_(tol)  # ‖d‖ <= tol (1 + ‖v‖)
+        v_new = va + d
+        v = v_new if idx.numel() == n_batch else v.index_put((idx,), v_new)
+        n_small = int(small.sum())
+        if it == max_iter or n_small == idx.numel():
+            break
+        frozen = small if n_small else None
+        if 2 * n_small >= idx.numel():  # drop the converged rows
+            kept = (~small).nonzero().squeeze(-1)
+            idx, va, d, v_new = idx[kept], va[kept], d[kept], v_new[kept]
+            sub, ev, frozen = _fast_restrict(sub, kept), _restrict_eval(ev, kept), None
+        ev_new = _fast_eval(fm, sub, v_new)
+        bound = torch.linalg.vecdot(ev.grad, d).mul_(_ARMIJO).add_(ev.value)
+        bad = ~(ev_new.value <= bound)  # NaN counts as a failure
+        if frozen is not None:
+            bad &= ~frozen
+        if bool(bad.any()):
+            b = bad.nonzero().squeeze(-1)
+            # a tiny step's decrease is lost in the rounding of F: test the exact decrease
+            sub_b, ev_b = _fast_restrict(sub, b), _restrict_eval(ev, b)
+            slope_b = torch.linalg.vecdot(ev_b.grad, d[b])
+            fine = _fast_decrease(fm, sub_b, va[b], ev_b, d[b]) <= _ARMIJO * slope_b
+            fine &= torch.isfinite(ev_new.value[b])
+            if not bool(fine.all()):
+                keep = (~fine).nonzero().squeeze(-1)
+                b, sub_b, ev_b = b[keep], _fast_restrict(sub_b, keep), _restrict_eval(ev_b, keep)
+                v_b = _fast_backtrack(fm, sub_b, va[b], ev_b, d[b])
+                v_new = v_new.index_put((b,), v_b)
+                ev_new = _merge_eval(ev_new, b, _fast_eval(fm, sub_b, v_b))
+                v = v_new if idx.numel() == n_batch else v.index_put((idx,), v_new)
+        va, ev = v_new, ev_new
+    return v
+
+
+def _fast_minimise_one(
+    fm: _FastLQ, sub: _FastSub, v: torch.Tensor, ev: _Eval, *, max_iter: int, tol: float
+) -> torch.Tensor:
+    """:func:`_fast_minimise` for one state ``(1, Du)``, with the tests on Python floats."""
+    for it in range(1, max_iter + 1):
+        d = _fast_direction(ev)
+        step, norm = torch.linalg.vector_norm(torch.stack([d, v]), dim=-1).view(-1).tolist()
+        v_new = v + d
+        if it == max_iter or step <= tol * (1.0 + norm):  # ‖d‖ <= tol (1 + ‖v‖)
+            return v_new
+        ev_new = _fast_eval(fm, sub, v_new)
+        checks = torch.stack([ev_new.value, ev.value, (ev.grad * d).sum(-1)])
+        new, old, slope = checks.view(-1).tolist()
+        if not new <= old + _ARMIJO * slope:  # NaN counts as a failure
+            # a tiny step's decrease is lost in the rounding of F: test the exact decrease
+            fine = math.isfinite(new) and bool(_fast_decrease(fm, sub, v, ev, d) <= _ARMIJO * slope)
+            if not fine:
+                v_new = _fast_backtrack(fm, sub, v, ev, d)
+                ev_new = _fast_eval(fm, sub, v_new)
+        v, ev = v_new, ev_new
+    return v
+
+
+def _fast_lq_solve(
+    fm: _FastLQ,
+    x1: torch.Tensor,
+    phi: torch.Tensor,
+    mode: torch.Tensor,
+    *,
+    max_iter: int,
+    tol: float,
+    n_starts: int,
+) -> torch.Tensor:
+    """Controls ``(N, Du)`` of eq. (6) for the passive next states of :func:`_fast_features`.
+
+    ``x1`` ``(N, D+1)`` and ``phi`` ``(N, F)`` of ``f(x)``; ``mode`` ``(N,)`` long, the mode
+    of every state. The iteration of :func:`_lq_solve` with ``mode`` a tensor (no autograd):
+    the states of each mode are solved together, in chunks of at most ``_FAST_CHUNK`` (whose
+    tensors stay in the cache).
+    """
+    n_batch = mode.shape[0]
+    if n_batch == 1:
+        return _fast_solve_mode(fm, int(mode[0]), x1, phi, max_iter, tol, n_starts)
+    present = torch.unique(mode).tolist()
+    if len(present) == 1 and n_batch <= _FAST_CHUNK:
+        return _fast_solve_mode(fm, present[0], x1, phi, max_iter, tol, n_starts)
+    u = x1.new_empty(n_batch, fm.P.shape[0])
+    for s in present:  # a loop over the modes (and chunks of states)
+        rows = (mode == s).nonzero().squeeze(-1)
+        for lo in range(0, rows.numel(), _FAST_CHUNK):
+            part = rows[lo : lo + _FAST_CHUNK]
+            u_s = _fast_solve_mode(fm, s, x1[part], phi[part], max_iter, tol, n_starts)
+            u.index_copy_(0, part, u_s)
+    return u
+
+
+def _fast_solve_mode(
+    fm: _FastLQ,
+    mode: int,
+    x1: torch.Tensor,
+    phi: torch.Tensor,
+    max_iter: int,
+    tol: float,
+    n_starts: int,
+) -> torch.Tensor:
+    """:func:`_fast_lq_solve` for states ``(N, D+1)``, ``(N, F)`` that share ``mode``."""
+    kp = fm.lw[mode].shape[0]  # >= 1: every mode has a component
+    qs = phi @ fm.w_f[mode]  # (N, 2 K_s): J_k and start scores
+    sub = _FastSub(qs[:, :kp].unsqueeze(1), x1 @ fm.w_a[mode], mode, x1)
+    v, ev = _fast_start(fm, sub, qs[:, kp:], n_starts)
+    return _fast_minimise(fm, sub, v, ev, max_iter=max_iter, tol=tol)
 
 
 def _resolve_choice(

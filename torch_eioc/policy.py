@@ -19,6 +19,12 @@ from torch_eioc._validation import check_tensor
 from torch_eioc.belief import ModeBeliefFilter
 from torch_eioc.control import (
     _check_solver_options,
+    _fast_accurate,
+    _fast_features,
+    _fast_lq_model,
+    _fast_lq_solve,
+    _fast_mode_costs,
+    _FastLQ,
     _lq_model,
     _lq_solve,
     _LQModel,
@@ -40,6 +46,7 @@ class _Cache(NamedTuple):
     key: tuple[object, ...]  # the scale floor and (data_ptr, version) of every tensor used
     model: _LQModel
     mode_models: tuple[_LQModel, ...]
+    fast: dict[torch.dtype, _FastLQ]  # the expanded weights, built on first use per dtype
 
 
 class EIOCPolicy(nn.Module):
@@ -74,13 +81,19 @@ class EIOCPolicy(nn.Module):
     bit-for-bit those of the original. Observations are converted to the dtype and device of
     the ensemble.
 
-    Speed: the evidence ``J_s(x)`` and the control terms at ``f(x)`` come from one batched
-    product over the components (the same values as ``ensemble.mode_costs``), and
-    :meth:`select_action` caches everything that depends only on the parameters (precisions,
-    ``Bᵀ Λ_k B``, ``(R + Bᵀ Λ_k B)⁻¹``, within-mode weights) until a parameter or buffer of
-    the ensemble or the dynamics changes (in place, by ``load_state_dict`` or by ``.to()``).
-    With several environments the states are grouped by their believed mode and each group is
-    solved with that mode's components only.
+    Speed: :meth:`select_action` caches everything that depends only on the parameters
+    (precisions, ``Bᵀ Λ_k B``, ``(R + Bᵀ Λ_k B)⁻¹``, within-mode weights, and the weights of the
+    expanded quadratics below) until a parameter or buffer of the ensemble or the dynamics
+    changes (in place, by ``load_state_dict`` or by ``.to()``). Without autograd every
+    component cost is a quadratic in ``[x - c, 1]``, so the evidence ``J_s(x)`` (the values of
+    ``ensemble.mode_costs``) and, for the ``"belief"`` and ``"fixed"`` controllers, the control
+    terms at ``f(x)`` are one matrix product each, and the Newton iteration of
+    :func:`~torch_eioc.control.lq_control` runs in the control space on each believed mode's
+    components only (the states grouped by mode). The expansion rounds to about
+    ``eps (sqrt(λ_max) ‖x - c‖ + ‖μ_k - c‖_Λ)²``; where that could exceed ``1e-3`` (states far
+    from the components for the dtype) the step is computed in float64, or, if even that is
+    not enough, with the exact per-component path that :meth:`forward` uses. The result is the
+    same as :meth:`forward`'s up to rounding.
 
     Args:
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.
@@ -275,8 +288,29 @@ class EIOCPolicy(nn.Module):
         if self._cache is None or self._cache.key != key:
             model = _lq_model(self.ensemble, self.dynamics)
             subsets = tuple(_subset_model(model, s) for s in range(self.n_modes))
-            self._cache = _Cache([t.detach() for t in tensors], key, model, subsets)
+            self._cache = _Cache([t.detach() for t in tensors], key, model, subsets, {})
         return self._cache.model, self._cache.mode_models
+
+    def _fast_terms(
+        self, points: torch.Tensor
+    ) -> tuple[_FastLQ, torch.Tensor, torch.Tensor] | None:
+        """Expanded weights and the features ``x1``, ``φ`` of ``points`` ``(M, D)``, if accurate.
+
+        Tried in the points' dtype, then (for a lower precision, off MPS) in float64; ``None``
+        if neither is accurate enough (the exact path is then used). Needs the cache.
+        """
+        assert self._cache is not None
+        dtypes = [points.dtype]
+        if points.dtype != torch.float64 and points.device.type != "mps":
+            dtypes.append(torch.float64)
+        for dtype in dtypes:
+            fm = self._cache.fast.get(dtype)
+            if fm is None:
+                fm = self._cache.fast[dtype] = _fast_lq_model(self._cache.model, dtype)
+            x1, phi = _fast_features(fm, points.to(dtype))
+            if _fast_accurate(fm, x1):
+                return fm, x1, phi
+        return None
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.features(obs)
@@ -295,10 +329,19 @@ class EIOCPolicy(nn.Module):
         x_flat = x.reshape(-1, dim)  # (N, D)
         n_batch = x_flat.shape[0]
         f = self.dynamics.passive(x_flat)  # (N, D)
-        # component costs at the observation (evidence) and at f(x) (control) in one product
-        comp_costs, comp_y = _model_costs(model, torch.cat([x_flat, f]))  # (2N, K), (K, 2N, D)
-        log_w_costs = model.log_w_mode - comp_costs[:n_batch]
-        costs = -_segment_lse(log_w_costs, model.pad).reshape(*batch, self.n_modes)  # (..., S)
+        fast_control = self.controller != "mixture" and not self.belief_weighted
+        # the evidence at x and (for the LQ controllers) the control terms at f(x)
+        points = torch.cat([x_flat, f]) if fast_control else x_flat  # (2N or N, D)
+        fast = None if torch.is_grad_enabled() else self._fast_terms(points)
+        if fast is not None:  # expanded quadratics: one product for all components
+            fm, x1, phi = fast
+            costs = _fast_mode_costs(fm, phi[:n_batch]).to(x.dtype).reshape(*batch, self.n_modes)
+            terms = None
+        else:  # component costs at x (evidence) and at f(x) (control) in one product
+            comp_costs, comp_y = _model_costs(model, torch.cat([x_flat, f]))  # (2N, K), (K, 2N, D)
+            log_w_costs = model.log_w_mode - comp_costs[:n_batch]
+            costs = -_segment_lse(log_w_costs, model.pad).reshape(*batch, self.n_modes)
+            terms = (comp_costs[n_batch:], comp_y[:, n_batch:])
         if self._started:
             log_belief = self.belief_filter.step(self.log_belief, costs)
         else:
@@ -309,7 +352,6 @@ class EIOCPolicy(nn.Module):
         self._batch_shape = batch
         if self.controller == "mixture":
             return soft_min_control(self.ensemble, self.dynamics, x)
-        terms = (comp_costs[n_batch:], comp_y[:, n_batch:])
         tol = torch.finfo(x.dtype).eps ** 0.5 if self.tol is None else self.tol
         choice: int | torch.Tensor | None
         beta: torch.Tensor | None = None
@@ -320,17 +362,33 @@ class EIOCPolicy(nn.Module):
             choice, beta = None, log_belief.reshape(-1, self.n_modes).exp()  # (N, S)
         else:
             choice = log_belief.reshape(-1, self.n_modes).argmax(-1)  # (N,)
-        u = _lq_solve(
-            model,
-            f,
-            mode=choice,
-            beta=beta,
-            max_iter=self.max_iter,
-            tol=tol,
-            n_starts=self.n_starts,
-            mode_models=mode_models,
-            terms=terms,
-        )
+        if fast is not None and fast_control:
+            if isinstance(choice, torch.Tensor):
+                mode = choice
+            else:
+                assert choice is not None
+                mode = torch.full((n_batch,), choice, dtype=torch.long, device=x.device)
+            u = _fast_lq_solve(
+                fm,
+                x1[n_batch:],
+                phi[n_batch:],
+                mode,
+                max_iter=self.max_iter,
+                tol=tol,
+                n_starts=self.n_starts,
+            ).to(x.dtype)
+        else:
+            u = _lq_solve(
+                model,
+                f,
+                mode=choice,
+                beta=beta,
+                max_iter=self.max_iter,
+                tol=tol,
+                n_starts=self.n_starts,
+                mode_models=mode_models,
+                terms=terms,
+            )
         return u.reshape(*batch, self.dynamics.control_dim)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

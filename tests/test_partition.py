@@ -114,13 +114,33 @@ def test_grouped_entropy_is_sum_of_group_entropies() -> None:
 # ----------------------------------------------------------------------------- split scores
 
 
+_ACCUMULATIONS = [
+    "one_chunk",
+    "one_sample_chunks",
+    "one_bit_patterns",
+    "broadcast_nodes",
+    "dense",
+    "dense_one_sample_chunks",
+]
+
+
+def _set_accumulation(accumulation: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    if "one_sample_chunks" in accumulation:
+        monkeypatch.setattr(partition, "_CHUNK_ELEMENTS", 0)
+    if accumulation == "one_bit_patterns":  # one pattern group per candidate
+        monkeypatch.setattr(partition, "_MAX_PATTERN_BITS", 1)
+    if accumulation == "broadcast_nodes":  # test all samples against every node's candidates
+        monkeypatch.setattr(partition, "_BROADCAST_NODES", 3)
+    if accumulation.startswith("dense"):  # one-hot matrix products instead of bit patterns
+        monkeypatch.setattr(partition, "_DENSE_MOMENTS", 1)
+
+
 @pytest.mark.parametrize("grouped", [False, True])
-@pytest.mark.parametrize("dense", [True, False])
+@pytest.mark.parametrize("accumulation", _ACCUMULATIONS)
 def test_candidate_gains_match_brute_force(
-    grouped: bool, dense: bool, monkeypatch: pytest.MonkeyPatch
+    grouped: bool, accumulation: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if not dense:
-        monkeypatch.setattr(partition, "_DENSE_BUDGET", 0)
+    _set_accumulation(accumulation, monkeypatch)
     g = torch.Generator().manual_seed(4)
     n, f, n_trees, n_nodes, n_cand = 40, 4, 2, 3, 4
     z = torch.randn(n, f, generator=g, dtype=torch.float64)
@@ -170,6 +190,32 @@ def test_candidate_gains_match_brute_force(
                 r = z.numpy()[members, feature[t, l, c]] >= threshold[t, l, c].item()
                 assert scores.count_right[t, l, c] == r.sum()
                 assert scores.count_left[t, l, c] == (~r).sum()
+
+
+@pytest.mark.parametrize("accumulation", _ACCUMULATIONS)
+def test_candidates_with_the_same_split_tie_exactly(
+    accumulation: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _set_accumulation(accumulation, monkeypatch)
+    g = torch.Generator().manual_seed(18)
+    z = torch.randn(60, 2, generator=g, dtype=torch.float64)
+    z[:, 0] = torch.where(z[:, 0].abs() < 0.3, z[:, 0] + 0.6 * z[:, 0].sign(), z[:, 0])
+    z[0, 0] = 0.0  # a zero-weight sample inside the gap (-0.3, 0.3) of feature 0
+    w = torch.rand(60, generator=g, dtype=torch.float64) + 0.5
+    w[0] = 0.0
+    node = torch.zeros(1, 60, dtype=torch.long)
+    node[0, 30:] = 1  # two nodes
+    # candidates 1, 2 and 4 send every positive-weight sample the same way; 0 and 3 differ
+    feature = torch.tensor([[[1, 0, 0, 1, 0]] * 2])
+    threshold = torch.tensor([[[0.0, -0.25, 0.1, 0.5, 0.29]] * 2], dtype=torch.float64)
+    gain = candidate_gains(z, node, feature, threshold, sample_weight=w, min_leaf=2).gain
+    assert torch.isfinite(gain).all()
+    assert torch.equal(gain[..., 1], gain[..., 2]) and torch.equal(gain[..., 1], gain[..., 4])
+    assert not torch.equal(gain[..., 0], gain[..., 1])
+    ref = _brute_force_gains(
+        z.numpy(), node.numpy(), feature.numpy(), threshold.numpy(), w.numpy(), 1e-3, None, 2
+    )
+    torch.testing.assert_close(gain, torch.from_numpy(ref), rtol=1e-9, atol=1e-9)
 
 
 def test_candidate_gains_bad_input() -> None:
@@ -456,22 +502,179 @@ def test_forest_bad_arguments() -> None:
         forest.apply(z[:, :2])
 
 
-def test_fit_dense_and_sparse_accumulation_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(
+    ("variant", "n_candidates"),
+    [
+        ("one_sample_chunks", 3),
+        ("one_sample_chunks", 1),
+        ("one_bit_patterns", 3),
+        ("dense", 3),
+        ("dense_one_sample_chunks", 3),
+        ("sorted_member_search", 3),
+    ],
+)
+def test_fit_does_not_depend_on_chunking_or_member_search(
+    variant: str, n_candidates: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
     z = _forest_inputs(14, n=120, f=4)
     groups = torch.tensor([0, 0, 1, 1])
 
     def fit() -> RandomSubspaceForest:
         return RandomSubspaceForest(
             n_trees=6,
-            n_candidates=3,
+            n_candidates=n_candidates,
             min_leaf=4,
             max_depth=3,
             feature_groups=groups,
             generator=torch.Generator().manual_seed(7),
         ).fit(z)
 
-    dense = fit()
-    monkeypatch.setattr(partition, "_DENSE_BUDGET", 0)
-    sparse = fit()
-    for name, buf in dense.state_dict().items():
-        assert torch.equal(buf, sparse.state_dict()[name]), name
+    reference = fit()
+    if variant == "sorted_member_search":  # a stable sort instead of running per-node counts
+        monkeypatch.setattr(partition, "_COUNT_NODES", 0)
+    else:
+        _set_accumulation(variant, monkeypatch)
+    other = fit()
+    for name, buf in reference.state_dict().items():
+        assert torch.equal(buf, other.state_dict()[name]), name
+
+
+# ----------------------------------------------------------------------------- member search
+
+
+@pytest.mark.parametrize("path", ["counts", "sort"])
+def test_members_at_ranks_match_stable_order(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    if path == "sort":
+        monkeypatch.setattr(partition, "_COUNT_NODES", 0)
+    monkeypatch.setattr(partition, "_CHUNK_ELEMENTS", 64)  # several chunks
+    g = torch.Generator().manual_seed(15)
+    n, n_trees, first, n_nodes, n_query = 300, 3, 3, 4, 6
+    node = torch.randint(0, 2 * first + 1, (n_trees, n), generator=g)  # ids 0..6, 3..6 scored
+    positive = torch.rand(n, generator=g) > 0.3
+    rank = torch.randint(-1, 45, (n_trees, n_nodes, n_query), generator=g)
+    found = partition._members_at_ranks(node, first, positive, rank)
+    for t in range(n_trees):
+        for l in range(n_nodes):  # noqa: E741
+            members = np.nonzero((node[t].numpy() == first + l) & positive.numpy())[0]
+            for q in range(n_query):
+                j = int(rank[t, l, q])
+                expected = members[j] if 0 <= j < len(members) else 0
+                assert int(found[t, l, q]) == expected
+    # the root: the positive samples in index order
+    root = partition._members_at_ranks(
+        torch.zeros(n_trees, n, dtype=torch.long), 0, positive, rank[:, :1]
+    )
+    pos = np.nonzero(positive.numpy())[0]
+    ref = np.where((rank[:, :1] >= 0) & (rank[:, :1] < len(pos)), pos[rank[:, :1].clamp(0)], 0)
+    assert torch.equal(root, torch.from_numpy(ref))
+
+
+# ----------------------------------------------------------------------------- loop reference
+
+
+def _reference_forest(
+    z: torch.Tensor,
+    w: torch.Tensor,
+    *,
+    n_trees: int,
+    n_cand: int,
+    min_leaf: int,
+    max_depth: int,
+    reg: float,
+    groups: np.ndarray | None,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Algorithm 1 node by node, with the documented draw order; returns feature, threshold
+    and the final node of each sample, shapes (T, V), (T, V), (T, N)."""
+    g = torch.Generator().manual_seed(seed)
+    n, f = z.shape
+    v = 2 ** (max_depth + 1) - 1
+    zn, wn = z.numpy(), w.numpy()
+    feature = np.full((n_trees, v), -1)
+    threshold = np.zeros((n_trees, v))
+    node = np.zeros((n_trees, n), dtype=np.int64)
+    for depth in range(max_depth):
+        n_nodes, first = 2**depth, 2**depth - 1
+        feat = torch.randint(f, (n_trees, n_nodes, n_cand), generator=g).numpy()
+        u = torch.rand((n_trees, n_nodes, n_cand, 3), generator=g, dtype=z.dtype).numpy()
+        thr = np.zeros((n_trees, n_nodes, n_cand))
+        for t in range(n_trees):
+            for l in range(n_nodes):  # noqa: E741
+                members = np.nonzero((node[t] == first + l) & (wn > 0))[0]
+                for c in range(n_cand):
+                    if len(members) == 0:
+                        continue
+                    j = np.minimum(
+                        (u[t, l, c, :2] * len(members)).astype(np.int64), len(members) - 1
+                    )
+                    a, b = zn[members[j], feat[t, l, c]]
+                    lo, hi = min(a, b), max(a, b)
+                    thr[t, l, c] = lo + u[t, l, c, 2] * (hi - lo)
+        local = np.where(node >= first, node - first, -1)
+        gains = _brute_force_gains(zn, local, feat, thr, wn, reg, groups, min_leaf)
+        for t in range(n_trees):
+            for l in range(n_nodes):  # noqa: E741
+                if not np.isfinite(gains[t, l]).any():
+                    continue
+                c = int(np.argmax(gains[t, l]))
+                i = first + l
+                feature[t, i], threshold[t, i] = feat[t, l, c], thr[t, l, c]
+                at = node[t] == i
+                node[t, at] = 2 * i + 1 + (zn[at, feat[t, l, c]] >= thr[t, l, c])
+    return feature, threshold, node
+
+
+@pytest.mark.parametrize(
+    ("n_cand", "max_depth", "weighted", "grouped", "accumulation"),
+    [
+        (1, 3, False, False, "one_chunk"),
+        (3, 6, True, False, "one_chunk"),
+        (4, 3, True, True, "one_chunk"),
+        (4, 3, True, True, "dense"),
+        (10, 3, False, False, "one_chunk"),  # two pattern groups
+    ],
+)
+def test_forest_matches_loop_reference(
+    n_cand: int,
+    max_depth: int,
+    weighted: bool,
+    grouped: bool,
+    accumulation: str,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    _set_accumulation(accumulation, monkeypatch)
+    # max_depth 6 scores 32 nodes at depth 5: exercises the sorted member search as well.
+    z = _forest_inputs(16, n=150, f=3)
+    g = torch.Generator().manual_seed(17)
+    w = torch.rand(150, generator=g, dtype=torch.float64) + 0.2 if weighted else torch.ones(150)
+    if weighted:
+        w[::4] = 0.0
+    w = w.to(torch.float64)
+    groups = torch.tensor([0, 1, 1]) if grouped else None
+    feature, threshold, node = _reference_forest(
+        z,
+        w,
+        n_trees=3,
+        n_cand=n_cand,
+        min_leaf=3,
+        max_depth=max_depth,
+        reg=1e-2,
+        groups=None if groups is None else groups.numpy(),
+        seed=8,
+    )
+    forest = RandomSubspaceForest(
+        n_trees=3,
+        n_candidates=n_cand,
+        min_leaf=3,
+        max_depth=max_depth,
+        reg=1e-2,
+        feature_groups=groups,
+        generator=torch.Generator().manual_seed(8),
+    ).fit(z, sample_weight=w)
+    assert (feature >= 0).sum() > 6  # the reference does split
+    assert torch.equal(forest.feature, torch.from_numpy(feature))
+    torch.testing.assert_close(forest.threshold, torch.from_numpy(threshold), rtol=0, atol=0)
+    leaves = forest.leaf_id.gather(1, torch.from_numpy(node)).T
+    assert torch.all(leaves >= 0)
+    assert torch.equal(forest.train_leaves_, leaves)
+    assert torch.equal(forest.apply(z), leaves)

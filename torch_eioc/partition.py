@@ -8,11 +8,18 @@ random (Geurts et al. 2006). At the trajectory level a trajectory's feature vect
 flattened ``(T+1) * D`` states and ``feature_groups`` assigns each feature to its phase index, so
 that the entropy is the sum of per-phase Gaussian entropies (block-diagonal covariance).
 
-All candidates of all nodes of all trees at one depth are scored in one batched tensor
-computation: weighted sums of ``z`` and of the (per-group) outer products ``z zᵀ`` per
-``(tree, node, candidate)`` are accumulated with a one-hot matrix product (or a sparse product
-when the dense one-hot would be large), and the entropies come from one batched Cholesky
-factorisation. The only Python loop is over depth.
+All candidates of all nodes of all trees at one depth are scored in one batched pass over the
+samples, in time and memory linear in ``trees × samples × candidates``: for every (tree, sample)
+the outcomes of the node's candidate tests are packed into a bit pattern, and the weighted
+moment features ``[w, w z, w z zᵀ]`` (per feature group) are summed per
+``(tree, node, pattern)`` with ``scatter_add_``; the per-candidate sums of both children follow
+by contracting the patterns with their bits. With many moments (trajectory-level features) and
+few nodes the sums are one-hot matrix products over chunks of samples instead. Candidates that
+send the same samples to the same side get identical sums, so ties go to the first of them. The
+entropies come from one batched Cholesky factorisation. The random members that define the
+thresholds are found with running per-node member counts, without sorting (up to 16 nodes per
+depth). Passes over the samples go in chunks of a fixed number of elements (cache-sized on CPU),
+so the temporaries stay small; the only other Python loop is over depth.
 
 Trees are stored as tensors in a complete binary layout: node ``i`` has children ``2i + 1``
 (left, ``z[:, feature] < threshold``) and ``2i + 2`` (right, ``z[:, feature] >= threshold``).
@@ -39,9 +46,35 @@ __all__ = [
 
 _LOG_2PIE = math.log(2.0 * math.pi * math.e)
 
-#: Largest number of elements of the dense ``(trees, samples, nodes, candidates)`` one-hot used
-#: to accumulate split statistics; above it a sparse matrix product is used instead.
-_DENSE_BUDGET = 1 << 24
+#: Elements (roughly ``trees × samples × max(candidates, moments)``) processed per chunk of
+#: samples on CPU; small enough for the temporaries to stay in cache. Accelerators use
+#: :data:`_CHUNK_ELEMENTS_ACCELERATOR`.
+_CHUNK_ELEMENTS = 1 << 19
+_CHUNK_ELEMENTS_ACCELERATOR = 1 << 26
+
+#: Most candidates packed into one bit pattern (``2 ** bits`` bins per node and pattern group).
+_MAX_PATTERN_BITS = 8
+
+#: On CPU the scatter bins are replicated (at most ``_MAX_BIN_COPIES`` times) up to
+#: ``_MIN_SCATTER_BINS`` per (tree, moment), so that consecutive adds rarely hit one address.
+_MIN_SCATTER_BINS = 32
+_MAX_BIN_COPIES = 8
+
+#: Up to this many nodes per depth, every sample is tested against the candidates of all the
+#: nodes (streaming, no per-sample table lookups) and its own node's outcomes are selected.
+_BROADCAST_NODES = 2
+
+#: Most ``(groups, trees, moments, nodes + 1, patterns)`` bins of one depth's moment sums.
+_BINS = 1 << 24
+
+#: From this many moments per sample (and up to ``_DENSE_NODES`` nodes), the child sums are
+#: one-hot matrix products instead of bit-pattern scatters.
+_DENSE_MOMENTS = 64
+_DENSE_NODES = 16
+
+#: Most nodes per depth for which the threshold members are located with running per-node
+#: counts (linear in ``nodes × samples``); deeper levels use one stable sort per depth.
+_COUNT_NODES = 16
 
 #: Deepest tree supported (the complete layout holds ``2 ** (max_depth + 1) - 1`` nodes).
 _MAX_DEPTH_LIMIT = 20
@@ -216,101 +249,364 @@ def _entropy_from_sums(
     return torch.where(ok, entropy, torch.zeros_like(entropy)), ok
 
 
-def _segment_sums(
-    phi: torch.Tensor, loc: torch.Tensor, member: torch.Tensor, right: torch.Tensor, n_nodes: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sums of moment features per node and per (node, candidate) right child.
+def _chunks(
+    n: int, n_rows: int, width: int, device: torch.device, scale: int = 1
+) -> list[tuple[int, int]]:
+    """Equal chunks ``[start, end)`` of ``n`` samples, each of about ``_CHUNK_ELEMENTS``.
 
     Args:
-        phi: Moment features, shape ``(N, P)``.
-        loc: Node of each sample at this depth, shape ``(T, N)``, long in ``[0, L)``.
-        member: Whether the sample is in a node and has positive weight, shape ``(T, N)``.
-        right: Whether each sample goes right under each candidate, shape ``(T, C, N)``.
-        n_nodes: ``L``.
+        n: Number of samples.
+        n_rows: Rows processed per sample (the number of trees).
+        width: Elements per (row, sample), e.g. ``max(candidates, moments)``.
+        device: Device of the data (accelerators use larger chunks).
+        scale: Multiplier of the element budget.
+
+    Returns:
+        The chunk bounds, covering ``[0, n)`` in order.
+    """
+    budget = scale * (_CHUNK_ELEMENTS if device.type == "cpu" else _CHUNK_ELEMENTS_ACCELERATOR)
+    step = max(1, budget // max(1, n_rows * width))
+    n_chunks = max(1, round(n / step))  # chunks of 2/3 to 3/2 of the budget
+    step = -(-n // n_chunks)
+    return [(s, min(n, s + step)) for s in range(0, n, step)]
+
+
+def _accumulation_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+    """Dtype of the moment sums: float64, except on MPS (no float64) where float32."""
+    if device.type == "mps":
+        return torch.promote_types(dtype, torch.float32)
+    return torch.float64
+
+
+def _pattern_bits(n_cand: int, n_nodes: int, n_samples: int, n_trees: int, p: int) -> int:
+    """Candidates packed per bit pattern, balancing the scatter against the bins.
+
+    With ``b`` bits and ``G = ceil(C / b)`` groups, the scatter adds ``G · N`` moment rows per
+    tree and the bins hold ``G · (L + 1) · 2 ** b`` rows per tree (zeroed, reduced and
+    contracted: about three passes); ``b`` minimises the sum, at most ``_MAX_PATTERN_BITS``
+    and within ``_BINS`` elements.
+    """
+    best_bits, best_cost = 1, math.inf
+    for bits in range(1, min(n_cand, _MAX_PATTERN_BITS) + 1):
+        groups = -(-n_cand // bits)
+        rows = groups * (n_nodes + 1) << bits
+        if bits > 1 and n_trees * p * rows > _BINS:
+            break
+        cost = groups * n_samples + 3 * rows
+        if cost <= best_cost:  # ties go to more bits (fewer groups)
+            best_bits, best_cost = bits, cost
+    return best_bits
+
+
+def _pattern_sums(
+    z: torch.Tensor,
+    phi: torch.Tensor,
+    node: torch.Tensor,
+    first: int,
+    feature: torch.Tensor,
+    threshold: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Node and right-child sums by bit patterns (few moments, see :func:`_split_sums`).
+
+    For each (tree, sample) the outcomes ``z[n, feature] >= threshold`` of the candidates of the
+    sample's node are packed into a bit pattern (``b`` candidates per pattern group) and the
+    moments are summed per ``(tree, node, pattern)`` with one ``scatter_add_`` per group:
+    ``O(T · N · (C + P · ceil(C / b)))``. A candidate's right-child sums are the sums over the
+    patterns with its bit set.
+
+    Args:
+        z: Features, shape ``(N, F)``.
+        phi: Moments, shape ``(N, P)``, in the accumulation dtype.
+        node: Node id of each sample, shape ``(T, N)``; node ``l`` is id ``first + l``.
+        first: Id of node ``0``.
+        feature: Candidate features, shape ``(T, L, C)``.
+        threshold: Candidate thresholds, shape ``(T, L, C)``, in ``z``'s dtype.
 
     Returns:
         Node sums ``(T, L, P)`` and right-child sums ``(T, L, C, P)``.
     """
-    n_trees, n_cand, n = right.shape
+    n_trees, n_nodes, n_cand = feature.shape
+    n, n_features = z.shape
     p = phi.shape[1]
-    if n_trees * n_nodes * n_cand * n <= _DENSE_BUDGET:
-        nodes = torch.arange(n_nodes, device=loc.device)[None, :, None]
-        in_node = (loc[:, None, :] == nodes) & member[:, None, :]  # (T, L, N)
-        in_node_f = in_node.to(phi.dtype)
-        parent = torch.matmul(in_node_f, phi)  # (T, L, P)
-        mat = in_node_f[:, :, None, :] * right.to(phi.dtype)[:, None, :, :]  # (T, L, C, N)
-        sums = torch.matmul(mat.reshape(n_trees, n_nodes * n_cand, n), phi)
-        return parent, sums.reshape(n_trees, n_nodes, n_cand, p)
-    tree = torch.arange(n_trees, device=loc.device)[:, None]
-    cols = torch.arange(n, device=loc.device)[None, :].expand(n_trees, n)
-    node_key = tree * n_nodes + loc  # (T, N)
-    cand = torch.arange(n_cand, device=loc.device)[None, :, None]
-    key = node_key[:, None, :] * n_cand + cand  # (T, C, N)
-    keep = right & member[:, None, :]  # (T, C, N)
-    # Indices are built in range here, so the (slow) invariant checks are skipped explicitly.
-    with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
-        mat_p = torch.sparse_coo_tensor(
-            torch.stack([node_key[member], cols[member]]),
-            torch.ones(int(member.sum()), dtype=phi.dtype, device=phi.device),
-            (n_trees * n_nodes, n),
-        )
-        parent_sp: torch.Tensor = torch.sparse.mm(mat_p, phi)
-        mat_r = torch.sparse_coo_tensor(
-            torch.stack([key[keep], cols[:, None, :].expand_as(key)[keep]]),
-            torch.ones(int(keep.sum()), dtype=phi.dtype, device=phi.device),
-            (n_trees * n_nodes * n_cand, n),
-        )
-        sums_sp: torch.Tensor = torch.sparse.mm(mat_r, phi)
-    return parent_sp.reshape(n_trees, n_nodes, p), sums_sp.reshape(n_trees, n_nodes, n_cand, p)
+    device = z.device
+    bits = _pattern_bits(n_cand, n_nodes, n, n_trees, p)
+    n_groups = -(-n_cand // bits)
+    n_bins = (n_nodes + 1) << bits  # bin row 0: samples in no scored node
+    # Row 0 of the tables is a dummy for samples outside the scored nodes.
+    feat_tab = torch.cat([feature.new_zeros(n_trees, 1, n_cand), feature], 1)
+    thr_tab = torch.cat([threshold.new_zeros(n_trees, 1, n_cand), threshold], 1)
+    feat_tab = feat_tab.reshape(-1, n_cand)  # (T (L + 1), C)
+    thr_tab = thr_tab.reshape(-1, n_cand)
+    cand = torch.arange(n_cand, device=device)
+    # (C, G): candidate c adds 2 ** (c mod b) to the pattern of its group.
+    pack = torch.where(
+        (cand // bits)[:, None] == torch.arange(n_groups, device=device)[None, :],
+        torch.pow(2.0, (cand % bits).to(torch.float32))[:, None],
+        torch.zeros((), dtype=torch.float32, device=device),
+    )
+    tree_row = torch.arange(n_trees, device=device)[:, None] * (n_nodes + 1)  # (T, 1)
+    phi_t = phi.T.contiguous()  # (P, N): scatters along a contiguous sample axis
+    # Few bins serialise the scatter on a few memory locations: on CPU, spread the samples over
+    # replicas of the bins (by sample index, so chunking does not matter), summed at the end.
+    copies = min(_MAX_BIN_COPIES, -(-_MIN_SCATTER_BINS // n_bins)) if device.type == "cpu" else 1
+    copy_of = torch.arange(n, device=device) % copies * n_bins  # (N,)
+    bins = torch.zeros(n_groups, n_trees, p, copies * n_bins, dtype=phi.dtype, device=device)
+    zt = z.T.contiguous()  # (F, N)
+    broadcast = n_nodes <= _BROADCAST_NODES
+    all_features = feature.reshape(-1)  # (T L C,)
+    all_thresholds = threshold[..., None]  # (T, L, C, 1)
+    width = max(n_cand * (n_nodes if broadcast else 1), p)
+    for s, e in _chunks(n, n_trees, width, device):
+        m = e - s
+        local = (node[:, s:e] - (first - 1)).clamp_min_(0)  # (T, m): 0 = no scored node
+        if broadcast:  # test every sample against the candidates of all nodes, then select
+            values = zt[:, s:e].index_select(0, all_features).view(n_trees, n_nodes, n_cand, m)
+            right = torch.empty(n_trees, n_nodes, n_cand, m, dtype=torch.float32, device=device)
+            torch.ge(values, all_thresholds, out=right)  # 0/1 straight into float32
+            pattern = pack.T @ right  # (T, L, G, m)
+            if n_nodes > 1:  # samples in no scored node (bin row 0) take node 0's pattern
+                at = (local - 1).clamp_min_(0)[:, None, None, :].expand(-1, 1, n_groups, -1)
+                pattern = pattern.gather(1, at)
+            pattern = pattern[:, 0]  # (T, G, m)
+        else:
+            rows = (local + tree_row).reshape(-1)
+            feat = feat_tab.index_select(0, rows).view(n_trees, m, n_cand)
+            thr = thr_tab.index_select(0, rows).view(n_trees, m, n_cand)
+            values = z[s:e][None].expand(n_trees, m, n_features).gather(2, feat)
+            right = torch.empty(n_trees, m, n_cand, dtype=torch.float32, device=device)
+            torch.ge(values, thr, out=right)
+            pattern = (right @ pack).transpose(1, 2)  # (T, G, m)
+        key = pattern.long().add_(((local << bits) + copy_of[s:e])[:, None, :])  # (T, G, m)
+        src = phi_t[None, :, s:e].expand(n_trees, p, m)
+        for g in range(n_groups):  # one group unless more than _MAX_PATTERN_BITS candidates
+            bins[g].scatter_add_(2, key[:, g : g + 1].expand(n_trees, p, m), src)
+    bins = bins.view(n_groups, n_trees, p, copies, n_bins).sum(3)
+    sums = bins.view(n_groups, n_trees, p, n_nodes + 1, 1 << bits)[:, :, :, 1:]  # (G, T, P, L, K)
+    parent = sums[0].sum(-1).transpose(1, 2)  # (T, L, P)
+    codes = torch.arange(1 << bits, device=device)
+    bit = (codes[None, :] >> torch.arange(bits, device=device)[:, None]) & 1  # (b, K)
+    right = torch.einsum("gtplk,bk->tlgbp", sums, bit.to(phi.dtype))  # (T, L, G, b, P)
+    return parent, right.reshape(n_trees, n_nodes, -1, p)[:, :, :n_cand]
 
 
-def _candidate_values(zt: torch.Tensor, feature: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
-    """Value of each candidate's feature for each sample, shape ``(T, C, N)``.
+def _dense_sums(
+    z: torch.Tensor,
+    phi: torch.Tensor,
+    node: torch.Tensor,
+    first: int,
+    feature: torch.Tensor,
+    threshold: torch.Tensor,
+    bounds: list[tuple[int, int]],
+    acc: torch.dtype,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Node and right-child sums by one-hot matrix products (many moments).
 
-    ``zt (F, N)`` is ``z.T``, ``feature (T, L, C)``, ``loc (T, N)`` in ``[0, L)``.
-    """
-    n_trees, _, n_cand = feature.shape
-    n = zt.shape[1]
-    index = loc[:, None, :].expand(n_trees, n_cand, n)  # (T, C, N)
-    sample_feature = feature.transpose(1, 2).gather(2, index)  # (T, C, N)
-    return zt.gather(0, sample_feature.reshape(-1, n)).reshape(n_trees, n_cand, n)
-
-
-def _group_by_node(key: torch.Tensor, n_keys: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stable grouping of samples by key, per tree (a stable argsort of ``key`` along ``N``).
+    Per chunk of samples, the ``(T, L (C + 1), m)`` indicators of "in node ``l`` and right of
+    candidate ``c``" (and "in node ``l``") multiply the ``(m, P)`` moments in ``phi``'s dtype,
+    and the chunk products are summed in ``acc``: ``O(T · N · L · C · P)`` multiply-adds at
+    matrix-product speed, which beats the pattern scatter when ``P`` is large and ``L`` small
+    (trajectory-level features).
 
     Args:
-        key: Group of each sample, shape ``(T, N)``, long in ``[0, n_keys)``.
-        n_keys: Number of groups ``K``.
+        z: Features, shape ``(N, F)``.
+        phi: Moments, shape ``(N, P)``.
+        node: Node id of each sample, shape ``(T, N)``; node ``l`` is id ``first + l``.
+        first: Id of node ``0``.
+        feature: Candidate features, shape ``(T, L, C)``.
+        threshold: Candidate thresholds, shape ``(T, L, C)``, in ``z``'s dtype.
+        bounds: Chunks of samples (:func:`_chunks`).
+        acc: Dtype of the sums.
 
     Returns:
-        ``order (T, N)``: sample indices grouped by key, in index order within a group; and
-        ``counts (T, K)``: group sizes.
+        Node sums ``(T, L, P)`` and right-child sums ``(T, L, C, P)``, in ``acc`` (in
+        ``phi``'s dtype if there is a single chunk).
     """
-    n_trees = key.shape[0]
-    order = torch.argsort(key, dim=1, stable=True)
-    tree = torch.arange(n_trees, device=key.device)[:, None]
-    counts = torch.bincount((tree * n_keys + key).reshape(-1), minlength=n_trees * n_keys)
-    return order, counts.reshape(n_trees, n_keys)
+    n_trees, n_nodes, n_cand = feature.shape
+    p = phi.shape[1]
+    device = z.device
+    zt = z.T.contiguous()  # (F, N)
+    ids = torch.arange(first, first + n_nodes, device=device)[None, :, None]  # (1, L, 1)
+    all_features = feature.reshape(-1)  # (T L C,)
+    all_thresholds = threshold[..., None]  # (T, L, C, 1)
+    sums = torch.zeros((), dtype=acc, device=device)
+    for s, e in bounds:
+        m = e - s
+        values = zt[:, s:e].index_select(0, all_features).view(n_trees, n_nodes, n_cand, m)
+        mat = torch.empty(n_trees, n_nodes, n_cand + 1, m, dtype=phi.dtype, device=device)
+        torch.ge(values, all_thresholds, out=mat[:, :, :n_cand])
+        torch.eq(node[:, None, s:e], ids, out=mat[:, :, n_cand])  # in node l
+        mat[:, :, :n_cand] *= mat[:, :, n_cand, None]
+        chunk = mat.view(-1, m) @ phi[s:e]
+        sums = chunk if len(bounds) == 1 else sums + chunk  # one chunk: kept in phi's dtype
+    sums = sums.view(n_trees, n_nodes, n_cand + 1, p)
+    return sums[:, :, n_cand], sums[:, :, :n_cand]
+
+
+def _signatures(positive: torch.Tensor, exact_sum: int, dtype: torch.dtype) -> torch.Tensor | None:
+    """Fixed pseudo-random integer signatures of the positive-weight samples.
+
+    Sums of up to ``exact_sum`` of them are exact in ``dtype``, so equal signature sums
+    identify equal sample sets (up to a chance of about ``2 ** -32`` per pair of sets).
+
+    Args:
+        positive: Positive-weight samples, shape ``(N,)``, bool.
+        exact_sum: Most signatures summed in ``dtype`` at once.
+        dtype: Floating dtype of the sums.
+
+    Returns:
+        Signatures, shape ``(N, S)`` in ``dtype`` (zero for zero-weight samples), or ``None``
+        if ``dtype`` cannot hold exact sums of ``exact_sum`` of them.
+    """
+    digits = round(-math.log2(torch.finfo(dtype).eps)) + 1  # 24 for float32, 53 for float64
+    bits = digits - exact_sum.bit_length()  # signatures below 2 ** bits
+    if bits < 4:
+        return None
+    bits = min(bits, 32)
+    n_columns = -(-32 // bits)
+    gen = torch.Generator(positive.device).manual_seed(0)
+    n = positive.shape[0]
+    sig = torch.randint(0, 1 << bits, (n, n_columns), generator=gen, device=positive.device)
+    return sig.to(dtype) * positive[:, None]
+
+
+def _split_sums(
+    z: torch.Tensor,
+    phi: torch.Tensor,
+    node: torch.Tensor,
+    first: int,
+    feature: torch.Tensor,
+    threshold: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sums of moment features per node and per (node, candidate) child.
+
+    Linear in the samples, in chunks of samples, with no ``(T, L, N)`` one-hot matrix and no
+    sort: by bit patterns (:func:`_pattern_sums`) for few moments, by one-hot matrix products
+    (:func:`_dense_sums`) for many moments and few nodes. Candidates that send the same
+    positive-weight samples of a node right get the sums of the first of them, so that their
+    gains tie exactly and the first is chosen whatever the rounding: equal sets are recognised
+    by exact integer sums of fixed pseudo-random sample signatures (and equal counts).
+
+    Args:
+        z: Features, shape ``(N, F)``.
+        phi: Moment features, shape ``(N, P)`` (:func:`_moment_features`); zero rows (zero
+            weight) contribute nothing, the last column counts positive-weight samples.
+        node: Node id of each sample in each tree, shape ``(T, N)``, long; the nodes scored are
+            ``first, ..., first + L - 1`` and other ids are ignored.
+        first: Id of node ``0`` of ``feature``.
+        feature: Candidate features, shape ``(T, L, C)``, long in ``[0, F)``.
+        threshold: Candidate thresholds, shape ``(T, L, C)``, in ``z``'s dtype.
+
+    Returns:
+        Node sums ``(T, L, P)``, left-child sums ``(T, L, C, P)`` and right-child sums
+        ``(T, L, C, P)``, in float64 (float32 on MPS; ``z``'s dtype for one-hot products over a
+        single chunk).
+    """
+    n_trees, n_nodes, n_cand = feature.shape
+    n = z.shape[0]
+    p = phi.shape[1]
+    device = z.device
+    acc = _accumulation_dtype(z.dtype, device)
+    positive = phi[:, -1] > 0
+    if p >= _DENSE_MOMENTS and n_nodes <= _DENSE_NODES:
+        # Chunk products in z's dtype (float32 for half inputs), summed in the accumulation dtype.
+        work = z.dtype if z.dtype in (torch.float32, torch.float64) else torch.float32
+        bounds = _chunks(n, n_trees, n_nodes * (n_cand + 1), device, scale=16)
+        # Signature sums must be exact per chunk in ``work`` and over all chunks in ``acc``.
+        longest = n if work == acc else max(e - s for s, e in bounds)
+        signature = _signatures(positive, longest, work)
+        moments = phi.to(work) if signature is None else torch.cat([phi.to(work), signature], 1)
+        parent, right = _dense_sums(z, moments, node, first, feature, threshold, bounds, acc)
+    else:
+        signature = _signatures(positive, n, acc)
+        moments = phi.to(acc) if signature is None else torch.cat([phi.to(acc), signature], 1)
+        parent, right = _pattern_sums(z, moments, node, first, feature, threshold)
+    if signature is not None:
+        key = right[..., p - 1 :]  # (T, L, C, 1 + S): count and signature sums, exact
+        same = (key[..., :, None, :] == key[..., None, :, :]).all(-1)  # (T, L, C, C)
+        index = torch.arange(n_cand, device=device)
+        first_tied = torch.where(same, index, n_cand).amin(-1)  # (T, L, C)
+        right, parent = right[..., :p].contiguous(), parent[..., :p].contiguous()
+        if bool((first_tied != index).any()):
+            right = right.gather(2, first_tied[..., None].expand_as(right))
+    return parent, parent[:, :, None, :] - right, right
+
+
+def _members_at_ranks(
+    node: torch.Tensor, first: int, positive: torch.Tensor, rank: torch.Tensor
+) -> torch.Tensor:
+    """The members of given ranks (in sample-index order) of every node, without sorting.
+
+    Members of node ``l`` are the positive-weight samples with ``node == first + l``. One pass
+    over the samples in chunks keeps running per-node member counts; within a chunk the
+    per-node cumulative counts locate the wanted ranks (``searchsorted``). Linear in
+    ``nodes × trees × samples``; for more than :data:`_COUNT_NODES` nodes one stable sort of
+    the node ids is used instead.
+
+    Args:
+        node: Node id of each sample in each tree, shape ``(T, N)``, long.
+        first: Id of node ``0``.
+        positive: Whether each sample has positive weight, shape ``(N,)``, bool.
+        rank: Wanted ranks, shape ``(T, L, Q)``, long; a rank outside ``[0, count)`` gives
+            sample ``0``.
+
+    Returns:
+        Sample indices, shape ``(T, L, Q)``, long.
+    """
+    n_trees, n_nodes, n_query = rank.shape
+    n = node.shape[1]
+    device = node.device
+    if first == 0 and n_nodes == 1:  # the root: its members are the positive samples
+        index = torch.nonzero(positive).squeeze(1)  # (N_+,)
+        valid = (rank >= 0) & (rank < index.shape[0])
+        return torch.where(valid, index[rank.clamp(0, max(index.shape[0] - 1, 0))], 0)
+    if n_nodes > _COUNT_NODES:
+        key = torch.where(positive[None, :] & (node >= first), node - first, n_nodes)  # (T, N)
+        order = torch.argsort(key, dim=1, stable=True)
+        tree = torch.arange(n_trees, device=device)[:, None]
+        counts = torch.bincount(
+            (tree * (n_nodes + 1) + key).reshape(-1), minlength=n_trees * (n_nodes + 1)
+        ).reshape(n_trees, n_nodes + 1)[:, :n_nodes]
+        start = torch.cumsum(counts, 1) - counts  # (T, L)
+        valid = (rank >= 0) & (rank < counts[..., None])
+        pick = (start[..., None] + rank.clamp_min(0)).clamp_max(n - 1).reshape(n_trees, -1)
+        sample = order.gather(1, pick).reshape(n_trees, n_nodes, n_query)
+        return torch.where(valid, sample, 0)
+    found = torch.zeros_like(rank)
+    index_dtype = torch.int32 if n < 2**31 else torch.long  # int32 counts: half the traffic
+    rank = rank.to(index_dtype)
+    seen = torch.zeros(n_trees, n_nodes, 1, dtype=index_dtype, device=device)
+    ids = torch.arange(first, first + n_nodes, device=device)[None, :, None]  # (1, L, 1)
+    for s, e in _chunks(n, n_trees, n_nodes, device):
+        chunk = torch.where(positive[None, s:e], node[:, s:e], -1)  # (T, m)
+        count = torch.cumsum(chunk[:, None, :] == ids, dim=2, dtype=index_dtype)  # (T, L, m)
+        wanted = rank - seen  # (T, L, Q): rank within this chunk
+        at = torch.searchsorted(count, wanted, right=True)  # first position with count > wanted
+        here = (wanted >= 0) & (at < e - s)
+        found = torch.where(here, at.long() + s, found)
+        seen = seen + count[..., -1:]
+    return found
 
 
 def _pair_thresholds(
     zt: torch.Tensor,
     feature: torch.Tensor,
-    loc: torch.Tensor,
-    member: torch.Tensor,
+    node: torch.Tensor,
+    first: int,
+    positive: torch.Tensor,
+    counts: torch.Tensor,
     u: torch.Tensor,
 ) -> torch.Tensor:
     """Thresholds uniform between the values of two random members of each node.
 
-    Members are grouped by node with one stable sort per depth; member ``j`` of node ``l`` is
-    drawn as ``floor(u * count_l)``, so no per-candidate pass over the samples is needed.
+    Member ``j`` (in sample-index order) of node ``l`` is drawn as ``floor(u * count_l)``.
 
     Args:
         zt: ``z.T``, shape ``(F, N)``.
         feature: Candidate features, shape ``(T, L, C)``.
-        loc: Node of each sample, shape ``(T, N)`` in ``[0, L)``.
-        member: Whether the sample counts in its node, shape ``(T, N)``.
+        node: Node id of each sample, shape ``(T, N)``; node ``l`` is id ``first + l``.
+        first: Id of node ``0``.
+        positive: Positive-weight samples, shape ``(N,)``, bool.
+        counts: Number of members of each node, shape ``(T, L)``, long.
         u: Uniform draws in ``[0, 1)``, shape ``(T, L, C, 3)``: two member picks and the
             position between their values.
 
@@ -318,60 +614,107 @@ def _pair_thresholds(
         Thresholds, shape ``(T, L, C)``; ``0`` for empty nodes.
     """
     n_trees, n_nodes, n_cand = feature.shape
-    key = torch.where(member, loc, n_nodes)  # (T, N): non-members sort last
-    order, counts = _group_by_node(key, n_nodes + 1)  # (T, N), (T, L + 1)
-    counts = counts[:, :n_nodes]  # (T, L)
-    start = torch.cumsum(counts, 1) - counts  # (T, L)
     size = counts[..., None, None]  # (T, L, 1, 1)
     offset = torch.minimum((u[..., :2] * size).long(), (size - 1).clamp_min(0))  # (T, L, C, 2)
-    pick = (start[..., None, None] + offset).reshape(n_trees, -1)  # (T, L * C * 2)
-    sample = order.gather(1, pick).reshape(n_trees, n_nodes, n_cand, 2)
+    sample = _members_at_ranks(node, first, positive, offset.reshape(n_trees, n_nodes, -1))
+    sample = sample.reshape(n_trees, n_nodes, n_cand, 2)
     values = zt[feature[..., None].expand_as(sample), sample]  # (T, L, C, 2)
     lo, hi = values.min(-1).values, values.max(-1).values
     threshold = lo + u[..., 2] * (hi - lo)
     return torch.where(counts[..., None] > 0, threshold, torch.zeros_like(threshold))
 
 
-def _score(
-    values: torch.Tensor,
+def _descend(
+    zt: torch.Tensor,
+    node: torch.Tensor,
+    first: int,
+    feature: torch.Tensor,
     threshold: torch.Tensor,
+    step: torch.Tensor,
+) -> None:
+    """One level of descent, in place and in chunks of samples.
+
+    A sample at node ``first + l`` moves to ``node + step[:, l] + (z[feature] >= threshold)``;
+    nodes that do not split have ``step = 0`` and ``threshold = +inf``, so their samples (and
+    samples at other depths) stay.
+
+    Args:
+        zt: ``z.T``, shape ``(F, N)``.
+        node: Node id of each sample, shape ``(T, N)``, long; updated in place.
+        first: Id of the first node of the tables.
+        feature: Split feature per node, shape ``(T, L)``, long in ``[0, F)``.
+        threshold: Split threshold per node, shape ``(T, L)``; ``+inf`` where not split.
+        step: ``left child − node`` per split node, ``0`` elsewhere, shape ``(T, L)``, long.
+    """
+    n_trees = node.shape[0]
+    n = node.shape[1]
+    # Column 0 of the tables is a dummy (no move) for samples at other depths.
+    feat_tab = torch.cat([feature.new_zeros(n_trees, 1), feature], 1)  # (T, L + 1)
+    thr_tab = torch.cat([threshold.new_full((n_trees, 1), math.inf), threshold], 1)
+    step_tab = torch.cat([step.new_zeros(n_trees, 1), step], 1)
+    for s, e in _chunks(n, n_trees, 1, node.device):
+        current = node[:, s:e]  # a view: updated in place
+        local = (current - (first - 1)).clamp_min_(0)  # (T, m)
+        value = zt[:, s:e].gather(0, feat_tab.gather(1, local))
+        current += step_tab.gather(1, local)
+        current += value >= thr_tab.gather(1, local)
+
+
+def _leaf_of(leaf_id: torch.Tensor, node: torch.Tensor) -> torch.Tensor:
+    """Leaf ids of the final nodes, transposed to ``(N, T)``, in chunks of samples.
+
+    Args:
+        leaf_id: Leaf id of every node, shape ``(T, V)``, long.
+        node: Final node of each sample, shape ``(T, N)``, long.
+
+    Returns:
+        Leaf ids, shape ``(N, T)``, long.
+    """
+    n_trees, n = node.shape
+    out = torch.empty(n, n_trees, dtype=torch.long, device=node.device)
+    for s, e in _chunks(n, n_trees, 1, node.device):
+        out[s:e] = leaf_id.gather(1, node[:, s:e]).T
+    return out
+
+
+def _score(
+    z: torch.Tensor,
     phi: torch.Tensor,
+    node: torch.Tensor,
+    first: int,
+    feature: torch.Tensor,
+    threshold: torch.Tensor,
     layout: _GroupLayout,
-    loc: torch.Tensor,
-    member: torch.Tensor,
-    n_features: int,
     reg: float,
     min_leaf: int,
-) -> tuple[SplitScores, torch.Tensor]:
+) -> SplitScores:
     """Batched scoring of candidate splits of all nodes of all trees at one depth.
 
     Args:
-        values: Candidate feature values, shape ``(T, C, N)`` (:func:`_candidate_values`).
-        threshold: Candidate thresholds, shape ``(T, L, C)``.
+        z: Features, shape ``(N, F)``.
         phi: Moment features, shape ``(N, P)`` (:func:`_moment_features`).
+        node: Node id of each sample, shape ``(T, N)``; node ``l`` is id ``first + l``.
+        first: Id of node ``0``.
+        feature: Candidate features, shape ``(T, L, C)``.
+        threshold: Candidate thresholds, shape ``(T, L, C)``.
         layout: Feature group layout.
-        loc: Node of each sample, shape ``(T, N)``, long in ``[0, L)``.
-        member: Whether the sample counts in its node, shape ``(T, N)``.
-        n_features: ``F``.
         reg: Covariance ridge.
         min_leaf: Minimum child size.
 
     Returns:
-        The scores ``(T, L, C)`` and the routing mask ``right`` ``(T, C, N)``.
+        The scores, shape ``(T, L, C)``.
     """
-    n_nodes = threshold.shape[1]
-    index = loc[:, None, :].expand_as(values)  # (T, C, N)
-    right = values >= threshold.transpose(1, 2).gather(2, index)  # (T, C, N)
-    parent, sums_right = _segment_sums(phi, loc, member, right, n_nodes)
-    sums_left = parent[:, :, None, :] - sums_right  # (T, L, C, P)
-    count_parent = parent[..., -1].round().long()  # (T, L)
-    count_right = sums_right[..., -1].round().long()  # (T, L, C)
-    count_left = count_parent[..., None] - count_right
+    n_features = z.shape[1]
+    parent, left, right = (
+        t.to(z.dtype) for t in _split_sums(z, phi, node, first, feature, threshold)
+    )
+    count_right = right[..., -1].round().long()  # (T, L, C)
+    count_left = left[..., -1].round().long()
     h_parent, ok_parent = _entropy_from_sums(parent, layout, n_features, reg)  # (T, L)
-    h_right, ok_right = _entropy_from_sums(sums_right, layout, n_features, reg)  # (T, L, C)
-    h_left, ok_left = _entropy_from_sums(sums_left, layout, n_features, reg)  # (T, L, C)
-    n_parent = parent[..., 0].clamp_min(torch.finfo(phi.dtype).tiny)[..., None]  # (T, L, 1)
-    frac_right = (sums_right[..., 0] / n_parent).clamp(0.0, 1.0)  # (T, L, C)
+    h_right, ok_right = _entropy_from_sums(right, layout, n_features, reg)  # (T, L, C)
+    h_left, ok_left = _entropy_from_sums(left, layout, n_features, reg)  # (T, L, C)
+    n_parent = parent[..., 0].clamp_min(torch.finfo(z.dtype).tiny)[..., None]  # (T, L, 1)
+    frac_right = (right[..., 0] / n_parent).clamp(0.0, 1.0)  # (T, L, C)
     gain = h_parent[..., None] - ((1.0 - frac_right) * h_left + frac_right * h_right)
     valid = (
         (count_left >= min_leaf)
@@ -381,7 +724,7 @@ def _score(
         & ok_right
     )
     gain = torch.where(valid, gain, torch.full_like(gain, -math.inf))
-    return SplitScores(gain, count_left, count_right), right
+    return SplitScores(gain, count_left, count_right)
 
 
 def candidate_gains(
@@ -404,8 +747,12 @@ def candidate_gains(
     covariance), ``n`` are total sample weights, and a sample goes right iff
     ``z[:, feature] >= threshold``.
 
-    Moments are accumulated as raw weighted sums of the globally centred features, so all
-    candidates of all nodes of all trees are scored by one batched computation.
+    Moments are accumulated as raw weighted sums of the globally centred features (in float64,
+    float32 on MPS), so all candidates of all nodes of all trees are scored by one batched pass
+    over the samples, linear in ``T · N · C``. Candidates that send the same positive-weight
+    samples of a node to the same sides get bit-identical scores (the sample sets are compared
+    through exact sums of fixed pseudo-random integer signatures; skipped only on MPS for more
+    than about a million samples), so the first of them wins a tie whatever the rounding.
 
     Args:
         z: Features, shape ``(N, F)``.
@@ -457,22 +804,17 @@ def candidate_gains(
     weight = _check_sample_weight(sample_weight, z)
     layout = _group_layout(groups, n_features, z.device)
     phi = _moment_features(z, weight, layout)
-    node = node.to(z.device)
-    loc = node.clamp_min(0)
-    member = (node >= 0) & (weight > 0)[None, :]
-    values = _candidate_values(z.T, feature.to(z.device), loc)
-    scores, _ = _score(
-        values,
-        threshold.to(device=z.device, dtype=z.dtype),
+    return _score(
+        z,
         phi,
+        node.to(z.device),
+        0,
+        feature.to(z.device),
+        threshold.to(device=z.device, dtype=z.dtype),
         layout,
-        loc,
-        member,
-        n_features,
         reg,
         min_leaf,
     )
-    return scores
 
 
 def gaussian_entropy(cov: torch.Tensor, *, reg: float = 0.0) -> torch.Tensor:
@@ -573,6 +915,8 @@ class RandomSubspaceForest(nn.Module):
     Per depth, :meth:`fit` draws from ``generator`` first the candidate features
     (``randint(F, (T, L, C))``) and then the uniforms (``rand(T, L, C, 3)``, in ``z``'s dtype:
     two member picks ``floor(u * count)`` into the node's members in index order, and ``u``).
+    Candidates that split a node's samples the same way have exactly equal gains (see
+    :func:`candidate_gains`), and the first of them is chosen.
 
     The module holds only buffers (no parameters), so ``state_dict`` round-trips a fitted
     forest exactly, including the dtype of the thresholds and the training leaf assignment.
@@ -686,8 +1030,11 @@ class RandomSubspaceForest(nn.Module):
     ) -> RandomSubspaceForest:
         """Grow all trees level by level on ``z`` (Algorithm 1, batched over trees).
 
-        Every depth scores all candidates of all nodes of all trees in one tensor computation
-        (see :func:`candidate_gains`); the only Python loop is over depth. The buffers are
+        Every depth scores all candidates of all nodes of all trees in one batched pass over
+        the samples (see :func:`candidate_gains`), locates the threshold members with running
+        per-node counts and sends the samples down: time and memory ``O(T · N · C)`` per depth,
+        with no sort (for depths with at most 16 nodes) and no ``(T, L, N)`` one-hot. The
+        Python loops are over depth and over cache-sized chunks of samples. The buffers are
         replaced by tensors on ``z``'s device (thresholds in ``z``'s dtype), and
         ``train_leaves_`` holds the leaf of each training sample (equal to ``apply(z)``).
 
@@ -720,26 +1067,18 @@ class RandomSubspaceForest(nn.Module):
         feature = torch.full((n_trees, v), -1, dtype=torch.long, device=device)
         threshold = torch.zeros(n_trees, v, dtype=dtype, device=device)
         left = torch.full((n_trees, v), -1, dtype=torch.long, device=device)
-        node = torch.zeros(n_trees, n, dtype=torch.long, device=device)  # global node ids
-        active = torch.ones(n_trees, n, dtype=torch.bool, device=device)
+        # Global node id of every sample; samples with node < first sit in earlier leaves.
+        node = torch.zeros(n_trees, n, dtype=torch.long, device=device)
+        counts = positive.sum().expand(n_trees, 1)  # (T, L) positive members per node
         for depth in range(self.max_depth):
             n_nodes, first = 2**depth, 2**depth - 1
-            loc = (node - first).clamp_min(0)  # (T, N), valid where active
-            member = active & positive[None, :]  # (T, N)
             cand_feature = _draw_int(n_features, (n_trees, n_nodes, n_cand), self.generator, device)
             u = _draw_uniform((n_trees, n_nodes, n_cand, 3), self.generator, dtype, device)
-            values = _candidate_values(zt, cand_feature, loc)  # (T, C, N)
-            cand_threshold = _pair_thresholds(zt, cand_feature, loc, member, u)  # (T, L, C)
-            scores, go_right = _score(
-                values,
-                cand_threshold,
-                phi,
-                layout,
-                loc,
-                member,
-                n_features,
-                self.reg,
-                self.min_leaf,
+            cand_threshold = _pair_thresholds(
+                zt, cand_feature, node, first, positive, counts, u
+            )  # (T, L, C)
+            scores = _score(
+                z, phi, node, first, cand_feature, cand_threshold, layout, self.reg, self.min_leaf
             )
             best_gain, best = scores.gain.max(dim=-1)  # (T, L)
             split = torch.isfinite(best_gain)  # (T, L)
@@ -750,11 +1089,20 @@ class RandomSubspaceForest(nn.Module):
             threshold[:, ids] = torch.where(split, best_threshold, torch.zeros_like(best_threshold))
             global_id = torch.arange(first, first + n_nodes, device=device)[None, :]
             left[:, ids] = torch.where(split, 2 * global_id + 1, -1)
-            sample_split = split.gather(1, loc) & active  # (T, N)
-            sample_best = best.gather(1, loc)  # (T, N)
-            sample_right = go_right.gather(1, sample_best[:, None, :]).squeeze(1)  # (T, N)
-            node = torch.where(sample_split, 2 * node + 1 + sample_right.long(), node)
-            active = sample_split
+            # Member counts of the children (left 2l, right 2l + 1) under the chosen candidates:
+            # the descent below uses the same comparison as the scores.
+            child = torch.cat([scores.count_left, scores.count_right], 2)  # (T, L, 2C)
+            child = child.gather(2, torch.stack([best, best + n_cand], -1))  # (T, L, 2)
+            counts = torch.where(split[..., None], child, 0).reshape(n_trees, 2 * n_nodes)
+            inf = torch.full_like(best_threshold, math.inf)
+            _descend(
+                zt,
+                node,
+                first,
+                best_feature,
+                torch.where(split, best_threshold, inf),
+                torch.where(split, global_id + 1, 0),  # left child 2 i + 1 = i + (i + 1)
+            )
 
         parent = (torch.arange(1, v, device=device) - 1) // 2  # (V - 1,)
         reached = torch.ones(n_trees, v, dtype=torch.bool, device=device)
@@ -769,7 +1117,7 @@ class RandomSubspaceForest(nn.Module):
         self.right = right
         self.leaf_id = leaf_id
         self.n_leaves = is_leaf.sum(1)
-        self.train_leaves_ = leaf_id.gather(1, node).T.contiguous()
+        self.train_leaves_ = _leaf_of(leaf_id, node)
         self.n_features_ = torch.tensor(n_features, dtype=torch.long, device=device)
         self.feature_groups = self.feature_groups.to(device)
         return self
@@ -827,15 +1175,17 @@ class RandomSubspaceForest(nn.Module):
         z = self._check_input(z)
         n = z.shape[0]
         node = torch.zeros(self.n_trees, n, dtype=torch.long, device=z.device)  # (T, N)
-        zt = z.T  # (F, N)
-        for _ in range(self.max_depth):
-            feat = self.feature.gather(1, node)  # (T, N)
-            internal = feat >= 0
-            value = zt.gather(0, feat.clamp_min(0))  # (T, N)
-            go_right = value >= self.threshold.gather(1, node)  # compared in promoted dtype
-            child = torch.where(go_right, self.right.gather(1, node), self.left.gather(1, node))
-            node = torch.where(internal, child, node)
-        return self.leaf_id.gather(1, node).T.contiguous()
+        zt = z.T.contiguous()  # (F, N)
+        internal = self.left >= 0  # (T, V)
+        ids = torch.arange(self.n_nodes_max, device=z.device)
+        inf = torch.full_like(self.threshold, math.inf)
+        threshold = torch.where(internal, self.threshold, inf)  # compared in promoted dtype
+        step = torch.where(internal, self.left - ids, 0)
+        feature = self.feature.clamp_min(0)
+        for depth in range(self.max_depth):
+            ids_d = slice(2**depth - 1, 2 ** (depth + 1) - 1)
+            _descend(zt, node, 2**depth - 1, feature[:, ids_d], threshold[:, ids_d], step[:, ids_d])
+        return _leaf_of(self.leaf_id, node)
 
     def global_leaves(self, z: torch.Tensor) -> torch.Tensor:
         """Global leaf index (tree offset + local leaf id) of each sample in each tree.

@@ -9,6 +9,7 @@ saved in the policy's ``config.json``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -205,26 +206,14 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         Raises:
             ValueError: If a field is out of range (raised by ``EIOCConfig``).
         """
-        return EIOCConfig(
-            n_modes=self.n_modes,
-            trajectory_trees=self.trajectory_trees,
-            trajectory_candidates=self.trajectory_candidates,
-            trajectory_min_leaf=self.trajectory_min_leaf,
-            trajectory_max_depth=self.trajectory_max_depth,
-            state_trees=self.state_trees,
-            n_candidates=self.n_candidates,
-            min_leaf=self.min_leaf,
-            max_depth=self.max_depth,
-            reg=self.reg,
-            em_iters=self.em_iters,
-            tol=self.tol,
-            max_backtracks=self.max_backtracks,
-            phase_feature=self.phase_feature,
-            phase_noise=self.phase_noise,
-            scale_floor=self.scale_floor,
-            seed=self.fit_seed,
-            dtype=self.fit_dtype,
-        )
+        # Every EIOCConfig field this config shares by name, plus the two renamed ones (the
+        # policy's own `device` is LeRobot's, not the fit's).
+        shared = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(EIOCConfig)
+            if f.name not in ("seed", "dtype", "device") and hasattr(self, f.name)
+        }
+        return EIOCConfig(**shared, seed=self.fit_seed, dtype=self.fit_dtype)
 
     # ------------------------------------------------------------------ LeRobot hooks
     @property

@@ -304,7 +304,7 @@ def test_bad_inputs() -> None:
         ModeBeliefFilter(2, prior=torch.tensor([0.5, 0.6]))
     with pytest.raises(ValueError, match=r"prior must have shape \(2,\)"):
         ModeBeliefFilter(2, prior=torch.ones(3) / 3)
-    with pytest.raises(ValueError, match=r"n_modes must be a positive integer"):
+    with pytest.raises(ValueError, match=r"n_modes must be >= 1"):
         ModeBeliefFilter(0)
     filt = ModeBeliefFilter(3)
     b = filt.initial_log_belief((2,))
@@ -326,7 +326,7 @@ def test_bad_inputs() -> None:
         filt.step(b, torch.tensor([[0.0, math.nan, 1.0], [0.0, 0.0, 0.0]]))
     with pytest.raises(ValueError, match=r"mode_costs must be finite or \+inf"):
         filt.step(b, torch.tensor([[0.0, -math.inf, 1.0], [0.0, 0.0, 0.0]]))
-    with pytest.raises(ValueError, match=r"pseudocount must be finite and >= 0"):
+    with pytest.raises(ValueError, match=r"pseudocount must be non-negative"):
         filt.fit_transition(torch.zeros(2, 3, 3), pseudocount=-1.0)
 
 

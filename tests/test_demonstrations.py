@@ -64,7 +64,7 @@ def test_bad_inputs():
         Demonstrations(torch.zeros(2, 4, 2), actions=torch.zeros(2, 4, 1))
     with pytest.raises(ValueError, match="state_names must have D = 2 names"):
         Demonstrations(torch.zeros(2, 4, 2), state_names=("a",))
-    with pytest.raises(ValueError, match=r"episodes\[1\] must have shape \(L, D\) with L >= 2"):
+    with pytest.raises(ValueError, match=r"states\[1\] must have shape \(L, D\) with L >= 2"):
         Demonstrations.from_episodes([torch.zeros(3, 2), torch.zeros(1, 2)])
     with pytest.raises(ValueError, match="at least one episode"):
         Demonstrations.from_episodes([])

@@ -1,16 +1,50 @@
-"""Argument checks shared by the package: each raises an error that names the argument."""
+"""Argument checks shared by the package: each raises an error that names the argument.
+
+Besides the single-argument checks this module holds the three pieces every public entry point
+shares:
+
+* :func:`float_data` applies the package's dtype rule to a data tensor (see the README,
+  "Dtypes"): a floating input keeps its dtype for the result, an integer or boolean input is
+  promoted (to the module's dtype, else ``torch.get_default_dtype()``), complex inputs are
+  rejected, and non-finite entries raise ``ValueError`` naming the argument.
+* :class:`Spec` / :func:`validate_fields` check the fields of a configuration dataclass from a
+  per-field table (type, range, choices), so that adding a field is one line.
+* :func:`load_state_dict_safely` (used by every public module's ``load_state_dict``) validates a
+  state dict before anything is copied, converts PyTorch's size and key errors into a
+  ``ValueError`` naming the key, and restores the module if loading fails half-way.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import math
+import threading
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Literal
+
 import torch
+from torch import nn
 
 __all__ = [
+    "Spec",
+    "check_bool",
+    "check_choice",
     "check_finite",
+    "check_float",
     "check_int",
+    "ValidatedModule",
     "check_last_dim",
+    "check_loaded_tensor",
+    "check_overflow",
     "check_tensor",
+    "float_data",
+    "load_state_dict_safely",
     "logsumexp",
+    "result_dtype",
     "segment_logsumexp",
+    "validate_fields",
+    "validating",
 ]
 
 
@@ -95,6 +129,426 @@ def check_last_dim(name: str, value: torch.Tensor, size: int) -> torch.Tensor:
     """
     if value.dim() == 0 or value.shape[-1] != size:
         raise ValueError(f"{name} must have shape (..., {size}), got {tuple(value.shape)}")
+    return value
+
+
+def _type_name(value: object) -> str:
+    """``"float 2.5"``, ``"str '2'"``: the type of a scalar with its value, else the type."""
+    if isinstance(value, str | bool | int | float):
+        return f"{type(value).__name__} {value!r}"
+    return type(value).__name__
+
+
+def check_bool(name: str, value: object) -> bool:
+    """Return ``value`` if it is a ``bool`` (a string such as ``"false"`` is an error).
+
+    Args:
+        name: Argument name used in the message.
+        value: The object to check.
+
+    Returns:
+        The bool itself.
+
+    Raises:
+        TypeError: If ``value`` is not a ``bool``.
+    """
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool (True or False), got {_type_name(value)}")
+    return value
+
+
+def check_float(
+    name: str,
+    value: object,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
+    """Return ``value`` as a float if it is a finite real number in the given range.
+
+    Ints are accepted (``reg=0`` is the number ``0.0``); bools, strings and tensors are not.
+
+    Args:
+        name: Argument name used in the message.
+        value: The object to check.
+        low: Lower bound, or ``None``.
+        high: Upper bound, or ``None``.
+        low_open: Exclude ``low`` itself.
+        high_open: Exclude ``high`` itself.
+
+    Returns:
+        ``float(value)``.
+
+    Raises:
+        TypeError: If ``value`` is not an int or float.
+        ValueError: If it is NaN, infinite or out of range; the message gives the range.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{name} must be a real number (int or float), got {_type_name(value)}")
+    number = float(value)
+    below = low is not None and (number <= low if low_open else number < low)
+    above = high is not None and (number >= high if high_open else number > high)
+    if not math.isfinite(number) or below or above:
+        if low is not None and high is not None:
+            where = f"lie in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        elif low == 0:
+            where = "be positive" if low_open else "be non-negative"
+        elif low is not None:
+            where = f"be {'>' if low_open else '>='} {low:g}"
+        elif high is not None:
+            where = f"be {'<' if high_open else '<='} {high:g}"
+        else:
+            where = "be finite"
+        raise ValueError(f"{name} must {where}, got {value}")
+    return number
+
+
+def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
+    """Return ``value`` if it is one of the strings ``choices``.
+
+    Args:
+        name: Argument name used in the message.
+        value: The object to check.
+        choices: The allowed strings.
+
+    Returns:
+        The string itself.
+
+    Raises:
+        TypeError: If ``value`` is not a string.
+        ValueError: If it is not one of ``choices``.
+    """
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be one of {list(choices)} (a str), got {_type_name(value)}")
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+# ---------------------------------------------------------------------- configuration tables
+@dataclass(frozen=True)
+class Spec:
+    """Type and range of one configuration field (a row of a config's validation table).
+
+    Attributes:
+        kind: ``"int"``, ``"float"``, ``"bool"``, ``"str"`` (any string) or ``"choice"``.
+        low: Lower bound of an ``int`` or ``float`` field.
+        high: Upper bound of an ``int`` or ``float`` field.
+        low_open: Exclude ``low`` (``float`` fields; e.g. "positive").
+        high_open: Exclude ``high`` (``float`` fields).
+        choices: Allowed values of a ``choice`` field.
+        optional: ``None`` is allowed too.
+    """
+
+    kind: Literal["int", "float", "bool", "str", "choice"]
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    optional: bool = False
+
+    def check(self, name: str, value: object) -> None:
+        """Raise ``TypeError`` / ``ValueError`` naming ``name`` unless ``value`` fits.
+
+        Args:
+            name: The field name used in the message.
+            value: The field's value.
+
+        Raises:
+            TypeError: On a value of the wrong type (``2.5`` or ``"2"`` for an int).
+            ValueError: On a value out of range or not among the choices.
+        """
+        if value is None and self.optional:
+            return
+        suffix = " or None" if self.optional else ""
+        if self.kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"{name} must be an int{suffix}, got {_type_name(value)}")
+            low = None if self.low is None else int(self.low)
+            high = None if self.high is None else int(self.high)
+            if (low is not None and value < low) or (high is not None and value > high):
+                if high is None:
+                    raise ValueError(f"{name} must be at least {low}{suffix}, got {value}")
+                raise ValueError(f"{name} must be an int in [{low}, {high}]{suffix}, got {value}")
+        elif self.kind == "float":
+            if value is None:
+                raise TypeError(f"{name} must be a real number, got None")
+            check_float(
+                name,
+                value,
+                low=self.low,
+                high=self.high,
+                low_open=self.low_open,
+                high_open=self.high_open,
+            )
+        elif self.kind == "bool":
+            check_bool(name, value)
+        elif self.kind == "str":
+            if not isinstance(value, str):
+                raise TypeError(f"{name} must be a str{suffix}, got {_type_name(value)}")
+        else:
+            check_choice(name, value, self.choices)
+
+
+def validate_fields(config: object, specs: Mapping[str, Spec]) -> None:
+    """Check every field of a dataclass ``config`` against its row of ``specs``.
+
+    Every field of the dataclass must have a row (so that a new field cannot be left
+    unchecked); a float field given as an int is stored as a float.
+
+    Args:
+        config: A dataclass instance (frozen or not).
+        specs: One :class:`Spec` per field name.
+
+    Raises:
+        TypeError: On a field of the wrong type (the message names the field).
+        ValueError: On a field out of range (the message names the field).
+        RuntimeError: If a field of the dataclass has no row (a programming error).
+    """
+    for item in fields(config):  # type: ignore[arg-type]
+        if not item.init:
+            continue
+        spec = specs.get(item.name)
+        if spec is None:
+            raise RuntimeError(f"{type(config).__name__}.{item.name} has no validation spec")
+        value = getattr(config, item.name)
+        spec.check(item.name, value)
+        if spec.kind == "float" and isinstance(value, int):
+            object.__setattr__(config, item.name, float(value))
+
+
+# ---------------------------------------------------------------------- the dtype rule
+def float_data(
+    name: str,
+    value: object,
+    dtype: torch.dtype | None = None,
+    *,
+    finite: bool = True,
+) -> tuple[torch.Tensor, torch.dtype]:
+    """Apply the package's dtype rule to a data tensor.
+
+    A floating ``value`` keeps its dtype for the result; an integer or boolean one is promoted
+    (never truncated) to ``dtype`` or, without one, to ``torch.get_default_dtype()``. The
+    returned tensor is converted to the computation dtype ``dtype`` (a module's dtype) if given.
+
+    Args:
+        name: Argument name used in the messages.
+        value: The object to check.
+        dtype: The dtype of the module that computes with it, or ``None``.
+        finite: Raise on NaN or infinite entries.
+
+    Returns:
+        ``(tensor, result_dtype)``: the tensor in the computation dtype and the dtype the
+        caller's result must have.
+
+    Raises:
+        TypeError: If ``value`` is not a tensor, or is complex.
+        ValueError: If ``finite`` and an entry is NaN or infinite.
+    """
+    check_tensor(name, value)
+    assert isinstance(value, torch.Tensor)
+    if value.is_complex():
+        raise TypeError(f"{name} must be a real tensor, got dtype {value.dtype}")
+    if value.is_floating_point():
+        out = value.dtype
+    else:
+        out = torch.get_default_dtype() if dtype is None else dtype
+        value = value.to(out)
+    if finite:
+        check_finite(name, value)
+    if dtype is not None and value.dtype != dtype:
+        value = value.to(dtype)
+    return value, out
+
+
+def result_dtype(*dtypes: torch.dtype) -> torch.dtype:
+    """The promoted floating dtype of several results (``float32`` and ``float64`` give ``float64``).
+
+    Args:
+        *dtypes: Floating dtypes.
+
+    Returns:
+        Their promotion.
+    """
+    out = dtypes[0]
+    for other in dtypes[1:]:
+        out = torch.promote_types(out, other)
+    return out
+
+
+# ---------------------------------------------------------------------- safe state-dict loading
+_LOADING = threading.local()
+
+
+@contextlib.contextmanager
+def _restoring() -> Iterator[None]:
+    previous = getattr(_LOADING, "restoring", False)
+    _LOADING.restoring = True
+    try:
+        yield
+    finally:
+        _LOADING.restoring = previous
+
+
+def validating() -> bool:
+    """Whether state-dict validation is on (it is off while a failed load is undone).
+
+    Returns:
+        ``False`` only inside :func:`load_state_dict_safely`'s restore step.
+    """
+    return not getattr(_LOADING, "restoring", False)
+
+
+def load_state_dict_safely(
+    module: nn.Module, state_dict: object, *, strict: bool = True, assign: bool = False
+) -> Any:
+    """``nn.Module.load_state_dict`` that validates first and never leaves a half-loaded module.
+
+    1. ``state_dict`` must be a mapping of names to tensors (``TypeError`` naming the key).
+    2. Every submodule that defines ``_check_state(state_dict, prefix)`` checks the entries it
+       will read (finiteness, index ranges, positive-definite factors, consistent sizes) and
+       raises ``ValueError`` naming the key, before anything is copied.
+    3. The state dict is loaded; PyTorch's missing / unexpected key and size-mismatch errors
+       become a ``ValueError`` naming the keys. If loading fails at any point, the module's
+       previous parameters and buffers (and the sizes derived from them) are restored.
+
+    Args:
+        module: The module to load into.
+        state_dict: The state dict.
+        strict: As in ``nn.Module.load_state_dict``.
+        assign: As in ``nn.Module.load_state_dict``.
+
+    Returns:
+        ``nn.Module.load_state_dict``'s named tuple of missing and unexpected keys.
+
+    Raises:
+        TypeError: If ``state_dict`` is not a mapping of tensors.
+        ValueError: If an entry is invalid or does not fit the module (the message names it).
+    """
+    if not isinstance(state_dict, Mapping):
+        raise TypeError(f"state_dict must be a mapping of names to tensors, got "
+                        f"{type(state_dict).__name__}")
+    for key, value in state_dict.items():
+        if not isinstance(key, str):
+            raise TypeError(f"state_dict keys must be strings, got {key!r}")
+        if not isinstance(value, torch.Tensor) and not key.endswith("_extra_state"):
+            raise TypeError(f"state_dict[{key!r}] must be a torch.Tensor, got "
+                            f"{type(value).__name__}")
+    for prefix, sub in module.named_modules():
+        check = getattr(sub, "_check_state", None)
+        if callable(check):
+            check(state_dict, prefix + "." if prefix else "")
+    backup = {key: value.detach().clone() for key, value in module.state_dict().items()}
+    try:
+        return nn.Module.load_state_dict(module, state_dict, strict=strict, assign=assign)
+    except Exception as err:
+        with _restoring():
+            nn.Module.load_state_dict(module, backup, strict=False)
+        if isinstance(err, RuntimeError):
+            message = str(err).replace("\n\t", " ").replace("\n", " ")
+            raise ValueError(f"state_dict does not fit this {type(module).__name__}: "
+                             f"{message}") from None
+        raise
+
+
+def check_overflow(name: str, values: torch.Tensor, per: int = 1) -> torch.Tensor:
+    """Raise ``ValueError`` if values computed from finite ``name`` overflowed (inf or NaN).
+
+    Args:
+        name: The input the values were computed from (named in the message).
+        values: The computed values, ``(..., per)`` or any shape.
+        per: Number of values per input point (for the index in the message).
+
+    Returns:
+        ``values`` itself.
+
+    Raises:
+        ValueError: If any value is not finite.
+    """
+    bad = ~torch.isfinite(values)
+    if bool(bad.any()):
+        first = int(bad.reshape(-1).nonzero()[0]) // max(per, 1)
+        hint = "rescale the states" if values.dtype == torch.float64 else (
+            f"pass {name} in float64 or rescale the states"
+        )
+        raise ValueError(
+            f"{name} is too far from the model for {values.dtype}: the result overflows "
+            f"(first at point {first} of the flattened batch); {hint}"
+        )
+    return values
+
+
+class ValidatedModule(nn.Module):
+    """``nn.Module`` whose ``load_state_dict`` is :func:`load_state_dict_safely`.
+
+    Submodules validate their own entries in ``_check_state(state_dict, prefix)``.
+    """
+
+    def load_state_dict(
+        self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False
+    ) -> Any:
+        """Validate, then load, a state dict; on failure the module is left unchanged.
+
+        Args:
+            state_dict: Names to tensors, as from ``state_dict()``.
+            strict: Require exactly this module's keys.
+            assign: Assign the tensors instead of copying into the existing ones.
+
+        Returns:
+            The named tuple of missing and unexpected keys.
+
+        Raises:
+            TypeError: If ``state_dict`` is not a mapping of tensors.
+            ValueError: If an entry is invalid or does not fit (the message names the key).
+        """
+        return load_state_dict_safely(self, state_dict, strict=strict, assign=assign)
+
+
+def check_loaded_tensor(
+    state_dict: Mapping[str, object],
+    key: str,
+    *,
+    shape: tuple[int, ...] | None = None,
+    kind: Literal["float", "int", "bool"] = "float",
+    finite: bool = True,
+) -> torch.Tensor | None:
+    """Validate one entry of a state dict (if present) and return it.
+
+    Args:
+        state_dict: The state dict.
+        key: The full key.
+        shape: The expected shape, or ``None`` for any.
+        kind: The expected kind of dtype.
+        finite: Whether a floating entry must be finite.
+
+    Returns:
+        The tensor, or ``None`` if ``key`` is absent.
+
+    Raises:
+        TypeError: If the entry is not a tensor of the expected kind.
+        ValueError: If it has the wrong shape or non-finite entries.
+    """
+    value = state_dict.get(key)
+    if value is None:
+        return None
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"state_dict[{key!r}] must be a torch.Tensor, got {type(value).__name__}")
+    ok = {
+        "float": value.is_floating_point(),
+        "int": not value.is_floating_point() and not value.is_complex() and value.dtype != torch.bool,
+        "bool": value.dtype == torch.bool,
+    }[kind]
+    if not ok:
+        raise TypeError(f"state_dict[{key!r}] must be a {kind} tensor, got dtype {value.dtype}")
+    if shape is not None and tuple(value.shape) != shape:
+        raise ValueError(
+            f"state_dict[{key!r}] must have shape {shape}, got {tuple(value.shape)}"
+        )
+    if finite and kind == "float":
+        check_finite(f"state_dict[{key!r}]", value)
     return value
 
 

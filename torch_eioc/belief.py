@@ -12,10 +12,22 @@ transition").
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Protocol
+from collections.abc import Mapping
+from typing import Any, NamedTuple, Protocol
 
 import torch
 from torch import nn
+
+from torch_eioc._validation import (
+    ValidatedModule,
+    check_bool,
+    check_float,
+    check_int,
+    check_loaded_tensor,
+    float_data,
+    result_dtype,
+    validating,
+)
 
 __all__ = ["ModeBeliefFilter", "ModeCostModel", "TransitionFitReport"]
 
@@ -148,33 +160,36 @@ def _forward(
     return torch.stack(beliefs, dim=-2), torch.stack(norms, dim=-1)
 
 
-def _check_log_belief(log_belief: torch.Tensor, n_modes: int) -> None:
-    """Validate a log-belief argument ``(..., S)``."""
-    if not isinstance(log_belief, torch.Tensor) or not log_belief.is_floating_point():
-        raise TypeError(
-            f"log_belief must be a floating-point torch.Tensor, got {type(log_belief).__name__}"
-        )
-    if log_belief.ndim < 1 or log_belief.shape[-1] != n_modes:
-        raise ValueError(
-            f"log_belief must have shape (..., {n_modes}), got {tuple(log_belief.shape)}"
-        )
+def _check_log_belief(
+    log_belief: object, n_modes: int, dtype: torch.dtype, name: str = "log_belief"
+) -> tuple[torch.Tensor, torch.dtype]:
+    """Validate a log-belief argument ``(..., S)``: (it in ``dtype``, the result dtype).
+
+    Entries must be finite or ``-inf`` (a zero probability), with a finite entry per state.
+    """
+    value, out = float_data(name, log_belief, dtype, finite=False)
+    if value.ndim < 1 or value.shape[-1] != n_modes:
+        raise ValueError(f"{name} must have shape (..., {n_modes}), got {tuple(value.shape)}")
+    if bool(torch.isnan(value).any()) or bool((value == math.inf).any()):
+        raise ValueError(f"{name} must hold log-probabilities (finite or -inf), got NaN or +inf")
+    if value.numel() and not bool(torch.isfinite(value).any(-1).all()):
+        raise ValueError(f"{name} must have a finite entry for every state, got all -inf")
+    return value, out
 
 
 def _centred_costs(
-    mode_costs: torch.Tensor, n_modes: int, min_ndim: int, expected: str
-) -> tuple[torch.Tensor, torch.Tensor]:
+    mode_costs: object, n_modes: int, min_ndim: int, expected: str, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor, torch.dtype]:
     """Validate mode costs ``(..., S)`` and shift them by their per-state minimum ``(..., 1)``.
 
     Each entry must be finite or ``+inf``, with at least one finite mode per state; that holds
     exactly when the minimum is finite (``amin`` propagates NaN and ``-inf``), so one reduction
     both validates and centres. The posterior is invariant to the shift; removing it keeps
     ``log s - J`` at the scale of the cost *differences*, so far-away states (every
-    ``J ≈ 1e6``) lose no precision.
+    ``J ≈ 1e6``) lose no precision. Returns the centred costs and the shift in ``dtype`` and
+    the result dtype of the dtype rule.
     """
-    if not isinstance(mode_costs, torch.Tensor) or not mode_costs.is_floating_point():
-        raise TypeError(
-            f"mode_costs must be a floating-point torch.Tensor, got {type(mode_costs).__name__}"
-        )
+    mode_costs, out = float_data("mode_costs", mode_costs, dtype, finite=False)
     if mode_costs.ndim < min_ndim or mode_costs.shape[-1] != n_modes:
         raise ValueError(f"mode_costs must have shape {expected}, got {tuple(mode_costs.shape)}")
     shift = mode_costs.amin(dim=-1, keepdim=True)  # (..., 1)
@@ -183,10 +198,10 @@ def _centred_costs(
             "mode_costs must be finite or +inf, with at least one finite mode per state; got "
             f"NaN, -inf or all-+inf costs at {int((~torch.isfinite(shift)).sum())} state(s)"
         )
-    return mode_costs - shift, shift
+    return mode_costs - shift, shift, out
 
 
-class ModeBeliefFilter(nn.Module):
+class ModeBeliefFilter(ValidatedModule):
     """Bayesian filter of the latent task mode (Sec. 5, eq. 13), in log space.
 
     The belief over the ``S`` modes evolves as ``s⁺ ∝ (sᵀ T) ⊙ exp(-J(x⁺))``: a Markov
@@ -234,10 +249,9 @@ class ModeBeliefFilter(nn.Module):
         learnable: bool = True,
     ) -> None:
         super().__init__()
-        if isinstance(n_modes, bool) or not isinstance(n_modes, int) or n_modes < 1:
-            raise ValueError(f"n_modes must be a positive integer, got {n_modes!r}")
-        self.n_modes = n_modes
-        self.learnable = learnable
+        self.n_modes = check_int("n_modes", n_modes, 1)
+        self.learnable = check_bool("learnable", learnable)
+        stickiness = check_float("stickiness", stickiness, low=0.0, high=1.0)
         if isinstance(transition, str):
             dtype = prior.dtype if isinstance(prior, torch.Tensor) else torch.get_default_dtype()
             device = prior.device if isinstance(prior, torch.Tensor) else None
@@ -406,10 +420,12 @@ class ModeBeliefFilter(nn.Module):
             Predicted log-belief ``(..., S)`` (normalised when the input is).
 
         Raises:
-            ValueError: If the last dimension of ``log_belief`` is not ``S``.
+            TypeError: If ``log_belief`` is not a real tensor.
+            ValueError: If the last dimension of ``log_belief`` is not ``S`` or it holds NaN,
+                ``+inf`` or an all ``-inf`` state.
         """
-        _check_log_belief(log_belief, self.n_modes)
-        return _predict(log_belief, self.log_transition())
+        value, out = _check_log_belief(log_belief, self.n_modes, self._dtype)
+        return _predict(value, self.log_transition()).to(out)
 
     def correct(self, log_predicted: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """Bayes correction with the cost-to-go evidence: ``log_softmax(log s - J)``.
@@ -422,12 +438,25 @@ class ModeBeliefFilter(nn.Module):
             Normalised posterior log-belief ``(..., S)`` (batch shapes broadcast).
 
         Raises:
-            ValueError: If a last dimension is not ``S`` or the costs are NaN, ``-inf`` or all
-                ``+inf`` for some state.
+            TypeError: If an argument is not a real tensor.
+            ValueError: If a last dimension is not ``S``, ``log_predicted`` holds NaN or
+                ``+inf``, or the costs are NaN, ``-inf`` or all ``+inf`` for some state.
         """
-        _check_log_belief(log_predicted, self.n_modes)
-        centred, _ = _centred_costs(mode_costs, self.n_modes, 1, f"(..., {self.n_modes})")
-        return torch.log_softmax(log_predicted - centred, dim=-1)
+        value, out = _check_log_belief(log_predicted, self.n_modes, self._dtype, "log_predicted")
+        return self._correct(value, out, mode_costs)
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.prior_logits.dtype
+
+    def _correct(
+        self, log_predicted: torch.Tensor, out: torch.dtype, mode_costs: object
+    ) -> torch.Tensor:
+        centred, _, cost_out = _centred_costs(
+            mode_costs, self.n_modes, 1, f"(..., {self.n_modes})", self._dtype
+        )
+        posterior = torch.log_softmax(log_predicted - centred, dim=-1)
+        return posterior.to(result_dtype(out, cost_out))
 
     def step(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """One filter update after observing ``x⁺``.
@@ -444,10 +473,12 @@ class ModeBeliefFilter(nn.Module):
             Updated, normalised log-belief ``(..., S)`` (batch shapes broadcast).
 
         Raises:
-            ValueError: If a last dimension is not ``S`` or the costs are NaN, ``-inf`` or all
-                ``+inf`` for some state.
+            TypeError: If an argument is not a real tensor.
+            ValueError: If a last dimension is not ``S``, ``log_belief`` holds NaN or ``+inf``,
+                or the costs are NaN, ``-inf`` or all ``+inf`` for some state.
         """
-        return self.correct(self.predict(log_belief), mode_costs)
+        value, out = _check_log_belief(log_belief, self.n_modes, self._dtype)
+        return self._correct(_predict(value, self.log_transition()), out, mode_costs)
 
     def forward(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`step` (eq. 13).
@@ -468,15 +499,18 @@ class ModeBeliefFilter(nn.Module):
         self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Validated forward pass: log-beliefs ``(..., L, S)``, log normalisers ``(..., L)``."""
-        centred, shift = _centred_costs(mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})")
+        centred, shift, out = _centred_costs(
+            mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})", self._dtype
+        )
         log_T = self.log_transition()
         if log_belief0 is None:
             log_pred = self.initial_log_belief()
         else:
-            _check_log_belief(log_belief0, self.n_modes)
-            log_pred = _predict(log_belief0, log_T)
+            value, out0 = _check_log_belief(log_belief0, self.n_modes, self._dtype, "log_belief0")
+            out = result_dtype(out, out0)
+            log_pred = _predict(value, log_T)
         log_alpha, log_c = _forward(log_pred, log_T, centred)
-        return log_alpha, log_c - shift.squeeze(-1)
+        return log_alpha.to(out), (log_c - shift.squeeze(-1)).to(out)
 
     def filter(
         self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None = None
@@ -525,6 +559,14 @@ class ModeBeliefFilter(nn.Module):
             raise ValueError(
                 f"ensemble must have n_modes={self.n_modes}, got n_modes={ensemble.n_modes}"
             )
+        if not callable(getattr(ensemble, "mode_costs", None)) or not isinstance(
+            getattr(ensemble, "n_modes", None), int
+        ):
+            raise TypeError(
+                "ensemble must have n_modes and mode_costs (e.g. a CostToGoEnsemble), got "
+                f"{type(ensemble).__name__}"
+            )
+        float_data("states", states)
         if states.ndim < 2:
             raise ValueError(f"states must have shape (..., L, D), got {tuple(states.shape)}")
         return self.filter(ensemble.mode_costs(states), log_belief0)
@@ -607,21 +649,19 @@ class ModeBeliefFilter(nn.Module):
             ValueError: If ``mode_costs`` has the wrong shape or invalid values, or an option is
                 out of range.
         """
-        _centred_costs(mode_costs, self.n_modes, 2, f"(N, L, {self.n_modes})")
+        _centred_costs(mode_costs, self.n_modes, 2, f"(N, L, {self.n_modes})", self._dtype)
         if mode_costs.shape[-2] < 2:
             raise ValueError(
                 f"mode_costs must have at least L=2 steps, got shape {tuple(mode_costs.shape)}"
             )
-        if iters < 0:
-            raise ValueError(f"iters must be >= 0, got {iters}")
-        if tol < 0:
-            raise ValueError(f"tol must be >= 0, got {tol}")
-        if not math.isfinite(pseudocount) or pseudocount < 0:
-            raise ValueError(f"pseudocount must be finite and >= 0, got {pseudocount}")
+        check_int("iters", iters, 0)
+        check_float("tol", tol, low=0.0)
+        check_float("pseudocount", pseudocount, low=0.0)
         with torch.no_grad():
-            costs = mode_costs.detach().to(self.transition_logits)  # module dtype/device
+            costs = float_data("mode_costs", mode_costs, finite=False)[0].detach()
+            costs = costs.to(self.transition_logits)  # module dtype/device
             costs = costs.reshape(-1, *costs.shape[-2:])  # (N, L, S)
-            costs, shift = _centred_costs(costs, self.n_modes, 2, "(N, L, S)")
+            costs, shift, _ = _centred_costs(costs, self.n_modes, 2, "(N, L, S)", self._dtype)
             offset = shift.sum()
             log_tiny = _log_tiny(costs.dtype)
             log_T = self.log_transition().clamp_min(log_tiny)
@@ -659,4 +699,43 @@ class ModeBeliefFilter(nn.Module):
             iterations=n_updates,
             converged=converged,
             transition=log_T.exp(),
+        )
+
+    # ---- state dict -------------------------------------------------------------------------
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Validate the entries of a state dict this filter will load (see ``load_state_dict``).
+
+        Raises:
+            TypeError: If an entry is not a floating tensor.
+            ValueError: If ``transition_logits`` is not a finite ``(S, S)`` matrix or
+                ``prior_logits`` is not ``(S,)`` log-probabilities (finite or ``-inf``, one
+                finite); the message names the key.
+        """
+        s = self.n_modes
+        check_loaded_tensor(state_dict, prefix + "transition_logits", shape=(s, s))
+        prior = check_loaded_tensor(state_dict, prefix + "prior_logits", shape=(s,), finite=False)
+        if prior is not None and (
+            bool(torch.isnan(prior).any())
+            or bool((prior == math.inf).any())
+            or not bool(torch.isfinite(prior).any())
+        ):
+            raise ValueError(
+                f"state_dict[{prefix + 'prior_logits'!r}] must hold log-probabilities (finite or "
+                "-inf, at least one finite)"
+            )
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        if validating():
+            self._check_state(state_dict, prefix)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )

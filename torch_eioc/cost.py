@@ -21,13 +21,25 @@ features of eq. (15).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from torch_eioc._validation import check_finite, check_last_dim, check_tensor
+from torch_eioc._validation import (
+    ValidatedModule,
+    check_finite,
+    check_float,
+    check_last_dim,
+    check_loaded_tensor,
+    check_overflow,
+    check_tensor,
+    float_data,
+    result_dtype,
+    validating,
+)
 
 __all__ = [
     "QuadraticCostToGo",
@@ -70,22 +82,31 @@ def weighted_moments(
     sparse ``weight`` (e.g. the one-hot leaf memberships of a forest) costs ``O(nnz · D²)``.
 
     Args:
-        x: Data of shape ``(N, D)``.
-        weight: Non-negative weights of shape ``(N, K)``, dense or sparse COO/CSR.
+        x: Data of shape ``(N, D)``, finite (integers are promoted to the default dtype).
+        weight: Non-negative, finite weights of shape ``(N, K)``, dense or sparse COO/CSR.
 
     Returns:
-        ``(total, mean, cov)`` of shapes ``(K,)``, ``(K, D)`` and ``(K, D, D)``. Columns with zero
-        total weight give a zero mean and covariance.
+        ``(total, mean, cov)`` of shapes ``(K,)``, ``(K, D)`` and ``(K, D, D)``, in the promoted
+        floating dtype of ``x`` and ``weight``. Columns with zero total weight give a zero mean
+        and covariance.
 
     Raises:
-        ValueError: If shapes disagree or a weight is negative.
+        TypeError: If an argument is not a real tensor.
+        ValueError: If shapes disagree or a weight is negative or an entry is not finite.
     """
-    check_tensor("x", x)
+    x, out_dtype = float_data("x", x)
     check_tensor("weight", weight)
+    if weight.is_complex():
+        raise TypeError(f"weight must be a real tensor, got dtype {weight.dtype}")
     if x.dim() != 2 or weight.dim() != 2 or weight.shape[0] != x.shape[0]:
         raise ValueError(
             f"x must be (N, D) and weight (N, K), got {tuple(x.shape)} and {tuple(weight.shape)}"
         )
+    if weight.layout == torch.strided:
+        weight, w_dtype = float_data("weight", weight, out_dtype)
+        out_dtype = result_dtype(out_dtype, w_dtype)
+        weight = weight.to(out_dtype)
+    x = x.to(out_dtype)
     dim = x.shape[1]
     # Sufficient statistics [1, x, vec(x xᵀ)] of the data centred on its mean (which keeps the
     # one-pass covariance accurate far from the origin); one (K, N) @ (N, 1 + D + D²) product.
@@ -105,8 +126,10 @@ def weighted_moments(
             else weight.to_sparse(layout=torch.sparse_coo)
         )
         coo = coo.coalesce()
+        check_finite("weight", coo.values())
         if bool((coo.values() < 0).any()):
             raise ValueError("weight must be non-negative")
+        coo = coo.to(out_dtype)
         sums = torch.sparse.mm(coo.t(), stats)  # (K, 1 + D + D²), dense
     total = sums[:, 0]  # (K,)
     safe = torch.where(total > 0, total, torch.ones_like(total))
@@ -181,7 +204,12 @@ def quadratic_form_weights(
 
 
 def apply_quadratic_form(
-    x: torch.Tensor, centre: torch.Tensor, weights: torch.Tensor, bias: torch.Tensor
+    x: torch.Tensor,
+    centre: torch.Tensor,
+    weights: torch.Tensor,
+    bias: torch.Tensor,
+    *,
+    dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
     """Evaluate the expanded quadratic forms of :func:`quadratic_form_weights` at ``x``.
 
@@ -190,18 +218,44 @@ def apply_quadratic_form(
         centre: ``(D,)`` expansion point.
         weights: ``(K, D² + D)`` weights.
         bias: ``(K,)`` constants.
+        dtype: Dtype of the result; ``None``: that of ``x``.
 
     Returns:
-        Values of shape ``(N, K)`` in the dtype of ``x``.
+        Values of shape ``(N, K)`` in ``dtype``.
     """
     dim = x.shape[-1]
     xc = (x - centre).to(weights.dtype)  # (N, D)
     outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)  # (N, D²)
     feats = torch.cat([outer, xc], dim=-1)  # (N, D² + D)
-    return torch.addmm(bias, feats, weights.T).to(x.dtype)  # (N, K)
+    return torch.addmm(bias, feats, weights.T).to(x.dtype if dtype is None else dtype)  # (N, K)
 
 
-class QuadraticCostToGo(nn.Module):
+def _check_index(name: str, index: object, n_comp: int) -> int:
+    """Validate a ``(K,)`` mode or member index; return the number of groups (``max + 1``)."""
+    check_tensor(name, index)
+    assert isinstance(index, torch.Tensor)
+    if index.is_floating_point() or index.is_complex() or index.dtype == torch.bool:
+        raise TypeError(f"{name} must be an integer tensor, got dtype {index.dtype}")
+    if index.shape != (n_comp,):
+        raise ValueError(f"{name} must have shape (K,) = ({n_comp},), got {tuple(index.shape)}")
+    if n_comp == 0:
+        return 0
+    if bool((index < 0).any()):
+        raise ValueError(f"{name} must hold non-negative integers, got minimum {int(index.min())}")
+    count = int(index.max()) + 1
+    if count > n_comp:
+        raise ValueError(
+            f"{name} values must be contiguous from 0 (at most K - 1 = {n_comp - 1}), "
+            f"got maximum {count - 1}"
+        )
+    present = torch.bincount(index.long(), minlength=count) > 0
+    if not bool(present.all()):
+        missing = (~present).nonzero().flatten().tolist()
+        raise ValueError(f"{name} values must be contiguous from 0; missing {missing}")
+    return count
+
+
+class QuadraticCostToGo(ValidatedModule):
     """``K`` batched local quadratic cost-to-go models (eq. 5), normalised as Gaussian densities.
 
     Each component carries a mean ``μ_k``, a covariance ``S_k = Λ_k⁻¹`` (stored as a raw Cholesky
@@ -256,8 +310,10 @@ class QuadraticCostToGo(nn.Module):
                 ``scale_floor``, or an index tensor whose length is not ``K``.
         """
         super().__init__()
-        check_tensor("mean", mean)
-        check_tensor("scale_tril", scale_tril)
+        mean, mean_dtype = float_data("mean", mean, finite=False)
+        scale_tril, tril_dtype = float_data("scale_tril", scale_tril, finite=False)
+        dtype = result_dtype(mean_dtype, tril_dtype)
+        mean, scale_tril = mean.to(dtype), scale_tril.to(dtype)
         if mean.dim() != 2:
             raise ValueError(f"mean must have shape (K, D), got {tuple(mean.shape)}")
         n_comp, dim = mean.shape
@@ -268,9 +324,7 @@ class QuadraticCostToGo(nn.Module):
             )
         check_finite("mean", mean)
         check_finite("scale_tril", scale_tril)
-        if not scale_floor > 0:
-            raise ValueError(f"scale_floor must be positive, got {scale_floor}")
-        self.scale_floor = float(scale_floor)
+        self.scale_floor = check_float("scale_floor", scale_floor, low=0, low_open=True)
         self.blocks = None if blocks is None else tuple(int(b) for b in blocks)
         mask = torch.tril(_block_mask(dim, blocks, mean.device))
         self.register_buffer("tril_mask", mask)
@@ -288,13 +342,20 @@ class QuadraticCostToGo(nn.Module):
 
         if log_weights is None:
             log_weights = torch.zeros(n_comp, dtype=mean.dtype, device=mean.device)
-        check_tensor("log_weights", log_weights)
+        log_weights = float_data("log_weights", log_weights, mean.dtype, finite=False)[0]
         if log_weights.shape != (n_comp,):
             raise ValueError(
                 f"log_weights must have shape (K,) = ({n_comp},), got {tuple(log_weights.shape)}"
             )
-        if bool(torch.isnan(log_weights).any()) or not bool(torch.isfinite(log_weights).any()):
-            raise ValueError("log_weights must be free of NaN with at least one finite entry")
+        if (
+            bool(torch.isnan(log_weights).any())
+            or bool((log_weights == math.inf).any())
+            or not bool(torch.isfinite(log_weights).any())
+        ):
+            raise ValueError(
+                "log_weights must be finite or -inf (a zero weight), with at least one finite "
+                "entry"
+            )
         self.weight_logits = nn.Parameter(log_weights.detach().clone().to(mean.dtype))
 
         self._form_key: object = None
@@ -307,16 +368,7 @@ class QuadraticCostToGo(nn.Module):
     ) -> int:
         if index is None:
             index = torch.zeros(n_comp, dtype=torch.long, device=device)
-        check_tensor(name, index)
-        if index.shape != (n_comp,):
-            raise ValueError(f"{name} must have shape (K,) = ({n_comp},), got {tuple(index.shape)}")
-        if index.dtype not in (torch.int32, torch.int64) or bool((index < 0).any()):
-            raise ValueError(f"{name} must hold non-negative integers, got {index.dtype}")
-        count = int(index.max()) + 1
-        present = torch.bincount(index.long(), minlength=count) > 0
-        if not bool(present.all()):
-            missing = (~present).nonzero().flatten().tolist()
-            raise ValueError(f"{name} values must be contiguous from 0; missing {missing}")
+        count = _check_index(name, index, n_comp)
         self.register_buffer(name, index.detach().clone().long().to(device))
         return count
 
@@ -357,15 +409,16 @@ class QuadraticCostToGo(nn.Module):
             ValueError: If a regularised covariance is not positive definite, ``reg`` is
                 negative, or the weights are negative or do not sum to a positive value.
         """
-        check_tensor("cov", cov)
-        check_tensor("mean", mean)
+        mean, mean_dtype = float_data("mean", mean)
+        cov, cov_dtype = float_data("cov", cov, finite=False)
+        dtype = result_dtype(mean_dtype, cov_dtype)
+        mean, cov = mean.to(dtype), cov.to(dtype)
         if mean.dim() != 2 or cov.shape != (*mean.shape, mean.shape[-1]):
             raise ValueError(
                 f"mean must be (K, D) and cov (K, D, D), got {tuple(mean.shape)} and "
                 f"{tuple(cov.shape)}"
             )
-        if not reg >= 0:
-            raise ValueError(f"reg must be non-negative, got {reg}")
+        reg = check_float("reg", reg, low=0)
         check_finite("cov", cov)
         dim = mean.shape[-1]
         mask = _block_mask(dim, blocks, mean.device)
@@ -379,7 +432,7 @@ class QuadraticCostToGo(nn.Module):
             )
         log_weights = None
         if weights is not None:
-            check_tensor("weights", weights)
+            weights = float_data("weights", weights, dtype)[0]
             if weights.shape != mean.shape[:1]:
                 raise ValueError(
                     f"weights must have shape (K,) = ({mean.shape[0]},), got {tuple(weights.shape)}"
@@ -437,26 +490,43 @@ class QuadraticCostToGo(nn.Module):
         return diag.log().sum(-1) + 0.5 * self.dim * _LOG_2PI
 
     # ------------------------------------------------------------------ evaluation
-    def _flat(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
-        check_tensor(name, x)
-        check_last_dim(name, x, self.dim)
-        return x.reshape(-1, self.dim)
+    def _input(self, x: object, name: str = "x") -> tuple[torch.Tensor, torch.dtype]:
+        """Apply the dtype rule to states ``(..., D)``: (``x`` in the module dtype, result dtype)."""
+        value, out = float_data(name, x, self.mean.dtype)
+        check_last_dim(name, value, self.dim)
+        return value, out
+
+    def _wide_costs(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
+        """``J_k(x)`` ``(..., K)`` in float64 (or wider) for validated ``x`` in the module dtype.
+
+        Raises:
+            ValueError: If a cost overflows even float64 (``x`` astronomically far away).
+        """
+        form = self._cost_form()
+        costs = apply_quadratic_form(x.reshape(-1, self.dim), *form, dtype=form[1].dtype)
+        check_overflow(name, costs, self.n_components)
+        return costs.reshape(*x.shape[:-1], self.n_components)  # (..., K)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Per-component cost-to-go ``J_k(x)`` (eq. 5, normalised).
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)``; a floating ``x`` gives costs in its dtype,
+                an integer one is promoted to the module's dtype (the package's dtype rule).
 
         Returns:
             Costs of shape ``(..., K)``.
 
         Raises:
-            ValueError: If the last dimension of ``x`` is not ``D``.
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If the last dimension of ``x`` is not ``D``, ``x`` is not finite, or a
+                cost overflows the result dtype (``x`` too far from a component for it).
         """
-        flat = self._flat(x)  # (N, D)
-        costs = apply_quadratic_form(flat, *self._cost_form())
-        return costs.reshape(*x.shape[:-1], self.n_components)  # (..., K)
+        xs, out = self._input(x)
+        flat = xs.reshape(-1, self.dim)  # (N, D)
+        costs = apply_quadratic_form(flat, *self._cost_form(), dtype=out)
+        check_overflow("x", costs, self.n_components)
+        return costs.reshape(*xs.shape[:-1], self.n_components)  # (..., K)
 
     def _cost_form(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Weights of ``J_k`` as an expanded quadratic form, cached while the parameters are fixed.
@@ -483,16 +553,93 @@ class QuadraticCostToGo(nn.Module):
         """Closed-form gradient ``∇J_k(x) = Λ_k (x - μ_k)`` of every component.
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)`` (dtype rule as in :meth:`forward`).
 
         Returns:
             Gradients of shape ``(..., K, D)``.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` is not ``(..., D)`` or not finite, or a gradient overflows.
         """
-        flat = self._flat(x)
+        xs, out = self._input(x)
+        g = self._grad(xs).to(out)
+        check_overflow("x", g, self.n_components * self.dim)
+        return g
+
+    def _grad(self, x: torch.Tensor) -> torch.Tensor:
+        """``Λ_k (x - μ_k)`` ``(..., K, D)`` for validated ``x`` in the module dtype."""
+        flat = x.reshape(-1, self.dim)
         chol = self.scale_tril()
         diff = flat.T.unsqueeze(0) - self.mean.unsqueeze(-1)  # (K, D, N)
         g = torch.cholesky_solve(diff, chol)  # (K, D, N)
         return g.permute(2, 0, 1).reshape(*x.shape[:-1], self.n_components, self.dim)
+
+    # ------------------------------------------------------------------ state dict
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Validate the entries of a state dict this module will load (see ``load_state_dict``).
+
+        Raises:
+            TypeError: If an entry is not a tensor of the right kind.
+            ValueError: If an entry has the wrong shape, is not finite (``weight_logits`` may
+                hold ``-inf``), gives a covariance that is not positive definite, or an index
+                is out of range or not contiguous from 0 (the message names the key).
+        """
+        k, d = self.n_components, self.dim
+        check_loaded_tensor(state_dict, prefix + "mean", shape=(k, d))
+        raw = check_loaded_tensor(state_dict, prefix + "raw_scale_tril", shape=(k, d, d))
+        logits = check_loaded_tensor(
+            state_dict, prefix + "weight_logits", shape=(k,), finite=False
+        )
+        if logits is not None and (
+            bool(torch.isnan(logits).any())
+            or bool((logits == math.inf).any())
+            or not bool(torch.isfinite(logits).any())
+        ):
+            raise ValueError(
+                f"state_dict[{prefix + 'weight_logits'!r}] must be finite or -inf, with at "
+                "least one finite entry"
+            )
+        for name in ("mode_index", "member_index"):
+            index = check_loaded_tensor(state_dict, prefix + name, kind="int")
+            if index is not None:
+                _check_index(f"state_dict[{prefix + name!r}]", index, k)
+        mask = check_loaded_tensor(state_dict, prefix + "tril_mask", shape=(d, d), kind="bool")
+        if mask is not None and not torch.equal(mask.cpu(), self.tril_mask.cpu()):
+            raise ValueError(
+                f"state_dict[{prefix + 'tril_mask'!r}] differs from this module's block "
+                f"structure (blocks={self.blocks})"
+            )
+        if raw is not None:
+            diag = F.softplus(torch.diagonal(raw.detach(), dim1=-2, dim2=-1)) + self.scale_floor
+            strict = torch.tril(raw.detach(), -1) * self.tril_mask.to(raw.device)
+            chol = strict + torch.diag_embed(diag)
+            cov = chol @ chol.transpose(-1, -2)
+            info = torch.linalg.cholesky_ex(cov)[1] if bool(torch.isfinite(cov).all()) else None
+            if info is None or bool((info > 0).any()):
+                raise ValueError(
+                    f"state_dict[{prefix + 'raw_scale_tril'!r}] must give finite, positive-"
+                    "definite covariances"
+                )
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        # Validate before copying, then recompute the sizes derived from the index buffers.
+        if validating():
+            self._check_state(state_dict, prefix)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+        self.n_modes = int(self.mode_index.max()) + 1 if self.n_components else 0
+        self.n_members = int(self.member_index.max()) + 1 if self.n_components else 0
 
     def extra_repr(self) -> str:
         """Summary shown by ``print(module)``."""

@@ -25,12 +25,25 @@ With the ensemble ``J* = -log Σ_k w_k e^{-J_k}`` eq. (3) becomes a mixture of e
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import torch
 from torch import nn
 
-from torch_eioc._validation import check_finite, check_last_dim, check_tensor, segment_logsumexp
+from torch_eioc._validation import (
+    ValidatedModule,
+    check_choice,
+    check_finite,
+    check_float,
+    check_last_dim,
+    check_loaded_tensor,
+    check_tensor,
+    float_data,
+    result_dtype,
+    segment_logsumexp,
+    validating,
+)
 from torch_eioc.cost import QuadraticCostToGo, mahalanobis
 from torch_eioc.ensemble import CostToGoEnsemble
 
@@ -60,7 +73,7 @@ def _check_pd(name: str, matrix: torch.Tensor) -> torch.Tensor:
     return chol
 
 
-class PassiveDynamics(nn.Module):
+class PassiveDynamics(ValidatedModule):
     """Control-affine stochastic dynamics ``x' = f(x) + B u + N(0, Σ0)`` of eq. (1).
 
     Attributes:
@@ -104,8 +117,14 @@ class PassiveDynamics(nn.Module):
         super().__init__()
         if not callable(f):
             raise TypeError(f"f must be callable, got {type(f).__name__}")
-        check_tensor("B", B)
-        check_tensor("R", R)
+        B, b_dtype = float_data("B", B)
+        R, r_dtype = float_data("R", R)
+        dtype = result_dtype(b_dtype, r_dtype)
+        if noise_cov is not None:
+            noise_cov, n_dtype = float_data("noise_cov", noise_cov)
+            dtype = result_dtype(dtype, n_dtype)
+            noise_cov = noise_cov.to(dtype)
+        B, R = B.to(dtype), R.to(dtype)
         if B.dim() != 2:
             raise ValueError(f"B must have shape (D, Du), got {tuple(B.shape)}")
         dim, n_u = B.shape
@@ -123,9 +142,9 @@ class PassiveDynamics(nn.Module):
         control_cov = B @ torch.cholesky_solve(B.T, r_chol)  # (D, D)
         control_cov = 0.5 * (control_cov + control_cov.T)
         self.register_buffer("control_cov", control_cov)
+        sigma2 = check_float("sigma2", sigma2, low=0, low_open=True)
+        floor = check_float("floor", floor, low=0, low_open=True)
         if noise_cov is None:
-            if not sigma2 > 0 or not floor > 0:
-                raise ValueError(f"sigma2 and floor must be positive, got {sigma2} and {floor}")
             noise_cov = sigma2 * control_cov + floor * torch.eye(
                 dim, dtype=B.dtype, device=B.device
             )
@@ -152,50 +171,130 @@ class PassiveDynamics(nn.Module):
         """Control dimension ``Du``."""
         return int(self.B.shape[1])
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the buffers (the module's dtype)."""
+        return self.B.dtype
+
+    def _states(self, name: str, x: object) -> tuple[torch.Tensor, torch.dtype]:
+        value, out = float_data(name, x, self.dtype)
+        check_last_dim(name, value, self.state_dim)
+        return value, out
+
+    def _f_of(self, x: torch.Tensor) -> torch.Tensor:
+        """``f(x)`` for validated states in the module dtype; checks what ``f`` returns."""
+        fn = self.f_module if self.f_module is not None else self._f
+        assert fn is not None
+        out = fn(x)
+        if not isinstance(out, torch.Tensor) or out.shape != x.shape:
+            got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ValueError(f"f must map (..., D) to (..., D), got {got} for {tuple(x.shape)}")
+        bad = ~torch.isfinite(out)
+        if bool(bad.any()):
+            index = tuple(int(i) for i in bad.nonzero()[0])
+            raise ValueError(
+                f"the dynamics' f returned a non-finite value ({out[index].item()}) at index "
+                f"{index} for finite states; check f (e.g. its parameters) or the states' range"
+            )
+        return out.to(self.dtype)
+
     def passive(self, x: torch.Tensor) -> torch.Tensor:
         """Passive (uncontrolled, noise-free) next state ``f(x)``.
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)``; the result has ``x``'s floating dtype (an
+                integer ``x`` is promoted to the module's dtype), ``f`` runs in the module's.
 
         Returns:
             Next states of shape ``(..., D)``.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` is not ``(..., D)`` or not finite, or ``f`` returns a tensor of
+                another shape or non-finite values.
         """
-        check_last_dim("x", x, self.state_dim)
-        fn = self.f_module if self.f_module is not None else self._f
-        assert fn is not None
-        out = fn(x)
-        if out.shape != x.shape:
-            raise ValueError(
-                f"f must map (..., D) to (..., D), got {tuple(out.shape)} for {tuple(x.shape)}"
-            )
-        return out
+        value, out = self._states("x", x)
+        return self._f_of(value).to(out)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Noise-free controlled step ``f(x) + B u`` of eq. (1).
 
         Args:
-            x: States of shape ``(..., D)``.
-            u: Controls of shape ``(..., Du)``.
+            x: Finite states of shape ``(..., D)``.
+            u: Finite controls of shape ``(..., Du)``.
 
         Returns:
-            Next states of shape ``(..., D)``.
+            Next states of shape ``(..., D)`` in the promoted dtype of ``x`` and ``u``.
+
+        Raises:
+            TypeError: If an argument is not a real tensor.
+            ValueError: If a shape is wrong or an entry is not finite (see :meth:`passive`).
         """
-        check_last_dim("u", u, self.control_dim)
-        return self.passive(x) + u @ self.B.T
+        value, out = self._states("x", x)
+        u_value, u_out = float_data("u", u, self.dtype)
+        check_last_dim("u", u_value, self.control_dim)
+        nxt = self._f_of(value) + u_value @ self.B.T
+        return nxt.to(result_dtype(out, u_out))
 
     def passive_log_prob(self, x: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
         """``log P0(x'|x) = log N(x'; f(x), Σ0)``.
 
         Args:
-            x: States of shape ``(..., D)``.
-            x_next: Next states of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)``.
+            x_next: Finite next states of shape ``(..., D)``.
 
         Returns:
-            Log-densities of shape ``(...)``.
+            Log-densities of shape ``(...)`` in the promoted dtype of ``x`` and ``x_next``.
+
+        Raises:
+            TypeError: If an argument is not a real tensor.
+            ValueError: If a shape is wrong or an entry is not finite (see :meth:`passive`).
         """
-        check_last_dim("x_next", x_next, self.state_dim)
-        return _gaussian_log_prob(x_next - self.passive(x), self.noise_scale_tril)
+        value, out = self._states("x", x)
+        nxt, out_next = self._states("x_next", x_next)
+        log_p = _gaussian_log_prob(nxt - self._f_of(value), self.noise_scale_tril)
+        return log_p.to(result_dtype(out, out_next))
+
+    # ------------------------------------------------------------------ state dict
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Validate the entries of a state dict these dynamics will load.
+
+        Raises:
+            TypeError: If an entry is not a floating tensor.
+            ValueError: If an entry has the wrong shape or is not finite, or ``R`` or
+                ``noise_cov`` is not symmetric positive definite (the message names the key).
+        """
+        d, du = self.state_dim, self.control_dim
+        shapes = {"B": (d, du), "R": (du, du), "noise_cov": (d, d)}
+        shapes.update({"noise_scale_tril": (d, d), "control_cov": (d, d)})
+        for name, shape in shapes.items():
+            value = check_loaded_tensor(state_dict, prefix + name, shape=shape)
+            if value is not None and name in ("R", "noise_cov"):
+                _check_pd(f"state_dict[{prefix + name!r}]", value.detach())
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        # Validate, load, then recompute the derived buffers (Cholesky factor of Σ0, B R⁻¹ Bᵀ).
+        if validating():
+            self._check_state(state_dict, prefix)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+        with torch.no_grad():
+            chol, info = torch.linalg.cholesky_ex(self.noise_cov)
+            r_chol, r_info = torch.linalg.cholesky_ex(self.R)
+            if not bool((info > 0).any()) and not bool((r_info > 0).any()):
+                control_cov = self.B @ torch.cholesky_solve(self.B.T, r_chol)
+                self.noise_scale_tril.copy_(chol)
+                self.control_cov.copy_(0.5 * (control_cov + control_cov.T))
 
     def extra_repr(self) -> str:
         """Summary shown by ``print(module)``."""
@@ -233,19 +332,34 @@ class LinearDynamics(PassiveDynamics):
         Raises:
             ValueError: On wrong shapes (and everything :class:`PassiveDynamics` checks).
         """
-        check_tensor("A", A)
-        check_tensor("B", B)
+        A = float_data("A", A)[0]
+        B = float_data("B", B)[0]
         dim = B.shape[0] if B.dim() == 2 else -1
         if A.shape != (dim, dim):
             raise ValueError(f"A must have shape (D, D) = {(dim, dim)}, got {tuple(A.shape)}")
-        super().__init__(self._linear, B, R, noise_cov=noise_cov, sigma2=sigma2, floor=floor)
+        super().__init__(
+            self._linear, B.to(result_dtype(A.dtype, B.dtype)), R, noise_cov=noise_cov,
+            sigma2=sigma2, floor=floor,
+        )  # fmt: skip
         if c is None:
             c = torch.zeros(dim, dtype=A.dtype, device=A.device)
-        check_tensor("c", c)
+        c = float_data("c", c)[0]
         if c.shape != (dim,):
             raise ValueError(f"c must have shape (D,) = ({dim},), got {tuple(c.shape)}")
-        self.register_buffer("A", A.detach().clone())
-        self.register_buffer("c", c.detach().clone())
+        self.register_buffer("A", A.detach().clone().to(self.dtype))
+        self.register_buffer("c", c.detach().clone().to(self.dtype))
+
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Validate ``A`` ``(D, D)`` and ``c`` ``(D,)`` (finite), then the base buffers.
+
+        Raises:
+            TypeError: If an entry is not a floating tensor.
+            ValueError: If an entry has the wrong shape or is not finite.
+        """
+        d = self.state_dim
+        check_loaded_tensor(state_dict, prefix + "A", shape=(d, d))
+        check_loaded_tensor(state_dict, prefix + "c", shape=(d,))
+        super()._check_state(state_dict, prefix)
 
     def _linear(self, x: torch.Tensor) -> torch.Tensor:
         return x @ self.A.T + self.c
@@ -271,19 +385,31 @@ def _components(cost: QuadraticCostToGo | CostToGoEnsemble) -> QuadraticCostToGo
     )
 
 
-def _check_pair(
-    comps: QuadraticCostToGo, dynamics: PassiveDynamics, x: torch.Tensor, x_next: torch.Tensor
-) -> None:
+def _check_dynamics(comps: QuadraticCostToGo, dynamics: object) -> PassiveDynamics:
     if not isinstance(dynamics, PassiveDynamics):
         raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
     if dynamics.state_dim != comps.dim:
         raise ValueError(
             f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension ({comps.dim})"
         )
-    check_tensor("x", x)
-    check_tensor("x_next", x_next)
-    check_last_dim("x", x, comps.dim)
-    check_last_dim("x_next", x_next, comps.dim)
+    if dynamics.dtype != comps.mean.dtype:
+        raise TypeError(
+            f"dynamics must have the cost's dtype {comps.mean.dtype}, got {dynamics.dtype}; "
+            "convert one of them with .to(dtype)"
+        )
+    return dynamics
+
+
+def _check_pair(
+    comps: QuadraticCostToGo, dynamics: object, x: object, x_next: object | None
+) -> tuple[PassiveDynamics, torch.Tensor, torch.Tensor | None, torch.dtype]:
+    """Validated dynamics, ``x`` and ``x_next`` in the cost's dtype, and the result dtype."""
+    dyn = _check_dynamics(comps, dynamics)
+    value, out = comps._input(x, "x")
+    if x_next is None:
+        return dyn, value, None, out
+    nxt, out_next = comps._input(x_next, "x_next")
+    return dyn, value, nxt, result_dtype(out, out_next)
 
 
 def log_partition(
@@ -300,11 +426,22 @@ def log_partition(
         x: States of shape ``(..., D)``.
 
     Returns:
-        Log-partition values of shape ``(..., K)``.
+        Log-partition values of shape ``(..., K)`` in ``x``'s floating dtype.
+
+    Raises:
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
+        ValueError: On mismatched dimensions or non-finite states.
     """
     comps = _components(cost)
-    _check_pair(comps, dynamics, x, x)
-    f = dynamics.passive(x).reshape(-1, comps.dim)  # (N, D)
+    dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
+    return _log_partition(comps, dyn, xs).to(out)
+
+
+def _log_partition(
+    comps: QuadraticCostToGo, dynamics: PassiveDynamics, x: torch.Tensor
+) -> torch.Tensor:
+    """:func:`log_partition` for validated ``x`` in the cost's dtype."""
+    f = dynamics._f_of(x).reshape(-1, comps.dim)  # (N, D)
     total = dynamics.noise_cov + comps.covariance()  # (K, D, D)
     chol = torch.linalg.cholesky(total)  # (K, D, D)
     half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
@@ -365,16 +502,20 @@ def transition_log_likelihood(
             ``(..., S)`` with weights renormalised within the group.
 
     Returns:
-        Log-likelihoods of the shape given by ``reduction``.
+        Log-likelihoods of the shape given by ``reduction``, in the promoted floating dtype of
+        ``x`` and ``x_next``.
 
     Raises:
-        ValueError: On mismatched dimensions or an unknown ``reduction``.
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
+        ValueError: On mismatched dimensions, non-finite states or an unknown ``reduction``.
     """
     comps = _components(cost)
-    _check_pair(comps, dynamics, x, x_next)
-    log_p0 = dynamics.passive_log_prob(x, x_next).unsqueeze(-1)  # (..., 1)
-    numerator = log_p0 - comps.forward(x_next)  # (..., K)
-    return _reduce(comps, numerator, log_partition(comps, dynamics, x), reduction)
+    check_choice("reduction", reduction, _REDUCTIONS)
+    dyn, xs, nxt, out = _check_pair(comps, dynamics, x, x_next)
+    assert nxt is not None
+    log_p0 = _gaussian_log_prob(nxt - dyn._f_of(xs), dyn.noise_scale_tril).unsqueeze(-1)
+    numerator = log_p0 - comps.forward(nxt)  # (..., K)
+    return _reduce(comps, numerator, _log_partition(comps, dyn, xs), reduction).to(out)
 
 
 def transition_moments(
@@ -391,18 +532,22 @@ def transition_moments(
         x: States of shape ``(..., D)``.
 
     Returns:
-        ``(y, Z)`` of shapes ``(..., K, D)`` and ``(K, D, D)``.
+        ``(y, Z)`` of shapes ``(..., K, D)`` and ``(K, D, D)``, in ``x``'s floating dtype.
+
+    Raises:
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
+        ValueError: On mismatched dimensions or non-finite states.
     """
     comps = _components(cost)
-    _check_pair(comps, dynamics, x, x)
-    sigma0 = dynamics.noise_cov  # (D, D)
+    dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
+    sigma0 = dyn.noise_cov  # (D, D)
     chol = torch.linalg.cholesky(sigma0 + comps.covariance())  # (K, D, D)
-    f = dynamics.passive(x)  # (..., D)
+    f = dyn._f_of(xs)  # (..., D)
     diff = comps.mean - f.unsqueeze(-2)  # (..., K, D)
     gain_t = torch.cholesky_solve(sigma0.expand_as(chol), chol)  # (K, D, D) = (Σ0+S)⁻¹ Σ0
     y = f.unsqueeze(-2) + (diff.unsqueeze(-2) @ gain_t).squeeze(-2)  # (..., K, D)
     z = sigma0 - sigma0 @ gain_t  # (K, D, D)
-    return y, 0.5 * (z + z.transpose(-1, -2))
+    return y.to(out), (0.5 * (z + z.transpose(-1, -2))).to(out)
 
 
 def maxent_log_likelihood(
@@ -416,12 +561,16 @@ def maxent_log_likelihood(
         reduction: As in :func:`transition_log_likelihood`; ``"global"`` gives ``-J*(x')``.
 
     Returns:
-        Log-likelihoods of the shape given by ``reduction``.
+        Log-likelihoods of the shape given by ``reduction``, in ``x_next``'s floating dtype.
+
+    Raises:
+        TypeError: If an argument has the wrong type.
+        ValueError: On a wrong shape, non-finite states or an unknown ``reduction``.
     """
     comps = _components(cost)
-    check_tensor("x_next", x_next)
-    check_last_dim("x_next", x_next, comps.dim)
-    return _reduce(comps, -comps.forward(x_next), None, reduction)
+    check_choice("reduction", reduction, _REDUCTIONS)
+    nxt, out = comps._input(x_next, "x_next")
+    return _reduce(comps, -comps.forward(nxt), None, reduction).to(out)
 
 
 def maxent_lower_bound(
@@ -442,12 +591,19 @@ def maxent_lower_bound(
         x_next: Next states of shape ``(..., D)``.
 
     Returns:
-        Lower bounds of shape ``(..., K)``.
+        Lower bounds of shape ``(..., K)``, in the promoted floating dtype of ``x`` and
+        ``x_next``.
+
+    Raises:
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
+        ValueError: On mismatched dimensions or non-finite states.
     """
     comps = _components(cost)
-    _check_pair(comps, dynamics, x, x_next)
-    diff = x_next - dynamics.passive(x)
+    dyn, xs, nxt, out = _check_pair(comps, dynamics, x, x_next)
+    assert nxt is not None
+    diff = nxt - dyn._f_of(xs)
     white: torch.Tensor = torch.linalg.solve_triangular(
-        dynamics.noise_scale_tril, diff.unsqueeze(-1), upper=False
+        dyn.noise_scale_tril, diff.unsqueeze(-1), upper=False
     ).squeeze(-1)
-    return -comps.forward(x_next) - 0.5 * white.square().sum(-1, keepdim=True)
+    bound = -comps.forward(nxt) - 0.5 * white.square().sum(-1, keepdim=True)
+    return bound.to(out)

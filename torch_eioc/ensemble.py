@@ -13,9 +13,8 @@ with weights renormalised within the mode.
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from torch_eioc._validation import logsumexp, segment_logsumexp
+from torch_eioc._validation import ValidatedModule, check_overflow, logsumexp, segment_logsumexp
 from torch_eioc.cost import QuadraticCostToGo
 
 __all__ = ["CostToGoEnsemble"]
@@ -23,7 +22,7 @@ __all__ = ["CostToGoEnsemble"]
 _WITHIN = ("global", "member", "mode")
 
 
-class CostToGoEnsemble(nn.Module):
+class CostToGoEnsemble(ValidatedModule):
     """Ensemble of local quadratic cost-to-go functions aggregated by eq. (10).
 
     Attributes:
@@ -92,36 +91,63 @@ class CostToGoEnsemble(nn.Module):
         return log_w - norm[index]
 
     # ------------------------------------------------------------------ evaluation
+    def _logits(self, x: object, within: str) -> tuple[torch.Tensor, torch.dtype]:
+        """``log w_k - J_k(x)`` ``(..., K)`` in float64 (or wider) and the result dtype.
+
+        Computing the aggregation in float64 keeps log-sum-exps and responsibilities exact
+        where single component costs overflow float32 (states far from some components).
+        """
+        xs, out = self.components._input(x)
+        costs = self.components._wide_costs(xs)  # (..., K)
+        return self.log_weights(within).to(costs.dtype) - costs, out
+
     def component_costs(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-component costs ``J_k(x)`` of shape ``(..., K)`` for states ``x`` ``(..., D)``."""
+        """Per-component costs ``J_k(x)`` of shape ``(..., K)`` for states ``x`` ``(..., D)``.
+
+        Same as ``components(x)``; see :meth:`cost` for the dtype rule and the errors.
+        """
         return self.components.forward(x)
 
     def group_costs(self, x: torch.Tensor, within: str) -> torch.Tensor:
         """Aggregated cost of every group: ``-log Σ_{k ∈ g} (w_k / W_g) e^{-J_k(x)}``.
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)``.
             within: ``"global"`` (shape ``(..., 1)``), ``"member"`` (``(..., M)``) or
                 ``"mode"`` (``(..., S)``).
 
         Returns:
-            Costs of shape ``(..., G)``.
+            Costs of shape ``(..., G)`` (dtype rule as in :meth:`cost`).
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` is not ``(..., D)`` or not finite, ``within`` is unknown, or
+                a cost overflows the result dtype.
         """
         index, n_groups = self._groups(within)
-        logits = self.log_weights(within) - self.component_costs(x)  # (..., K)
-        return -segment_logsumexp(logits, index, n_groups)
+        logits, out = self._logits(x, within)
+        costs = (-segment_logsumexp(logits, index, n_groups)).to(out)
+        return check_overflow("x", costs, n_groups)
 
     def cost(self, x: torch.Tensor) -> torch.Tensor:
         """Ensemble cost-to-go ``J*(x)`` of eq. (10).
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)``. The result has ``x``'s floating dtype (an
+                integer ``x`` is promoted to the ensemble's dtype); the computation runs in the
+                ensemble's dtype, the aggregation in float64.
 
         Returns:
             Costs of shape ``(...)``; ``exp(-J*)`` is a normalised density.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` is not ``(..., D)``, holds NaN or infinity, or ``J*(x)``
+                overflows the result dtype (``x`` too far from the components for it).
         """
-        logits = self.components.log_weights() - self.component_costs(x)  # (..., K)
-        return -logsumexp(logits, dim=-1)
+        logits, out = self._logits(x, "global")
+        costs = (-logsumexp(logits, dim=-1)).to(out)
+        return check_overflow("x", costs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Alias of :meth:`cost`: ``J*(x)`` of shape ``(...)`` for ``x`` of shape ``(..., D)``."""
@@ -131,10 +157,14 @@ class CostToGoEnsemble(nn.Module):
         """Per-mode cost-to-go ``J_s(x)``, the observation model of the belief filter (eq. 13).
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)`` (dtype rule as in :meth:`cost`).
 
         Returns:
             Costs of shape ``(..., S)``.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: See :meth:`cost`.
         """
         return self.group_costs(x, "mode")
 
@@ -142,40 +172,56 @@ class CostToGoEnsemble(nn.Module):
         """Posterior weight of every component at ``x`` (the soft-min weights of eq. 11).
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)`` (dtype rule as in :meth:`cost`).
             within: Normalise over all components (``"global"``), within each ensemble member
                 (``"member"``, as eq. 12 needs) or within each mode (``"mode"``).
 
         Returns:
             Responsibilities of shape ``(..., K)``; they sum to one over each group.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: See :meth:`cost`.
         """
         index, n_groups = self._groups(within)
-        logits = self.log_weights(within) - self.component_costs(x)  # (..., K)
+        logits, out = self._logits(x, within)
         norm = segment_logsumexp(logits, index, n_groups)  # (..., G)
-        return (logits - norm[..., index]).exp()
+        return (logits - norm[..., index]).exp().to(out)
 
     def grad(self, x: torch.Tensor) -> torch.Tensor:
         """Analytic gradient ``∇J*(x) = Σ_k r_k(x) Λ_k (x - μ_k)`` with global responsibilities.
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)`` (dtype rule as in :meth:`cost`).
 
         Returns:
             Gradients of shape ``(..., D)``.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: See :meth:`cost`.
         """
-        resp = self.responsibilities(x)  # (..., K)
-        return (resp.unsqueeze(-1) * self.components.grad(x)).sum(-2)
+        xs, out = self.components._input(x)
+        resp = self.responsibilities(xs).to(xs.dtype)  # (..., K)
+        grad = (resp.unsqueeze(-1) * self.components._grad(xs)).sum(-2).to(out)
+        return check_overflow("x", grad, self.dim)
 
     def mode_grad(self, x: torch.Tensor) -> torch.Tensor:
         """Gradient of every per-mode cost, ``∇J_s(x)``.
 
         Args:
-            x: States of shape ``(..., D)``.
+            x: Finite states of shape ``(..., D)`` (dtype rule as in :meth:`cost`).
 
         Returns:
             Gradients of shape ``(..., S, D)``.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: See :meth:`cost`.
         """
-        resp = self.responsibilities(x, within="mode")  # (..., K)
-        weighted = resp.unsqueeze(-1) * self.components.grad(x)  # (..., K, D)
-        out = weighted.new_zeros(*x.shape[:-1], self.n_modes, self.dim)
-        return out.index_add(-2, self.components.mode_index, weighted)
+        xs, out = self.components._input(x)
+        resp = self.responsibilities(xs, within="mode").to(xs.dtype)  # (..., K)
+        weighted = resp.unsqueeze(-1) * self.components._grad(xs)  # (..., K, D)
+        grads = weighted.new_zeros(*xs.shape[:-1], self.n_modes, self.dim)
+        grads = grads.index_add(-2, self.components.mode_index, weighted).to(out)
+        return check_overflow("x", grads, self.n_modes * self.dim)

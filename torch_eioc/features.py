@@ -13,27 +13,55 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from torch_eioc._validation import check_last_dim, check_tensor
+from torch_eioc._validation import check_float, check_int, check_last_dim, float_data
 from torch_eioc.dynamics import PassiveDynamics
 
 __all__ = ["append_phase", "phase_augmented_dynamics"]
+
+
+def check_phase(name: str, phase: object, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Validate phases: a real tensor with every entry in ``[0, 1]`` (the documented range).
+
+    Args:
+        name: Argument name used in the messages.
+        phase: Phases of any shape.
+        dtype: Dtype to convert to (``None``: keep floating, promote integers).
+
+    Returns:
+        The phases as a floating tensor.
+
+    Raises:
+        TypeError: If ``phase`` is not a real tensor.
+        ValueError: If an entry is NaN or outside ``[0, 1]``.
+    """
+    value = float_data(name, phase, dtype)[0]
+    bad = (value < 0) | (value > 1)
+    if bool(bad.any()):
+        index = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(
+            f"{name} must lie in [0, 1] (the phase of a demonstration), got {value[index].item()} "
+            f"at index {index}"
+        )
+    return value
 
 
 def append_phase(states: torch.Tensor, phase: torch.Tensor) -> torch.Tensor:
     """Append the phase as a last feature to every state of every trajectory.
 
     Args:
-        states: Trajectories of shape ``(..., T+1, D)``.
-        phase: Phases of shape ``(T+1,)``.
+        states: Finite trajectories of shape ``(..., T+1, D)``.
+        phase: Phases of shape ``(T+1,)`` in ``[0, 1]``.
 
     Returns:
-        Augmented trajectories of shape ``(..., T+1, D+1)``.
+        Augmented trajectories of shape ``(..., T+1, D+1)`` in ``states``' floating dtype.
 
     Raises:
-        ValueError: If ``phase`` does not have one entry per time index.
+        TypeError: If an argument is not a real tensor.
+        ValueError: If ``phase`` does not have one entry per time index or lies outside
+            ``[0, 1]``, or ``states`` is not finite.
     """
-    check_tensor("states", states)
-    check_tensor("phase", phase)
+    states = float_data("states", states)[0]
+    phase = check_phase("phase", phase)
     if states.dim() < 2 or phase.shape != states.shape[-2:-1]:
         raise ValueError(
             f"phase must have shape (T+1,) = ({states.shape[-2] if states.dim() >= 2 else '?'},),"
@@ -73,12 +101,13 @@ def phase_augmented_dynamics(
         ``Σ0 = blockdiag(Σ0, phase_noise)``.
 
     Raises:
+        TypeError: If ``dynamics`` is not a ``PassiveDynamics`` or an option has the wrong type.
         ValueError: If ``horizon`` or ``phase_noise`` is not positive.
     """
-    if horizon < 1:
-        raise ValueError(f"horizon must be positive, got {horizon}")
-    if not phase_noise > 0:
-        raise ValueError(f"phase_noise must be positive, got {phase_noise}")
+    if not isinstance(dynamics, PassiveDynamics):
+        raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
+    check_int("horizon", horizon, 1)
+    phase_noise = check_float("phase_noise", phase_noise, low=0, low_open=True)
     B = torch.cat([dynamics.B, dynamics.B.new_zeros(1, dynamics.control_dim)], dim=0)
     dim = dynamics.state_dim
     noise = dynamics.noise_cov.new_zeros(dim + 1, dim + 1)

@@ -37,13 +37,20 @@ Algorithm 2, as implemented here:
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import torch
 
-from torch_eioc._validation import segment_logsumexp
+from torch_eioc._validation import (
+    Spec,
+    check_float,
+    check_int,
+    segment_logsumexp,
+    validate_fields,
+)
 from torch_eioc.cluster import spectral_clustering
 from torch_eioc.cost import QuadraticCostToGo, weighted_moments
 from torch_eioc.data import Demonstrations
@@ -86,7 +93,8 @@ class EIOCConfig:
         scale_floor: Floor of the covariance Cholesky diagonal (see ``QuadraticCostToGo``).
         seed: Seed of every random choice.
         device: Device of the fit (``None``: the demonstrations' device).
-        dtype: ``"float32"`` or ``"float64"``.
+        dtype: ``"float32"``, ``"float64"`` or ``None`` (the demonstrations' floating dtype:
+            float64 demonstrations give a float64 ensemble).
         progress: Show a ``tqdm`` bar over EM iterations.
     """
 
@@ -108,32 +116,53 @@ class EIOCConfig:
     scale_floor: float = 1e-6
     seed: int = 0
     device: str | None = None
-    dtype: str = "float32"
+    dtype: str | None = None
     progress: bool = False
 
     def __post_init__(self) -> None:
-        """Validate every field; the message names the bad one."""
-        if self.n_modes is not None and self.n_modes < 1:
-            raise ValueError(f"n_modes must be a positive int or None, got {self.n_modes}")
-        for name in ("trajectory_trees", "trajectory_candidates", "trajectory_min_leaf",
-                     "state_trees", "n_candidates", "min_leaf"):  # fmt: skip
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("trajectory_max_depth", "max_depth", "em_iters", "max_backtracks"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        for name in ("reg", "phase_noise", "scale_floor"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not self.tol >= 0:
-            raise ValueError(f"tol must be non-negative, got {self.tol}")
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        """Validate every field against :data:`_CONFIG_SPECS`; the message names the bad one.
+
+        Raises:
+            TypeError: On a field of the wrong type (``state_trees=2.5``, ``"2"``,
+                ``phase_feature="false"``).
+            ValueError: On a field out of range.
+        """
+        validate_fields(self, _CONFIG_SPECS)
+        if self.device is not None:
+            try:
+                torch.device(self.device)
+            except RuntimeError as err:
+                raise ValueError(f"device must name a torch device, got {self.device!r}") from err
 
     @property
-    def torch_dtype(self) -> torch.dtype:
-        """The ``torch.dtype`` named by :attr:`dtype`."""
-        return _DTYPES[self.dtype]
+    def torch_dtype(self) -> torch.dtype | None:
+        """The ``torch.dtype`` named by :attr:`dtype` (``None``: the demonstrations')."""
+        return None if self.dtype is None else _DTYPES[self.dtype]
+
+
+#: Validation table of :class:`EIOCConfig`: one row per field (type, range, choices).
+_CONFIG_SPECS: dict[str, Spec] = {
+    "n_modes": Spec("int", low=1, optional=True),
+    "trajectory_trees": Spec("int", low=1),
+    "trajectory_candidates": Spec("int", low=1),
+    "trajectory_min_leaf": Spec("int", low=1),
+    "trajectory_max_depth": Spec("int", low=0, high=20),
+    "state_trees": Spec("int", low=1),
+    "n_candidates": Spec("int", low=1),
+    "min_leaf": Spec("int", low=1),
+    "max_depth": Spec("int", low=0, high=20),
+    "reg": Spec("float", low=0, low_open=True),
+    "em_iters": Spec("int", low=0),
+    "tol": Spec("float", low=0),
+    "max_backtracks": Spec("int", low=0),
+    "phase_feature": Spec("bool"),
+    "phase_noise": Spec("float", low=0, low_open=True),
+    "scale_floor": Spec("float", low=0, low_open=True),
+    "seed": Spec("int", low=0),
+    "device": Spec("str", optional=True),
+    "dtype": Spec("choice", choices=tuple(_DTYPES), optional=True),
+    "progress": Spec("bool"),
+}
 
 
 @dataclass
@@ -279,7 +308,8 @@ class EnsembleIOC:
         if not isinstance(demos, Demonstrations):
             raise TypeError(f"demos must be Demonstrations, got {type(demos).__name__}")
         device = demos.states.device if cfg.device is None else torch.device(cfg.device)
-        states = demos.states.to(device=device, dtype=cfg.torch_dtype)  # (N, T+1, D)
+        dtype = demos.states.dtype if cfg.torch_dtype is None else cfg.torch_dtype
+        states = demos.states.to(device=device, dtype=dtype)  # (N, T+1, D)
         if dynamics is not None:
             if not isinstance(dynamics, PassiveDynamics):
                 raise TypeError(
@@ -290,7 +320,7 @@ class EnsembleIOC:
                     f"dynamics.state_dim ({dynamics.state_dim}) must equal the demonstrations' "
                     f"state dimension ({demos.state_dim})"
                 )
-            dynamics = dynamics.to(device=device, dtype=cfg.torch_dtype)
+            dynamics = dynamics.to(device=device, dtype=dtype)
         if cfg.phase_feature:
             assert demos.phase is not None
             states = append_phase(states, demos.phase.to(states))
@@ -434,6 +464,11 @@ class EnsembleIOC:
         em = _EMState(x, x_next, pair_member, dyn)
         comps, history, n_iter, converged, backtracks = self._em(comps, em)
         t_end = time.perf_counter()
+        if not all(math.isfinite(v) for v in history):
+            raise ValueError(
+                f"the fit's log-likelihood is not finite ({history}); check the demonstrations' "
+                "scale against the dynamics (noise floor) and reg"
+            )
 
         report = FitReport(
             log_likelihood=history,
@@ -564,8 +599,12 @@ class EnsembleIOC:
         Raises:
             ValueError: On a bad ``loss``, ``steps`` or ``lr``.
         """
-        if steps < 0 or not lr > 0:
-            raise ValueError(f"steps must be >= 0 and lr > 0, got steps={steps}, lr={lr}")
+        if not isinstance(ensemble, CostToGoEnsemble):
+            raise TypeError(f"ensemble must be a CostToGoEnsemble, got {type(ensemble).__name__}")
+        check_int("steps", steps, 0)
+        lr = check_float("lr", lr, low=0, low_open=True)
+        if not isinstance(loss, str) and not callable(loss):
+            raise TypeError(f"loss must be 'nll' or a callable, got {type(loss).__name__}")
         if isinstance(loss, str) and loss != "nll":
             raise ValueError(f"loss must be 'nll' or a callable, got {loss!r}")
         start = time.perf_counter()

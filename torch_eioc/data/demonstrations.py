@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from torch_eioc._validation import check_finite, check_tensor
+from torch_eioc._validation import check_float, check_int, check_tensor, float_data
 
 __all__ = ["Demonstrations", "align_to_phase"]
 
@@ -34,15 +34,24 @@ def align_to_phase(
         ``(aligned, phase)`` of shapes ``(N, n_points, D)`` and ``(n_points,)``.
 
     Raises:
-        ValueError: On an empty sequence, episodes shorter than 2 frames, mismatched feature
-            dimensions or ``n_points < 2``.
+        TypeError: If ``episodes`` is not a sequence of real tensors or ``n_points`` not an int.
+        ValueError: On an empty sequence, episodes shorter than 2 frames or not finite,
+            mismatched feature dimensions or ``n_points < 2``.
     """
+    if isinstance(episodes, torch.Tensor | str) or not isinstance(episodes, Sequence):
+        raise TypeError(
+            f"episodes must be a sequence (e.g. a list) of (L, D) tensors, got "
+            f"{type(episodes).__name__}"
+        )
     if len(episodes) == 0:
         raise ValueError("episodes must hold at least one episode, got none")
-    if n_points < 2:
-        raise ValueError(f"n_points must be at least 2, got {n_points}")
+    check_int("n_points", n_points, 2)
+    converted = [float_data(f"episodes[{i}]", ep)[0] for i, ep in enumerate(episodes)]
+    dtype = converted[0].dtype
+    for ep in converted[1:]:
+        dtype = torch.promote_types(dtype, ep.dtype)
+    episodes = [ep.to(dtype) for ep in converted]
     for i, ep in enumerate(episodes):
-        check_tensor(f"episodes[{i}]", ep)
         if ep.dim() != 2 or ep.shape[0] < 2:
             raise ValueError(
                 f"episodes[{i}] must have shape (L, D) with L >= 2, got {tuple(ep.shape)}"
@@ -90,25 +99,39 @@ class Demonstrations:
     lengths: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
-        """Validate shapes, finiteness and names."""
-        check_tensor("states", self.states)
-        if self.states.dim() != 3 or self.states.shape[0] < 1 or self.states.shape[1] < 2:
+        """Validate shapes, finiteness, ranges and names; promote integer data.
+
+        Integer or boolean ``states`` / ``actions`` / ``phase`` are promoted to
+        ``torch.get_default_dtype()`` (floating ones keep their dtype).
+
+        Raises:
+            TypeError: If a field has the wrong type (e.g. a complex or non-tensor ``states``).
+            ValueError: On a wrong shape, a non-finite state or action, a ``phase`` outside
+                ``[0, 1]`` or not non-decreasing, a non-positive ``fps``, or names of the wrong
+                length.
+        """
+        from torch_eioc.features import check_phase
+
+        states = float_data("states", self.states, finite=False)[0]
+        if states.dim() != 3 or states.shape[0] < 1 or states.shape[1] < 2:
             raise ValueError(
                 f"states must have shape (N, T+1, D) with N >= 1 and T+1 >= 2, "
-                f"got {tuple(self.states.shape)}"
+                f"got {tuple(states.shape)}"
             )
-        if not self.states.is_floating_point():
-            raise ValueError(f"states must be floating point, got {self.states.dtype}")
-        check_finite("states", self.states)
+        if states.shape[2] < 1:
+            raise ValueError(f"states must have D >= 1 features, got {tuple(states.shape)}")
+        float_data("states", states)
+        object.__setattr__(self, "states", states)
         n, t1, dim = self.states.shape
         if self.actions is not None:
-            check_tensor("actions", self.actions)
-            if self.actions.dim() != 3 or self.actions.shape[:2] != (n, t1 - 1):
+            actions = float_data("actions", self.actions, finite=False)[0]
+            if actions.dim() != 3 or actions.shape[:2] != (n, t1 - 1):
                 raise ValueError(
                     f"actions must have shape (N, T, Du) = ({n}, {t1 - 1}, Du), "
-                    f"got {tuple(self.actions.shape)}"
+                    f"got {tuple(actions.shape)}"
                 )
-            check_finite("actions", self.actions)
+            float_data("actions", actions)
+            object.__setattr__(self, "actions", actions)
         if self.phase is None:
             phase = torch.linspace(0.0, 1.0, t1, dtype=self.states.dtype, device=self.states.device)
             object.__setattr__(self, "phase", phase)
@@ -118,6 +141,10 @@ class Demonstrations:
                 raise ValueError(
                     f"phase must have shape (T+1,) = ({t1},), got {tuple(self.phase.shape)}"
                 )
+            phase = check_phase("phase", self.phase)
+            if t1 > 1 and bool((phase[1:] < phase[:-1]).any()):
+                raise ValueError("phase must be non-decreasing along the trajectory")
+            object.__setattr__(self, "phase", phase)
         if self.state_names is not None:
             object.__setattr__(self, "state_names", tuple(self.state_names))
             if len(self.state_names) != dim:
@@ -131,8 +158,10 @@ class Demonstrations:
                 raise ValueError(
                     f"action_names must have Du = {du} names, got {len(self.action_names)}"
                 )
-        if self.fps is not None and not self.fps > 0:
-            raise ValueError(f"fps must be positive, got {self.fps}")
+        if self.fps is not None:
+            object.__setattr__(
+                self, "fps", check_float("fps", self.fps, low=0, low_open=True)
+            )
         for key, value in self.extras.items():
             check_tensor(f"extras[{key!r}]", value)
             if value.dim() == 0 or value.shape[0] != n:
@@ -141,10 +170,12 @@ class Demonstrations:
                     f"got {tuple(value.shape)}"
                 )
         object.__setattr__(self, "extras", dict(self.extras))
-        if self.lengths is not None and self.lengths.shape != (n,):
-            raise ValueError(
-                f"lengths must have shape (N,) = ({n},), got {tuple(self.lengths.shape)}"
-            )
+        if self.lengths is not None:
+            check_tensor("lengths", self.lengths)
+            if self.lengths.shape != (n,):
+                raise ValueError(
+                    f"lengths must have shape (N,) = ({n},), got {tuple(self.lengths.shape)}"
+                )
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -179,11 +210,23 @@ class Demonstrations:
         Raises:
             ValueError: On empty input, short episodes or inconsistent shapes.
         """
+        if isinstance(states, torch.Tensor | str) or not isinstance(states, Sequence):
+            raise TypeError(
+                f"states must be a sequence (e.g. a list) of (L, D) tensors, got "
+                f"{type(states).__name__}"
+            )
         if len(states) == 0:
             raise ValueError("states must hold at least one episode, got none")
+        for i, ep in enumerate(states):
+            check_tensor(f"states[{i}]", ep)
+        if horizon is not None:
+            check_int("horizon", horizon, 1)
         lengths = torch.tensor([s.shape[0] if s.dim() > 0 else 0 for s in states])
         n_points = int(lengths.max()) if horizon is None else int(horizon) + 1
-        aligned, phase = align_to_phase(states, n_points)
+        try:
+            aligned, phase = align_to_phase(states, n_points)
+        except (TypeError, ValueError) as err:  # name the argument as the caller wrote it
+            raise type(err)(str(err).replace("episodes[", "states[")) from None
         aligned_actions = None
         if actions is not None:
             if len(actions) != len(states):

@@ -40,8 +40,10 @@ def test_adjusted_rand_index_special_cases() -> None:
         )
     with pytest.raises(ValueError, match="same shape"):
         adjusted_rand_index(a, a[:3])
-    with pytest.raises(ValueError, match="labels_a must be a 1-D integer"):
+    with pytest.raises(TypeError, match="labels_a must be an integer"):
         adjusted_rand_index(a.double(), a)
+    with pytest.raises(ValueError, match="labels_a must be a 1-D integer"):
+        adjusted_rand_index(a[None], a)
 
 
 # ----------------------------------------------------------------------------- k-means
@@ -130,8 +132,8 @@ def test_spectral_clustering_bad_input() -> None:
         spectral_clustering(-aff, 2)
     with pytest.raises(ValueError, match="n_clusters must be >= 1 and <= 4"):
         spectral_clustering(aff, 5)
-    with pytest.raises(TypeError, match="floating-point"):
-        spectral_clustering(aff.long(), 2)
+    with pytest.raises(TypeError, match="affinity must be a real tensor"):
+        spectral_clustering(aff.to(torch.complex128), 2)
 
 
 # ----------------------------------------------------------------------------- trajectories

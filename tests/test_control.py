@@ -427,8 +427,12 @@ def test_lq_control_bad_inputs():
         lq_control(ens, _dynamics(4, 2, gen), x)
     with pytest.raises(ValueError, match="n_starts"):
         lq_control(ens, dyn, x, n_starts=-1)
-    with pytest.raises(TypeError, match="dtype"):
-        lq_control(ens, dyn, x.float())
+    # the dtype rule: computed in the ensemble's dtype, returned in the dtype of x
+    u32 = lq_control(ens, dyn, x.float())
+    assert u32.dtype == torch.float32
+    torch.testing.assert_close(u32, lq_control(ens, dyn, x).float())
+    with pytest.raises(TypeError, match="dynamics must have the ensemble's dtype"):
+        lq_control(ens, _dynamics(3, 2, gen).to(torch.float32), x)
 
 
 # ---------------------------------------------------------------------- soft-min (eq. 11)

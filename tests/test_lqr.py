@@ -269,8 +269,12 @@ def test_bad_inputs() -> None:
         solve_lqr(A.expand(2, 4, 3, 3), B, Q, R, x0=torch.zeros(3, 3, dtype=DT))
     with pytest.raises(ValueError, match="positive semidefinite"):
         solve_lqr(A, B, -10.0 * Q, R, Q_T=-10.0 * pr["Q_T"])
-    with pytest.raises(TypeError, match=r"^Q must have the dtype"):
-        solve_lqr(A, B, Q.float(), R)
+    # the dtype rule: the promoted floating dtype of the arguments
+    mixed = solve_lqr(A, B, Q.float(), R)
+    assert mixed.K.dtype == DT
+    torch.testing.assert_close(mixed.K, solve_lqr(A, B, Q.float().to(DT), R).K)
+    with pytest.raises(TypeError, match=r"^Q must be a real tensor"):
+        solve_lqr(A, B, Q.to(torch.complex128), R)
 
 
 _NAMES = ("A", "B", "Q", "R", "r", "c", "Q_T", "r_T", "x0")

@@ -407,7 +407,7 @@ def test_forest_state_dict_round_trip() -> None:
     z_new = _forest_inputs(11, n=50)
     assert torch.equal(fresh.apply(z_new), forest.apply(z_new))
     assert torch.equal(fresh.apply(z), forest.train_leaves_)
-    with pytest.raises(RuntimeError, match="size mismatch"):
+    with pytest.raises(ValueError, match=r"state_dict\[.threshold.\] must have shape \(6, 15\)"):
         RandomSubspaceForest(n_trees=6, max_depth=3).load_state_dict(forest.state_dict())
 
 

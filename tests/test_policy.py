@@ -152,8 +152,8 @@ def test_cache_follows_parameter_updates_and_to():
     assert not torch.allclose(u0, u1)
     torch.testing.assert_close(u1, lq_control(ens, dyn, obs, mode=0).detach(), rtol=0, atol=1e-12)
     policy.to(torch.float32)
-    u2 = policy.select_action(obs)  # obs converted to the model's dtype
-    assert u2.dtype == torch.float32
+    u2 = policy.select_action(obs)  # computed in the model's dtype, returned in obs's
+    assert u2.dtype == torch.float64
     torch.testing.assert_close(u2.double(), u1, rtol=1e-4, atol=1e-4)
     assert policy.log_belief.dtype == torch.float32
 
@@ -282,6 +282,6 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="obs"):
         policy.select_action(torch.zeros(2, DIM + 1, dtype=F64))
     with pytest.raises(TypeError, match="obs"):
-        policy.select_action(torch.zeros(2, DIM, dtype=torch.long))
+        policy.select_action(torch.zeros(2, DIM, dtype=torch.complex128))
     with pytest.raises(ValueError, match="batch_size"):
         policy.reset(batch_size=0)

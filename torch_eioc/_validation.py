@@ -437,7 +437,7 @@ def load_state_dict_safely(
         if not isinstance(value, torch.Tensor) and not key.endswith("_extra_state"):
             raise TypeError(f"state_dict[{key!r}] must be a torch.Tensor, got "
                             f"{type(value).__name__}")
-    for prefix, sub in module.named_modules():
+    for prefix, sub in reversed(list(module.named_modules())):  # innermost first
         check = getattr(sub, "_check_state", None)
         if callable(check):
             check(state_dict, prefix + "." if prefix else "")

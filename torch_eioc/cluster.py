@@ -8,12 +8,18 @@ number of modes with spectral clustering; k-means on the raw features is the bas
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
 
-from torch_eioc._validation import check_int
+from torch_eioc._validation import check_float, check_int, check_tensor, float_data
+
+
+def _check_generator(generator: object) -> None:
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator or None, got {type(generator).__name__}"
+        )
 
 __all__ = ["KMeansResult", "adjusted_rand_index", "kmeans", "spectral_clustering"]
 
@@ -107,18 +113,15 @@ def kmeans(
         TypeError: If ``x`` is not a floating-point tensor or a count is not an int.
         ValueError: If shapes or values are invalid.
     """
-    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-        raise TypeError("x must be a floating-point torch.Tensor of shape (N, F)")
+    x = float_data("x", x)[0]
     if x.dim() != 2 or x.shape[0] < 1 or x.shape[1] < 1:
         raise ValueError(f"x must have shape (N, F) with N, F >= 1, got {tuple(x.shape)}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError("x must be finite")
     n = x.shape[0]
     k = check_int("n_clusters", n_clusters, 1, n)
     n_init = check_int("n_init", n_init, 1)
     max_iter = check_int("max_iter", max_iter, 1)
-    if not math.isfinite(tol) or tol < 0:
-        raise ValueError(f"tol must be finite and >= 0, got {tol}")
+    tol = check_float("tol", tol, low=0)
+    _check_generator(generator)
     threshold = tol * float(x.var(dim=0, unbiased=False).mean())
 
     centers = _kmeans_pp(x, k, n_init, generator)  # (R, k, F)
@@ -170,11 +173,10 @@ def spectral_clustering(
         ValueError: If ``affinity`` is not square, symmetric, finite and non-negative, or
             ``n_clusters`` is out of range.
     """
-    if not isinstance(affinity, torch.Tensor) or not affinity.is_floating_point():
-        raise TypeError("affinity must be a floating-point torch.Tensor of shape (N, N)")
+    affinity = float_data("affinity", affinity)[0]
     if affinity.dim() != 2 or affinity.shape[0] != affinity.shape[1] or affinity.shape[0] < 1:
         raise ValueError(f"affinity must have shape (N, N), got {tuple(affinity.shape)}")
-    if not bool(torch.isfinite(affinity).all()) or bool((affinity < 0).any()):
+    if bool((affinity < 0).any()):
         raise ValueError("affinity must be finite and non-negative")
     scale = float(affinity.abs().max())
     eps = 100.0 * torch.finfo(affinity.dtype).eps * max(scale, 1.0)
@@ -182,6 +184,8 @@ def spectral_clustering(
         raise ValueError("affinity must be symmetric")
     n = affinity.shape[0]
     k = check_int("n_clusters", n_clusters, 1, n)
+    check_int("n_init", n_init, 1)
+    _check_generator(generator)
     sym = 0.5 * (affinity + affinity.T)
     degree = sym.sum(-1)  # (N,)
     inv_sqrt = torch.where(degree > 0, degree.clamp_min(1e-300).rsqrt(), torch.zeros_like(degree))
@@ -208,11 +212,16 @@ def adjusted_rand_index(labels_a: torch.Tensor, labels_b: torch.Tensor) -> float
         The adjusted Rand index, a float in ``[-0.5, 1]``.
 
     Raises:
-        ValueError: If the labelings are not 1-D integer tensors of the same length.
+        TypeError: If a labeling is not an integer tensor.
+        ValueError: If the labelings are not 1-D tensors of the same, positive length.
     """
     for name, t in (("labels_a", labels_a), ("labels_b", labels_b)):
-        if not isinstance(t, torch.Tensor) or t.dim() != 1 or t.is_floating_point():
-            raise ValueError(f"{name} must be a 1-D integer tensor of shape (N,)")
+        check_tensor(name, t)
+        if t.is_floating_point() or t.is_complex():
+            raise TypeError(f"{name} must be an integer (or bool) tensor, got dtype {t.dtype}")
+        if t.dim() != 1:
+            raise ValueError(f"{name} must be a 1-D integer tensor of shape (N,), got "
+                             f"{tuple(t.shape)}")
     if labels_a.shape != labels_b.shape:
         raise ValueError(
             f"labels_a and labels_b must have the same shape, got {tuple(labels_a.shape)} "

@@ -62,9 +62,14 @@ from torch.nn import functional as F
 
 from torch_eioc._validation import (
     _padded_index,
+    check_bool,
+    check_choice,
     check_finite,
+    check_float,
+    check_int,
     check_last_dim,
     check_tensor,
+    float_data,
 )
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import PassiveDynamics
@@ -92,12 +97,19 @@ _BACKTRACK = (0.5, 0.25, 0.125)
 
 
 # ---------------------------------------------------------------------- validation helpers
-def _check_dynamics(dynamics: object, dim: int) -> PassiveDynamics:
+def _check_dynamics(
+    dynamics: object, dim: int, dtype: torch.dtype | None = None
+) -> PassiveDynamics:
     if not isinstance(dynamics, PassiveDynamics):
         raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
     if dynamics.state_dim != dim:
         raise ValueError(
             f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension ({dim})"
+        )
+    if dtype is not None and dynamics.dtype != dtype:
+        raise TypeError(
+            f"dynamics must have the ensemble's dtype {dtype}, got {dynamics.dtype}; convert "
+            "one of them with .to(dtype)"
         )
     return dynamics
 
@@ -108,17 +120,19 @@ def _check_ensemble(ensemble: object) -> CostToGoEnsemble:
     return ensemble
 
 
-def _check_state(x: object, ref: torch.Tensor) -> torch.Tensor:
-    """``x`` must be a ``(..., D)`` tensor with the dtype and device of the parameters ``ref``."""
+def _check_state(x: object, ref: torch.Tensor) -> tuple[torch.Tensor, torch.dtype]:
+    """Finite ``(..., D)`` states on the device of ``ref``, converted to its dtype.
+
+    Returns ``x`` in the parameters' dtype and the dtype of the result (the package's dtype
+    rule: ``x``'s floating dtype, or the parameters' for an integer ``x``).
+    """
     check_tensor("x", x)
     assert isinstance(x, torch.Tensor)
-    check_last_dim("x", x, ref.shape[-1])
-    if x.dtype != ref.dtype or x.device != ref.device:
-        raise TypeError(
-            f"x must have the dtype and device of the ensemble ({ref.dtype}, {ref.device}), "
-            f"got ({x.dtype}, {x.device})"
-        )
-    return x
+    if x.device != ref.device:
+        raise ValueError(f"x must be on the ensemble's device {ref.device}, got {x.device}")
+    value, out = float_data("x", x, ref.dtype)
+    check_last_dim("x", value, ref.shape[-1])
+    return value, out
 
 
 def _check_mode_int(mode: object, n_modes: int) -> int:
@@ -191,22 +205,22 @@ def soft_min_control(
         Controls ``(..., Du)``, differentiable in ``x`` and the ensemble parameters.
 
     Raises:
-        TypeError: If an argument has the wrong type, or ``x`` lacks the ensemble's dtype
-            and device.
-        ValueError: If ``x`` does not have shape ``(..., D)`` or ``iterations`` is negative.
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the
+            ensemble's.
+        ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
+            ensemble's device, or ``iterations`` is negative.
     """
     ens = _check_ensemble(ensemble)
-    dyn = _check_dynamics(dynamics, ens.dim)
-    x = _check_state(x, ens.components.mean)
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
+    dyn = _check_dynamics(dynamics, ens.dim, ens.components.mean.dtype)
+    x, out = _check_state(x, ens.components.mean)
+    check_int("iterations", iterations, 0)
     r_chol = torch.linalg.cholesky(dyn.R)
     gain = torch.cholesky_solve(dyn.B.T, r_chol)  # (Du, D) = R⁻¹ Bᵀ
     f = dyn.passive(x)  # (..., D)
     u = -ens.grad(f) @ gain.T  # (..., Du)
     for _ in range(iterations):
         u = -ens.grad(f + u @ dyn.B.T) @ gain.T
-    return u
+    return u.to(out)
 
 
 # ---------------------------------------------------------------------- the mixture solver
@@ -1142,6 +1156,7 @@ def _resolve_choice(
     belief_weighted: bool,
 ) -> tuple[int | torch.Tensor | None, torch.Tensor | None]:
     """Validate the mode / belief arguments; returns the mode and the weights ``β (N, S)``."""
+    check_bool("belief_weighted", belief_weighted)
     if mode is not None and belief is not None:
         raise ValueError("pass at most one of mode and belief, got both")
     if belief_weighted and belief is None:
@@ -1149,7 +1164,7 @@ def _resolve_choice(
     n_batch = math.prod(batch)
     beta = None
     if belief is not None:
-        check_tensor("belief", belief)
+        belief = float_data("belief", belief, ref.dtype, finite=False)[0]
         if belief.shape != (*batch, n_modes):
             raise ValueError(
                 f"belief must have shape (..., S) = {(*batch, n_modes)}, got {tuple(belief.shape)}"
@@ -1162,7 +1177,9 @@ def _resolve_choice(
         beta = belief.reshape(n_batch, n_modes).to(ref)
         return None, beta / beta.sum(-1, keepdim=True)
     if isinstance(mode, torch.Tensor):
-        if mode.dtype not in (torch.int32, torch.int64) or mode.shape != batch:
+        if mode.is_floating_point() or mode.is_complex() or mode.dtype == torch.bool:
+            raise TypeError(f"mode must be an int or an integer tensor, got dtype {mode.dtype}")
+        if mode.shape != batch:
             raise ValueError(
                 f"mode must be an int or an integer tensor of shape {tuple(batch)}, got "
                 f"{mode.dtype} tensor of shape {tuple(mode.shape)}"
@@ -1231,15 +1248,16 @@ def lq_control(
         parameters and, with ``belief_weighted``, the belief.
 
     Raises:
-        TypeError: If an argument has the wrong type, or ``x`` lacks the ensemble's dtype
-            and device.
-        ValueError: On a wrong shape, a mode outside ``[0, S)``, both ``mode`` and ``belief``,
-            ``belief_weighted`` without ``belief``, a belief with negative or non-finite
-            entries, or ``max_iter < 1``, ``tol <= 0`` or ``n_starts < 0``.
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the
+            ensemble's.
+        ValueError: On a wrong shape, non-finite states, a mode outside ``[0, S)``, both
+            ``mode`` and ``belief``, ``belief_weighted`` without ``belief``, a belief with
+            negative or non-finite entries, or ``max_iter < 1``, ``tol <= 0`` or
+            ``n_starts < 0``.
     """
     ens = _check_ensemble(ensemble)
-    dyn = _check_dynamics(dynamics, ens.dim)
-    x = _check_state(x, ens.components.mean)
+    dyn = _check_dynamics(dynamics, ens.dim, ens.components.mean.dtype)
+    x, out = _check_state(x, ens.components.mean)
     max_iter, tol, n_starts = _check_solver_options(max_iter, tol, n_starts, x.dtype)
     batch = tuple(x.shape[:-1])
     choice, beta = _resolve_choice(ens.n_modes, batch, x, mode, belief, belief_weighted)
@@ -1253,21 +1271,18 @@ def lq_control(
         tol=tol,
         n_starts=n_starts,
     )
-    return u.reshape(*batch, dyn.control_dim)
+    return u.reshape(*batch, dyn.control_dim).to(out)
 
 
 def _check_solver_options(
     max_iter: int, tol: float | None, n_starts: int, dtype: torch.dtype
 ) -> tuple[int, float, int]:
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    check_int("max_iter", max_iter, 1)
     if tol is None:
         tol = torch.finfo(dtype).eps ** 0.5
-    if not tol > 0:
-        raise ValueError(f"tol must be positive, got {tol}")
-    if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 0:
-        raise ValueError(f"n_starts must be a non-negative integer, got {n_starts!r}")
-    return max_iter, float(tol), n_starts
+    tol = check_float("tol", tol, low=0, low_open=True)
+    check_int("n_starts", n_starts, 0)
+    return max_iter, tol, n_starts
 
 
 # ---------------------------------------------------------------------- eq. (3) MAP
@@ -1356,22 +1371,22 @@ def next_state_target(
         differentiable (implicit gradient).
 
     Raises:
-        TypeError: If an argument has the wrong type, or ``x`` lacks the ensemble's dtype
-            and device.
-        ValueError: On wrong shapes, a mode out of range, an unknown method, a covariance
-            that is not positive definite, ``max_iter < 1``, ``tol <= 0`` or ``n_starts < 0``.
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the
+            cost's.
+        ValueError: On wrong shapes, non-finite states, a mode out of range, an unknown
+            method, a covariance that is not positive definite, ``max_iter < 1``, ``tol <= 0``
+            or ``n_starts < 0``.
     """
     comps = _components(cost)
-    dyn = _check_dynamics(dynamics, comps.dim)
-    x = _check_state(x, comps.mean)
-    if method not in _METHODS:
-        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    dyn = _check_dynamics(dynamics, comps.dim, comps.mean.dtype)
+    x, out = _check_state(x, comps.mean)
+    check_choice("method", method, _METHODS)
     max_iter, tol, n_starts = _check_solver_options(max_iter, tol, n_starts, x.dtype)
     dim = comps.dim
     if covariance is None:
         sigma = dyn.noise_cov
     else:
-        check_tensor("covariance", covariance)
+        covariance = float_data("covariance", covariance, comps.mean.dtype, finite=False)[0]
         if covariance.shape != (dim, dim):
             raise ValueError(
                 f"covariance must have shape (D, D) = {(dim, dim)}, got {tuple(covariance.shape)}"
@@ -1416,11 +1431,11 @@ def next_state_target(
         grad = v @ weight + (resp.unsqueeze(-1) * grads).sum(0)  # (N, D)
     u = v @ _least_squares_control(dyn).T  # (N, Du)
     return NextStateTarget(
-        x_next.reshape(*batch, dim),
-        u.reshape(*batch, dyn.control_dim),
+        x_next.reshape(*batch, dim).to(out),
+        u.reshape(*batch, dyn.control_dim).to(out),
         converged.reshape(batch),
         iterations,
-        grad.norm(dim=-1).reshape(batch),
+        grad.norm(dim=-1).reshape(batch).to(out),
     )
 
 
@@ -1486,10 +1501,14 @@ def quadratic_at_phase(
 
     Raises:
         TypeError: If an argument has the wrong type.
-        ValueError: If ``D < 2`` or ``mode`` is out of range.
+        ValueError: If ``D < 2``, ``mode`` is out of range, or a phase is outside ``[0, 1]``.
     """
+    from torch_eioc.features import check_phase
+
     comps = _components(ensemble)
-    check_tensor("phase", phase)
+    out = phase.dtype if isinstance(phase, torch.Tensor) and phase.is_floating_point() else None
+    phase = check_phase("phase", phase, comps.mean.dtype)
+    out = comps.mean.dtype if out is None else out
     if comps.dim < 2:
         raise ValueError(f"the ensemble must have D >= 2 features ([x, φ]), got D={comps.dim}")
     sel = _select(comps, mode)
@@ -1503,9 +1522,9 @@ def quadratic_at_phase(
     mean = mu_x + (s_xp / s_pp.unsqueeze(-1)) * offset.unsqueeze(-1)  # (..., K, D-1)
     log_marg = -0.5 * (offset.square() / s_pp + s_pp.log() + _LOG_2PI)  # (..., K)
     return PhaseQuadratic(
-        mean,
-        precision.expand(*phase.shape, *precision.shape),
-        sel.log_weight + log_marg,
+        mean.to(out),
+        precision.expand(*phase.shape, *precision.shape).to(out),
+        (sel.log_weight + log_marg).to(out),
     )
 
 
@@ -1556,7 +1575,9 @@ def phase_lqr_costs(
         ValueError: If ``phases`` has fewer than two entries on its last axis, or see
             :func:`quadratic_at_phase`.
     """
-    check_tensor("phases", phases)
+    from torch_eioc.features import check_phase
+
+    check_phase("phases", phases)
     if phases.dim() < 1 or phases.shape[-1] < 2:
         raise ValueError(
             f"phases must have shape (..., T+1) with T >= 1, got {tuple(phases.shape)}"

@@ -30,6 +30,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from torch_eioc._validation import check_choice, check_int, float_data
+
 __all__ = ["FiniteHorizonLQR", "LQRSolution", "solve_lqr"]
 
 Backward = Literal["analytic", "autograd"]
@@ -83,6 +85,31 @@ def _check_tensor(name: str, value: object, ref: torch.Tensor) -> torch.Tensor:
             f"got ({value.dtype}, {value.device})"
         )
     return value
+
+
+def _common_dtype(args: dict[str, torch.Tensor | None]) -> list[torch.Tensor | None]:
+    """The package's dtype rule for :func:`solve_lqr`: one floating dtype for all arguments.
+
+    Every given argument must be a real, finite tensor on ``A``'s device; all are converted to
+    the promoted floating dtype of the floating ones (integer-only inputs: the default dtype).
+    """
+    dtype: torch.dtype | None = None
+    device: torch.device | None = None
+    for name, value in args.items():
+        if value is None:
+            continue
+        float_data(name, value, finite=False)  # type and complex checks
+        if device is None:
+            device = value.device
+        elif value.device != device:
+            raise ValueError(f"{name} must be on A's device {device}, got {value.device}")
+        if value.is_floating_point():
+            dtype = value.dtype if dtype is None else torch.promote_types(dtype, value.dtype)
+    dtype = torch.get_default_dtype() if dtype is None else dtype
+    out: list[torch.Tensor | None] = []
+    for name, value in args.items():
+        out.append(None if value is None else float_data(name, value, dtype)[0])
+    return out
 
 
 def _check_event(name: str, value: torch.Tensor, event: tuple[int, ...], expected: str) -> None:
@@ -614,8 +641,10 @@ def solve_lqr(
             recursion (an indefinite ``Q`` or ``Q_T``), or ``backward`` is unknown.
     """
     # ---- validation -------------------------------------------------------------------------
-    if backward not in _BACKWARDS:
-        raise ValueError(f"backward must be one of {_BACKWARDS}, got {backward!r}")
+    check_choice("backward", backward, _BACKWARDS)
+    A, B, Q, R, r, c, Q_T, r_T, x0 = _common_dtype(
+        {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
+    )
     if not isinstance(A, torch.Tensor):
         raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
     if not A.is_floating_point():
@@ -651,9 +680,7 @@ def solve_lqr(
     timed = {"A": (A, 2), "B": (B, 2), "Q": (Q, 2), "R": (R, 2), "r": (r_, 1), "c": (c_, 1)}
     horizons = {name: t.shape[-e - 1] for name, (t, e) in timed.items() if t.ndim > e}
     if horizon is not None:
-        if horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon}")
-        horizons["horizon"] = horizon
+        horizons["horizon"] = check_int("horizon", horizon, 1)
     if not horizons:
         raise ValueError(
             "cannot infer the horizon T: no argument has a time axis; pass horizon=T or give "
@@ -780,10 +807,9 @@ class FiniteHorizonLQR(nn.Module):
                 is unknown.
         """
         super().__init__()
-        if horizon is not None and horizon < 1:
-            raise ValueError(f"horizon must be a positive integer or None, got {horizon}")
-        if backward not in _BACKWARDS:
-            raise ValueError(f"backward must be one of {_BACKWARDS}, got {backward!r}")
+        if horizon is not None:
+            check_int("horizon", horizon, 1)
+        check_choice("backward", backward, _BACKWARDS)
         self.horizon = horizon
         self.backward: Backward = backward
 

@@ -28,13 +28,19 @@ Trees are stored as tensors in a complete binary layout: node ``i`` has children
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, Self, overload
 
 import torch
 from torch import nn
 
-from torch_eioc._validation import check_int
+from torch_eioc._validation import (
+    ValidatedModule,
+    check_int,
+    check_loaded_tensor,
+    float_data,
+    validating,
+)
 
 __all__ = [
     "RandomSubspaceForest",
@@ -101,8 +107,7 @@ def _check_float_matrix(name: str, x: object) -> torch.Tensor:
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if x.dim() != 2:
         raise ValueError(f"{name} must have shape (N, F), got shape {tuple(x.shape)}")
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    x = float_data(name, x, finite=False)[0]  # the dtype rule: integers are promoted
     if x.shape[0] < 1 or x.shape[1] < 1:
         raise ValueError(f"{name} must have at least one row and one column, got {tuple(x.shape)}")
     if not bool(torch.isfinite(x).all()):
@@ -897,7 +902,7 @@ def _draw_int(
     return torch.randint(high, shape, generator=generator, device=gen_device).to(device)
 
 
-class RandomSubspaceForest(nn.Module):
+class RandomSubspaceForest(ValidatedModule):
     """Forest of random-subspace partitioning trees (Algorithm 1), batched over trees.
 
     Each node draws ``n_candidates`` random tests ``z[:, j] >= η``: the feature ``j`` is uniform
@@ -1251,6 +1256,43 @@ class RandomSubspaceForest(nn.Module):
         return self.leaves(z)
 
     # ------------------------------------------------------------------ state dict
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Validate the entries of a state dict this forest will load.
+
+        Raises:
+            TypeError: If an entry is not a tensor of the right kind.
+            ValueError: If an entry has the wrong shape, a non-finite threshold, or a node,
+                feature or leaf index out of range (the message names the key).
+        """
+        t, v = self.n_trees, self.n_nodes_max
+        check_loaded_tensor(state_dict, prefix + "threshold", shape=(t, v))
+        n_feat = check_loaded_tensor(state_dict, prefix + "n_features_", shape=(), kind="int")
+        f = int(n_feat) if n_feat is not None else int(self.n_features_)
+        bounds = {"feature": (-1, max(f, 1) - 1), "left": (-1, v - 1), "right": (-1, v - 1)}
+        bounds["leaf_id"] = (-1, v - 1)
+        for name, (low, high) in bounds.items():
+            value = check_loaded_tensor(state_dict, prefix + name, shape=(t, v), kind="int")
+            if value is not None and bool(((value < low) | (value > high)).any()):
+                raise ValueError(
+                    f"state_dict[{prefix + name!r}] must hold indices in [{low}, {high}], got "
+                    f"[{int(value.min())}, {int(value.max())}]"
+                )
+        leaves = check_loaded_tensor(state_dict, prefix + "n_leaves", shape=(t,), kind="int")
+        if leaves is not None and bool(((leaves < 0) | (leaves > v)).any()):
+            raise ValueError(f"state_dict[{prefix + 'n_leaves'!r}] must lie in [0, {v}]")
+        train = check_loaded_tensor(state_dict, prefix + "train_leaves_", kind="int")
+        if train is not None and (train.dim() != 2 or train.shape[1] != t):
+            raise ValueError(
+                f"state_dict[{prefix + 'train_leaves_'!r}] must have shape (N, {t}), got "
+                f"{tuple(train.shape)}"
+            )
+        if train is not None and train.numel() and leaves is not None:
+            if bool(((train < 0) | (train >= leaves.to(train.device))).any()):
+                raise ValueError(
+                    f"state_dict[{prefix + 'train_leaves_'!r}] must hold leaf indices in "
+                    f"[0, n_leaves) of each tree"
+                )
+
     def _load_from_state_dict(
         self,
         state_dict: dict[str, Any],
@@ -1263,6 +1305,8 @@ class RandomSubspaceForest(nn.Module):
     ) -> None:
         # Data-dependent buffers (thresholds' dtype, training assignment size, feature groups)
         # are resized to the incoming tensors so a fresh module loads a fitted state exactly.
+        if validating():
+            self._check_state(state_dict, prefix)
         n_trees, v = self.n_trees, self.n_nodes_max
         for name in ("threshold", "train_leaves_", "feature_groups"):
             incoming = state_dict.get(prefix + name)

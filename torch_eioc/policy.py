@@ -9,13 +9,19 @@ starts a new episode.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import torch
 from torch import nn
 
-from torch_eioc._validation import check_tensor
+from torch_eioc._validation import (
+    ValidatedModule,
+    check_bool,
+    check_choice,
+    check_int,
+    float_data,
+)
 from torch_eioc.belief import ModeBeliefFilter
 from torch_eioc.control import (
     _check_solver_options,
@@ -49,7 +55,7 @@ class _Cache(NamedTuple):
     fast: dict[torch.dtype, _FastLQ]  # the expanded weights, built on first use per dtype
 
 
-class EIOCPolicy(nn.Module):
+class EIOCPolicy(ValidatedModule):
     """Adaptive policy of Sec. 5: track the task mode and control towards its cost-to-go.
 
     Every call observes ``obs``, maps it to features ``x = feature_map(obs)`` (the space of the
@@ -78,7 +84,9 @@ class EIOCPolicy(nn.Module):
     the ``state_dict``, which holds the parameters and buffers of the ensemble, the dynamics,
     the filter and the feature map only (the episode state is not a model parameter). After
     :meth:`load_state_dict` into a freshly built policy and :meth:`reset`, the actions are
-    bit-for-bit those of the original. Observations are converted to the dtype and device of
+    bit-for-bit those of the original. ``load_state_dict`` validates the state dict first (see
+    :func:`torch_eioc._validation.load_state_dict_safely`) and leaves the policy unchanged if it
+    is invalid. Observations are converted to the dtype and device of
     the ensemble.
 
     Speed: :meth:`select_action` caches everything that depends only on the parameters
@@ -144,8 +152,8 @@ class EIOCPolicy(nn.Module):
                 f"dynamics.state_dim ({dynamics.state_dim}) must equal the ensemble dimension "
                 f"({ensemble.dim})"
             )
-        if controller not in _CONTROLLERS:
-            raise ValueError(f"controller must be one of {_CONTROLLERS}, got {controller!r}")
+        check_choice("controller", controller, _CONTROLLERS)
+        check_bool("belief_weighted", belief_weighted)
         n_modes = ensemble.n_modes
         if mode is not None and (
             isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode < n_modes
@@ -211,10 +219,8 @@ class EIOCPolicy(nn.Module):
         Raises:
             ValueError: If ``batch_size`` is not a positive integer or ``None``.
         """
-        if batch_size is not None and (
-            isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1
-        ):
-            raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
+        if batch_size is not None:
+            check_int("batch_size", batch_size, 1)
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
@@ -235,17 +241,15 @@ class EIOCPolicy(nn.Module):
             Features ``(..., D)`` in the ensemble's dtype and on its device.
 
         Raises:
-            TypeError: If ``obs`` is not a floating-point tensor.
-            ValueError: If ``obs`` is 0-dimensional or the features do not have shape
-                ``(..., D)`` with the batch shape of ``obs``.
+            TypeError: If ``obs`` is not a real tensor.
+            ValueError: If ``obs`` is 0-dimensional or holds NaN or infinity, or the features
+                do not have shape ``(..., D)`` with the batch shape of ``obs`` or are not finite.
         """
-        check_tensor("obs", obs)
-        if not obs.is_floating_point():
-            raise TypeError(f"obs must be a floating-point tensor, got dtype {obs.dtype}")
+        ref = self.ensemble.components.mean
+        obs = float_data("obs", obs, ref.dtype)[0]
         if obs.dim() < 1:
             raise ValueError(f"obs must have shape (..., D_obs), got {tuple(obs.shape)}")
-        ref = self.ensemble.components.mean
-        obs = obs.to(dtype=ref.dtype, device=ref.device)
+        obs = obs.to(device=ref.device)
         fn = self.feature_map_module if self.feature_map_module is not None else self._feature_fn
         x = obs if fn is None else fn(obs)
         dim = self.ensemble.dim
@@ -255,6 +259,8 @@ class EIOCPolicy(nn.Module):
                 f"obs must map to features of shape (..., {dim}) = {(*obs.shape[:-1], dim)}; "
                 f"obs has shape {tuple(obs.shape)} and its features {got}"
             )
+        if fn is not None:
+            float_data("feature_map(obs)", x)
         return x
 
     def _model_tensors(self) -> list[torch.Tensor]:
@@ -313,6 +319,22 @@ class EIOCPolicy(nn.Module):
         return None
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
+        """One step; on any error the episode state (belief, batch shape) is left as it was."""
+        episode = (self.log_belief, self._started, self._batch_shape)
+        try:
+            u = self._act_unchecked(obs)
+            if not bool(torch.isfinite(u).all()):
+                raise FloatingPointError(
+                    "the controller produced a non-finite action for finite observations; the "
+                    "belief was left unchanged"
+                )
+        except BaseException:
+            self.log_belief, self._started, self._batch_shape = episode
+            raise
+        floating = isinstance(obs, torch.Tensor) and obs.is_floating_point()
+        return u.to(obs.dtype) if floating else u
+
+    def _act_unchecked(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.features(obs)
         batch = tuple(x.shape[:-1])
         if self._started and batch != tuple(self.log_belief.shape[:-1]):
@@ -395,32 +417,67 @@ class EIOCPolicy(nn.Module):
         """One differentiable policy step (updates the belief).
 
         Args:
-            obs: Observations ``(B, D_obs)`` of ``B`` environments, or one ``(D_obs,)``.
+            obs: Finite observations ``(B, D_obs)`` of ``B`` environments, or one ``(D_obs,)``.
 
         Returns:
-            Actions ``(B, Du)`` (``(Du,)`` unbatched) with autograd history.
+            Actions ``(B, Du)`` (``(Du,)`` unbatched) with autograd history, in ``obs``'s
+            floating dtype (computed in the ensemble's; an integer ``obs`` gives the
+            ensemble's dtype).
 
         Raises:
-            ValueError: If the features have the wrong size or the batch shape differs from
-                the episode's.
+            TypeError: If ``obs`` is not a real tensor.
+            ValueError: If ``obs`` holds NaN or infinity, the features have the wrong size or
+                the batch shape differs from the episode's. The belief is then unchanged.
+            FloatingPointError: If the controller fails to produce a finite action (never a
+                NaN action); the belief is then unchanged.
         """
         return self._act(obs)
 
     def select_action(self, obs: torch.Tensor) -> torch.Tensor:
         """One policy step without autograd (updates the belief).
 
+        NaN policy: a non-finite observation raises ``ValueError`` naming ``obs`` and leaves
+        the belief (and the episode's step state) as it was, so the caller may skip the frame
+        and continue the episode; an action is never NaN.
+
         Args:
-            obs: Observations ``(B, D_obs)`` of ``B`` environments, or one ``(D_obs,)``.
+            obs: Finite observations ``(B, D_obs)`` of ``B`` environments, or one ``(D_obs,)``.
 
         Returns:
-            Actions ``(B, Du)`` (``(Du,)`` unbatched).
+            Actions ``(B, Du)`` (``(Du,)`` unbatched) in ``obs``'s floating dtype (see
+            :meth:`forward`).
 
         Raises:
-            ValueError: If the features have the wrong size or the batch shape differs from
-                the episode's.
+            TypeError: If ``obs`` is not a real tensor.
+            ValueError: If ``obs`` holds NaN or infinity, the features have the wrong size or
+                the batch shape differs from the episode's (the belief is then unchanged).
+            FloatingPointError: See :meth:`forward`.
         """
         with torch.no_grad():
             return self._act(obs)
+
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Check that a state dict's modes fit the filter and the fixed mode.
+
+        Raises:
+            ValueError: If the stored ``mode_index`` implies another number of modes than the
+                belief filter's, or fewer than the fixed ``mode`` needs.
+        """
+        key = prefix + "ensemble.components.mode_index"
+        index = state_dict.get(key)
+        if not isinstance(index, torch.Tensor) or index.numel() == 0 or index.is_floating_point():
+            return
+        n_modes = int(index.max()) + 1
+        if n_modes != self.belief_filter.n_modes:
+            raise ValueError(
+                f"state_dict[{key!r}] defines {n_modes} modes, but this policy's belief filter "
+                f"has {self.belief_filter.n_modes}"
+            )
+        if self.mode is not None and self.mode >= n_modes:
+            raise ValueError(
+                f"state_dict[{key!r}] defines {n_modes} modes, fewer than the fixed mode "
+                f"{self.mode} needs"
+            )
 
     def extra_repr(self) -> str:
         """Summary shown by ``print(module)``."""

@@ -96,7 +96,7 @@ def test_types_are_registered():
         ({"controller": "fixed"}, "mode must be a non-negative int"),
         ({"belief_transition": "random"}, "belief_transition must be one of"),
         ({"nll_weight": 0.0, "action_weight": 0.0}, "not both zero"),
-        ({"n_modes": 0}, "n_modes must be a positive int"),
+        ({"n_modes": 0}, "n_modes must be at least 1"),
         ({"dynamics": "pendulum"}, "dynamics must be one of"),
         ({"dt": -1.0}, "dt must be positive"),
     ],
@@ -135,7 +135,7 @@ def test_empty_policy_needs_weights(meta):
     empty = LeRobotEIOCPolicy(make_policy(_config(), ds_meta=meta).config)
     with pytest.raises(RuntimeError, match="no ensemble yet"):
         empty.select_action({"observation.state": torch.zeros(1, 2)})
-    with pytest.raises(KeyError, match="not an eioc policy checkpoint"):
+    with pytest.raises(ValueError, match="not an eioc policy checkpoint"):
         empty.load_state_dict({"weight": torch.zeros(1)})
 
 

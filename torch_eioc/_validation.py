@@ -293,15 +293,25 @@ class Spec:
             check_choice(name, value, self.choices)
 
 
-def validate_fields(config: object, specs: Mapping[str, Spec]) -> None:
+def validate_fields(
+    config: object,
+    specs: Mapping[str, Spec],
+    *,
+    every_field: bool = True,
+    owner: str | None = None,
+) -> None:
     """Check every field of a dataclass ``config`` against its row of ``specs``.
 
-    Every field of the dataclass must have a row (so that a new field cannot be left
-    unchecked); a float field given as an int is stored as a float.
+    With ``every_field`` each field of the dataclass must have a row (so that a new field
+    cannot be left unchecked); a float field given as an int is stored as a float.
 
     Args:
         config: A dataclass instance (frozen or not).
         specs: One :class:`Spec` per field name.
+        every_field: Require a row for every field (else fields without one are skipped, e.g.
+            those a base class validates).
+        owner: Prefix of the names in the messages (``"PendulumParams"`` gives
+            ``PendulumParams.m``); the bare field name if ``None``.
 
     Raises:
         TypeError: On a field of the wrong type (the message names the field).
@@ -312,10 +322,12 @@ def validate_fields(config: object, specs: Mapping[str, Spec]) -> None:
         if not item.init:
             continue
         spec = specs.get(item.name)
+        if spec is None and not every_field:
+            continue
         if spec is None:
             raise RuntimeError(f"{type(config).__name__}.{item.name} has no validation spec")
         value = getattr(config, item.name)
-        spec.check(item.name, value)
+        spec.check(item.name if owner is None else f"{owner}.{item.name}", value)
         if spec.kind == "float" and isinstance(value, int):
             object.__setattr__(config, item.name, float(value))
 

@@ -42,7 +42,18 @@ from typing import TYPE_CHECKING, Literal, NamedTuple
 import numpy as np
 import torch
 
-from torch_eioc._validation import check_finite, check_last_dim, check_tensor
+from torch_eioc._validation import (
+    Spec,
+    check_bool,
+    check_choice,
+    check_finite,
+    check_float,
+    check_int,
+    check_last_dim,
+    check_tensor,
+    float_data,
+    validate_fields,
+)
 from torch_eioc.data import Demonstrations
 
 if TYPE_CHECKING:
@@ -109,25 +120,13 @@ class PendulumParams:
     u_max: float = 5.0
 
     def __post_init__(self) -> None:
-        """Validate the fields.
+        """Validate the fields against :data:`_PARAMS_SPECS`.
 
         Raises:
+            TypeError: Naming the first field that is not a real number.
             ValueError: Naming the first field that is not finite or out of range.
         """
-        for name in ("m", "l", "b", "g", "dt", "u_max"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value):
-                raise ValueError(f"PendulumParams.{name} must be a finite number, got {value!r}")
-        for name in ("m", "l", "dt", "u_max"):
-            if getattr(self, name) <= 0:
-                raise ValueError(
-                    f"PendulumParams.{name} must be positive, got {getattr(self, name)}"
-                )
-        for name in ("b", "g"):
-            if getattr(self, name) < 0:
-                raise ValueError(
-                    f"PendulumParams.{name} must be non-negative, got {getattr(self, name)}"
-                )
+        validate_fields(self, _PARAMS_SPECS, owner="PendulumParams")
 
     @property
     def inertia(self) -> float:
@@ -144,7 +143,12 @@ def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
 
     Returns:
         Angles of shape ``(...)`` in ``[0, 2π)`` (exactly; rounding up to ``2π`` is folded to 0).
+
+    Raises:
+        TypeError: If ``theta`` is not a real tensor.
+        ValueError: If ``theta`` holds NaN or infinity.
     """
+    theta = float_data("theta", theta)[0]
     out = torch.remainder(theta, _TWO_PI)
     return torch.where(out >= _TWO_PI, out - _TWO_PI, out)
 
@@ -158,20 +162,26 @@ def angle_difference(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
     Returns:
         Differences of the broadcast shape, in ``[-π, π)``.
+
+    Raises:
+        TypeError: If an argument is not a real tensor.
+        ValueError: If an argument holds NaN or infinity.
     """
+    a = float_data("a", a)[0]
+    b = float_data("b", b)[0]
     return wrap_angle(a - b + math.pi) - math.pi
 
 
-def _check_state(x: torch.Tensor, name: str = "x") -> None:
-    check_tensor(name, x)
-    check_last_dim(name, x, 2)
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must have a floating dtype, got {x.dtype}")
+def _check_state(x: torch.Tensor, name: str = "x") -> torch.Tensor:
+    """Finite states ``(..., 2)``; integers are promoted to the default dtype (the dtype rule)."""
+    value = float_data(name, x)[0]
+    check_last_dim(name, value, 2)
+    return value
 
 
 def _as_torque(u: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Torques ``(..., 1)`` from ``u`` given as ``(..., 1)`` or ``(...)`` matching ``x[..., 0]``."""
-    check_tensor("u", u)
+    u = float_data("u", u)[0]
     if u.dim() > 0 and u.shape[-1] == 1:
         out = u
     elif u.shape == x.shape[:-1]:
@@ -206,7 +216,7 @@ def pendulum_passive(
     Raises:
         ValueError: If ``x`` is not ``(..., 2)``.
     """
-    _check_state(x)
+    x = _check_state(x)
     theta, omega = x[..., 0], x[..., 1]
     acc = -(params.g / params.l) * torch.sin(theta) - (params.b / params.inertia) * omega
     theta_next = theta + params.dt * omega
@@ -233,7 +243,7 @@ def pendulum_step(
     Raises:
         ValueError: On bad shapes of ``x`` or ``u``.
     """
-    _check_state(x)
+    x = _check_state(x)
     torque = _as_torque(u, x).clamp(-params.u_max, params.u_max)[..., 0]  # (...)
     nxt = pendulum_passive(x, params, wrap=wrap)
     gain = params.dt / params.inertia
@@ -275,8 +285,10 @@ def pendulum_dynamics(
     """
     from torch_eioc.dynamics import PassiveDynamics
 
-    if not sigma2 > 0 or not floor > 0:
-        raise ValueError(f"sigma2 and floor must be positive, got {sigma2} and {floor}")
+    if not isinstance(params, PendulumParams):
+        raise TypeError(f"params must be PendulumParams, got {type(params).__name__}")
+    sigma2 = check_float("sigma2", sigma2, low=0, low_open=True)
+    floor = check_float("floor", floor, low=0, low_open=True)
     gain = params.dt / params.inertia
     b_mat = torch.tensor([[0.0], [gain]], dtype=dtype, device=device)  # (2, 1)
     r_mat = torch.eye(1, dtype=dtype, device=device)  # (1, 1)
@@ -311,7 +323,8 @@ def pendulum_cost(
     Raises:
         ValueError: On bad shapes or an unknown ``cost``.
     """
-    _check_state(x)
+    x = _check_state(x)
+    check_choice("cost", cost, _COSTS)
     torque = _as_torque(u, x).clamp(-params.u_max, params.u_max)[..., 0]
     dtheta = angle_difference(x[..., 0], torch.full_like(x[..., 0], math.pi))
     if cost == "quadratic":
@@ -463,8 +476,8 @@ def grid_interpolate(
         ValueError: On mismatched shapes.
     """
     grid_t, flags = _check_grids(grids, periodic)
-    check_tensor("value", value)
-    check_tensor("x", x)
+    value = float_data("value", value)[0]
+    x = float_data("x", x)[0]
     sizes = tuple(int(g.shape[0]) for g in grid_t)
     if tuple(value.shape) != sizes:
         raise ValueError(
@@ -684,35 +697,36 @@ class ValueIterationConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        """Validate the fields.
+        """Validate the fields against :data:`_VI_SPECS`.
 
         Raises:
-            ValueError: Naming the first invalid field.
+            TypeError: Naming the first field of the wrong type.
+            ValueError: Naming the first field out of range.
         """
-        for name, low in (("n_theta", 3), ("n_omega", 2), ("n_torques", 2), ("max_iters", 1)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ValueError(
-                    f"ValueIterationConfig.{name} must be an int >= {low}, got {value!r}"
-                )
-        if not (math.isfinite(self.omega_max) and self.omega_max > 0):
-            raise ValueError(
-                f"ValueIterationConfig.omega_max must be positive, got {self.omega_max}"
-            )
-        if not 0.0 < self.discount < 1.0:
-            raise ValueError(
-                f"ValueIterationConfig.discount must be in (0, 1), got {self.discount}"
-            )
-        if self.cost not in _COSTS:
-            raise ValueError(
-                f"ValueIterationConfig.cost must be one of {_COSTS}, got {self.cost!r}"
-            )
-        if not self.tol > 0:
-            raise ValueError(f"ValueIterationConfig.tol must be positive, got {self.tol}")
-        if self.method not in _SOLVERS:
-            raise ValueError(
-                f"ValueIterationConfig.method must be one of {_SOLVERS}, got {self.method!r}"
-            )
+        validate_fields(self, _VI_SPECS, owner="ValueIterationConfig")
+
+
+_POSITIVE = Spec("float", low=0, low_open=True)
+_PARAMS_SPECS = {
+    "m": _POSITIVE,
+    "l": _POSITIVE,
+    "b": Spec("float", low=0),
+    "g": Spec("float", low=0),
+    "dt": _POSITIVE,
+    "u_max": _POSITIVE,
+}
+_VI_SPECS = {
+    "n_theta": Spec("int", low=3),
+    "n_omega": Spec("int", low=2),
+    "omega_max": _POSITIVE,
+    "n_torques": Spec("int", low=2),
+    "discount": Spec("float", low=0, high=1, low_open=True, high_open=True),
+    "cost": Spec("choice", choices=_COSTS),
+    "tol": _POSITIVE,
+    "max_iters": Spec("int", low=1),
+    "method": Spec("choice", choices=_SOLVERS),
+    "progress": Spec("bool"),
+}
 
 
 class ValueIterationResult(NamedTuple):
@@ -810,7 +824,7 @@ def interpolate_value(result: ValueIterationResult, x: torch.Tensor) -> torch.Te
     Raises:
         ValueError: If ``x`` is not ``(..., 2)``.
     """
-    _check_state(x)
+    x = _check_state(x)
     return grid_interpolate(
         result.value, (result.theta_grid, result.omega_grid), x, periodic=(True, False)
     )
@@ -835,7 +849,7 @@ def greedy_control(
     Raises:
         ValueError: If ``x`` is not ``(..., 2)``.
     """
-    _check_state(x)
+    x = _check_state(x)
     torques = result.torques.to(dtype=x.dtype, device=x.device)  # (A,)
     xs = x.unsqueeze(-2)  # (..., 1, 2)
     us = torques.unsqueeze(-1)  # (A, 1)
@@ -876,9 +890,8 @@ def rollout(
     Raises:
         ValueError: On a bad ``x0`` or ``horizon``.
     """
-    _check_state(x0, "x0")
-    if horizon < 0:
-        raise ValueError(f"horizon must be non-negative, got {horizon}")
+    x0 = _check_state(x0, "x0")
+    check_int("horizon", horizon, 0)
     states, actions = [x0], []
     x = x0
     for _ in range(horizon):
@@ -931,14 +944,16 @@ def generate_demonstrations(
     Raises:
         ValueError: On out-of-range arguments.
     """
-    if n_trajectories < 2 or horizon < 1:
-        raise ValueError(
-            f"n_trajectories must be >= 2 and horizon >= 1, got {n_trajectories} and {horizon}"
-        )
-    if not 1 <= n_train <= n_trajectories - 1:
-        raise ValueError(f"n_train must be in [1, {n_trajectories - 1}], got {n_train}")
-    if not noise_std >= 0:
-        raise ValueError(f"noise_std must be non-negative, got {noise_std}")
+    check_int("n_trajectories", n_trajectories, 2)
+    check_int("horizon", horizon, 1)
+    if isinstance(n_train, int) and not isinstance(n_train, bool):
+        if not 1 <= n_train <= n_trajectories - 1:
+            raise ValueError(f"n_train must be in [1, {n_trajectories - 1}], got {n_train}")
+    check_int("n_train", n_train, 1, n_trajectories - 1)
+    noise_std = check_float("noise_std", noise_std, low=0)
+    check_bool("wrap", wrap)
+    if omega0_max is not None:
+        check_float("omega0_max", omega0_max, low=0)
     grid = vi_result.omega_grid
     bound = float(grid[-1]) if omega0_max is None else omega0_max
     if not bound >= 0:
@@ -1015,14 +1030,19 @@ def load_yin2016_demonstrations(
 
 
 # ---------------------------------------------------------------------------- metrics
-def _check_pair(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:
-    check_tensor(name_a, a)
-    check_tensor(name_b, b)
+def _check_pair(
+    name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    a, out_a = float_data(name_a, a)
+    b, out_b = float_data(name_b, b)
+    dtype = torch.promote_types(out_a, out_b)
+    a, b = a.to(dtype), b.to(dtype)
     if a.shape != b.shape or a.dim() == 0:
         raise ValueError(
             f"{name_a} and {name_b} must have the same shape (..., G), got {tuple(a.shape)} "
             f"and {tuple(b.shape)}"
         )
+    return a, b
 
 
 def reconstruction_error(learned: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -1041,7 +1061,7 @@ def reconstruction_error(learned: torch.Tensor, truth: torch.Tensor) -> torch.Te
     Raises:
         ValueError: If the two inputs do not have the same shape ``(..., G)``.
     """
-    _check_pair("learned", learned, "truth", truth)
+    learned, truth = _check_pair("learned", learned, "truth", truth)
     lo = learned - learned.amin(-1, keepdim=True)
     tr = truth - truth.amin(-1, keepdim=True)
     return (lo - tr).abs().sum(-1)
@@ -1060,7 +1080,7 @@ def pearson(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     Raises:
         ValueError: If the two inputs do not have the same shape ``(..., G)``.
     """
-    _check_pair("a", a, "b", b)
+    a, b = _check_pair("a", a, "b", b)
     ac = a - a.mean(-1, keepdim=True)
     bc = b - b.mean(-1, keepdim=True)
     num = (ac * bc).sum(-1)
@@ -1091,7 +1111,7 @@ def spearman(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     Raises:
         ValueError: If the two inputs do not have the same shape ``(..., G)``.
     """
-    _check_pair("a", a, "b", b)
+    a, b = _check_pair("a", a, "b", b)
     return pearson(_average_ranks(a), _average_ranks(b))
 
 
@@ -1111,7 +1131,7 @@ def affine_fit_error(learned: torch.Tensor, truth: torch.Tensor) -> torch.Tensor
     Raises:
         ValueError: If the two inputs do not have the same shape ``(..., G)``.
     """
-    _check_pair("learned", learned, "truth", truth)
+    learned, truth = _check_pair("learned", learned, "truth", truth)
     lc = learned - learned.mean(-1, keepdim=True)
     tc = truth - truth.mean(-1, keepdim=True)
     var = lc.square().sum(-1, keepdim=True)
@@ -1137,8 +1157,8 @@ def trajectory_error(trajectory: torch.Tensor, reference: torch.Tensor) -> torch
     Raises:
         ValueError: If the two inputs do not have the same shape ``(..., G)``.
     """
-    _check_pair("trajectory", trajectory, "reference", reference)
-    _check_state(trajectory, "trajectory")
+    trajectory, reference = _check_pair("trajectory", trajectory, "reference", reference)
+    trajectory = _check_state(trajectory, "trajectory")
     if trajectory.dim() < 2:
         raise ValueError(f"trajectory must have shape (..., T+1, 2), got {tuple(trajectory.shape)}")
     dtheta = angle_difference(trajectory[..., 0], reference[..., 0])
@@ -1170,8 +1190,8 @@ def accumulated_cost(
         ValueError: On mismatched shapes.
     """
     cfg = ValueIterationConfig() if cfg is None else cfg
-    _check_state(trajectory, "trajectory")
-    check_tensor("controls", controls)
+    trajectory = _check_state(trajectory, "trajectory")
+    controls = float_data("controls", controls)[0]
     if trajectory.dim() < 2 or controls.shape != (
         *trajectory.shape[:-2],
         trajectory.shape[-2] - 1,

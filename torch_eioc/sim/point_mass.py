@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torch_eioc._validation import Spec, validate_fields
 from torch_eioc.data import Demonstrations
 from torch_eioc.dynamics import LinearDynamics
 
@@ -39,17 +40,28 @@ class PointMassConfig:
     dt: float = 0.05
 
     def __post_init__(self) -> None:
-        """Validate the fields."""
-        if self.n_per_mode < 1:
-            raise ValueError(f"n_per_mode must be positive, got {self.n_per_mode}")
-        if self.horizon < 2:
-            raise ValueError(f"horizon must be at least 2, got {self.horizon}")
-        if not self.detour > 0:
-            raise ValueError(f"detour must be positive, got {self.detour}")
-        if not self.noise_std >= 0:
-            raise ValueError(f"noise_std must be non-negative, got {self.noise_std}")
-        if not self.dt > 0:
-            raise ValueError(f"dt must be positive, got {self.dt}")
+        """Validate the fields against :data:`_SPECS`.
+
+        Raises:
+            TypeError: Naming a field of the wrong type.
+            ValueError: Naming a field out of range.
+        """
+        validate_fields(self, _SPECS)
+
+
+_SPECS = {
+    "n_per_mode": Spec("int", low=1),
+    "horizon": Spec("int", low=2),
+    "detour": Spec("float", low=0, low_open=True),
+    "noise_std": Spec("float", low=0),
+    "dt": Spec("float", low=0, low_open=True),
+}
+
+
+def _check_cfg(cfg: object) -> PointMassConfig:
+    if not isinstance(cfg, PointMassConfig):
+        raise TypeError(f"cfg must be a PointMassConfig, got {type(cfg).__name__}")
+    return cfg
 
 
 def point_mass_dynamics(
@@ -65,6 +77,7 @@ def point_mass_dynamics(
     Returns:
         The passive dynamics, with the default noise ``Σ0 = B R⁻¹ Bᵀ + 1e-6·I``.
     """
+    cfg = _check_cfg(cfg)
     eye = torch.eye(2, dtype=dtype, device=device)
     return LinearDynamics(eye, cfg.dt * eye, eye)
 
@@ -89,6 +102,11 @@ def point_mass_demonstrations(
         ``(demos, modes)``: demonstrations with states ``(2 n, T+1, 2)`` and actions
         ``(2 n, T, 2)`` (velocities), and the true mode of each, long ``(2 n,)`` (0 = left).
     """
+    cfg = _check_cfg(cfg)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator or None, got {type(generator).__name__}"
+        )
     n = 2 * cfg.n_per_mode
     modes = torch.arange(n) % 2  # (N,)
     sign = 1.0 - 2.0 * modes.to(dtype)  # (N,)

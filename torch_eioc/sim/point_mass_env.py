@@ -28,6 +28,7 @@ import numpy.typing as npt
 from gymnasium import spaces
 from gymnasium.envs.registration import registry
 
+from torch_eioc._validation import check_bool, check_float, check_int
 from torch_eioc.sim.point_mass import PointMassConfig
 
 __all__ = ["GYM_ID", "PointMassEnv"]
@@ -93,14 +94,14 @@ class PointMassEnv(gym.Env[_Obs, npt.NDArray[np.float32]]):
             ("via_tolerance", via_tolerance),
             ("max_speed", max_speed),
         ):
-            if not value > 0:
-                raise ValueError(f"{name} must be positive, got {value}")
+            check_float(name, value, low=0, low_open=True)
         for name, value in (("start_std", start_std), ("noise_std", noise_std)):
-            if not value >= 0:
-                raise ValueError(f"{name} must be non-negative, got {value}")
+            check_float(name, value, low=0)
+        check_bool("require_via", require_via)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
-        if render_size < 16 or render_size % 2:
+        check_int("render_size", render_size, 16)
+        if render_size % 2:
             raise ValueError(f"render_size must be an even int >= 16, got {render_size}")
         self.dt = float(dt)
         self.detour = float(detour)
@@ -181,7 +182,10 @@ class PointMassEnv(gym.Env[_Obs, npt.NDArray[np.float32]]):
         Raises:
             ValueError: If the action does not have shape ``(2,)`` or is not finite.
         """
-        u = np.asarray(action, dtype=np.float64)
+        try:
+            u = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"action must be a finite array of shape (2,), got {action!r}") from err
         if u.shape != (2,) or not np.isfinite(u).all():
             raise ValueError(f"action must be a finite array of shape (2,), got {u!r}")
         u = np.clip(u, -self.max_speed, self.max_speed)

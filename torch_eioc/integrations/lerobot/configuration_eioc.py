@@ -17,7 +17,8 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from torch_eioc.learn import EIOCConfig
+from torch_eioc._validation import Spec, validate_fields
+from torch_eioc.learn import _CONFIG_SPECS, EIOCConfig
 
 __all__ = ["LeRobotEIOCConfig"]
 
@@ -67,7 +68,8 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         phase_noise: Passive noise variance of the phase.
         scale_floor: Floor of the covariance Cholesky diagonals.
         fit_seed: Seed of every random choice of the initial fit.
-        fit_dtype: ``"float32"`` or ``"float64"``: dtype of the fit and of the policy.
+        fit_dtype: ``"float32"``, ``"float64"`` or ``None`` (the dataset's stored floating
+            dtype): dtype of the fit and of the policy.
         fit_episodes: Episodes of the training dataset used by the initial fit (all if
             ``None``).
         horizon: Number of transitions ``T`` the demonstrations are phase-aligned to (and the
@@ -118,7 +120,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     phase_noise: float = 1e-6
     scale_floor: float = 1e-6
     fit_seed: int = 0
-    fit_dtype: str = "float32"
+    fit_dtype: str | None = None
     fit_episodes: list[int] | None = None
     horizon: int | None = None
 
@@ -144,57 +146,50 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     optimizer_grad_clip_norm: float = 10.0
 
     def __post_init__(self) -> None:
-        """Validate every field; the message names the bad one."""
+        """Validate every field against :data:`_SPECS`; the message names the bad one.
+
+        Raises:
+            TypeError: On a field of the wrong type (``--policy.state_trees=2.5`` from Python,
+                ``phase_feature="false"``, ...).
+            ValueError: On a field out of range or an inconsistent combination.
+        """
         super().__post_init__()
+        validate_fields(self, _SPECS, every_field=False)
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps must be 1 for the eioc policy, got {self.n_obs_steps}")
+        if not isinstance(self.normalization_mapping, dict):
+            raise TypeError(
+                "normalization_mapping must be a dict of feature type to NormalizationMode, got "
+                f"{type(self.normalization_mapping).__name__}"
+            )
         for kind in ("STATE", "ACTION"):
             mode = self.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
-            if NormalizationMode(mode) is not NormalizationMode.IDENTITY:
+            try:
+                parsed = NormalizationMode(mode)
+            except ValueError as err:
+                raise ValueError(f"normalization_mapping[{kind!r}] is not a mode: {mode!r}") from err
+            if parsed is not NormalizationMode.IDENTITY:
                 raise ValueError(
                     f"normalization_mapping[{kind!r}] must be IDENTITY (the cost-to-go and the "
                     f"dynamics live in physical units), got {mode}"
                 )
-        self.eioc_config()  # validates the Algorithm 2 fields
-        if self.dynamics not in _DYNAMICS:
-            raise ValueError(f"dynamics must be one of {list(_DYNAMICS)}, got {self.dynamics!r}")
-        for name in ("dt", "dataset_fps"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"{name} must be positive or None, got {value}")
-        if self.horizon is not None and self.horizon < 1:
-            raise ValueError(f"horizon must be a positive int or None, got {self.horizon}")
-        for name in ("control_cost", "noise_scale", "noise_floor", "optimizer_lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.controller not in _CONTROLLERS:
-            raise ValueError(
-                f"controller must be one of {list(_CONTROLLERS)}, got {self.controller!r}"
-            )
-        if self.controller == "fixed" and (self.mode is None or self.mode < 0):
+        if self.fit_episodes is not None:
+            if isinstance(self.fit_episodes, str) or not isinstance(self.fit_episodes, list | tuple):
+                raise TypeError(
+                    f"fit_episodes must be a list of episode indices or None, got "
+                    f"{type(self.fit_episodes).__name__}"
+                )
+            for i, episode in enumerate(self.fit_episodes):
+                Spec("int", low=0).check(f"fit_episodes[{i}]", episode)
+        self.eioc_config()  # cross-field checks of the Algorithm 2 fields
+        if self.controller == "fixed" and self.mode is None:
             raise ValueError(
                 f"mode must be a non-negative int for controller='fixed', got {self.mode}"
             )
-        if self.belief_transition not in _TRANSITIONS:
-            raise ValueError(
-                f"belief_transition must be one of {list(_TRANSITIONS)}, "
-                f"got {self.belief_transition!r}"
-            )
-        if not 0.0 <= self.stickiness <= 1.0:
-            raise ValueError(f"stickiness must lie in [0, 1], got {self.stickiness}")
-        if (
-            self.nll_weight < 0
-            or self.action_weight < 0
-            or self.nll_weight + self.action_weight == 0
-        ):
+        if self.nll_weight + self.action_weight == 0:
             raise ValueError(
                 "nll_weight and action_weight must be non-negative and not both zero, got "
                 f"{self.nll_weight} and {self.action_weight}"
-            )
-        if not self.optimizer_grad_clip_norm >= 0:
-            raise ValueError(
-                "optimizer_grad_clip_norm must be non-negative, got "
-                f"{self.optimizer_grad_clip_norm}"
             )
 
     def eioc_config(self) -> EIOCConfig:
@@ -214,6 +209,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             if f.name not in ("seed", "dtype", "device") and hasattr(self, f.name)
         }
         return EIOCConfig(**shared, seed=self.fit_seed, dtype=self.fit_dtype)
+
 
     # ------------------------------------------------------------------ LeRobot hooks
     @property
@@ -289,3 +285,30 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         """Action dimension ``Du`` (from ``output_features``)."""
         self.validate_features()
         return int(self.output_features[ACTION].shape[0])
+
+
+#: Validation table of :class:`LeRobotEIOCConfig`'s own fields: the Algorithm 2 rows come from
+#: ``EIOCConfig``'s table (shared names), plus the renamed and the policy's fields. LeRobot's
+#: own fields (``device``, ``push_to_hub``, ...) are validated by LeRobot.
+_SPECS: dict[str, Spec] = {
+    **{k: v for k, v in _CONFIG_SPECS.items() if k not in ("seed", "dtype", "device", "progress")},
+    "n_obs_steps": Spec("int", low=1, high=1),
+    "fit_seed": _CONFIG_SPECS["seed"],
+    "fit_dtype": _CONFIG_SPECS["dtype"],
+    "horizon": Spec("int", low=1, optional=True),
+    "dynamics": Spec("choice", choices=_DYNAMICS),
+    "dt": Spec("float", low=0, low_open=True, optional=True),
+    "dataset_fps": Spec("float", low=0, low_open=True, optional=True),
+    "control_cost": Spec("float", low=0, low_open=True),
+    "noise_scale": Spec("float", low=0, low_open=True),
+    "noise_floor": Spec("float", low=0, low_open=True),
+    "controller": Spec("choice", choices=_CONTROLLERS),
+    "mode": Spec("int", low=0, optional=True),
+    "belief_weighted": Spec("bool"),
+    "belief_transition": Spec("choice", choices=_TRANSITIONS),
+    "stickiness": Spec("float", low=0, high=1),
+    "nll_weight": Spec("float", low=0),
+    "action_weight": Spec("float", low=0),
+    "optimizer_lr": Spec("float", low=0, low_open=True),
+    "optimizer_grad_clip_norm": Spec("float", low=0),
+}

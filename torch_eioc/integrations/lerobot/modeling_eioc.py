@@ -24,6 +24,8 @@ Life cycle under LeRobot:
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -31,8 +33,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import nn
 
+from torch_eioc._validation import float_data, load_state_dict_safely
 from torch_eioc.belief import ModeBeliefFilter
-from torch_eioc.cost import QuadraticCostToGo
+from torch_eioc.cost import QuadraticCostToGo, _check_index
 from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, transition_log_likelihood
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import phase_augmented_dynamics
@@ -175,7 +178,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         from torch_eioc.data.lerobot import load_demonstrations
 
         cfg = self.config
-        dtype = _DTYPES[cfg.fit_dtype]
+        dtype = None if cfg.fit_dtype is None else _DTYPES[cfg.fit_dtype]
         demos = load_demonstrations(
             dataset_meta.repo_id,
             root=dataset_meta.root,
@@ -190,7 +193,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         cfg.dataset_fps = float(dataset_meta.fps)
         cfg.horizon = demos.horizon
         ensemble, report = EnsembleIOC(cfg.eioc_config()).fit(
-            demos, self._base_dynamics(dtype, None)
+            demos, self._base_dynamics(demos.states.dtype, None)
         )
         self._set_ensemble(ensemble)
         self.fit_report = report
@@ -214,6 +217,11 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         so command-line overrides of those fields (``--policy.controller=mixture``,
         ``--policy.belief_transition=identity``, ...) take effect on a loaded policy.
 
+        The new model is built and loaded on the side (validated: finite means and factors,
+        positive-definite covariances, index ranges, the configured state dimension) and
+        replaces the current one only when everything succeeded, so a bad checkpoint never
+        leaves a half-loaded policy.
+
         Args:
             state_dict: A state dict saved from a :class:`LeRobotEIOCPolicy`.
             strict: Passed to ``nn.Module.load_state_dict``.
@@ -223,37 +231,67 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             ``nn.Module.load_state_dict``'s named tuple of missing and unexpected keys.
 
         Raises:
-            KeyError: If the state dict has no ``model.ensemble.components.mean``.
+            TypeError: If ``state_dict`` is not a mapping of tensors.
+            ValueError: If a key is missing or an entry is invalid (the message names the key).
         """
+        if not isinstance(state_dict, Mapping):
+            raise TypeError(
+                f"state_dict must be a mapping of names to tensors, got {type(state_dict).__name__}"
+            )
+        for name in ("mean", "mode_index", "member_index"):
+            if not isinstance(state_dict.get(_PREFIX + name), torch.Tensor):
+                raise ValueError(
+                    f"state_dict has no tensor {_PREFIX + name!r}; it is not an eioc policy "
+                    f"checkpoint (keys: {sorted(state_dict)[:8]})"
+                )
+        mean = state_dict[_PREFIX + "mean"]  # (K, D)
         key = _PREFIX + "mean"
-        if key not in state_dict:
-            raise KeyError(f"state_dict has no {key!r}; it is not an eioc policy checkpoint")
-        mean = state_dict[key]  # (K, D)
+        if not mean.is_floating_point() or mean.dim() != 2 or mean.shape[0] < 1:
+            raise ValueError(
+                f"state_dict[{key!r}] must be a floating (K, D) tensor with K >= 1, got "
+                f"{mean.dtype} of shape {tuple(mean.shape)}"
+            )
+        expected = self.config.state_dim + int(self.config.phase_feature)
+        if mean.shape[1] != expected:
+            raise ValueError(
+                f"state_dict[{key!r}] has dimension {mean.shape[1]}, but the config's "
+                f"{OBS_STATE!r} of shape {self.config.input_features[OBS_STATE].shape} "
+                f"{'with the phase feature ' if self.config.phase_feature else ''}needs {expected}"
+            )
+        n_comp = mean.shape[0]
         modes = state_dict[_PREFIX + "mode_index"]
         members = state_dict[_PREFIX + "member_index"]
-        current = None if self.model is None else self.model.ensemble.components
-        if (
-            current is None
-            or current.mean.shape != mean.shape
-            or current.mean.dtype != mean.dtype
-            or not torch.equal(current.mode_index.cpu(), modes.cpu())
-            or not torch.equal(current.member_index.cpu(), members.cpu())
-        ):
-            floor = self.config.scale_floor
-            eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
-            components = QuadraticCostToGo(  # placeholder values, overwritten below
-                torch.zeros_like(mean),
-                ((1.0 + 2.0 * floor) * eye).expand(mean.shape[0], -1, -1),
-                mode_index=modes.to(mean.device),
-                member_index=members.to(mean.device),
-                scale_floor=floor,
-            )
-            self._set_ensemble(CostToGoEnsemble(components))
-        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        # Only the ensemble is learned; dynamics and filter follow the (possibly overridden)
-        # config, e.g. `lerobot-eval --policy.path=... --policy.belief_transition=identity`.
-        assert self.model is not None
-        self._set_ensemble(self.model.ensemble)
+        _check_index(f"state_dict[{_PREFIX + 'mode_index'!r}]", modes, n_comp)
+        _check_index(f"state_dict[{_PREFIX + 'member_index'!r}]", members, n_comp)
+        previous, previous_step = self.model, self._step
+        current = None if previous is None else previous.ensemble.components
+        try:
+            if (
+                current is None
+                or current.mean.shape != mean.shape
+                or current.mean.dtype != mean.dtype
+                or not torch.equal(current.mode_index.cpu(), modes.cpu())
+                or not torch.equal(current.member_index.cpu(), members.cpu())
+            ):
+                floor = self.config.scale_floor
+                eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
+                components = QuadraticCostToGo(  # placeholder values, overwritten below
+                    torch.zeros_like(mean),
+                    ((1.0 + 2.0 * floor) * eye).expand(n_comp, -1, -1),
+                    mode_index=modes.to(mean.device),
+                    member_index=members.to(mean.device),
+                    scale_floor=floor,
+                )
+                self._set_ensemble(CostToGoEnsemble(components))
+            result = load_state_dict_safely(self, state_dict, strict=strict, assign=assign)
+            # Only the ensemble is learned; dynamics and filter follow the (possibly
+            # overridden) config, e.g. `lerobot-eval --policy.path=...
+            # --policy.belief_transition=identity`.
+            assert self.model is not None
+            self._set_ensemble(self.model.ensemble)
+        except BaseException:
+            self.model, self._step = previous, previous_step
+            raise
         return result
 
     @classmethod
@@ -274,8 +312,19 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         from lerobot.utils.device_utils import resolve_safetensors_device
         from safetensors.torch import load_file
 
-        state = load_file(model_file, device=resolve_safetensors_device(map_location))
-        model.load_state_dict(state, strict=True)
+        if not os.path.isfile(model_file):
+            raise FileNotFoundError(f"{model_file}: no such checkpoint file")
+        try:
+            state = load_file(model_file, device=resolve_safetensors_device(map_location))
+        except Exception as err:  # SafetensorError, OSError: a truncated or corrupted file
+            raise ValueError(
+                f"{model_file}: cannot read the checkpoint ({type(err).__name__}: {err}); the "
+                "file is truncated or not a safetensors file"
+            ) from err
+        try:
+            model.load_state_dict(state, strict=True)
+        except (TypeError, ValueError) as err:
+            raise type(err)(f"{model_file}: {err}") from err
         return model
 
     # ------------------------------------------------------------------ LeRobot API
@@ -306,11 +355,26 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         phase = phase.expand(x.shape[:-1]).unsqueeze(-1)  # (B, 1)
         return torch.cat([x, phase], dim=-1)
 
-    @staticmethod
-    def _state(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def _state(self, batch: dict[str, torch.Tensor], event_dims: int = 1) -> torch.Tensor:
+        """``observation.state``, checked against the configured state shape (before the phase).
+
+        Raises:
+            TypeError: If ``batch`` is not a dict or the state is not a real tensor.
+            ValueError: If the key is missing, the state's last dimension is not the configured
+                ``D`` or it holds NaN or infinity.
+        """
+        if not isinstance(batch, Mapping):
+            raise TypeError(f"batch must be a dict of tensors, got {type(batch).__name__}")
         if OBS_STATE not in batch:
-            raise KeyError(f"batch must hold {OBS_STATE!r}, got keys {sorted(batch)}")
-        return batch[OBS_STATE]
+            raise ValueError(f"batch must hold {OBS_STATE!r}, got keys {sorted(batch)}")
+        state, _ = float_data(f"batch[{OBS_STATE!r}]", batch[OBS_STATE])
+        dim = self.config.state_dim
+        if state.dim() < event_dims or state.shape[-1] != dim:
+            raise ValueError(
+                f"batch[{OBS_STATE!r}] must have shape (..., {dim}) (the configured "
+                f"{OBS_STATE!r}), got {tuple(state.shape)}"
+            )
+        return state
 
     def _frame_index(self, batch: dict[str, torch.Tensor], size: int) -> torch.Tensor:
         """Frame index ``(B,)`` of every sample: ``frame_index`` or ``round(timestamp · fps)``."""
@@ -337,19 +401,31 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             **kwargs: Ignored (LeRobot's optional ``noise``).
 
         Returns:
-            Actions ``(B, Du)`` in the dtype of the observation.
+            Actions ``(B, Du)`` in the floating dtype of the observation (the package's dtype
+            rule; an integer observation gives the policy's dtype).
 
         Raises:
             RuntimeError: If the policy has no ensemble yet.
+            TypeError: If the observation is not a real tensor.
+            ValueError: If ``observation.state`` is missing, not ``(B, D)`` / ``(D,)`` with the
+                configured ``D``, or holds NaN or infinity (the message names it). The mode
+                belief and the phase counter are then left unchanged.
         """
-        state = self._state(batch)
         model = self._require_model()
+        state = self._state(batch)
+        if state.dim() > 2:
+            raise ValueError(
+                f"batch[{OBS_STATE!r}] must have shape (B, {self.config.state_dim}) or "
+                f"({self.config.state_dim},), got {tuple(state.shape)}"
+            )
         single = state.dim() == 1
         obs = state.unsqueeze(0) if single else state  # (B, D)
         phase_step = min(self._step, self.config.horizon or 0)
         action = model.select_action(self._features(obs, float(phase_step)))  # (B, Du)
         self._step += 1
-        action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
+        raw = batch[OBS_STATE]
+        if isinstance(raw, torch.Tensor) and raw.is_floating_point():
+            action = action.to(dtype=raw.dtype)
         return action[0] if single else action
 
     def predict_action_chunk(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:

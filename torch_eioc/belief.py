@@ -186,10 +186,15 @@ def _centred_costs(
     exactly when the minimum is finite (``amin`` propagates NaN and ``-inf``), so one reduction
     both validates and centres. The posterior is invariant to the shift; removing it keeps
     ``log s - J`` at the scale of the cost *differences*, so far-away states (every
-    ``J ≈ 1e6``) lose no precision. Returns the centred costs and the shift in ``dtype`` and
-    the result dtype of the dtype rule.
+    ``J ≈ 1e6``) lose no precision. The shift is taken in the wider of the input's and the
+    module's dtype, so a float32 filter resolves cost differences of float64 costs ``J ≈ 1e12``.
+    Returns the centred costs in ``dtype``, the shift (in the wider dtype) and the result dtype
+    of the dtype rule.
     """
-    mode_costs, out = float_data("mode_costs", mode_costs, dtype, finite=False)
+    floating = isinstance(mode_costs, torch.Tensor) and mode_costs.is_floating_point()
+    raw, out = float_data("mode_costs", mode_costs, finite=False)
+    out = out if floating else dtype  # integer costs: the module's dtype
+    mode_costs = raw.to(torch.promote_types(raw.dtype, dtype))
     if mode_costs.ndim < min_ndim or mode_costs.shape[-1] != n_modes:
         raise ValueError(f"mode_costs must have shape {expected}, got {tuple(mode_costs.shape)}")
     shift = mode_costs.amin(dim=-1, keepdim=True)  # (..., 1)
@@ -198,7 +203,7 @@ def _centred_costs(
             "mode_costs must be finite or +inf, with at least one finite mode per state; got "
             f"NaN, -inf or all-+inf costs at {int((~torch.isfinite(shift)).sum())} state(s)"
         )
-    return mode_costs - shift, shift, out
+    return (mode_costs - shift).to(dtype), shift, out
 
 
 class ModeBeliefFilter(ValidatedModule):
@@ -552,19 +557,21 @@ class ModeBeliefFilter(ValidatedModule):
             Normalised log-beliefs after each state ``(..., L, S)``.
 
         Raises:
-            ValueError: If ``ensemble.n_modes`` differs from ``S``, ``states`` has no time axis,
-                or the costs are invalid (see :meth:`filter`).
+            TypeError: If ``ensemble`` has no ``n_modes`` and ``mode_costs`` or ``states`` is
+                not a real tensor.
+            ValueError: If ``ensemble.n_modes`` differs from ``S``, ``states`` has no time axis
+                or is not finite, or the costs are invalid (see :meth:`filter`).
         """
-        if ensemble.n_modes != self.n_modes:
-            raise ValueError(
-                f"ensemble must have n_modes={self.n_modes}, got n_modes={ensemble.n_modes}"
-            )
         if not callable(getattr(ensemble, "mode_costs", None)) or not isinstance(
             getattr(ensemble, "n_modes", None), int
         ):
             raise TypeError(
                 "ensemble must have n_modes and mode_costs (e.g. a CostToGoEnsemble), got "
                 f"{type(ensemble).__name__}"
+            )
+        if ensemble.n_modes != self.n_modes:
+            raise ValueError(
+                f"ensemble must have n_modes={self.n_modes}, got n_modes={ensemble.n_modes}"
             )
         float_data("states", states)
         if states.ndim < 2:
@@ -662,7 +669,7 @@ class ModeBeliefFilter(ValidatedModule):
             costs = costs.to(self.transition_logits)  # module dtype/device
             costs = costs.reshape(-1, *costs.shape[-2:])  # (N, L, S)
             costs, shift, _ = _centred_costs(costs, self.n_modes, 2, "(N, L, S)", self._dtype)
-            offset = shift.sum()
+            offset = shift.sum().to(costs.dtype)
             log_tiny = _log_tiny(costs.dtype)
             log_T = self.log_transition().clamp_min(log_tiny)
 

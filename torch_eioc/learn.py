@@ -37,6 +37,7 @@ Algorithm 2, as implemented here:
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -320,7 +321,9 @@ class EnsembleIOC:
                     f"dynamics.state_dim ({dynamics.state_dim}) must equal the demonstrations' "
                     f"state dimension ({demos.state_dim})"
                 )
-            dynamics = dynamics.to(device=device, dtype=dtype)
+            if dynamics.dtype != dtype or dynamics.B.device != device:
+                # nn.Module.to works in place: convert a copy, never the caller's module
+                dynamics = copy.deepcopy(dynamics).to(device=device, dtype=dtype)
         if cfg.phase_feature:
             assert demos.phase is not None
             states = append_phase(states, demos.phase.to(states))
@@ -614,8 +617,8 @@ class EnsembleIOC:
         states = states.to(device=param.device, dtype=param.dtype)
         x = states[:, :-1].reshape(-1, states.shape[-1])
         x_next = states[:, 1:].reshape(-1, states.shape[-1])
-        if dyn is not None:
-            dyn = dyn.to(device=param.device, dtype=param.dtype)
+        if dyn is not None and (dyn.dtype != param.dtype or dyn.B.device != param.device):
+            dyn = copy.deepcopy(dyn).to(device=param.device, dtype=param.dtype)
 
         def objective() -> torch.Tensor:
             if callable(loss):

@@ -35,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from torch_eioc._validation import check_bool, check_choice, check_float, check_int
 from torch_eioc.data.demonstrations import Demonstrations
 
 if TYPE_CHECKING:
@@ -175,6 +176,11 @@ def _check_finite_episode(key: str, episode: int, values: npt.NDArray[Any]) -> N
         )
 
 
+def _check_dtype(dtype: object) -> None:
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"dtype must be a floating torch.dtype or None, got {dtype!r}")
+
+
 def _to_torch(values: npt.NDArray[Any], dtype: torch.dtype | None) -> torch.Tensor:
     tensor = torch.from_numpy(np.ascontiguousarray(values))
     if dtype is not None:
@@ -237,8 +243,18 @@ def load_demonstrations(
             action (the message names the episode and frame), ragged episodes with
             ``phase_align=False``, or ``horizon < 1``.
     """
-    if horizon is not None and horizon < 1:
-        raise ValueError(f"horizon must be a positive int or None, got {horizon}")
+    if horizon is not None:
+        check_int("horizon", horizon, 1)
+    check_bool("phase_align", phase_align)
+    _check_dtype(dtype)
+    for name, key in (("state_key", state_key), ("action_key", action_key)):
+        if key is not None and not isinstance(key, str):
+            raise TypeError(f"{name} must be a str, got {type(key).__name__}")
+    if episodes is not None:
+        if isinstance(episodes, str | torch.Tensor) or not isinstance(episodes, Sequence):
+            raise TypeError(f"episodes must be a sequence of ints, got {type(episodes).__name__}")
+        for i, episode in enumerate(episodes):
+            check_int(f"episodes[{i}]", episode, 0)
     if isinstance(extra_keys, str):
         raise TypeError(f"extra_keys must be a sequence of keys, got the string {extra_keys!r}")
     dataset = _open_dataset(dataset_or_repo_id, root)
@@ -413,8 +429,15 @@ def save_demonstrations(
     """
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be Demonstrations, got {type(demos).__name__}")
-    if last_action not in _LAST_ACTIONS:
-        raise ValueError(f"last_action must be one of {list(_LAST_ACTIONS)}, got {last_action!r}")
+    check_choice("last_action", last_action, _LAST_ACTIONS)
+    check_bool("extras_as_features", extras_as_features)
+    _check_dtype(dtype)
+    if not isinstance(repo_id, str):
+        raise TypeError(f"repo_id must be a str, got {type(repo_id).__name__}")
+    if not isinstance(root, str | os.PathLike):
+        raise TypeError(f"root must be a path (str or os.PathLike), got {type(root).__name__}")
+    if fps is not None:
+        check_float("fps", fps, low=0, low_open=True)
     path = Path(root)
     if path.exists():
         raise FileExistsError(f"root={str(path)!r} already exists; choose a new folder")

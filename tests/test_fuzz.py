@@ -22,7 +22,6 @@ Four parts, all table-driven:
 from __future__ import annotations
 
 import copy
-import math
 import re
 from collections.abc import Callable
 from functools import cache
@@ -276,7 +275,13 @@ TENSOR_ENTRIES: list[TensorEntry] = [
         _VALUES,
     ),
     ("forest.fit", lambda v: RandomSubspaceForest(n_trees=2).fit(v), lambda: _x(20), "z", _VALUES),
-    ("forest.apply", lambda v: _forest().apply(v), lambda: _x(5, scale=1.0)[:, :1].expand(5, 3), "z", _VALUES),
+    (
+        "forest.apply",
+        lambda v: _forest().apply(v),
+        lambda: _x(5, scale=1.0)[:, :1].expand(5, 3),
+        "z",
+        _VALUES,
+    ),
     (
         "append_phase.states",
         lambda v: append_phase(v, torch.linspace(0, 1, 4, dtype=F64)),
@@ -308,7 +313,13 @@ TENSOR_ENTRIES: list[TensorEntry] = [
         _ALL,
     ),
     ("wrap_angle", wrap_angle, lambda: torch.zeros(3, dtype=F64), "theta", _VALUES),
-    ("angle_difference", lambda v: angle_difference(torch.zeros(3), v), lambda: torch.zeros(3), "b", _VALUES),
+    (
+        "angle_difference",
+        lambda v: angle_difference(torch.zeros(3), v),
+        lambda: torch.zeros(3),
+        "b",
+        _VALUES,
+    ),
     ("pearson", lambda v: pearson(v, _x(3)), lambda: _x(3), "a", _VALUES),
     (
         "trajectory_error",
@@ -618,8 +629,18 @@ OTHER_CASES: list[tuple[str, Callable[[], object], type[Exception], str]] = [
     ("dynamics.R-pd", lambda: LinearDynamics(_eye(), _eye(), -_eye()), ValueError, "R"),
     ("dynamics.B-nan", lambda: LinearDynamics(_eye(), _eye() * NAN, _eye()), ValueError, "B"),
     ("dynamics.A-shape", lambda: LinearDynamics(_eye(3), _eye(), _eye()), ValueError, "A"),
-    ("dynamics.sigma2", lambda: LinearDynamics(_eye(), _eye(), _eye(), sigma2=0.0), ValueError, "sigma2"),
-    ("dynamics.floor-str", lambda: LinearDynamics(_eye(), _eye(), _eye(), floor="1"), TypeError, "floor"),  # type: ignore[arg-type]
+    (
+        "dynamics.sigma2",
+        lambda: LinearDynamics(_eye(), _eye(), _eye(), sigma2=0.0),
+        ValueError,
+        "sigma2",
+    ),
+    (
+        "dynamics.floor-str",
+        lambda: LinearDynamics(_eye(), _eye(), _eye(), floor="1"),
+        TypeError,
+        "floor",
+    ),  # type: ignore[arg-type]
     (
         "dynamics.noise_cov",
         lambda: LinearDynamics(_eye(), _eye(), _eye(), noise_cov=-_eye()),
@@ -678,17 +699,37 @@ OTHER_CASES: list[tuple[str, Callable[[], object], type[Exception], str]] = [
         TypeError,
         "belief_weighted",
     ),
-    ("lq_control.max_iter", lambda: lq_control(_ens(), _dyn(), _x(2), max_iter=0), ValueError, "max_iter"),
+    (
+        "lq_control.max_iter",
+        lambda: lq_control(_ens(), _dyn(), _x(2), max_iter=0),
+        ValueError,
+        "max_iter",
+    ),
     ("lq_control.tol", lambda: lq_control(_ens(), _dyn(), _x(2), tol=NAN), ValueError, "tol"),
-    ("lq_control.n_starts", lambda: lq_control(_ens(), _dyn(), _x(2), n_starts=1.5), TypeError, "n_starts"),  # type: ignore[arg-type]
+    (
+        "lq_control.n_starts",
+        lambda: lq_control(_ens(), _dyn(), _x(2), n_starts=1.5),
+        TypeError,
+        "n_starts",
+    ),  # type: ignore[arg-type]
     (
         "lq_control.dynamics-dtype",
         lambda: lq_control(_ens32(), _dyn(), _x(2)),
         TypeError,
         "dynamics",
     ),
-    ("soft_min.iterations", lambda: soft_min_control(_ens(), _dyn(), _x(2), iterations=-1), ValueError, "iterations"),
-    ("next_state.method", lambda: next_state_target(_ens(), _dyn(), _x(2), method="bfgs"), ValueError, "method"),
+    (
+        "soft_min.iterations",
+        lambda: soft_min_control(_ens(), _dyn(), _x(2), iterations=-1),
+        ValueError,
+        "iterations",
+    ),
+    (
+        "next_state.method",
+        lambda: next_state_target(_ens(), _dyn(), _x(2), method="bfgs"),
+        ValueError,
+        "method",
+    ),
     (
         "next_state.covariance",
         lambda: next_state_target(_ens(), _dyn(), _x(2), covariance=_eye() * NAN),
@@ -698,9 +739,19 @@ OTHER_CASES: list[tuple[str, Callable[[], object], type[Exception], str]] = [
     # policy and filter
     ("policy.controller", lambda: _policy(controller="greedy"), ValueError, "controller"),
     ("policy.mode", lambda: _policy(controller="fixed", mode=S), ValueError, "mode"),
-    ("policy.belief_weighted", lambda: _policy(belief_weighted="false"), TypeError, "belief_weighted"),
+    (
+        "policy.belief_weighted",
+        lambda: _policy(belief_weighted="false"),
+        TypeError,
+        "belief_weighted",
+    ),
     ("policy.max_iter", lambda: _policy(max_iter=0), ValueError, "max_iter"),
-    ("policy.filter", lambda: _policy(belief_filter=ModeBeliefFilter(S + 1)), ValueError, "belief_filter"),
+    (
+        "policy.filter",
+        lambda: _policy(belief_filter=ModeBeliefFilter(S + 1)),
+        ValueError,
+        "belief_filter",
+    ),
     ("policy.feature_map", lambda: _policy(feature_map=3), TypeError, "feature_map"),  # type: ignore[arg-type]
     ("policy.reset", lambda: _policy().reset(batch_size=0), ValueError, "batch_size"),
     ("policy.reset-float", lambda: _policy().reset(batch_size=2.0), TypeError, "batch_size"),  # type: ignore[arg-type]
@@ -714,53 +765,150 @@ OTHER_CASES: list[tuple[str, Callable[[], object], type[Exception], str]] = [
     ("filter.n_modes-str", lambda: ModeBeliefFilter("2"), TypeError, "n_modes"),  # type: ignore[arg-type]
     ("filter.stickiness", lambda: ModeBeliefFilter.sticky(2, 1.5), ValueError, "stickiness"),
     ("filter.learnable", lambda: ModeBeliefFilter(2, learnable="no"), TypeError, "learnable"),  # type: ignore[arg-type]
-    ("filter.transition", lambda: ModeBeliefFilter(2, transition="sticcky"), ValueError, "transition"),
-    ("filter.prior", lambda: ModeBeliefFilter(2, prior=torch.tensor([0.5, 0.6])), ValueError, "prior"),
+    (
+        "filter.transition",
+        lambda: ModeBeliefFilter(2, transition="sticcky"),
+        ValueError,
+        "transition",
+    ),
+    (
+        "filter.prior",
+        lambda: ModeBeliefFilter(2, prior=torch.tensor([0.5, 0.6])),
+        ValueError,
+        "prior",
+    ),
     (
         "filter.log_belief-all-inf",
         lambda: ModeBeliefFilter(2).step(torch.full((2,), -INF), torch.zeros(2)),
         ValueError,
         "log_belief",
     ),
-    ("filter.fit.iters", lambda: ModeBeliefFilter(2).fit_transition(torch.zeros(2, 3, 2), iters=-1), ValueError, "iters"),
+    (
+        "filter.fit.iters",
+        lambda: ModeBeliefFilter(2).fit_transition(torch.zeros(2, 3, 2), iters=-1),
+        ValueError,
+        "iters",
+    ),
     (
         "filter.fit.pseudocount",
         lambda: ModeBeliefFilter(2).fit_transition(torch.zeros(2, 3, 2), pseudocount=NAN),
         ValueError,
         "pseudocount",
     ),
-    ("filter_states.ensemble", lambda: ModeBeliefFilter(2).filter_states(3, _x(2, 3)), TypeError, "ensemble"),  # type: ignore[arg-type]
+    (
+        "filter_states.ensemble",
+        lambda: ModeBeliefFilter(2).filter_states(3, _x(2, 3)),
+        TypeError,
+        "ensemble",
+    ),  # type: ignore[arg-type]
     # clustering and forests
     ("kmeans.n_clusters", lambda: kmeans(_x(5), 6), ValueError, "n_clusters"),
     ("kmeans.n_clusters-float", lambda: kmeans(_x(5), 2.0), TypeError, "n_clusters"),  # type: ignore[arg-type]
     ("kmeans.tol", lambda: kmeans(_x(5), 2, tol=-1.0), ValueError, "tol"),
     ("kmeans.generator", lambda: kmeans(_x(5), 2, generator=0), TypeError, "generator"),  # type: ignore[arg-type]
     ("kmeans.empty", lambda: kmeans(torch.zeros(0, 2), 1), ValueError, "x"),
-    ("spectral.asym", lambda: spectral_clustering(torch.tensor([[1.0, 0.5], [0.0, 1.0]]), 2), ValueError, "affinity"),
-    ("spectral.nan", lambda: spectral_clustering(torch.full((2, 2), NAN), 2), ValueError, "affinity"),
-    ("spectral.n_init", lambda: spectral_clustering(torch.eye(3), 2, n_init=0), ValueError, "n_init"),
-    ("ari.float", lambda: adjusted_rand_index(torch.zeros(3), torch.zeros(3, dtype=torch.long)), TypeError, "labels_a"),
-    ("ari.empty", lambda: adjusted_rand_index(torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)), ValueError, "labels_a"),
+    (
+        "spectral.asym",
+        lambda: spectral_clustering(torch.tensor([[1.0, 0.5], [0.0, 1.0]]), 2),
+        ValueError,
+        "affinity",
+    ),
+    (
+        "spectral.nan",
+        lambda: spectral_clustering(torch.full((2, 2), NAN), 2),
+        ValueError,
+        "affinity",
+    ),
+    (
+        "spectral.n_init",
+        lambda: spectral_clustering(torch.eye(3), 2, n_init=0),
+        ValueError,
+        "n_init",
+    ),
+    (
+        "ari.float",
+        lambda: adjusted_rand_index(torch.zeros(3), torch.zeros(3, dtype=torch.long)),
+        TypeError,
+        "labels_a",
+    ),
+    (
+        "ari.empty",
+        lambda: adjusted_rand_index(
+            torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
+        ),
+        ValueError,
+        "labels_a",
+    ),
     ("forest.n_trees", lambda: RandomSubspaceForest(n_trees=0), ValueError, "n_trees"),
     ("forest.n_trees-str", lambda: RandomSubspaceForest(n_trees="3"), TypeError, "n_trees"),  # type: ignore[arg-type]
-    ("forest.max_depth", lambda: RandomSubspaceForest(n_trees=1, max_depth=21), ValueError, "max_depth"),
+    (
+        "forest.max_depth",
+        lambda: RandomSubspaceForest(n_trees=1, max_depth=21),
+        ValueError,
+        "max_depth",
+    ),
     ("forest.reg", lambda: RandomSubspaceForest(n_trees=1, reg=0.0), ValueError, "reg"),
-    ("forest.sample_weight", lambda: RandomSubspaceForest(n_trees=1).fit(_x(9), torch.full((9,), -1.0)), ValueError, "sample_weight"),
-    ("forest.unfitted", lambda: RandomSubspaceForest(n_trees=1).apply(_x(3)), RuntimeError, "RandomSubspaceForest"),
+    (
+        "forest.sample_weight",
+        lambda: RandomSubspaceForest(n_trees=1).fit(_x(9), torch.full((9,), -1.0)),
+        ValueError,
+        "sample_weight",
+    ),
+    (
+        "forest.unfitted",
+        lambda: RandomSubspaceForest(n_trees=1).apply(_x(3)),
+        RuntimeError,
+        "RandomSubspaceForest",
+    ),
     # LQR
-    ("lqr.horizon", lambda: solve_lqr(_eye(), _eye(), _eye(), _eye(), horizon=0), ValueError, "horizon"),
-    ("lqr.no-horizon", lambda: solve_lqr(_eye(), _eye(), _eye(), _eye()), ValueError, "cannot infer the horizon"),
+    (
+        "lqr.horizon",
+        lambda: solve_lqr(_eye(), _eye(), _eye(), _eye(), horizon=0),
+        ValueError,
+        "horizon",
+    ),
+    (
+        "lqr.no-horizon",
+        lambda: solve_lqr(_eye(), _eye(), _eye(), _eye()),
+        ValueError,
+        "cannot infer the horizon",
+    ),
     ("lqr.backward", lambda: _solve(backward="numeric"), ValueError, "backward"),
     ("lqr.R-pd", lambda: _solve(R=-_eye()), ValueError, "R"),
     ("lqr.layer-horizon", lambda: FiniteHorizonLQR(horizon=-1), ValueError, "horizon"),
     # pendulum and point mass
     ("pendulum.params", lambda: pendulum_dynamics("pendulum"), TypeError, "params"),  # type: ignore[arg-type]
-    ("pendulum.sigma2", lambda: pendulum_dynamics(PendulumParams(), sigma2=-1.0), ValueError, "sigma2"),
-    ("pendulum.cost", lambda: pendulum_cost(_x(2), torch.zeros(2), PendulumParams(), cost="l1"), ValueError, "cost"),  # type: ignore[arg-type]
-    ("pendulum.u-shape", lambda: pendulum_step(_x(2), torch.zeros(3, 2), PendulumParams()), ValueError, "u"),
-    ("pendulum.rollout-horizon", lambda: rollout(None, _x(1), -1, PendulumParams()), ValueError, "horizon"),  # type: ignore[arg-type]
+    (
+        "pendulum.sigma2",
+        lambda: pendulum_dynamics(PendulumParams(), sigma2=-1.0),
+        ValueError,
+        "sigma2",
+    ),
+    (
+        "pendulum.cost",
+        lambda: pendulum_cost(_x(2), torch.zeros(2), PendulumParams(), cost="l1"),
+        ValueError,
+        "cost",
+    ),  # type: ignore[arg-type]
+    (
+        "pendulum.u-shape",
+        lambda: pendulum_step(_x(2), torch.zeros(3, 2), PendulumParams()),
+        ValueError,
+        "u",
+    ),
+    (
+        "pendulum.rollout-horizon",
+        lambda: rollout(None, _x(1), -1, PendulumParams()),
+        ValueError,
+        "horizon",
+    ),  # type: ignore[arg-type]
     ("point_mass.cfg", lambda: point_mass_demonstrations({"n_per_mode": 2}), TypeError, "cfg"),  # type: ignore[arg-type]
-    ("point_mass.generator", lambda: point_mass_demonstrations(PointMassConfig(), generator=1), TypeError, "generator"),  # type: ignore[arg-type]
+    (
+        "point_mass.generator",
+        lambda: point_mass_demonstrations(PointMassConfig(), generator=1),
+        TypeError,
+        "generator",
+    ),  # type: ignore[arg-type]
 ]
 
 
@@ -777,32 +925,32 @@ def test_bad_env_arguments():
     pytest.importorskip("gymnasium")
     from torch_eioc.sim.point_mass_env import PointMassEnv
 
-    with pytest.raises(ValueError, match="^dt"):
+    with pytest.raises(ValueError, match=r"^dt"):
         PointMassEnv(dt=0.0)
-    with pytest.raises(TypeError, match="^require_via"):
+    with pytest.raises(TypeError, match=r"^require_via"):
         PointMassEnv(require_via="false")  # type: ignore[arg-type]
-    with pytest.raises(TypeError, match="^render_size"):
+    with pytest.raises(TypeError, match=r"^render_size"):
         PointMassEnv(render_size=96.0)  # type: ignore[arg-type]
     env = PointMassEnv()
     env.reset(seed=0)
     for action in (np.array([NAN, 0.0]), np.zeros(3), "left"):
-        with pytest.raises(ValueError, match="^action"):
+        with pytest.raises(ValueError, match=r"^action"):
             env.step(action)  # type: ignore[arg-type]
 
 
 def test_bad_dataset_arguments(tmp_path):
     pytest.importorskip("lerobot")
-    with pytest.raises(FileNotFoundError, match="^root="):
+    with pytest.raises(FileNotFoundError, match=r"^root="):
         load_demonstrations("local/none", root=tmp_path / "missing")
-    with pytest.raises(TypeError, match="^demos"):
+    with pytest.raises(TypeError, match=r"^demos"):
         save_demonstrations(_demos().states, "local/x", root=tmp_path / "a")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="^fps"):
+    with pytest.raises(ValueError, match=r"^fps"):
         save_demonstrations(_demos(), "local/x", root=tmp_path / "b", fps=-1)
-    with pytest.raises(ValueError, match="^last_action"):
+    with pytest.raises(ValueError, match=r"^last_action"):
         save_demonstrations(_demos(), "local/x", root=tmp_path / "c", fps=10, last_action="x")
-    with pytest.raises(ValueError, match="^horizon"):
+    with pytest.raises(ValueError, match=r"^horizon"):
         load_demonstrations("local/none", root=tmp_path, horizon=0)
-    with pytest.raises(TypeError, match="^dtype"):
+    with pytest.raises(TypeError, match=r"^dtype"):
         load_demonstrations("local/none", root=tmp_path, dtype="float32")  # type: ignore[arg-type]
     with pytest.raises(TypeError, match=r"^episodes\[1\]"):
         load_demonstrations("local/none", root=tmp_path, episodes=[0, 1.5])  # type: ignore[list-item]
@@ -843,36 +991,246 @@ def _put(index: tuple[int, ...], number: float) -> Callable[[torch.Tensor], torc
 _C = "components."
 # (id, module factory, key, edit (value, callable or None to delete), error, message start)
 STATE_CASES: list[tuple[str, Callable[[], torch.nn.Module], str, object, type[Exception], str]] = [
-    ("ens.mean-nan", lambda: copy.deepcopy(_ens()), _C + "mean", _put((0, 0), NAN), ValueError, r"state_dict\['components.mean'\]"),
-    ("ens.mean-shape", lambda: copy.deepcopy(_ens()), _C + "mean", torch.zeros(K + 1, D, dtype=F64), ValueError, r"state_dict\['components.mean'\]"),
-    ("ens.mean-int", lambda: copy.deepcopy(_ens()), _C + "mean", torch.zeros(K, D, dtype=torch.long), TypeError, r"state_dict\['components.mean'\]"),
-    ("ens.tril-inf", lambda: copy.deepcopy(_ens()), _C + "raw_scale_tril", _put((0, 1, 0), INF), ValueError, r"state_dict\['components.raw_scale_tril'\]"),
-    ("ens.tril-huge", lambda: copy.deepcopy(_ens()), _C + "raw_scale_tril", _put((0, 0, 0), 1e300), ValueError, r"state_dict\['components.raw_scale_tril'\]"),
-    ("ens.logits-nan", lambda: copy.deepcopy(_ens()), _C + "weight_logits", _put((1,), NAN), ValueError, r"state_dict\['components.weight_logits'\]"),
-    ("ens.logits-all-inf", lambda: copy.deepcopy(_ens()), _C + "weight_logits", torch.full((K,), -INF, dtype=F64), ValueError, r"state_dict\['components.weight_logits'\]"),
-    ("ens.mode-oob", lambda: copy.deepcopy(_ens()), _C + "mode_index", torch.full((K,), 7), ValueError, r"state_dict\['components.mode_index'\]"),
-    ("ens.mode-negative", lambda: copy.deepcopy(_ens()), _C + "mode_index", torch.tensor([0, 1, -1, 0, 1, 0]), ValueError, r"state_dict\['components.mode_index'\]"),
-    ("ens.mode-gap", lambda: copy.deepcopy(_ens()), _C + "mode_index", torch.tensor([0, 2, 0, 2, 0, 2]), ValueError, r"state_dict\['components.mode_index'\]"),
-    ("ens.mode-float", lambda: copy.deepcopy(_ens()), _C + "mode_index", torch.zeros(K), TypeError, r"state_dict\['components.mode_index'\]"),
-    ("ens.member-oob", lambda: copy.deepcopy(_ens()), _C + "member_index", torch.tensor([0, 1, 9, 0, 1, 0]), ValueError, r"state_dict\['components.member_index'\]"),
-    ("ens.mask", lambda: copy.deepcopy(_ens()), _C + "tril_mask", torch.zeros(D, D, dtype=torch.bool), ValueError, r"state_dict\['components.tril_mask'\]"),
-    ("ens.missing", lambda: copy.deepcopy(_ens()), _C + "mean", None, ValueError, "state_dict does not fit"),
-    ("ens.extra", lambda: copy.deepcopy(_ens()), "bogus", torch.zeros(1), ValueError, "state_dict does not fit"),
-    ("ens.not-tensor", lambda: copy.deepcopy(_ens()), _C + "mean", [[0.0, 0.0]] * K, TypeError, r"state_dict\['components.mean'\]"),
-    ("dyn.R-pd", lambda: copy.deepcopy(_dyn()), "R", -torch.eye(D, dtype=F64), ValueError, r"state_dict\['R'\]"),
-    ("dyn.B-nan", lambda: copy.deepcopy(_dyn()), "B", _put((0, 0), NAN), ValueError, r"state_dict\['B'\]"),
-    ("dyn.A-inf", lambda: copy.deepcopy(_dyn()), "A", _put((1, 1), INF), ValueError, r"state_dict\['A'\]"),
-    ("dyn.noise-pd", lambda: copy.deepcopy(_dyn()), "noise_cov", torch.zeros(D, D, dtype=F64), ValueError, r"state_dict\['noise_cov'\]"),
-    ("filter.nan", lambda: ModeBeliefFilter(S), "transition_logits", _put((0, 1), NAN), ValueError, r"state_dict\['transition_logits'\]"),
-    ("filter.prior", lambda: ModeBeliefFilter(S), "prior_logits", torch.full((S,), INF), ValueError, r"state_dict\['prior_logits'\]"),
-    ("filter.shape", lambda: ModeBeliefFilter(S), "transition_logits", torch.zeros(S + 1, S + 1), ValueError, r"state_dict\['transition_logits'\]"),
-    ("policy.modes", lambda: _policy(), "ensemble." + _C + "mode_index", torch.zeros(K, dtype=torch.long), ValueError, r"state_dict\['ensemble.components.mode_index'\]"),
-    ("policy.mean-nan", lambda: _policy(), "ensemble." + _C + "mean", _put((2, 1), NAN), ValueError, r"state_dict\['ensemble.components.mean'\]"),
-    ("policy.dyn", lambda: _policy(), "dynamics.R", -torch.eye(D, dtype=F64), ValueError, r"state_dict\['dynamics.R'\]"),
-    ("policy.filter", lambda: _policy(), "belief_filter.transition_logits", _put((0, 0), NAN), ValueError, r"state_dict\['belief_filter.transition_logits'\]"),
-    ("forest.leaf", lambda: copy.deepcopy(_forest()), "train_leaves_", _put((0, 0), 99), ValueError, r"state_dict\['train_leaves_'\]"),
-    ("forest.feature", lambda: copy.deepcopy(_forest()), "feature", _put((0, 0), 5), ValueError, r"state_dict\['feature'\]"),
-    ("forest.threshold", lambda: copy.deepcopy(_forest()), "threshold", _put((0, 0), NAN), ValueError, r"state_dict\['threshold'\]"),
+    (
+        "ens.mean-nan",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mean",
+        _put((0, 0), NAN),
+        ValueError,
+        r"state_dict\['components.mean'\]",
+    ),
+    (
+        "ens.mean-shape",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mean",
+        torch.zeros(K + 1, D, dtype=F64),
+        ValueError,
+        r"state_dict\['components.mean'\]",
+    ),
+    (
+        "ens.mean-int",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mean",
+        torch.zeros(K, D, dtype=torch.long),
+        TypeError,
+        r"state_dict\['components.mean'\]",
+    ),
+    (
+        "ens.tril-inf",
+        lambda: copy.deepcopy(_ens()),
+        _C + "raw_scale_tril",
+        _put((0, 1, 0), INF),
+        ValueError,
+        r"state_dict\['components.raw_scale_tril'\]",
+    ),
+    (
+        "ens.tril-huge",
+        lambda: copy.deepcopy(_ens()),
+        _C + "raw_scale_tril",
+        _put((0, 0, 0), 1e300),
+        ValueError,
+        r"state_dict\['components.raw_scale_tril'\]",
+    ),
+    (
+        "ens.logits-nan",
+        lambda: copy.deepcopy(_ens()),
+        _C + "weight_logits",
+        _put((1,), NAN),
+        ValueError,
+        r"state_dict\['components.weight_logits'\]",
+    ),
+    (
+        "ens.logits-all-inf",
+        lambda: copy.deepcopy(_ens()),
+        _C + "weight_logits",
+        torch.full((K,), -INF, dtype=F64),
+        ValueError,
+        r"state_dict\['components.weight_logits'\]",
+    ),
+    (
+        "ens.mode-oob",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mode_index",
+        torch.full((K,), 7),
+        ValueError,
+        r"state_dict\['components.mode_index'\]",
+    ),
+    (
+        "ens.mode-negative",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mode_index",
+        torch.tensor([0, 1, -1, 0, 1, 0]),
+        ValueError,
+        r"state_dict\['components.mode_index'\]",
+    ),
+    (
+        "ens.mode-gap",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mode_index",
+        torch.tensor([0, 2, 0, 2, 0, 2]),
+        ValueError,
+        r"state_dict\['components.mode_index'\]",
+    ),
+    (
+        "ens.mode-float",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mode_index",
+        torch.zeros(K),
+        TypeError,
+        r"state_dict\['components.mode_index'\]",
+    ),
+    (
+        "ens.member-oob",
+        lambda: copy.deepcopy(_ens()),
+        _C + "member_index",
+        torch.tensor([0, 1, 9, 0, 1, 0]),
+        ValueError,
+        r"state_dict\['components.member_index'\]",
+    ),
+    (
+        "ens.mask",
+        lambda: copy.deepcopy(_ens()),
+        _C + "tril_mask",
+        torch.zeros(D, D, dtype=torch.bool),
+        ValueError,
+        r"state_dict\['components.tril_mask'\]",
+    ),
+    (
+        "ens.missing",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mean",
+        None,
+        ValueError,
+        "state_dict does not fit",
+    ),
+    (
+        "ens.extra",
+        lambda: copy.deepcopy(_ens()),
+        "bogus",
+        torch.zeros(1),
+        ValueError,
+        "state_dict does not fit",
+    ),
+    (
+        "ens.not-tensor",
+        lambda: copy.deepcopy(_ens()),
+        _C + "mean",
+        [[0.0, 0.0]] * K,
+        TypeError,
+        r"state_dict\['components.mean'\]",
+    ),
+    (
+        "dyn.R-pd",
+        lambda: copy.deepcopy(_dyn()),
+        "R",
+        -torch.eye(D, dtype=F64),
+        ValueError,
+        r"state_dict\['R'\]",
+    ),
+    (
+        "dyn.B-nan",
+        lambda: copy.deepcopy(_dyn()),
+        "B",
+        _put((0, 0), NAN),
+        ValueError,
+        r"state_dict\['B'\]",
+    ),
+    (
+        "dyn.A-inf",
+        lambda: copy.deepcopy(_dyn()),
+        "A",
+        _put((1, 1), INF),
+        ValueError,
+        r"state_dict\['A'\]",
+    ),
+    (
+        "dyn.noise-pd",
+        lambda: copy.deepcopy(_dyn()),
+        "noise_cov",
+        torch.zeros(D, D, dtype=F64),
+        ValueError,
+        r"state_dict\['noise_cov'\]",
+    ),
+    (
+        "filter.nan",
+        lambda: ModeBeliefFilter(S),
+        "transition_logits",
+        _put((0, 1), NAN),
+        ValueError,
+        r"state_dict\['transition_logits'\]",
+    ),
+    (
+        "filter.prior",
+        lambda: ModeBeliefFilter(S),
+        "prior_logits",
+        torch.full((S,), INF),
+        ValueError,
+        r"state_dict\['prior_logits'\]",
+    ),
+    (
+        "filter.shape",
+        lambda: ModeBeliefFilter(S),
+        "transition_logits",
+        torch.zeros(S + 1, S + 1),
+        ValueError,
+        r"state_dict\['transition_logits'\]",
+    ),
+    (
+        "policy.modes",
+        lambda: _policy(),
+        "ensemble." + _C + "mode_index",
+        torch.zeros(K, dtype=torch.long),
+        ValueError,
+        r"state_dict\['ensemble.components.mode_index'\]",
+    ),
+    (
+        "policy.mean-nan",
+        lambda: _policy(),
+        "ensemble." + _C + "mean",
+        _put((2, 1), NAN),
+        ValueError,
+        r"state_dict\['ensemble.components.mean'\]",
+    ),
+    (
+        "policy.dyn",
+        lambda: _policy(),
+        "dynamics.R",
+        -torch.eye(D, dtype=F64),
+        ValueError,
+        r"state_dict\['dynamics.R'\]",
+    ),
+    (
+        "policy.filter",
+        lambda: _policy(),
+        "belief_filter.transition_logits",
+        _put((0, 0), NAN),
+        ValueError,
+        r"state_dict\['belief_filter.transition_logits'\]",
+    ),
+    (
+        "forest.leaf",
+        lambda: copy.deepcopy(_forest()),
+        "train_leaves_",
+        _put((0, 0), 99),
+        ValueError,
+        r"state_dict\['train_leaves_'\]",
+    ),
+    (
+        "forest.feature",
+        lambda: copy.deepcopy(_forest()),
+        "feature",
+        _put((0, 0), 5),
+        ValueError,
+        r"state_dict\['feature'\]",
+    ),
+    (
+        "forest.threshold",
+        lambda: copy.deepcopy(_forest()),
+        "threshold",
+        _put((0, 0), NAN),
+        ValueError,
+        r"state_dict\['threshold'\]",
+    ),
 ]
 
 
@@ -916,7 +1274,7 @@ def test_loading_recomputes_the_dynamics_derived_buffers():
 
 
 def test_state_dict_must_be_a_mapping():
-    with pytest.raises(TypeError, match="^state_dict must be a mapping"):
+    with pytest.raises(TypeError, match=r"^state_dict must be a mapping"):
         copy.deepcopy(_ens()).load_state_dict([("components.mean", torch.zeros(K, D))])  # type: ignore[arg-type]
 
 
@@ -938,12 +1296,42 @@ def _lerobot_policy() -> Any:
 
 _M = "model.ensemble.components."
 LEROBOT_CASES = [
-    ("mean-nan", _M + "mean", _put((0, 0), NAN), ValueError, r"state_dict\['model.ensemble.components.mean'\]"),
-    ("mean-dim", _M + "mean", torch.zeros(K, D + 2), ValueError, r"state_dict\['model.ensemble.components.mean'\]"),
-    ("mode-oob", _M + "mode_index", torch.full((K,), 7), ValueError, r"state_dict\['model.ensemble.components.mode_index'\]"),
-    ("member-neg", _M + "member_index", torch.full((K,), -1), ValueError, r"state_dict\['model.ensemble.components.member_index'\]"),
+    (
+        "mean-nan",
+        _M + "mean",
+        _put((0, 0), NAN),
+        ValueError,
+        r"state_dict\['model.ensemble.components.mean'\]",
+    ),
+    (
+        "mean-dim",
+        _M + "mean",
+        torch.zeros(K, D + 2),
+        ValueError,
+        r"state_dict\['model.ensemble.components.mean'\]",
+    ),
+    (
+        "mode-oob",
+        _M + "mode_index",
+        torch.full((K,), 7),
+        ValueError,
+        r"state_dict\['model.ensemble.components.mode_index'\]",
+    ),
+    (
+        "member-neg",
+        _M + "member_index",
+        torch.full((K,), -1),
+        ValueError,
+        r"state_dict\['model.ensemble.components.member_index'\]",
+    ),
     ("missing-modes", _M + "mode_index", None, ValueError, "state_dict has no tensor"),
-    ("tril-nan", _M + "raw_scale_tril", _put((0, 0, 0), NAN), ValueError, r"state_dict\['model.ensemble.components.raw_scale_tril'\]"),
+    (
+        "tril-nan",
+        _M + "raw_scale_tril",
+        _put((0, 0, 0), NAN),
+        ValueError,
+        r"state_dict\['model.ensemble.components.raw_scale_tril'\]",
+    ),
 ]
 
 
@@ -1047,14 +1435,14 @@ def test_select_action_nan_policy_keeps_the_belief():
     belief = policy.belief.clone()
     bad = obs.clone()
     bad[1, 0] = NAN
-    with pytest.raises(ValueError, match="^obs must be finite"):
+    with pytest.raises(ValueError, match=r"^obs must be finite"):
         policy.select_action(bad)
     assert torch.equal(policy.belief, belief)  # the previous belief is kept
     u = policy.select_action(obs)  # and the episode continues
     assert bool(torch.isfinite(u).all())
 
 
-# ---------------------------------------------------------------------- 3. extreme inputs vs oracles
+# ------------------------------------------------------------------ 3. extreme inputs vs oracles
 def _oracle_parts(ens: CostToGoEnsemble) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     comps = ens.components
     with torch.no_grad():  # the parameters, widened before any arithmetic
@@ -1213,7 +1601,9 @@ def test_long_horizon_lqr_gain_matches_the_dare(dtype, rtol):
     sol = solve_lqr(a_mat, b_mat, q_mat, r_mat, Q_T=q_mat, horizon=400)
     p_inf = solve_discrete_are(*(t.double().numpy() for t in (a_mat, b_mat, q_mat, r_mat)))
     bt_p = b_mat.double().numpy().T @ p_inf
-    gain = -np.linalg.solve(r_mat.double().numpy() + bt_p @ b_mat.double().numpy(), bt_p @ a_mat.double().numpy())
+    gain = -np.linalg.solve(
+        r_mat.double().numpy() + bt_p @ b_mat.double().numpy(), bt_p @ a_mat.double().numpy()
+    )
     assert sol.K.dtype == dtype and bool(torch.isfinite(sol.K).all())
     torch.testing.assert_close(sol.K[0].double(), torch.from_numpy(gain), rtol=rtol, atol=rtol)
 

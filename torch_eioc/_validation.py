@@ -28,12 +28,12 @@ from torch import nn
 
 __all__ = [
     "Spec",
+    "ValidatedModule",
     "check_bool",
     "check_choice",
     "check_finite",
     "check_float",
     "check_int",
-    "ValidatedModule",
     "check_last_dim",
     "check_loaded_tensor",
     "check_overflow",
@@ -377,7 +377,7 @@ def float_data(
 
 
 def result_dtype(*dtypes: torch.dtype) -> torch.dtype:
-    """The promoted floating dtype of several results (``float32`` and ``float64`` give ``float64``).
+    """The promoted floating dtype of several results (float32 and float64 give float64).
 
     Args:
         *dtypes: Floating dtypes.
@@ -441,14 +441,16 @@ def load_state_dict_safely(
         ValueError: If an entry is invalid or does not fit the module (the message names it).
     """
     if not isinstance(state_dict, Mapping):
-        raise TypeError(f"state_dict must be a mapping of names to tensors, got "
-                        f"{type(state_dict).__name__}")
+        raise TypeError(
+            f"state_dict must be a mapping of names to tensors, got {type(state_dict).__name__}"
+        )
     for key, value in state_dict.items():
         if not isinstance(key, str):
             raise TypeError(f"state_dict keys must be strings, got {key!r}")
         if not isinstance(value, torch.Tensor) and not key.endswith("_extra_state"):
-            raise TypeError(f"state_dict[{key!r}] must be a torch.Tensor, got "
-                            f"{type(value).__name__}")
+            raise TypeError(
+                f"state_dict[{key!r}] must be a torch.Tensor, got {type(value).__name__}"
+            )
     for prefix, sub in reversed(list(module.named_modules())):  # innermost first
         check = getattr(sub, "_check_state", None)
         if callable(check):
@@ -461,8 +463,9 @@ def load_state_dict_safely(
             nn.Module.load_state_dict(module, backup, strict=False)
         if isinstance(err, RuntimeError):
             message = str(err).replace("\n\t", " ").replace("\n", " ")
-            raise ValueError(f"state_dict does not fit this {type(module).__name__}: "
-                             f"{message}") from None
+            raise ValueError(
+                f"state_dict does not fit this {type(module).__name__}: {message}"
+            ) from None
         raise
 
 
@@ -483,8 +486,10 @@ def check_overflow(name: str, values: torch.Tensor, per: int = 1) -> torch.Tenso
     bad = ~torch.isfinite(values)
     if bool(bad.any()):
         first = int(bad.reshape(-1).nonzero()[0]) // max(per, 1)
-        hint = "rescale the states" if values.dtype == torch.float64 else (
-            f"pass {name} in float64 or rescale the states"
+        hint = (
+            "rescale the states"
+            if values.dtype == torch.float64
+            else (f"pass {name} in float64 or rescale the states")
         )
         raise ValueError(
             f"{name} is too far from the model for {values.dtype}: the result overflows "
@@ -550,15 +555,15 @@ def check_loaded_tensor(
         raise TypeError(f"state_dict[{key!r}] must be a torch.Tensor, got {type(value).__name__}")
     ok = {
         "float": value.is_floating_point(),
-        "int": not value.is_floating_point() and not value.is_complex() and value.dtype != torch.bool,
+        "int": not value.is_floating_point()
+        and not value.is_complex()
+        and value.dtype != torch.bool,
         "bool": value.dtype == torch.bool,
     }[kind]
     if not ok:
         raise TypeError(f"state_dict[{key!r}] must be a {kind} tensor, got dtype {value.dtype}")
     if shape is not None and tuple(value.shape) != shape:
-        raise ValueError(
-            f"state_dict[{key!r}] must have shape {shape}, got {tuple(value.shape)}"
-        )
+        raise ValueError(f"state_dict[{key!r}] must have shape {shape}, got {tuple(value.shape)}")
     if finite and kind == "float":
         check_finite(f"state_dict[{key!r}]", value)
     return value

@@ -21,6 +21,7 @@ def _check_generator(generator: object) -> None:
             f"generator must be a torch.Generator or None, got {type(generator).__name__}"
         )
 
+
 __all__ = ["KMeansResult", "adjusted_rand_index", "kmeans", "spectral_clustering"]
 
 
@@ -220,8 +221,9 @@ def adjusted_rand_index(labels_a: torch.Tensor, labels_b: torch.Tensor) -> float
         if t.is_floating_point() or t.is_complex():
             raise TypeError(f"{name} must be an integer (or bool) tensor, got dtype {t.dtype}")
         if t.dim() != 1:
-            raise ValueError(f"{name} must be a 1-D integer tensor of shape (N,), got "
-                             f"{tuple(t.shape)}")
+            raise ValueError(
+                f"{name} must be a 1-D integer tensor of shape (N,), got {tuple(t.shape)}"
+            )
     if labels_a.shape != labels_b.shape:
         raise ValueError(
             f"labels_a and labels_b must have the same shape, got {tuple(labels_a.shape)} "

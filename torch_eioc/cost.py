@@ -353,8 +353,7 @@ class QuadraticCostToGo(ValidatedModule):
             or not bool(torch.isfinite(log_weights).any())
         ):
             raise ValueError(
-                "log_weights must be finite or -inf (a zero weight), with at least one finite "
-                "entry"
+                "log_weights must be finite or -inf (a zero weight), with at least one finite entry"
             )
         self.weight_logits = nn.Parameter(log_weights.detach().clone().to(mean.dtype))
 
@@ -491,7 +490,7 @@ class QuadraticCostToGo(ValidatedModule):
 
     # ------------------------------------------------------------------ evaluation
     def _input(self, x: object, name: str = "x") -> tuple[torch.Tensor, torch.dtype]:
-        """Apply the dtype rule to states ``(..., D)``: (``x`` in the module dtype, result dtype)."""
+        """States ``(..., D)`` under the dtype rule: ``x`` in the module dtype, result dtype."""
         value, out = float_data(name, x, self.mean.dtype)
         check_last_dim(name, value, self.dim)
         return value, out
@@ -588,9 +587,7 @@ class QuadraticCostToGo(ValidatedModule):
         k, d = self.n_components, self.dim
         check_loaded_tensor(state_dict, prefix + "mean", shape=(k, d))
         raw = check_loaded_tensor(state_dict, prefix + "raw_scale_tril", shape=(k, d, d))
-        logits = check_loaded_tensor(
-            state_dict, prefix + "weight_logits", shape=(k,), finite=False
-        )
+        logits = check_loaded_tensor(state_dict, prefix + "weight_logits", shape=(k,), finite=False)
         if logits is not None and (
             bool(torch.isnan(logits).any())
             or bool((logits == math.inf).any())

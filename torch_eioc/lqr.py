@@ -634,17 +634,24 @@ def solve_lqr(
         ``K``, ``k``, ``P``, ``p`` are views of time-major storage (expanded over batch
         dimensions that only ``x0`` has), so they are not contiguous.
 
+    Dtypes: every argument is converted to the promoted floating dtype of the floating ones
+    (``float32`` with ``float64`` gives ``float64``; integer arguments are promoted), which is
+    the dtype of the solution.
+
     Raises:
-        TypeError: If an argument is not a floating tensor of ``A``'s dtype and device.
-        ValueError: If a shape is wrong, the horizons or batch shapes disagree, ``R`` is not
+        TypeError: If an argument is not a real tensor.
+        ValueError: If an argument is not finite or not on ``A``'s device (the message names
+            it), a shape is wrong, the horizons or batch shapes disagree, ``R`` is not
             positive definite, ``R + Bᵀ P B`` loses positive definiteness during the
             recursion (an indefinite ``Q`` or ``Q_T``), or ``backward`` is unknown.
     """
     # ---- validation -------------------------------------------------------------------------
     check_choice("backward", backward, _BACKWARDS)
-    A, B, Q, R, r, c, Q_T, r_T, x0 = _common_dtype(
+    given = _common_dtype(
         {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
     )
+    A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
+    r, c, Q_T, r_T, x0 = given[4:]
     if not isinstance(A, torch.Tensor):
         raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
     if not A.is_floating_point():

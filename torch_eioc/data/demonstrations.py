@@ -159,9 +159,7 @@ class Demonstrations:
                     f"action_names must have Du = {du} names, got {len(self.action_names)}"
                 )
         if self.fps is not None:
-            object.__setattr__(
-                self, "fps", check_float("fps", self.fps, low=0, low_open=True)
-            )
+            object.__setattr__(self, "fps", check_float("fps", self.fps, low=0, low_open=True))
         for key, value in self.extras.items():
             check_tensor(f"extras[{key!r}]", value)
             if value.dim() == 0 or value.shape[0] != n:

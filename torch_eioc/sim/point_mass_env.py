@@ -185,7 +185,9 @@ class PointMassEnv(gym.Env[_Obs, npt.NDArray[np.float32]]):
         try:
             u = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"action must be a finite array of shape (2,), got {action!r}") from err
+            raise ValueError(
+                f"action must be a finite array of shape (2,), got {action!r}"
+            ) from err
         if u.shape != (2,) or not np.isfinite(u).all():
             raise ValueError(f"action must be a finite array of shape (2,), got {u!r}")
         u = np.clip(u, -self.max_speed, self.max_speed)

@@ -167,14 +167,18 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             try:
                 parsed = NormalizationMode(mode)
             except ValueError as err:
-                raise ValueError(f"normalization_mapping[{kind!r}] is not a mode: {mode!r}") from err
+                raise ValueError(
+                    f"normalization_mapping[{kind!r}] is not a mode: {mode!r}"
+                ) from err
             if parsed is not NormalizationMode.IDENTITY:
                 raise ValueError(
                     f"normalization_mapping[{kind!r}] must be IDENTITY (the cost-to-go and the "
                     f"dynamics live in physical units), got {mode}"
                 )
         if self.fit_episodes is not None:
-            if isinstance(self.fit_episodes, str) or not isinstance(self.fit_episodes, list | tuple):
+            if isinstance(self.fit_episodes, str) or not isinstance(
+                self.fit_episodes, list | tuple
+            ):
                 raise TypeError(
                     f"fit_episodes must be a list of episode indices or None, got "
                     f"{type(self.fit_episodes).__name__}"
@@ -209,7 +213,6 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             if f.name not in ("seed", "dtype", "device") and hasattr(self, f.name)
         }
         return EIOCConfig(**shared, seed=self.fit_seed, dtype=self.fit_dtype)
-
 
     # ------------------------------------------------------------------ LeRobot hooks
     @property

@@ -135,7 +135,11 @@ class PendulumRecipeConfig:
         temperatures: Candidate control temperatures ``λ`` (positive).
         vi_n_theta: Angle nodes of the value-iteration grid (test states of the cost maps).
         vi_n_omega: Velocity nodes of the value-iteration grid.
-        sigma2: Passive-noise scale ``σ²`` of the dynamics given to EIOC.
+        sigma2: Passive-noise scale ``σ²`` of the dynamics given to EIOC,
+            ``Σ0 = σ² B Bᵀ + noise_floor·I`` (the default is the best of the sweep in
+            ``recipes/pendulum_ablation.py``; ``σ² = 1`` correlates worse).
+        noise_floor: Ridge of ``Σ0``; ``None`` takes ``2·noise_std²`` (the variance the state
+            noise adds to ``θ' - θ - dt θ̇``).
         em_iters: EM iterations of EIOC/MEIOC.
         max_depth: Depth of the state-level trees.
         min_leaf: Minimum state pairs per leaf.
@@ -164,8 +168,9 @@ class PendulumRecipeConfig:
     temperatures: tuple[float, ...] = (100.0, 300.0, 1000.0, 3000.0)
     vi_n_theta: int = 51
     vi_n_omega: int = 51
-    sigma2: float = 1.0
-    em_iters: int = 3
+    sigma2: float = 0.1
+    noise_floor: float | None = 3e-4
+    em_iters: int = 0
     max_depth: int = 3
     min_leaf: int = 5
     reg: float = 1e-3
@@ -195,7 +200,11 @@ class PendulumRecipeConfig:
                 f"n_train must be in [2, n_trajectories - 1] = [2, {self.n_trajectories - 1}], "
                 f"got {self.n_train}"
             )
-        for name in ("horizon", "n_test_rollouts", "n_calibration", "em_iters", "svr_pairs"):
+        if self.em_iters < 0:
+            raise ValueError(f"em_iters must be >= 0, got {self.em_iters}")
+        if self.noise_floor is not None and not self.noise_floor > 0:
+            raise ValueError(f"noise_floor must be positive or None, got {self.noise_floor}")
+        for name in ("horizon", "n_test_rollouts", "n_calibration", "svr_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_test_rollouts > self.n_trajectories - self.n_train:
@@ -671,7 +680,7 @@ def _setup(cfg: PendulumRecipeConfig, timings: dict[str, float]) -> _Setup:
         generator=gen,
     )
     # Σ0 = σ² B Bᵀ + floor·I with the floor explaining the state noise (about 2 s² per pair).
-    floor = max(2.0 * cfg.noise_std**2, 1e-6)
+    floor = max(2.0 * cfg.noise_std**2, 1e-6) if cfg.noise_floor is None else cfg.noise_floor
     dynamics = pend.pendulum_dynamics(params, sigma2=cfg.sigma2, floor=floor)
     fit_dtype = torch.float32 if cfg.dtype == "float32" else torch.float64
     return _Setup(cfg, params, vi, grid, vi.value.reshape(-1), train, test, dynamics, fit_dtype)

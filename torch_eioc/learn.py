@@ -30,6 +30,23 @@ Algorithm 2, as implemented here:
    non-decreasing. Without dynamics (the MaxEnt, "MEIOC", variant) the proposal is the exact
    GMM EM step and is always accepted. EM stops when the mean log-likelihood improves by less
    than ``tol``.
+**Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
+``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
+estimator: the leaf fits and every M-step weight each pair by its passive likelihood,
+``a_nk ∝ r_nk p0(x'_n | x_n)``, **normalised over the pairs of the component** (not over
+components, where ``p0`` would cancel), so pairs the passive dynamics explain dominate and pairs
+they cannot (saturated controls) hardly count (:func:`passive_pair_weights`; tempered to
+``p0^τ`` where a component's effective sample size would drop below ``min_leaf``). It departs
+from the original in the mixture weights: they are the leaves' passive mass within the member,
+``Σ_{n∈k} p0_n / Σ_{n∈m} p0_n`` (the maximiser of the ``p0``-weighted likelihood; the original
+keeps ``|leaf| / |D|``), times the member's share of eq. (10). Neither is in the paper's text,
+which fits eq. (7) "by an iterative optimization" started from the MaxEnt fit: that is
+``"exact"`` — the passive-weighted fit (and its EM), then L-BFGS on the exact eq. (7)
+likelihood of every member, monotone per member. On the pendulum the exact likelihood and the
+cost map disagree (the demonstrations come from a deterministic, saturating policy, not from
+``P0 e^{-J}``): ``"exact"`` raises the likelihood and lowers the map's correlation (see the
+README), so ``"passive_weighted"`` is the default.
+
 4. **Fine-tuning by gradients** (:meth:`EnsembleIOC.finetune`): Adam on the raw parameters of
    the ensemble, on the exact negative log-likelihood of the whole ensemble or on any
    differentiable loss (e.g. action error through a policy head).
@@ -37,13 +54,14 @@ Algorithm 2, as implemented here:
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import torch
 
-from torch_eioc._validation import segment_logsumexp
+from torch_eioc._validation import check_finite, check_tensor, segment_logsumexp
 from torch_eioc.cluster import spectral_clustering
 from torch_eioc.cost import QuadraticCostToGo, weighted_moments
 from torch_eioc.data import Demonstrations
@@ -57,9 +75,18 @@ from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import append_phase, phase_augmented_dynamics
 from torch_eioc.partition import RandomSubspaceForest
 
-__all__ = ["EIOCConfig", "EnsembleIOC", "FinetuneReport", "FitReport"]
+__all__ = [
+    "ESTIMATORS",
+    "EIOCConfig",
+    "EnsembleIOC",
+    "FinetuneReport",
+    "FitReport",
+    "passive_pair_weights",
+]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+#: The local-model estimators of :attr:`EIOCConfig.estimator`.
+ESTIMATORS = ("maxent", "passive_weighted", "exact")
 
 
 @dataclass(frozen=True)
@@ -81,6 +108,18 @@ class EIOCConfig:
         em_iters: Maximum EM iterations (0: tree initialisation only).
         tol: EM stops when the mean log-likelihood improves by less than this.
         max_backtracks: Step halvings of the generalised EM step.
+        estimator: How the local models are estimated from their pairs (see the module docs):
+            ``"maxent"`` (the weighted Gaussian fit; with dynamics, EM steps are accepted by the
+            exact likelihood), ``"passive_weighted"`` (every pair weighted by its passive
+            likelihood ``p0(x'|x)``, normalised over the pairs of each component — the original
+            study's estimator) or ``"exact"`` (``"passive_weighted"``, then a maximisation of
+            the exact eq. (7) likelihood of every member). ``None`` picks
+            ``"passive_weighted"`` when ``fit`` is given dynamics and ``"maxent"`` otherwise.
+        passive_ess: Minimum effective sample size of a component under the passive weights,
+            as a fraction of its (soft) pair count, capped at ``min_leaf`` pairs; weights are
+            tempered (``p0^τ``, ``τ ∈ [0, 1]`` per component) until it is met. ``0`` never
+            tempers.
+        exact_steps: L-BFGS iterations of the ``"exact"`` M-step.
         phase_feature: Append the phase to the state (finite-horizon tasks).
         phase_noise: Passive noise variance of the phase when ``phase_feature``.
         scale_floor: Floor of the covariance Cholesky diagonal (see ``QuadraticCostToGo``).
@@ -103,6 +142,9 @@ class EIOCConfig:
     em_iters: int = 5
     tol: float = 1e-6
     max_backtracks: int = 5
+    estimator: str | None = None
+    passive_ess: float = 1.0
+    exact_steps: int = 50
     phase_feature: bool = False
     phase_noise: float = 1e-6
     scale_floor: float = 1e-6
@@ -127,6 +169,14 @@ class EIOCConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not self.tol >= 0:
             raise ValueError(f"tol must be non-negative, got {self.tol}")
+        if self.estimator is not None and self.estimator not in ESTIMATORS:
+            raise ValueError(
+                f"estimator must be one of {ESTIMATORS} or None, got {self.estimator!r}"
+            )
+        if not 0.0 <= self.passive_ess <= 1.0:
+            raise ValueError(f"passive_ess must be in [0, 1], got {self.passive_ess}")
+        if self.exact_steps < 0:
+            raise ValueError(f"exact_steps must be non-negative, got {self.exact_steps}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
 
@@ -152,6 +202,11 @@ class FitReport:
         trajectory_forest: The trajectory-level forest (``None`` if ``n_modes == 1``).
         state_forests: The state-level forest of every mode.
         dynamics: The dynamics the likelihood used (phase-augmented if ``phase_feature``).
+        estimator: The estimator used (see :attr:`EIOCConfig.estimator`).
+        effective_sample_size: ``(K,)`` effective number of pairs of every component under the
+            final passive weights (its pair count, or soft count, for ``"maxent"``).
+        passive_temperature: ``(K,)`` exponent ``τ`` of the final passive weights ``p0^τ``
+            (``1`` untempered; zeros for ``"maxent"``).
     """
 
     log_likelihood: list[float]
@@ -164,6 +219,9 @@ class FitReport:
     trajectory_forest: RandomSubspaceForest | None
     state_forests: list[RandomSubspaceForest]
     dynamics: PassiveDynamics | None
+    estimator: str = "maxent"
+    effective_sample_size: torch.Tensor | None = None
+    passive_temperature: torch.Tensor | None = None
 
 
 @dataclass
@@ -191,6 +249,161 @@ def _progress(iterable: range, enabled: bool, desc: str) -> Iterator[int]:
     return iter(iterable)
 
 
+class _LogPairWeights:
+    """``log a_nk = log r_nk + τ_k log p0_n`` over the stored entries of a membership matrix.
+
+    Dense memberships keep their ``(P, K)`` layout; sparse ones are held as entries
+    ``(row, col, value)``. :meth:`restrict` gives the same object over a subset of columns, so
+    that the bisection of :func:`passive_pair_weights` touches only the components it tempers.
+    """
+
+    def __init__(self, log_p0: torch.Tensor, membership: torch.Tensor) -> None:
+        self.n_comp = int(membership.shape[1])
+        self.shape = membership.shape
+        self.dense = membership.layout == torch.strided
+        if self.dense:
+            self.log_r = membership.clamp_min(0).log()  # (P, K), -inf off the component
+            self.log_p0 = log_p0[:, None]  # (P, 1)
+        else:
+            coo = (
+                membership.coalesce()
+                if membership.layout == torch.sparse_coo
+                else membership.to_sparse(layout=torch.sparse_coo).coalesce()
+            )
+            self.indices = coo.indices()  # (2, E)
+            self.col = self.indices[1]  # (E,)
+            self.log_r = coo.values().clamp_min(0).log()  # (E,)
+            self.log_p0 = log_p0[self.indices[0]]  # (E,)
+
+    def restrict(self, cols: torch.Tensor) -> _LogPairWeights:
+        """The same weights over the components ``cols`` (renumbered ``0..len(cols)-1``)."""
+        sub = object.__new__(_LogPairWeights)
+        sub.n_comp, sub.dense = int(cols.numel()), self.dense
+        if self.dense:
+            sub.log_r, sub.log_p0 = self.log_r[:, cols], self.log_p0
+        else:
+            remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
+            remap[cols] = torch.arange(cols.numel(), device=cols.device)
+            keep = remap[self.col] >= 0
+            sub.col = remap[self.col[keep]]
+            sub.log_r, sub.log_p0 = self.log_r[keep], self.log_p0[keep]
+        return sub
+
+    def weights(self, tau: torch.Tensor) -> torch.Tensor:
+        """Weights ``a`` scaled to a maximum of one per component (layout of the entries)."""
+        if self.dense:
+            log_a = self.log_r + tau * self.log_p0  # (P, K)
+            top = log_a.amax(0)
+        else:
+            log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
+            top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
+            top = top.scatter_reduce(0, self.col, log_a, "amax")[self.col]
+        return (log_a - top.clamp_min(torch.finfo(log_a.dtype).min)).exp()
+
+    def ess(self, tau: torch.Tensor) -> torch.Tensor:
+        """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
+        a = self.weights(tau)
+        if self.dense:
+            first, second = a.sum(0), a.square().sum(0)
+        else:
+            zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
+            first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
+        return first.square() / second.clamp_min(torch.finfo(a.dtype).tiny)
+
+
+def passive_pair_weights(
+    log_p0: torch.Tensor,
+    membership: torch.Tensor,
+    *,
+    min_ess: float = 1.0,
+    max_ess: float = float("inf"),
+    iters: int = 12,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-pair weights ``a_nk ∝ r_nk p0(x'_n | x_n)^τ_k`` of the passive-weighted estimator.
+
+    The original study re-estimates every local model with its pairs weighted by their passive
+    likelihood, **normalised over the pairs of the component** (so ``p0`` survives as a data
+    weight: pairs the passive dynamics explain count, pairs they cannot explain — saturated
+    controls, say — hardly do). ``p0`` spans hundreds of nats, so the weights are formed in log
+    space and scaled to a maximum of one per component. A component whose effective sample size
+    ``ESS_k = (Σ_n a_nk)² / Σ_n a_nk²`` would fall below ``min(min_ess · ESS_k(τ=0), max_ess)``
+    is tempered, ``p0^τ_k``, with the largest such ``τ_k ∈ [0, 1]`` found by bisection to
+    ``2^-iters`` (from below, so the bound holds; ``τ = 0`` is the MaxEnt weighting ``r_nk``).
+
+    Args:
+        log_p0: ``log p0(x'_n | x_n)`` of shape ``(P,)``, finite.
+        membership: Non-negative memberships ``r_nk`` of shape ``(P, K)``, dense or sparse COO
+            (e.g. one-hot leaf memberships or EM responsibilities).
+        min_ess: Required fraction of the untempered ESS, in ``[0, 1]`` (``0``: never temper).
+        max_ess: Cap of the required ESS (e.g. ``min_leaf``), positive.
+        iters: Bisection steps for tempered components (non-negative).
+
+    Returns:
+        ``(weights, ess, tau)``: weights in the layout of ``membership`` (the normalisation
+        within a component is left to the moments), the effective sample sizes ``(K,)`` and the
+        temperatures ``(K,)``.
+
+    Raises:
+        ValueError: On mismatched shapes, non-finite ``log_p0`` or a bad ``min_ess``.
+    """
+    check_tensor("log_p0", log_p0)
+    check_tensor("membership", membership)
+    if log_p0.dim() != 1 or membership.dim() != 2 or membership.shape[0] != log_p0.shape[0]:
+        raise ValueError(
+            f"log_p0 must be (P,) and membership (P, K), got {tuple(log_p0.shape)} and "
+            f"{tuple(membership.shape)}"
+        )
+    check_finite("log_p0", log_p0)
+    if not 0.0 <= min_ess <= 1.0 or not max_ess > 0:
+        raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
+    pairs = _LogPairWeights(log_p0, membership)
+    ones = torch.ones(pairs.n_comp, dtype=log_p0.dtype, device=log_p0.device)
+    target = (min_ess * pairs.ess(torch.zeros_like(ones))).clamp_max(max_ess)  # (K,)
+    ess = pairs.ess(ones)
+    tau = ones
+    cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
+    if cols.numel() > 0:
+        sub, sub_target = pairs.restrict(cols), target[cols]
+        lo, hi = torch.zeros_like(sub_target), torch.ones_like(sub_target)
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            ok = sub.ess(mid) >= sub_target
+            lo, hi = torch.where(ok, mid, lo), torch.where(ok, hi, mid)
+        tau = ones.index_copy(0, cols, lo)
+        ess = ess.index_copy(0, cols, sub.ess(lo))
+    values = pairs.weights(tau)
+    if pairs.dense:
+        return values, ess, tau
+    with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
+        # The entries are those of the coalesced input, so the checks are skipped explicitly.
+        weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
+    return weights, ess, tau
+
+
+def _passive_within(
+    log_p0: torch.Tensor, membership: torch.Tensor, member_index: torch.Tensor, n_members: int
+) -> torch.Tensor:
+    """Weights within each member, ``Σ_n r_nk p0_n / Σ_{k' ∈ m} Σ_n r_nk' p0_n``, shape ``(K,)``.
+
+    The mixture weights that maximise the ``p0``-weighted likelihood of a member; computed in
+    log space (``p0`` spans hundreds of nats) and floored at ``1e-30`` of the member's largest.
+    """
+    if membership.layout == torch.strided:
+        log_mass = torch.logsumexp(membership.clamp_min(0).log() + log_p0[:, None], dim=0)
+    else:
+        coo = membership.coalesce()
+        row, col = coo.indices()
+        log_a = coo.values().clamp_min(0).log() + log_p0[row]  # (E,)
+        top = torch.full_like(log_p0[:1].expand(membership.shape[1]), -torch.inf)
+        top = top.scatter_reduce(0, col, log_a, "amax")  # (K,)
+        top = top.clamp_min(torch.finfo(log_a.dtype).min)
+        total = torch.zeros_like(top).index_add(0, col, (log_a - top[col]).exp())
+        log_mass = top + total.log()
+    log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
+    log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
+    return log_within.exp()
+
+
 class _EMState:
     """Pairs, memberships and cached per-component terms shared by the EM iterations."""
 
@@ -207,11 +420,17 @@ class _EMState:
         self.count = pair_member.sum(0).to(x.dtype)  # (M,)
         self.dynamics = dynamics
         # Σ_n log P0(x'_n | x_n) over each member's pairs: free of the parameters.
+        self.log_p0: torch.Tensor | None = None
         if dynamics is None:
             self.passive = torch.zeros_like(self.count)
         else:
-            log_p0 = dynamics.passive_log_prob(x, x_next)  # (P,)
-            self.passive = (pair_member * log_p0[:, None]).sum(0)  # (M,)
+            self.log_p0 = dynamics.passive_log_prob(x, x_next)  # (P,)
+            if not bool(torch.isfinite(self.log_p0).all()):
+                raise ValueError(
+                    "dynamics gives a non-finite passive log-likelihood log p0(x'|x) on some "
+                    "demonstrated pairs (check f and Σ0)"
+                )
+            self.passive = (pair_member * self.log_p0[:, None]).sum(0)  # (M,)
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -330,6 +549,17 @@ class EnsembleIOC:
             raise ValueError(f"spectral clustering left a mode empty (n_modes={cfg.n_modes})")
         return onehot, forest
 
+    def _estimator(self, dynamics: PassiveDynamics | None) -> str:
+        estimator = self.config.estimator
+        if estimator is None:
+            return "maxent" if dynamics is None else "passive_weighted"
+        if estimator != "maxent" and dynamics is None:
+            raise ValueError(
+                f"estimator={estimator!r} needs passive dynamics: pass fit(demos, dynamics) or "
+                "use estimator='maxent'"
+            )
+        return estimator
+
     # ------------------------------------------------------------------ fit
     def fit(
         self, demos: Demonstrations, dynamics: PassiveDynamics | None = None
@@ -353,6 +583,7 @@ class EnsembleIOC:
         """
         cfg = self.config
         t_start = time.perf_counter()
+        estimator = self._estimator(dynamics)
         states, dyn = self._prepare(demos, dynamics)
         n, t1, dim = states.shape
         if cfg.n_modes is not None and cfg.n_modes > n:
@@ -414,9 +645,30 @@ class EnsembleIOC:
                 torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
                 (x.shape[0], n_comp),
             )
-        count, mean, cov = weighted_moments(x_next, onehot)
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
+        pair_member = pair_mode[
+            :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
+        ]  # (P, M)
+        em = _EMState(x, x_next, pair_member, dyn)
+        count, mean, cov = weighted_moments(x_next, onehot)
+        ess, tau = count, torch.zeros_like(count)
+        if estimator != "maxent":
+            assert em.log_p0 is not None
+            pair_weights, ess, tau = passive_pair_weights(
+                em.log_p0, onehot, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+            )
+            _, mean, cov = weighted_moments(x_next, pair_weights)
         weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
+        if estimator != "maxent":
+            # Weighted-likelihood weights: the passive mass of each leaf within its member,
+            # times the member's share |D_s| / (|D| M) of eq. (10).
+            assert em.log_p0 is not None
+            within = _passive_within(em.log_p0, onehot, member_index, cfg.state_trees * n_modes)
+            weights = (
+                within
+                * pairs_per_mode[mode_index].to(x.dtype)
+                / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
+            )
         comps = QuadraticCostToGo.from_moments(
             mean,
             cov,
@@ -428,11 +680,12 @@ class EnsembleIOC:
         )
         t_init = time.perf_counter()
 
-        pair_member = pair_mode[
-            :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
-        ]  # (P, M)
-        em = _EMState(x, x_next, pair_member, dyn)
-        comps, history, n_iter, converged, backtracks = self._em(comps, em)
+        comps, history, n_iter, converged, backtracks, em_stats = self._em(comps, em, estimator)
+        if em_stats is not None:
+            ess, tau = em_stats
+        if estimator == "exact" and cfg.exact_steps > 0:
+            comps, exact_ll = self._exact_mstep(comps, em)
+            history.append(exact_ll)
         t_end = time.perf_counter()
 
         report = FitReport(
@@ -452,15 +705,26 @@ class EnsembleIOC:
             trajectory_forest=traj_forest,
             state_forests=forests,
             dynamics=dyn,
+            estimator=estimator,
+            effective_sample_size=ess,
+            passive_temperature=tau,
         )
         return CostToGoEnsemble(comps), report
 
     # ------------------------------------------------------------------ EM
     @torch.no_grad()
     def _em(
-        self, comps: QuadraticCostToGo, em: _EMState
-    ) -> tuple[QuadraticCostToGo, list[float], int, bool, list[int]]:
+        self, comps: QuadraticCostToGo, em: _EMState, estimator: str
+    ) -> tuple[
+        QuadraticCostToGo,
+        list[float],
+        int,
+        bool,
+        list[int],
+        tuple[torch.Tensor, torch.Tensor] | None,
+    ]:
         cfg = self.config
+        em_stats: tuple[torch.Tensor, torch.Tensor] | None = None
         member_index, n_members = comps.member_index, comps.n_members
         eye = torch.eye(comps.dim, dtype=comps.mean.dtype, device=comps.mean.device)
         # Member weights stay fixed; the weights within each member are updated by EM.
@@ -479,10 +743,20 @@ class EnsembleIOC:
             # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range)
             log_resp = (logits - norm[:, member_index]).clamp_(min=-80.0)
             resp = em.mask(log_resp.exp_(), member_index)
-            # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights.
-            total, mean_new, cov_new = weighted_moments(em.x_next, resp)
+            # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
+            # the passive-weighted estimator weights the pairs of every component by p0^τ.
+            if estimator == "maxent":
+                total, mean_new, cov_new = weighted_moments(em.x_next, resp)
+                within_new = total / em.count[member_index]  # (K,)
+            else:
+                assert em.log_p0 is not None
+                pair_weights, ess, tau = passive_pair_weights(
+                    em.log_p0, resp, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+                )
+                _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights)
+                within_new = _passive_within(em.log_p0, resp, member_index, n_members)
+                em_stats = (ess, tau)
             cov_new = cov_new + cfg.reg * eye
-            within_new = total / em.count[member_index]  # (K,)
             # Generalised EM: accept per member if its exact log-likelihood does not decrease,
             # otherwise halve the step towards the old parameters (only pending members are
             # re-evaluated).
@@ -532,7 +806,89 @@ class EnsembleIOC:
             member_index=member_index,
             scale_floor=comps.scale_floor,
         )
-        return result, history, n_iter, converged, backtracks
+        return result, history, n_iter, converged, backtracks, em_stats
+
+    def _exact_mstep(
+        self, comps: QuadraticCostToGo, em: _EMState
+    ) -> tuple[QuadraticCostToGo, float]:
+        """The ``"exact"`` M-step: maximise every member's exact eq. (7) log-likelihood.
+
+        L-BFGS (strong Wolfe line search) on the raw parameters of all components at once —
+        means, Cholesky factors of the covariances and the weights within each member — on
+        the sum of the members' exact mixture-of-experts log-likelihoods (the members do not
+        share parameters, so its optimum is every member's optimum). A member keeps its old
+        parameters if its own likelihood did not improve, so the step is monotone per member.
+        The members' total weights are unchanged.
+
+        Returns:
+            The refined components and the mean exact log-likelihood per pair.
+        """
+        assert em.dynamics is not None
+        member_index, n_members = comps.member_index, comps.n_members
+        work = QuadraticCostToGo(
+            comps.mean.detach(),
+            comps.scale_tril().detach(),
+            log_weights=comps.log_weights().detach(),
+            mode_index=comps.mode_index,
+            member_index=member_index,
+            blocks=comps.blocks,
+            scale_floor=comps.scale_floor,
+        )
+
+        def member_ll(c: QuadraticCostToGo) -> torch.Tensor:
+            cost, log_z = em.terms(c)  # (P, K) each
+            log_w = c.log_weights()
+            log_within = log_w - segment_logsumexp(log_w, member_index, n_members)[member_index]
+            return em.member_log_likelihood(cost, log_z, log_within, member_index)  # (M,)
+
+        with torch.no_grad():
+            before = member_ll(work)  # (M,)
+        total = em.count.sum()
+        optim = torch.optim.LBFGS(
+            work.parameters(),
+            lr=1.0,
+            max_iter=self.config.exact_steps,
+            history_size=20,
+            tolerance_grad=1e-10,
+            tolerance_change=1e-14,
+            line_search_fn="strong_wolfe",
+        )
+
+        def closure() -> torch.Tensor:
+            optim.zero_grad()
+            loss = -member_ll(work).sum() / total
+            if not bool(torch.isfinite(loss)):
+                raise FloatingPointError("non-finite exact log-likelihood in the exact M-step")
+            loss.backward()  # type: ignore[no-untyped-call]
+            return loss
+
+        try:
+            optim.step(closure)  # type: ignore[no-untyped-call]
+        except FloatingPointError:
+            pass  # keep the last finite iterate; the per-member check below guards the result
+        with torch.no_grad():
+            after = member_ll(work)
+            better = torch.isfinite(after) & (after >= before)  # (M,)
+            keep = better[member_index]  # (K,)
+            mean = torch.where(keep[:, None], work.mean, comps.mean)
+            chol = torch.where(keep[:, None, None], work.scale_tril(), comps.scale_tril())
+            log_w_old, log_w_new = comps.log_weights(), work.log_weights()
+            log_member = segment_logsumexp(log_w_old, member_index, n_members)  # (M,)
+            within_new = (
+                log_w_new - segment_logsumexp(log_w_new, member_index, n_members)[member_index]
+            )
+            log_w = torch.where(keep, within_new + log_member[member_index], log_w_old)
+            result = QuadraticCostToGo(
+                mean,
+                chol,
+                log_weights=log_w,
+                mode_index=comps.mode_index,
+                member_index=member_index,
+                blocks=comps.blocks,
+                scale_floor=comps.scale_floor,
+            )
+            ll = torch.where(better, after, before)
+        return result, em.mean(ll)
 
     # ------------------------------------------------------------------ fine-tuning
     def finetune(

@@ -73,13 +73,14 @@ from torch_eioc import (
     PassiveDynamics,
     QuadraticCostToGo,
 )
-from torch_eioc.control import lq_control
+from torch_eioc.control import lq_control, next_state_target, soft_min_control
 from torch_eioc.sim import pendulum as pend
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
 __all__ = [
+    "CONTROLLERS",
     "PAPER_TABLE1",
     "DampingResult",
     "MethodResult",
@@ -92,6 +93,7 @@ __all__ = [
     "periodic_ensemble",
     "quick_config",
     "render_tables",
+    "swung_up",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -345,6 +347,8 @@ class PendulumReport:
             models and the original-data row).
         baselines: ``optimal`` (the value-iteration policy), ``SVR policy``, ``SVR next-state``.
         table1: Table 1 rows.
+        controllers: Per controller on the Table-1 EIOC model at the nominal damping: its
+            calibrated temperature, swing-ups (of the test starts), trajectory error.
         timings: Wall time of the stages in seconds.
         files: Paths of the written files.
     """
@@ -354,6 +358,7 @@ class PendulumReport:
     methods: list[MethodResult] = field(default_factory=list)
     baselines: list[MethodResult] = field(default_factory=list)
     table1: list[DampingResult] = field(default_factory=list)
+    controllers: list[dict[str, float | int | str]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
 
@@ -476,11 +481,19 @@ def closed_loop(
     temperature: float,
     model: pend.PendulumParams,
     plant: pend.PendulumParams | None = None,
+    controller: str = "lq_control",
 ) -> pend.PendulumRollout:
-    """Roll out the one-step controller of a periodic ensemble on the pendulum.
+    """Roll out a one-step controller of a periodic ensemble on the pendulum.
 
-    ``u_t = clamp(argmin_u ½ uᵀ (R/λ) u + J_per(f(x_t) + B u))``
-    (:func:`torch_eioc.control.lq_control` at the wrapped state), applied to ``plant``.
+    ``controller`` (all at the wrapped state, with control weight ``R/λ``, applied to
+    ``plant`` and clamped by it):
+
+    * ``"lq_control"`` (the tables' controller): ``argmin_u ½ uᵀ (R/λ) u + J_per(f(x_t) + B u)``
+      (:func:`torch_eioc.control.lq_control`, eq. 6 with the whole ensemble);
+    * ``"soft_min"``: eq. (11), ``u = -(R/λ)⁻¹ Bᵀ ∇J_per(f(x))``
+      (:func:`~torch_eioc.control.soft_min_control`, explicit);
+    * ``"next_state"``: the control of the MAP next state of eq. (3)
+      (:func:`~torch_eioc.control.next_state_target`).
 
     Args:
         ensemble: A periodic ensemble (see :func:`periodic_ensemble`) over ``[θ, θ̇]``.
@@ -489,6 +502,7 @@ def closed_loop(
         temperature: Control temperature ``λ`` (positive).
         model: Parameters of the controller's passive model ``f``.
         plant: Parameters of the simulated plant (default: ``model``).
+        controller: One of :data:`CONTROLLERS` (see above).
 
     Returns:
         States ``(..., T+1, 2)`` (dtype of ``x0``, angles unwrapped) and torques ``(..., T, 1)``.
@@ -497,10 +511,42 @@ def closed_loop(
     dtype = ensemble.components.mean.dtype
     dyn = _control_dynamics(model, temperature, dtype)
 
-    def controller(x: torch.Tensor) -> torch.Tensor:
-        return lq_control(ensemble, dyn, _wrapped(x).to(dtype))
+    def policy(x: torch.Tensor) -> torch.Tensor:
+        xw = _wrapped(x).to(dtype)
+        if controller == "lq_control":
+            return lq_control(ensemble, dyn, xw)
+        if controller == "soft_min":
+            return soft_min_control(ensemble, dyn, xw)
+        return next_state_target(ensemble, dyn, xw).u
 
-    return _rollout(controller, x0, horizon, plant)
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+    return _rollout(policy, x0, horizon, plant)
+
+
+#: The controllers compared on the Table-1 model (see :func:`closed_loop`).
+CONTROLLERS = ("lq_control", "soft_min", "next_state")
+
+
+def swung_up(
+    states: torch.Tensor, *, tol_angle: float = 0.3, tol_speed: float = 1.0
+) -> torch.Tensor:
+    """Whether a rollout ends upright.
+
+    Upright: the last 10 states within ``tol_angle`` rad of ``θ = π`` and ``tol_speed`` rad/s
+    of rest.
+
+    Args:
+        states: Rollouts ``(..., T+1, 2)``.
+        tol_angle: Angle tolerance (rad).
+        tol_speed: Speed tolerance (rad/s).
+
+    Returns:
+        Bool ``(...)``.
+    """
+    tail = states[..., -10:, :]
+    angle = pend.angle_difference(tail[..., 0], torch.full_like(tail[..., 0], math.pi)).abs()
+    return ((angle < tol_angle) & (tail[..., 1].abs() < tol_speed)).all(-1)
 
 
 def fit_gmm(
@@ -697,14 +743,19 @@ def _map_metrics(setup: _Setup, ensemble: CostToGoEnsemble, row: MethodResult) -
     return learned.reshape(setup.vi.value.shape)
 
 
-def _calibrate(setup: _Setup, ensemble: CostToGoEnsemble) -> float:
+def _calibrate(setup: _Setup, ensemble: CostToGoEnsemble, controller: str = "lq_control") -> float:
     """Temperature with the smallest closed-loop imitation error on training demonstrations."""
     cfg = setup.cfg
     demos = setup.train.states[: cfg.n_calibration]  # (C, T+1, 2), noisy training states
     errors = []
     for temp in cfg.temperatures:
         roll = closed_loop(
-            ensemble, demos[:, 0], horizon=cfg.horizon, temperature=temp, model=setup.params
+            ensemble,
+            demos[:, 0],
+            horizon=cfg.horizon,
+            temperature=temp,
+            model=setup.params,
+            controller=controller,
         )
         errors.append(float(pend.trajectory_error(roll.states, demos).mean()))
     return cfg.temperatures[int(np.argmin(errors))]
@@ -878,6 +929,9 @@ def main(cfg: PendulumRecipeConfig) -> PendulumReport:
     temps = {name: report.find(name, cfg.table_members).temperature for name in ("EIOC", "MEIOC")}
     report.table1 = _table1(setup, periodic, temps, svr, x0)
     timings["table1"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    report.controllers = _controllers(setup, periodic[("EIOC", cfg.table_members)], x0, reference)
+    timings["controllers"] = time.perf_counter() - t0
 
     # The original authors' demonstrations.
     if cfg.yin_path is not None:
@@ -950,6 +1004,31 @@ def _table1(
     return rows
 
 
+def _controllers(
+    setup: _Setup, model: CostToGoEnsemble, x0: torch.Tensor, reference: torch.Tensor
+) -> list[dict[str, float | int | str]]:
+    """Every controller of :data:`CONTROLLERS` on one model, each with its own temperature."""
+    rows: list[dict[str, float | int | str]] = []
+    for name in CONTROLLERS:
+        temp = _calibrate(setup, model, name)
+        roll = closed_loop(
+            model, x0, horizon=setup.cfg.horizon, temperature=temp, model=setup.params,
+            controller=name,
+        )  # fmt: skip
+        err = pend.trajectory_error(roll.states, reference)
+        rows.append(
+            {
+                "controller": name,
+                "temperature": temp,
+                "swung_up": int(swung_up(roll.states).sum()),
+                "starts": int(x0.shape[0]),
+                "trajectory_error": float(err.mean()),
+                "trajectory_error_std": float(err.std()),
+            }
+        )
+    return rows
+
+
 def _yin_row(setup: _Setup) -> MethodResult:
     """EIOC with ``max(members)`` trees on the original demonstrations."""
     cfg = setup.cfg
@@ -1014,6 +1093,20 @@ def render_tables(report: PendulumReport) -> str:
         lines.append(
             f"| {r.damping:g} | {_pm(r.eioc)} | {_pm(r.meioc)} | {_pm(r.svr_policy)} | "
             f"{_pm(r.svr_next_state)} | {_pm(r.paper_eioc)} | {_pm(r.paper_svr)} |"
+        )
+    lines += [
+        "",
+        f"Controllers on the Table-1 EIOC model (M = {cfg['table_members']}), nominal plant; "
+        "each with its own temperature λ calibrated on training demonstrations. Swing-up: the "
+        "last 10 states within 0.3 rad of upright and 1 rad/s of rest.",
+        "",
+        "| controller | λ | swung up | traj. error |",
+        "|---|---|---|---|",
+    ]
+    for c in report.controllers:
+        lines.append(
+            f"| {c['controller']} | {c['temperature']:g} | {c['swung_up']} / {c['starts']} | "
+            f"{float(c['trajectory_error']):.3f} ± {float(c['trajectory_error_std']):.3f} |"
         )
     lines += [
         "",

@@ -82,3 +82,24 @@ def test_bad_config():
         PendulumRecipeConfig(members=())
     with pytest.raises(ValueError, match="period"):
         periodic_ensemble(random_ensemble(2, 2, torch.Generator().manual_seed(0)), period=0.0)
+
+
+def test_quick_run_compares_the_controllers(quick_report):
+    report, out = quick_report
+    names = [c["controller"] for c in report.controllers]
+    from recipes.pendulum import CONTROLLERS
+
+    assert names == list(CONTROLLERS)
+    for c in report.controllers:
+        assert 0 <= c["swung_up"] <= c["starts"] and math.isfinite(c["trajectory_error"])
+    assert "| soft_min |" in (out / "table.md").read_text()
+
+
+def test_swung_up_detects_the_upright_rest():
+    from recipes.pendulum import swung_up
+
+    t = torch.linspace(0, 1, 30, dtype=torch.float64)
+    upright = torch.stack([math.pi + 2 * math.pi + 0.01 * t, 0.1 * t], -1)  # wrapped, at rest
+    hanging = torch.stack([0.0 * t, 0.0 * t], -1)
+    spinning = torch.stack([math.pi + 0.0 * t, 5.0 + 0.0 * t], -1)
+    assert swung_up(torch.stack([upright, hanging, spinning])).tolist() == [True, False, False]

@@ -738,6 +738,7 @@ OTHER_CASES: list[tuple[str, Callable[[], object], type[Exception], str]] = [
     ),
     # policy and filter
     ("policy.controller", lambda: _policy(controller="greedy"), ValueError, "controller"),
+    ("policy.dtype", lambda: EIOCPolicy(_ens32(), _dyn()), TypeError, "dynamics"),
     ("policy.mode", lambda: _policy(controller="fixed", mode=S), ValueError, "mode"),
     (
         "policy.belief_weighted",

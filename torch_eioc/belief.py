@@ -170,10 +170,13 @@ def _check_log_belief(
     value, out = float_data(name, log_belief, dtype, finite=False)
     if value.ndim < 1 or value.shape[-1] != n_modes:
         raise ValueError(f"{name} must have shape (..., {n_modes}), got {tuple(value.shape)}")
-    if bool(torch.isnan(value).any()) or bool((value == math.inf).any()):
-        raise ValueError(f"{name} must hold log-probabilities (finite or -inf), got NaN or +inf")
-    if value.numel() and not bool(torch.isfinite(value).any(-1).all()):
-        raise ValueError(f"{name} must have a finite entry for every state, got all -inf")
+    finite = torch.isfinite(value)
+    ok = (finite | (value == -math.inf)).all() & finite.any(-1).all()  # one synchronisation
+    if value.numel() and not bool(ok):
+        raise ValueError(
+            f"{name} must hold log-probabilities (finite or -inf, a finite entry per state), got "
+            "NaN, +inf or an all -inf state"
+        )
     return value, out
 
 

@@ -495,16 +495,14 @@ class QuadraticCostToGo(ValidatedModule):
         check_last_dim(name, value, self.dim)
         return value, out
 
-    def _wide_costs(self, x: torch.Tensor, name: str = "x") -> torch.Tensor:
-        """``J_k(x)`` ``(..., K)`` in float64 (or wider) for validated ``x`` in the module dtype.
+    def _wide_costs(self, x: torch.Tensor) -> torch.Tensor:
+        """``J_k(x)`` ``(..., K)`` in float64 (the expansion's dtype) for validated ``x``.
 
-        Raises:
-            ValueError: If a cost overflows even float64 (``x`` astronomically far away).
+        Unchecked: a cost may be ``+inf`` where it overflows even float64.
         """
         form = self._cost_form()
-        costs = apply_quadratic_form(x.reshape(-1, self.dim), *form, dtype=form[1].dtype)
-        check_overflow(name, costs, self.n_components)
-        return costs.reshape(*x.shape[:-1], self.n_components)  # (..., K)
+        wide = apply_quadratic_form(x.reshape(-1, self.dim), *form, dtype=form[1].dtype)
+        return wide.reshape(*x.shape[:-1], self.n_components)  # (..., K)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Per-component cost-to-go ``J_k(x)`` (eq. 5, normalised).

@@ -12,9 +12,17 @@ with weights renormalised within the mode.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
-from torch_eioc._validation import ValidatedModule, check_overflow, logsumexp, segment_logsumexp
+from torch_eioc._validation import (
+    ValidatedModule,
+    all_finite,
+    check_overflow,
+    logsumexp,
+    segment_logsumexp,
+)
 from torch_eioc.cost import QuadraticCostToGo
 
 __all__ = ["CostToGoEnsemble"]
@@ -91,15 +99,26 @@ class CostToGoEnsemble(ValidatedModule):
         return log_w - norm[index]
 
     # ------------------------------------------------------------------ evaluation
-    def _logits(self, x: object, within: str) -> tuple[torch.Tensor, torch.dtype]:
-        """``log w_k - J_k(x)`` ``(..., K)`` in float64 (or wider) and the result dtype.
+    def _evaluate(
+        self, x: object, within: str, reduce: Callable[[torch.Tensor], torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.dtype]:
+        """``reduce(log w_k - J_k(x))`` and the result dtype of the dtype rule.
 
-        Computing the aggregation in float64 keeps log-sum-exps and responsibilities exact
-        where single component costs overflow float32 (states far from some components).
+        Evaluated in the module's dtype, and again in float64 (the expansion's dtype) where that
+        result is not finite: far from some components a float32 cost overflows while the
+        aggregates (``J*``, responsibilities) are still well defined.
+
+        Raises:
+            ValueError: If a cost overflows even float64.
         """
         xs, out = self.components._input(x)
-        costs = self.components._wide_costs(xs)  # (..., K)
-        return self.log_weights(within).to(costs.dtype) - costs, out
+        wide = self.components._wide_costs(xs)  # (..., K)
+        log_w = self.log_weights(within)
+        result = reduce(log_w - wide.to(log_w.dtype))
+        if not all_finite(result):
+            check_overflow("x", wide, self.n_components)
+            result = reduce(log_w.to(wide.dtype) - wide)
+        return result, out
 
     def component_costs(self, x: torch.Tensor) -> torch.Tensor:
         """Per-component costs ``J_k(x)`` of shape ``(..., K)`` for states ``x`` ``(..., D)``.
@@ -125,9 +144,8 @@ class CostToGoEnsemble(ValidatedModule):
                 a cost overflows the result dtype.
         """
         index, n_groups = self._groups(within)
-        logits, out = self._logits(x, within)
-        costs = (-segment_logsumexp(logits, index, n_groups)).to(out)
-        return check_overflow("x", costs, n_groups)
+        costs, out = self._evaluate(x, within, lambda z: -segment_logsumexp(z, index, n_groups))
+        return check_overflow("x", costs.to(out), n_groups)
 
     def cost(self, x: torch.Tensor) -> torch.Tensor:
         """Ensemble cost-to-go ``J*(x)`` of eq. (10).
@@ -135,7 +153,8 @@ class CostToGoEnsemble(ValidatedModule):
         Args:
             x: Finite states of shape ``(..., D)``. The result has ``x``'s floating dtype (an
                 integer ``x`` is promoted to the ensemble's dtype); the computation runs in the
-                ensemble's dtype, the aggregation in float64.
+                ensemble's dtype (the aggregation in float64 where a component cost overflows
+                it).
 
         Returns:
             Costs of shape ``(...)``; ``exp(-J*)`` is a normalised density.
@@ -145,9 +164,8 @@ class CostToGoEnsemble(ValidatedModule):
             ValueError: If ``x`` is not ``(..., D)``, holds NaN or infinity, or ``J*(x)``
                 overflows the result dtype (``x`` too far from the components for it).
         """
-        logits, out = self._logits(x, "global")
-        costs = (-logsumexp(logits, dim=-1)).to(out)
-        return check_overflow("x", costs)
+        costs, out = self._evaluate(x, "global", lambda z: -logsumexp(z, dim=-1))
+        return check_overflow("x", costs.to(out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Alias of :meth:`cost`: ``J*(x)`` of shape ``(...)`` for ``x`` of shape ``(..., D)``."""
@@ -184,9 +202,13 @@ class CostToGoEnsemble(ValidatedModule):
             ValueError: See :meth:`cost`.
         """
         index, n_groups = self._groups(within)
-        logits, out = self._logits(x, within)
-        norm = segment_logsumexp(logits, index, n_groups)  # (..., G)
-        return (logits - norm[..., index]).exp().to(out)
+
+        def posterior(logits: torch.Tensor) -> torch.Tensor:
+            norm = segment_logsumexp(logits, index, n_groups)  # (..., G)
+            return (logits - norm[..., index]).exp()
+
+        resp, out = self._evaluate(x, within, posterior)
+        return resp.to(out)
 
     def grad(self, x: torch.Tensor) -> torch.Tensor:
         """Analytic gradient ``∇J*(x) = Σ_k r_k(x) Λ_k (x - μ_k)`` with global responsibilities.

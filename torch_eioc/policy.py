@@ -152,6 +152,11 @@ class EIOCPolicy(ValidatedModule):
                 f"dynamics.state_dim ({dynamics.state_dim}) must equal the ensemble dimension "
                 f"({ensemble.dim})"
             )
+        if dynamics.dtype != ensemble.components.mean.dtype:
+            raise TypeError(
+                f"dynamics must have the ensemble's dtype {ensemble.components.mean.dtype}, got "
+                f"{dynamics.dtype}; convert one of them with .to(dtype)"
+            )
         check_choice("controller", controller, _CONTROLLERS)
         check_bool("belief_weighted", belief_weighted)
         n_modes = ensemble.n_modes
@@ -350,7 +355,7 @@ class EIOCPolicy(ValidatedModule):
         dim = self.ensemble.dim
         x_flat = x.reshape(-1, dim)  # (N, D)
         n_batch = x_flat.shape[0]
-        f = self.dynamics.passive(x_flat)  # (N, D)
+        f = self.dynamics._f_of(x_flat)  # (N, D); x_flat is validated by features()
         fast_control = self.controller != "mixture" and not self.belief_weighted
         # the evidence at x and (for the LQ controllers) the control terms at f(x)
         points = torch.cat([x_flat, f]) if fast_control else x_flat  # (2N or N, D)

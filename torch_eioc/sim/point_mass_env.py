@@ -100,8 +100,8 @@ class PointMassEnv(gym.Env[_Obs, npt.NDArray[np.float32]]):
         check_bool("require_via", require_via)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
-        check_int("render_size", render_size, 16)
-        if render_size % 2:
+        check_int("render_size", render_size, -(2**62))  # the type; the range below
+        if render_size < 16 or render_size % 2:
             raise ValueError(f"render_size must be an even int >= 16, got {render_size}")
         self.dt = float(dt)
         self.detour = float(detour)

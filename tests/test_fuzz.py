@@ -1609,6 +1609,47 @@ def test_long_horizon_lqr_gain_matches_the_dare(dtype, rtol):
     torch.testing.assert_close(sol.K[0].double(), torch.from_numpy(gain), rtol=rtol, atol=rtol)
 
 
+# Every entry point, at finite states ever further away: a finite result or a ValueError naming
+# x, never a silent NaN or infinity (log-beliefs may be -inf: a zero probability).
+FAR_ENTRIES: list[tuple[str, Callable[[Any, Any, torch.Tensor], torch.Tensor]]] = [
+    ("cost", lambda e, d, x: e.cost(x)),
+    ("mode_costs", lambda e, d, x: e.mode_costs(x)),
+    ("responsibilities", lambda e, d, x: e.responsibilities(x)),
+    ("grad", lambda e, d, x: e.grad(x)),
+    ("mode_grad", lambda e, d, x: e.mode_grad(x)),
+    ("components", lambda e, d, x: e.components(x)),
+    ("transition_ll", lambda e, d, x: transition_log_likelihood(e, d, x, x)),
+    ("transition_ll.mode", lambda e, d, x: transition_log_likelihood(e, d, x, x, reduction="mode")),
+    ("maxent_ll", lambda e, d, x: maxent_log_likelihood(e, x)),
+    ("log_partition", lambda e, d, x: log_partition(e, d, x)),
+    ("moments", lambda e, d, x: transition_moments(e, d, x)[0]),
+    ("lower_bound", lambda e, d, x: maxent_lower_bound(e, d, x, x)),
+    ("soft_min", lambda e, d, x: soft_min_control(e, d, x)),
+    ("lq_control", lambda e, d, x: lq_control(e, d, x)),
+    ("lq_control.mode", lambda e, d, x: lq_control(e, d, x, mode=1)),
+    ("next_state", lambda e, d, x: next_state_target(e, d, x).u),
+    ("select_action", lambda e, d, x: EIOCPolicy(e, d).select_action(x)),
+    ("select_action.mixture", lambda e, d, x: EIOCPolicy(e, d, controller="mixture")(x)),
+    ("filter_states", lambda e, d, x: ModeBeliefFilter(S).filter_states(e, x[None]).exp()),
+]
+FAR_SCALES = [(F32, 1e6), (F32, 1e15), (F32, 1e20), (F64, 1e6), (F64, 1e100), (F64, 1e200)]
+
+
+@pytest.mark.parametrize(("dtype", "scale"), FAR_SCALES)
+@pytest.mark.parametrize("call", [pytest.param(c, id=i) for i, c in FAR_ENTRIES])
+def test_far_states_give_a_finite_result_or_a_named_error(call, dtype, scale):
+    ens = _ens32() if dtype == F32 else _ens()
+    dyn = copy.deepcopy(_dyn()).to(dtype)
+    try:
+        out = call(ens, dyn, _x(3, scale=scale, dtype=dtype))
+    except ValueError as err:
+        assert re.match(r"(x|x_next|obs) is too far from the model", str(err)), err
+    except FloatingPointError as err:  # the policy's guard: never a NaN action
+        assert "non-finite action" in str(err)
+    else:
+        assert bool(torch.isfinite(out).all())
+
+
 # ---------------------------------------------------------------------- the dtype rule
 def test_dtype_rule_fit():
     demos64 = _demos()

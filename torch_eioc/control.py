@@ -62,6 +62,7 @@ from torch.nn import functional as F
 
 from torch_eioc._validation import (
     _padded_index,
+    all_finite,
     check_bool,
     check_choice,
     check_finite,
@@ -220,7 +221,21 @@ def soft_min_control(
     u = -ens.grad(f) @ gain.T  # (..., Du)
     for _ in range(iterations):
         u = -ens.grad(f + u @ dyn.B.T) @ gain.T
-    return u.to(out)
+    return _finite_result(u, x).to(out)
+
+
+def _finite_result(value: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Raise ``ValueError`` naming ``x`` instead of returning a non-finite control or state."""
+    if all_finite(value):
+        return value
+    bad = (~torch.isfinite(value)).reshape(-1, value.shape[-1]).any(-1).nonzero()
+    first = int(bad[0])
+    scale = float(x.reshape(-1, x.shape[-1])[first].abs().max())
+    raise ValueError(
+        f"x is too far from the model for {x.dtype}: the solver did not reach a finite result "
+        f"(first at point {first} of the flattened batch, |x| = {scale:.3g}); pass x in float64 "
+        "or rescale the states"
+    )
 
 
 # ---------------------------------------------------------------------- the mixture solver
@@ -1271,7 +1286,7 @@ def lq_control(
         tol=tol,
         n_starts=n_starts,
     )
-    return u.reshape(*batch, dyn.control_dim).to(out)
+    return _finite_result(u.reshape(*batch, dyn.control_dim), x).to(out)
 
 
 def _check_solver_options(
@@ -1430,6 +1445,7 @@ def next_state_target(
         resp = torch.softmax(sel.log_weight.unsqueeze(-1) - costs, dim=0)
         grad = v @ weight + (resp.unsqueeze(-1) * grads).sum(0)  # (N, D)
     u = v @ _least_squares_control(dyn).T  # (N, Du)
+    _finite_result(torch.cat([x_next, u], -1), x.reshape(n_batch, dim))
     return NextStateTarget(
         x_next.reshape(*batch, dim).to(out),
         u.reshape(*batch, dyn.control_dim).to(out),

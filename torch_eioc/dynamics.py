@@ -35,6 +35,7 @@ from torch_eioc._validation import (
     ValidatedModule,
     check_choice,
     check_finite,
+    check_overflow,
     check_float,
     check_last_dim,
     check_loaded_tensor,
@@ -434,7 +435,7 @@ def log_partition(
     """
     comps = _components(cost)
     dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
-    return _log_partition(comps, dyn, xs).to(out)
+    return check_overflow("x", _log_partition(comps, dyn, xs).to(out), comps.n_components)
 
 
 def _log_partition(
@@ -515,7 +516,8 @@ def transition_log_likelihood(
     assert nxt is not None
     log_p0 = _gaussian_log_prob(nxt - dyn._f_of(xs), dyn.noise_scale_tril).unsqueeze(-1)
     numerator = log_p0 - comps.forward(nxt)  # (..., K)
-    return _reduce(comps, numerator, _log_partition(comps, dyn, xs), reduction).to(out)
+    log_z = check_overflow("x", _log_partition(comps, dyn, xs), comps.n_components)
+    return check_overflow("x", _reduce(comps, numerator, log_z, reduction).to(out))
 
 
 def transition_moments(

@@ -20,6 +20,7 @@ from torch_eioc._validation import (
     check_bool,
     check_choice,
     check_int,
+    check_overflow,
     float_data,
 )
 from torch_eioc.belief import ModeBeliefFilter
@@ -369,6 +370,7 @@ class EIOCPolicy(ValidatedModule):
             log_w_costs = model.log_w_mode - comp_costs[:n_batch]
             costs = -_segment_lse(log_w_costs, model.pad).reshape(*batch, self.n_modes)
             terms = (comp_costs[n_batch:], comp_y[:, n_batch:])
+        check_overflow("obs", costs, self.n_modes)  # finite obs, overflowing evidence
         if self._started:
             log_belief = self.belief_filter.step(self.log_belief, costs)
         else:

@@ -1,0 +1,1 @@
+"""URDF assets shipped with torch_eioc (kinematic chains only, no meshes)."""

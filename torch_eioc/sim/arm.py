@@ -19,7 +19,9 @@ dims, in float32 or float64, on CPU or CUDA:
 pytorch-kinematics computes all frames at once, frames first (``(F, B, 4, 4)``), and its
 Jacobian for a flat batch ``(B, 6, n)`` (linear rows first); both are reshaped to the caller's
 batch shape once, here, and nothing else in the package sees its layout. pytorch-kinematics is
-imported lazily (``pip install torch_eioc[kinematics]``).
+imported lazily (``pip install torch_eioc[kinematics]``). Its URDF parser turns ``rpy``
+rotations into float32 quaternions, so a float64 chain whose joint origins carry rotations (the
+panda's) is exact to about ``3e-8`` m; the iiwa7 asset has none and is exact in float64.
 
 :class:`Intervention` is the compliant human push of section 5 / Fig. 14: a task-space
 displacement or force over a window of control steps; :func:`apply_intervention` applies a
@@ -44,10 +46,12 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ARM_ASSETS",
+    "SETTLE_TOL",
     "ArmAsset",
     "IKResult",
     "Intervention",
     "InterventionBatch",
+    "InterventionStep",
     "KinematicArm",
     "apply_intervention",
     "asset_urdf",
@@ -651,22 +655,28 @@ class Intervention:
     """A compliant human push on the tool tip over a window of control steps (Fig. 14).
 
     The push is active at the steps ``start_step <= t < start_step + duration`` (``t`` counts
-    :meth:`~torch_eioc.sim.arm_env.ArmEnv.step` calls since ``reset``, from 0) and acts after
-    the joint servo, along the unit vector of ``direction`` in the base frame:
+    :meth:`~torch_eioc.sim.arm_env.ArmEnv.step` calls since ``reset``, from 0) and acts along
+    the unit vector ``d`` of ``direction`` in the base frame. The arm is modelled as a joint
+    servo that moves a set-point ``q_s`` towards the commanded joints (:meth:`KinematicArm.step`)
+    and a Cartesian impedance around the set-point's tool position ``x_s = fk(q_s)``; without a
+    push the tool sits at ``x_s`` exactly. See :func:`apply_intervention`.
 
     * ``kind="displacement"`` (``magnitude`` in metres): the human guides the tool by
       ``magnitude`` in total, at a constant ``magnitude / duration`` per step; during the window
-      the robot's own command is overridden (kinesthetic guidance), so the tool ends the window
-      ``magnitude`` away from where it started it, whatever the policy commands.
-    * ``kind="force"`` (``magnitude`` in newtons): a constant force ``F`` on a Cartesian
-      impedance with stiffness ``K`` (N/m) and damping ``D`` (N s/m) around the servo position
-      ``x_s``: ``D ẋ = F - K (x - x_s)``, integrated exactly over a step,
-      ``x' = x_s + F/K + (x - x_s - F/K) exp(-K dt / D)``. A policy that holds a fixed target
-      is deflected by at most ``F/K`` (and springs back after the window); a policy that
-      follows the observed state yields at the speed ``≈ F/D``.
+      the robot's own command is overridden (kinesthetic guidance: the set-point follows the
+      tool), so the tool ends the window ``magnitude · d`` away from where it started it,
+      whatever the policy commands. Afterwards the servo tracks the commands again.
+    * ``kind="force"`` (``magnitude`` in newtons): a constant force ``F = magnitude · d`` on the
+      impedance with stiffness ``K`` (N/m) and damping ``D`` (N s/m):
+      ``D ẋ = F - K (x - x_s)``, integrated exactly over a step with the new set-point,
+      ``x' = x_s + F/K + (x - x_s - F/K) exp(-K dt / D)``. The same law (with ``F = 0``) lets a
+      deflection spring back after the window, until it is below ``1 µm``, when the tool snaps
+      back onto the set-point. A policy that holds a fixed target is deflected by
+      ``(F/K)(1 - exp(-K t / D))`` (at most ``F/K``); a policy whose command follows the
+      observed joints yields, moving ``(F/K)(1 - exp(-K dt / D)) ≈ F dt / D`` per step.
 
-    The default ``K = 500 N/m``, ``D = 50 N s/m`` (time constant 0.1 s) is a soft but realistic
-    Cartesian impedance for a collaborative arm.
+    The default ``K = 500 N/m``, ``D = 50 N s/m`` (time constant 0.1 s) is a soft Cartesian
+    impedance of a collaborative arm.
 
     Attributes:
         direction: Push direction ``(3,)`` in the base frame (its unit vector is used; non-zero
@@ -851,42 +861,72 @@ class InterventionBatch(NamedTuple):
         )
 
 
+class InterventionStep(NamedTuple):
+    """Result of :func:`apply_intervention`.
+
+    Attributes:
+        q: Actual joints ``(B, n)`` after the step (observed).
+        setpoint: Servo set-point ``(B, n)`` after the step (the state :meth:`KinematicArm.step`
+            advances next).
+        offset: ``(B, 3)`` ``fk(q) - fk(q_servo)``: how far the push put the tool from where the
+            robot alone would have.
+        active: ``(B,)`` bool, the push acts at this step.
+    """
+
+    q: torch.Tensor
+    setpoint: torch.Tensor
+    offset: torch.Tensor
+    active: torch.Tensor
+
+
+#: Deflections below this (m) snap back onto the set-point once the push is over.
+SETTLE_TOL = 1e-6
+
+
 def apply_intervention(
     arm: KinematicArm,
     batch: InterventionBatch,
     step: int | torch.Tensor,
     q: torch.Tensor,
+    setpoint: torch.Tensor,
     q_servo: torch.Tensor,
     *,
     ik_iters: int = 3,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Apply one step of a batch of pushes after the servo step (see :class:`Intervention`).
+) -> InterventionStep:
+    """One control step of a batch of pushes on the servo's result (see :class:`Intervention`).
 
-    For an active push the tool target of the step is ``x + (magnitude / duration) · d``
-    (displacement, from the tool position ``x = fk(q)`` before the step) or the impedance
-    response ``x_s + F/K + (x - x_s - F/K) exp(-K dt / D)`` (force, ``x_s = fk(q_servo)``); the
-    joints reaching it come from ``ik_iters`` DLS steps (small damping, no posture term, joint
-    limits respected) started at ``q`` (displacement) or ``q_servo`` (force). Inactive
-    environments keep ``q_servo``.
+    With the tool ``x = fk(q)`` before the step and the new set-point ``x_s = fk(q_servo)``
+    (``q_servo = arm.step(setpoint, command)``), the tool target of the step is
+
+    * displacement, inside the window: ``x + (magnitude / duration) · d``; the set-point
+      becomes the resulting joints (the human guides the arm);
+    * force, inside the window or while a deflection ``|x - fk(setpoint)| >= SETTLE_TOL``
+      remains: ``x_s + F/K + (x - x_s - F/K) exp(-K dt / D)`` (``F = 0`` after the window); the
+      set-point stays ``q_servo``;
+    * otherwise ``x_s``: the joints are ``q_servo`` exactly.
+
+    The joints reaching a target come from ``ik_iters`` DLS steps (damping ``1e-3`` m, no
+    posture term, joint limits respected) started at ``q`` (displacement) or ``q_servo``
+    (force). Environments are independent: each has its own push, window and kind.
 
     Args:
         arm: The arm.
         batch: ``B`` interventions.
-        step: Step index of this transition, an int or ``(B,)`` long.
-        q: Joints ``(B, n)`` before the step.
-        q_servo: Joints ``(B, n)`` after the servo step.
-        ik_iters: DLS iterations realising the push (``>= 1``).
+        step: Step index of this transition since reset, an int or ``(B,)`` long.
+        q: Actual joints ``(B, n)`` before the step.
+        setpoint: Set-point ``(B, n)`` before the step.
+        q_servo: Set-point ``(B, n)`` after the servo step towards the command.
+        ik_iters: DLS iterations realising a target (``>= 1``).
 
     Returns:
-        ``(q_next, offset, active)``: joints ``(B, n)``, the tool offset ``(B, 3)`` the push
-        caused, ``fk(q_next) - fk(q_servo)``, and ``(B,)`` bool.
+        An :class:`InterventionStep`.
 
     Raises:
         ValueError: If the shapes do not match the batch.
     """
     check_int("ik_iters", ik_iters, 1)
     n_env = batch.magnitude.shape[0]
-    for name, value in (("q", q), ("q_servo", q_servo)):
+    for name, value in (("q", q), ("setpoint", setpoint), ("q_servo", q_servo)):
         arm._check_q(name, value)
         if value.shape != (n_env, arm.n_joints):
             raise ValueError(
@@ -894,24 +934,31 @@ def apply_intervention(
                 f"got {tuple(value.shape)}"
             )
     active = batch.active(step).to(q.device)  # (B,)
-    x_servo = arm.fk(q_servo)  # (B, 3)
-    if not bool(active.any()):
-        return q_servo, torch.zeros_like(x_servo), active
-    dtype = q.dtype
+    is_force = batch.is_force.to(q.device)  # (B,)
+    deflected = (q != setpoint).any(dim=-1)  # (B,) a force deflection is still decaying
+    engaged = active | (deflected & is_force)
+    if not bool(engaged.any()):
+        return InterventionStep(q_servo, q_servo, torch.zeros_like(q_servo[:, :3]), active)
     x = arm.fk(q)  # (B, 3)
+    x_servo = arm.fk(q_servo)  # (B, 3)
     direction = batch.direction.to(x)  # (B, 3)
     magnitude = batch.magnitude.to(x).unsqueeze(-1)  # (B, 1)
-    per_step = magnitude / batch.duration.to(dtype).clamp_min(1.0).unsqueeze(-1)
+    per_step = magnitude / batch.duration.to(x.dtype).clamp_min(1.0).unsqueeze(-1)
     target_disp = x + per_step * direction  # (B, 3)
     stiffness = batch.stiffness.to(x).unsqueeze(-1)
     decay = torch.exp(-stiffness * arm.dt / batch.damping.to(x).unsqueeze(-1))  # (B, 1)
-    rest = x_servo + magnitude * direction / stiffness  # (B, 3) static equilibrium
+    force = torch.where(active.unsqueeze(-1), magnitude * direction, torch.zeros_like(x))
+    rest = x_servo + force / stiffness  # (B, 3) static equilibrium of the impedance
     target_force = rest + (x - rest) * decay
-    is_force = batch.is_force.to(q.device).unsqueeze(-1)  # (B, 1)
-    target = torch.where(is_force, target_force, target_disp)
-    q_ik = torch.where(is_force, q_servo, q)
+    force_env = is_force.unsqueeze(-1)  # (B, 1)
+    target = torch.where(force_env, target_force, target_disp)
+    q_ik = torch.where(force_env, q_servo, q)
     for _ in range(ik_iters):
         q_ik = arm.dls_ik_step(q_ik, target, damping=1e-3, posture_gain=0.0, limit_gain=0.0)
-    q_next = torch.where(active.unsqueeze(-1), q_ik, q_servo)
-    offset = torch.where(active.unsqueeze(-1), arm.fk(q_next) - x_servo, torch.zeros_like(x))
-    return q_next, offset, active
+    settled = is_force & ~active & ((target_force - x_servo).norm(dim=-1) < SETTLE_TOL)
+    use_ik = (engaged & ~settled).unsqueeze(-1)  # (B, 1)
+    q_next = torch.where(use_ik, q_ik, q_servo)
+    guided = (active & ~is_force).unsqueeze(-1)
+    new_setpoint = torch.where(guided, q_next, q_servo)
+    offset = torch.where(use_ik, arm.fk(q_next) - x_servo, torch.zeros_like(x))
+    return InterventionStep(q_next, new_setpoint, offset, active)

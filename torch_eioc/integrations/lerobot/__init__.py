@@ -1,4 +1,4 @@
-"""LeRobot integration: the ``eioc`` policy and the ``eioc_point_mass`` environment.
+"""LeRobot integration: the ``eioc`` policy and the ``eioc_*`` environments.
 
 Importing this package imports LeRobot and registers, with LeRobot's config registries,
 
@@ -7,7 +7,9 @@ Importing this package imports LeRobot and registers, with LeRobot's config regi
   (``processor_eioc``), laid out as LeRobot resolves policies (``<X>Config`` in
   ``configuration_*``, ``<X>Policy`` in the sibling ``modeling_*``, ``make_<type>_pre_post_
   processors`` in ``processor_*``);
-* the environment type ``"eioc_point_mass"``: :class:`EIOCPointMassEnvConfig` (``env_eioc``).
+* the environment types ``"eioc_point_mass"`` (:class:`EIOCPointMassEnvConfig`) and
+  ``"eioc_arm_reach"`` (:class:`EIOCArmReachEnvConfig`, on the arm tasks' base
+  :class:`EIOCArmEnvConfig`), in ``env_eioc``.
 
 LeRobot's command-line tools find them through the plugin distribution ``lerobot_policy_eioc``
 (``plugins/lerobot_policy_eioc``; every ``lerobot-*`` script imports installed distributions
@@ -18,11 +20,17 @@ named ``lerobot_policy_*``), or without it through
 from __future__ import annotations
 
 from torch_eioc.integrations.lerobot.configuration_eioc import LeRobotEIOCConfig
-from torch_eioc.integrations.lerobot.env_eioc import EIOCPointMassEnvConfig
+from torch_eioc.integrations.lerobot.env_eioc import (
+    EIOCArmEnvConfig,
+    EIOCArmReachEnvConfig,
+    EIOCPointMassEnvConfig,
+)
 from torch_eioc.integrations.lerobot.modeling_eioc import LeRobotEIOCPolicy
 from torch_eioc.integrations.lerobot.processor_eioc import make_eioc_pre_post_processors
 
 __all__ = [
+    "EIOCArmEnvConfig",
+    "EIOCArmReachEnvConfig",
     "EIOCPointMassEnvConfig",
     "LeRobotEIOCConfig",
     "LeRobotEIOCPolicy",

@@ -414,3 +414,22 @@ def test_intervention_window_and_validation() -> None:
         Intervention(start_step=-1)
     with pytest.raises(TypeError, match="interventions"):
         InterventionBatch.stack([push, "push"])  # type: ignore[list-item]
+
+
+def test_assets_ship_with_the_package_and_load_lazily() -> None:
+    import subprocess
+    import sys
+    import tomllib
+    from importlib import resources
+    from pathlib import Path
+
+    names = {p.name for p in resources.files("torch_eioc.assets").iterdir()}
+    assert {"iiwa7.urdf", "panda.urdf"} <= names
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert "*.urdf" in pyproject["tool"]["setuptools"]["package-data"]["torch_eioc.assets"]
+    code = (
+        "import sys, torch_eioc.sim.arm, torch_eioc.features; "
+        "print('pytorch_kinematics' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

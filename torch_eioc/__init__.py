@@ -37,7 +37,13 @@ from torch_eioc.dynamics import (
     transition_moments,
 )
 from torch_eioc.ensemble import CostToGoEnsemble
-from torch_eioc.features import append_phase, phase_augmented_dynamics
+from torch_eioc.features import (
+    ArmTaskFeatures,
+    PhaseEstimator,
+    TaskToJointAction,
+    append_phase,
+    phase_augmented_dynamics,
+)
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
 from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
 from torch_eioc.partition import RandomSubspaceForest
@@ -46,6 +52,7 @@ from torch_eioc.policy import EIOCPolicy
 __version__ = "0.1.0"
 
 __all__ = [
+    "ArmTaskFeatures",
     "CostToGoEnsemble",
     "Demonstrations",
     "EIOCConfig",
@@ -59,10 +66,12 @@ __all__ = [
     "ModeBeliefFilter",
     "NextStateTarget",
     "PassiveDynamics",
+    "PhaseEstimator",
     "PhaseLQRCosts",
     "PhaseQuadratic",
     "QuadraticCostToGo",
     "RandomSubspaceForest",
+    "TaskToJointAction",
     "__version__",
     "adjusted_rand_index",
     "align_to_phase",

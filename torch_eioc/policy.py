@@ -76,7 +76,8 @@ class EIOCPolicy(nn.Module):
 
     The belief ``log_belief`` is a non-persistent buffer: it moves with ``.to()`` but is not in
     the ``state_dict``, which holds the parameters and buffers of the ensemble, the dynamics,
-    the filter and the feature map only (the episode state is not a model parameter). After
+    the filter and the feature and action maps only (the episode state is not a model
+    parameter). After
     :meth:`load_state_dict` into a freshly built policy and :meth:`reset`, the actions are
     bit-for-bit those of the original. Observations are converted to the dtype and device of
     the ensemble.
@@ -103,7 +104,12 @@ class EIOCPolicy(nn.Module):
         controller: ``"belief"``, ``"mixture"`` or ``"fixed"``.
         mode: The mode of the ``"fixed"`` controller, in ``[0, S)`` (required for it).
         feature_map: Maps observations ``(..., D_obs)`` to features ``(..., D)``; an
-            ``nn.Module`` is registered as a submodule. Identity if ``None``.
+            ``nn.Module`` is registered as a submodule. Identity if ``None``. E.g.
+            :class:`~torch_eioc.features.ArmTaskFeatures` (joints → task space via FK + phase).
+        action_map: Maps ``(obs, features, u)`` to the action the environment takes, e.g.
+            :class:`~torch_eioc.features.TaskToJointAction` (task-space control → joint
+            targets via DLS IK); registered as a submodule. The control ``u`` itself if
+            ``None``. :meth:`reset` also calls ``reset()`` of either map if it has one.
         belief_weighted: Use the belief-weighted objective in the ``"belief"`` controller.
         max_iter: Newton iterations of :func:`~torch_eioc.control.lq_control` (``>= 1``).
         tol: Its relative step tolerance (``> 0``); ``sqrt(eps)`` of the dtype if ``None``.
@@ -111,8 +117,8 @@ class EIOCPolicy(nn.Module):
             comparing them (faster, occasionally a worse local minimum).
 
     Raises:
-        TypeError: If ``ensemble``, ``dynamics``, ``belief_filter`` or ``feature_map`` has the
-            wrong type.
+        TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
+            ``action_map`` has the wrong type.
         ValueError: If ``controller`` is unknown, ``mode`` is missing for ``"fixed"`` or out of
             range, the filter's ``n_modes`` differs from the ensemble's, the dynamics'
             state dimension differs from the ensemble's, or a solver option is out of range.
@@ -129,6 +135,7 @@ class EIOCPolicy(nn.Module):
         controller: str = "belief",
         mode: int | None = None,
         feature_map: nn.Module | Callable[[torch.Tensor], torch.Tensor] | None = None,
+        action_map: nn.Module | None = None,
         belief_weighted: bool = False,
         max_iter: int = 20,
         tol: float | None = None,
@@ -169,6 +176,10 @@ class EIOCPolicy(nn.Module):
         _check_solver_options(max_iter, tol, n_starts, ref.dtype)
         if feature_map is not None and not callable(feature_map):
             raise TypeError(f"feature_map must be callable, got {type(feature_map).__name__}")
+        if action_map is not None and not isinstance(action_map, nn.Module):
+            raise TypeError(
+                f"action_map must be an nn.Module or None, got {type(action_map).__name__}"
+            )
         self.ensemble = ensemble
         self.dynamics = dynamics
         self.belief_filter = belief_filter
@@ -178,6 +189,7 @@ class EIOCPolicy(nn.Module):
         self._feature_fn: Callable[[torch.Tensor], torch.Tensor] | None = (
             None if isinstance(feature_map, nn.Module) else feature_map
         )
+        self.action_map = action_map
         self.controller = controller
         self.mode = mode
         self.belief_weighted = bool(belief_weighted)
@@ -219,6 +231,10 @@ class EIOCPolicy(nn.Module):
         self._started = False
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
         self.log_belief = prior.to(self.log_belief.device)
+        for module in (self.feature_map_module, self.action_map):
+            reset = getattr(module, "reset", None)
+            if callable(reset):
+                reset()
 
     def detach_belief(self) -> None:
         """Cut the autograd history of the belief (truncated back-propagation through time)."""
@@ -351,7 +367,7 @@ class EIOCPolicy(nn.Module):
         self._started = True
         self._batch_shape = batch
         if self.controller == "mixture":
-            return soft_min_control(self.ensemble, self.dynamics, x)
+            return self._to_action(obs, x, soft_min_control(self.ensemble, self.dynamics, x))
         tol = torch.finfo(x.dtype).eps ** 0.5 if self.tol is None else self.tol
         choice: int | torch.Tensor | None
         beta: torch.Tensor | None = None
@@ -389,7 +405,19 @@ class EIOCPolicy(nn.Module):
                 mode_models=mode_models,
                 terms=terms,
             )
-        return u.reshape(*batch, self.dynamics.control_dim)
+        return self._to_action(obs, x, u.reshape(*batch, self.dynamics.control_dim))
+
+    def _to_action(self, obs: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The action map's output for the control ``u`` at features ``x``, or ``u``."""
+        if self.action_map is None:
+            return u
+        action = self.action_map(obs, x, u)
+        if not isinstance(action, torch.Tensor) or action.shape[:-1] != u.shape[:-1]:
+            got = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action)
+            raise ValueError(
+                f"action_map must return actions of shape {(*u.shape[:-1], '...')}, got {got}"
+            )
+        return action
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """One differentiable policy step (updates the belief).
@@ -398,7 +426,8 @@ class EIOCPolicy(nn.Module):
             obs: Observations ``(B, D_obs)`` of ``B`` environments, or one ``(D_obs,)``.
 
         Returns:
-            Actions ``(B, Du)`` (``(Du,)`` unbatched) with autograd history.
+            Actions ``(B, Du)`` (``(Du,)`` unbatched; the action map's size with one) with
+            autograd history.
 
         Raises:
             ValueError: If the features have the wrong size or the batch shape differs from
@@ -413,7 +442,7 @@ class EIOCPolicy(nn.Module):
             obs: Observations ``(B, D_obs)`` of ``B`` environments, or one ``(D_obs,)``.
 
         Returns:
-            Actions ``(B, Du)`` (``(Du,)`` unbatched).
+            Actions ``(B, Du)`` (``(Du,)`` unbatched; the action map's size with one).
 
         Raises:
             ValueError: If the features have the wrong size or the batch shape differs from

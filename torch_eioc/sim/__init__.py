@@ -2,6 +2,16 @@
 
 from __future__ import annotations
 
+from torch_eioc.sim.arm import (
+    ARM_ASSETS,
+    IKResult,
+    Intervention,
+    InterventionBatch,
+    InterventionStep,
+    KinematicArm,
+    apply_intervention,
+    asset_urdf,
+)
 from torch_eioc.sim.pendulum import (
     ACTION_NAMES,
     STATE_NAMES,
@@ -34,8 +44,14 @@ from torch_eioc.sim.pendulum import (
 
 __all__ = [
     "ACTION_NAMES",
+    "ARM_ASSETS",
     "STATE_NAMES",
     "GridValueResult",
+    "IKResult",
+    "Intervention",
+    "InterventionBatch",
+    "InterventionStep",
+    "KinematicArm",
     "PendulumParams",
     "PendulumRollout",
     "ValueIterationConfig",
@@ -43,6 +59,8 @@ __all__ = [
     "accumulated_cost",
     "affine_fit_error",
     "angle_difference",
+    "apply_intervention",
+    "asset_urdf",
     "generate_demonstrations",
     "greedy_control",
     "grid_interpolate",

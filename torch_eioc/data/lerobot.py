@@ -19,6 +19,11 @@ Per-episode extras (e.g. the task layout of an episode) are stored as additional
 repeated on every frame, under the same key as in :attr:`Demonstrations.extras`, and read back
 from the first frame of every episode. An extra of per-episode shape ``()`` is stored with the
 LeRobot shape ``(1,)`` (a scalar column) and read back with shape ``(N,)``.
+
+Per-frame features besides the state (e.g. ``observation.environment_state`` of an arm dataset,
+whose ``observation.state`` holds the joints) are written from ``frame_features`` ``(N, T+1,
+...)`` and read back with ``frame_keys`` into :attr:`Demonstrations.extras` as ``(N, T+1, ...)``
+(resampled at the same phases as the states when episodes are aligned).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import math
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,7 +41,8 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from torch_eioc.data.demonstrations import Demonstrations
+from torch_eioc._validation import check_tensor
+from torch_eioc.data.demonstrations import Demonstrations, align_to_phase
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -191,6 +198,7 @@ def load_demonstrations(
     state_key: str = "observation.state",
     action_key: str | None = "action",
     extra_keys: Sequence[str] = (),
+    frame_keys: Sequence[str] = (),
     episodes: Sequence[int] | None = None,
     horizon: int | None = None,
     phase_align: bool = True,
@@ -215,6 +223,10 @@ def load_demonstrations(
         action_key: Feature holding the action vector ``(Du,)``, or ``None`` for no actions.
         extra_keys: Numeric features of any shape read from the first frame of every episode
             into :attr:`Demonstrations.extras` (``(N, *shape)``; shape ``(1,)`` gives ``(N,)``).
+        frame_keys: Floating-point vector features ``(d,)`` read at every frame into
+            :attr:`Demonstrations.extras` as ``(N, T+1, d)`` (e.g.
+            ``observation.environment_state``); resampled like the states when aligned, in
+            ``dtype`` if given.
         episodes: Episode indices to read, in that order; default: the dataset's selection
             (all episodes, ascending).
         horizon: Number of transitions ``T`` after alignment; default: longest episode.
@@ -241,6 +253,11 @@ def load_demonstrations(
         raise ValueError(f"horizon must be a positive int or None, got {horizon}")
     if isinstance(extra_keys, str):
         raise TypeError(f"extra_keys must be a sequence of keys, got the string {extra_keys!r}")
+    if isinstance(frame_keys, str):
+        raise TypeError(f"frame_keys must be a sequence of keys, got the string {frame_keys!r}")
+    overlap = sorted(set(extra_keys) & set(frame_keys))
+    if overlap:
+        raise ValueError(f"extra_keys and frame_keys must not share keys, got {overlap}")
     dataset = _open_dataset(dataset_or_repo_id, root)
     meta = dataset.meta
     features: Mapping[str, Mapping[str, Any]] = meta.features
@@ -253,6 +270,15 @@ def load_demonstrations(
     extra_shapes = {
         key: _check_feature("extra_keys", key, features, vector=False) for key in extra_keys
     }
+    frame_shapes = {
+        key: _check_feature("frame_keys", key, features, vector=True) for key in frame_keys
+    }
+    for key in frame_keys:
+        if str(features[key].get("dtype")) not in _FLOAT_DTYPES:
+            raise ValueError(
+                f"frame_keys={key!r} must name a floating-point feature, "
+                f"got dtype {features[key].get('dtype')!r}"
+            )
 
     total = int(meta.total_episodes)
     if total == 0 or meta.episodes is None:
@@ -275,7 +301,13 @@ def load_demonstrations(
     if bad:
         raise ValueError(f"episodes must lie in [0, {total}) for this dataset, got {bad}")
 
-    columns = [state_key, *([] if action_key is None else [action_key]), *extra_keys, "index"]
+    columns = [
+        state_key,
+        *([] if action_key is None else [action_key]),
+        *extra_keys,
+        *frame_keys,
+        "index",
+    ]
     table = dataset.hf_dataset.with_format("arrow", columns=list(dict.fromkeys(columns)))[:]
     index = _column(table, "index", ())  # (F,) absolute frame index of every row
     row_order = np.argsort(index, kind="stable")
@@ -283,6 +315,8 @@ def load_demonstrations(
     state_all = _column(table, state_key, state_shape)
     action_all = None if action_key is None else _column(table, action_key, action_shape or ())
     extra_all = {key: _column(table, key, shape) for key, shape in extra_shapes.items()}
+    frame_all = {key: _column(table, key, shape) for key, shape in frame_shapes.items()}
+    frames: dict[str, list[torch.Tensor]] = {key: [] for key in frame_keys}
 
     states: list[torch.Tensor] = []
     actions: list[torch.Tensor] = []
@@ -309,6 +343,9 @@ def load_demonstrations(
             actions.append(_to_torch(action_all[rows], dtype))
         for key, values in extra_all.items():
             _check_finite_episode(key, ep, values[rows[:1]])
+        for key, values in frame_all.items():
+            _check_finite_episode(key, ep, values[rows])
+            frames[key].append(_to_torch(values[rows], dtype))
         first_rows.append(int(rows[0]))
 
     take = np.asarray(first_rows)
@@ -330,6 +367,7 @@ def load_demonstrations(
     lengths = torch.tensor([s.shape[0] for s in states])
     if bool((lengths == lengths[0]).all()) and horizon in (None, int(lengths[0]) - 1):
         stacked = torch.stack(states)  # (N, L, D), exactly as stored
+        extras.update({key: torch.stack(values) for key, values in frames.items()})
         return Demonstrations(
             states=stacked,
             actions=None if action_all is None else torch.stack(actions)[:, :-1],
@@ -345,7 +383,7 @@ def load_demonstrations(
             f"horizon={horizon} differs from them; pass phase_align=True to resample them at "
             "common phases"
         )
-    return Demonstrations.from_episodes(
+    aligned = Demonstrations.from_episodes(
         states,
         None if action_all is None else actions,
         horizon=horizon,
@@ -354,6 +392,11 @@ def load_demonstrations(
         fps=fps,
         extras=extras,
     )
+    if frames:
+        points = aligned.horizon + 1
+        resampled = {key: align_to_phase(values, points)[0] for key, values in frames.items()}
+        aligned = replace(aligned, extras={**aligned.extras, **resampled})
+    return aligned
 
 
 def _numpy_dtype_name(tensor: torch.Tensor, name: str) -> str:
@@ -376,6 +419,8 @@ def save_demonstrations(
     extras_as_features: bool = True,
     last_action: str = "zeros",
     dtype: torch.dtype | None = None,
+    frame_features: Mapping[str, torch.Tensor] | None = None,
+    frame_names: Mapping[str, Sequence[str]] | None = None,
 ) -> LeRobotDataset:
     """Write demonstrations as a local, state-only LeRobot v3.0 dataset (no videos).
 
@@ -400,6 +445,10 @@ def save_demonstrations(
             of the same name repeated on every frame of its episode.
         last_action: Action of the last frame: ``"zeros"`` or ``"repeat"`` (of ``u_{T-1}``).
         dtype: Dtype of the stored states and actions; default: that of ``demos``.
+        frame_features: Further per-frame vector features ``(N, T+1, d)`` by feature name
+            (e.g. ``{"observation.environment_state": ...}``), stored in their own dtype;
+            read back with ``load_demonstrations(..., frame_keys=...)``.
+        frame_names: Optional names of the ``d`` entries of a frame feature, by feature name.
 
     Returns:
         The written dataset, opened read-only from ``root``.
@@ -408,7 +457,8 @@ def save_demonstrations(
         TypeError: If ``demos`` is not a :class:`Demonstrations`.
         FileExistsError: If ``root`` already exists.
         ValueError: If no integer ``fps`` is known, ``task`` has the wrong length,
-            ``last_action`` is unknown, or a feature name is reserved by LeRobot, contains
+            ``last_action`` is unknown, a frame feature does not have shape ``(N, T+1, d)``
+            (or its names are not ``d``), or a feature name is reserved by LeRobot, contains
             ``'/'`` or repeats another one.
     """
     if not isinstance(demos, Demonstrations):
@@ -461,6 +511,31 @@ def save_demonstrations(
                 "names": None,
             }
             per_episode[key] = tensor.reshape(n, *shape).numpy()  # (N, *shape)
+    names_of = dict(frame_names or {})
+    unknown_names = sorted(set(names_of) - set(frame_features or {}))
+    if unknown_names:
+        raise ValueError(f"frame_names has keys {unknown_names} that are not frame_features")
+    for key, value in (frame_features or {}).items():
+        if key in features:
+            raise ValueError(f"frame_features[{key!r}] has the same name as another feature")
+        check_tensor(f"frame_features[{key!r}]", value)
+        if value.dim() != 3 or value.shape[:2] != (n, t1):
+            raise ValueError(
+                f"frame_features[{key!r}] must have shape (N, T+1, d) = ({n}, {t1}, d), "
+                f"got {tuple(value.shape)}"
+            )
+        names = names_of.get(key)
+        if names is not None and len(names) != value.shape[-1]:
+            raise ValueError(
+                f"frame_names[{key!r}] must hold d = {value.shape[-1]} names, got {len(names)}"
+            )
+        tensor = value.detach().cpu()
+        features[key] = {
+            "dtype": _numpy_dtype_name(tensor, f"frame_features[{key!r}]"),
+            "shape": (int(tensor.shape[-1]),),
+            "names": None if names is None else [str(x) for x in names],
+        }
+        arrays[key] = tensor.numpy()  # (N, T+1, d)
     for key in features:
         if key in _RESERVED or "/" in key:
             raise ValueError(

@@ -13,6 +13,12 @@ Rows:
   forward and forward + backward, with the max abs difference of the controls;
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
   (median and p99) and 1,024 environments.
+- the kinematic arm (iiwa7, float32): FK, FK + Jacobian and one DLS step for 1 and 1,024 arms,
+  in dispatch floors (the median time of one trivial torch op, ``a + b`` on one element, in
+  the same run) and against pytorch-kinematics' own ``forward_kinematics`` /
+  ``jacobian(..., locations=tool, ret_eef_pose=True)``; and the arm policy step (FK feature
+  map + phase, belief update + LQ control, DLS IK action map), S = 2, K = 240, D = 3, one
+  environment (median and p99).
 """
 
 from __future__ import annotations
@@ -301,6 +307,104 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     return rows
 
 
+def bench_arm(cfg: BenchmarkConfig) -> list[Row]:
+    """Arm kinematics (FK, Jacobian, DLS) and the arm policy step (issue: p99 <= 2 ms)."""
+    try:
+        import pytorch_kinematics as pk
+    except ImportError:
+        return [("arm kinematics", "pytorch-kinematics not installed", "", "")]
+    from torch_eioc import (
+        ArmTaskFeatures,
+        CostToGoEnsemble,
+        EIOCPolicy,
+        LinearDynamics,
+        PhaseEstimator,
+        QuadraticCostToGo,
+        TaskToJointAction,
+        phase_augmented_dynamics,
+    )
+    from torch_eioc.sim.arm import KinematicArm, asset_urdf
+
+    gen = torch.Generator().manual_seed(4)
+    arm = KinematicArm.from_asset("iiwa7", tool_offset=(0.0, 0.0, 0.1))
+    chain = pk.build_serial_chain_from_urdf(asset_urdf("iiwa7"), "iiwa7_flange")
+    tool = torch.tensor([0.0, 0.0, 0.1])
+    one, two = torch.ones(1), torch.ones(1)
+    n_floor = 500 if cfg.quick else 5000
+    floor, _ = _median_time(lambda: one + two, n_floor, warmup=50)
+    rows: list[Row] = [("dispatch floor (a + b, 1 element)", _fmt(floor), "", "unit")]
+    with torch.no_grad():
+        for batch in (1, 1024):
+            q = arm.q_home + 0.2 * torch.randn(batch, 7, generator=gen)
+            target = arm.fk(q) + 0.01
+            n_calls = (20 if batch == 1 else 5) if cfg.quick else (300 if batch == 1 else 30)
+            cases = (
+                ("FK", lambda q=q: arm.fk(q), lambda q=q: chain.forward_kinematics(q)),
+                (
+                    "FK + Jacobian",
+                    lambda q=q: arm.fk_and_jacobian(q),
+                    lambda q=q: chain.jacobian(q, locations=tool, ret_eef_pose=True),
+                ),
+                ("one DLS step", lambda q=q, t=target: arm.dls_ik_step(q, t), None),
+            )
+            for name, ours, peer in cases:
+                t_ours, _ = _median_time(ours, n_calls, warmup=5)
+                ratio = ""
+                if peer is not None:
+                    t_peer, _ = _median_time(peer, n_calls, warmup=5)
+                    ratio = f"{t_peer / t_ours:.2f}x vs pytorch-kinematics"
+                rows.append(
+                    (
+                        f"arm {name}, {batch} arm(s)",
+                        f"{_fmt(t_ours)} ({t_ours / floor:.0f} floors)",
+                        ratio,
+                        "",
+                    )
+                )
+    # the arm policy step: S=2 modes (a stroke walked both ways on a canvas), K=240 components
+    # along the two paths over [u, v, phase], like a fitted handwriting model
+    s, k = 2, 240
+    origin = arm.fk(arm.q_home)
+    phase = torch.linspace(0, 1, k // s)  # (k/s,)
+    stroke = torch.stack([0.04 * torch.sin(torch.pi * phase), 0.05 * phase - 0.025], -1)
+    paths = torch.stack([stroke, stroke.flip(0)])  # (S, k/s, 2)
+    mean = torch.cat([paths, phase.expand(s, -1).unsqueeze(-1)], -1).reshape(k, 3)
+    cov = torch.diag(torch.tensor([1e-5, 1e-5, 1e-4])).expand(k, 3, 3)
+    comps = QuadraticCostToGo.from_moments(mean, cov, mode_index=torch.arange(k) // (k // s))
+    feats = ArmTaskFeatures(arm, origin=origin, dims=(0, 1), phase=PhaseEstimator(paths))
+    eye = torch.eye(2)
+    dyn = phase_augmented_dynamics(LinearDynamics(eye, arm.dt * eye, 1e-2 * eye), 100)
+    action_map = TaskToJointAction(feats, dynamics=dyn)
+    policy = EIOCPolicy(CostToGoEnsemble(comps), dyn, feature_map=feats, action_map=action_map)
+    obs = arm.q_home.unsqueeze(0)
+    n_calls = 200 if cfg.quick else 1000
+    with torch.no_grad():
+        policy.reset(batch_size=1)
+        x = policy.features(obs)
+        u = torch.zeros(1, 2)
+        maps, _ = _median_time(lambda: (feats(obs), action_map(obs, x, u)), n_calls, warmup=10)
+        policy.reset(batch_size=1)
+        median, times = _median_time(lambda: policy.select_action(obs), n_calls, warmup=10)
+    p99 = sorted(times)[int(0.99 * (len(times) - 1))]
+    rows.append(
+        (
+            "arm maps only: FK features + phase, DLS IK action, 1 env",
+            f"{_fmt(maps)} ({maps / floor:.0f} floors)",
+            "",
+            "",
+        )
+    )
+    rows.append(
+        (
+            f"arm policy step (maps + belief + LQ), S={s}, K={k}, D=3, 1 env",
+            f"median {_fmt(median)}, p99 {_fmt(p99)}",
+            f"{median / floor:.0f} floors",
+            "target p99 2 ms",
+        )
+    )
+    return rows
+
+
 def main(cfg: BenchmarkConfig) -> list[Row]:
     """Run every benchmark row.
 
@@ -312,7 +416,7 @@ def main(cfg: BenchmarkConfig) -> list[Row]:
     """
     torch.set_num_threads(cfg.threads)
     rows: list[Row] = []
-    for bench in (bench_fit, bench_scaling, bench_lqr, bench_policy):
+    for bench in (bench_fit, bench_scaling, bench_lqr, bench_policy, bench_arm):
         rows.extend(bench(cfg))
     return rows
 

@@ -152,6 +152,10 @@ def test_float32_matches_float64(gen) -> None:
     assert x.dtype == jac.dtype == torch.float32
     torch.testing.assert_close(x.double(), iiwa_dh(q, TOOL)[..., :3, 3], atol=1e-5, rtol=0)
     assert arm32.jacobian(q).dtype == F64  # the joints' dtype is used
+    torch.testing.assert_close(
+        arm32.jacobian(q),
+        KinematicArm.from_asset("iiwa7", dtype=F64, tool_offset=(0, 0, TOOL)).jacobian(q),
+    )
 
 
 def test_module_conversions() -> None:
@@ -182,15 +186,24 @@ def test_jacobian_matches_finite_differences(arm64, shape, gen) -> None:
     jac = arm64.jacobian(q)
     assert jac.shape == (*shape, 3, 7)
     eps = 1e-6
-    for fk, atol in (
-        (arm64.fk, 1e-8),  # central differences of the same chain
-        # and of the independent DH oracle: pytorch-kinematics parses URDF rotations in
-        # float32, so the panda's float64 chain is exact to ~3e-8 m only
-        (lambda q: ORACLES[arm64.name](q, TOOL)[..., :3, 3], 1e-7),
-    ):
+    for fk in (arm64.fk, lambda q: ORACLES[arm64.name](q, TOOL)[..., :3, 3]):
         step = eps * torch.eye(7, dtype=F64)  # (7, 7)
         cols = [(fk(q + step[i]) - fk(q - step[i])) / (2 * eps) for i in range(7)]
-        torch.testing.assert_close(jac, torch.stack(cols, -1), atol=atol, rtol=0)
+        torch.testing.assert_close(jac, torch.stack(cols, -1), atol=1e-8, rtol=0)
+
+
+def test_kernel_matches_pytorch_kinematics(arm64, gen) -> None:
+    q = _random_q(arm64, (5,), gen)
+    chain = arm64.kinematic_chain(F64)
+    tool = torch.tensor([0.0, 0.0, TOOL], dtype=F64)
+    flange = chain.forward_kinematics(q).get_matrix()  # (5, 4, 4)
+    jac6, pose = chain.jacobian(q, locations=tool, ret_eef_pose=True)  # (5, 6, 7)
+    # pytorch-kinematics parses URDF rpy in float32: the panda's chain is exact to ~3e-8 only
+    torch.testing.assert_close(arm64.fk_pose(q), pose, atol=1e-7, rtol=0)
+    torch.testing.assert_close(
+        arm64.fk_pose(q)[..., :3, :3], flange[..., :3, :3], atol=1e-7, rtol=0
+    )
+    torch.testing.assert_close(arm64.jacobian(q), jac6[:, :3], atol=1e-7, rtol=0)
 
 
 def test_dls_step_gradcheck(arm64, gen) -> None:

@@ -498,6 +498,8 @@ class TaskToJointAction(nn.Module):
         self.dt = step
         self.hold_current = hold is None
         self.others = tuple(others)
+        # position of frame coordinate d in [kept..., others...]
+        self._order = [(*features.dims, *others).index(d) for d in (0, 1, 2)]
         self.ik_iters = ik_iters
         self.damping = float(damping)
         self.posture_gain = float(posture_gain)
@@ -536,9 +538,7 @@ class TaskToJointAction(nn.Module):
             rest = current[..., list(self.others)]
         else:
             rest = self.hold_values.to(task_next).expand(*task_next.shape[:-1], len(self.others))
-        parts = {d: task_next[..., i] for i, d in enumerate(feat.dims)}
-        parts.update({d: rest[..., i] for i, d in enumerate(self.others)})
-        y = torch.stack([parts[d] for d in (0, 1, 2)], dim=-1)  # (..., 3)
+        y = torch.cat([task_next, rest], dim=-1)[..., self._order]  # (..., 3) frame order
         return feat.from_task(y)
 
     def forward(

@@ -16,12 +16,16 @@ dims, in float32 or float64, on CPU or CUDA:
 * :meth:`KinematicArm.step`: the joint servo that tracks a joint-position command (the LeRobot
   action) at the fixed control period ``dt``, with velocity limits and optional motor noise.
 
-pytorch-kinematics computes all frames at once, frames first (``(F, B, 4, 4)``), and its
-Jacobian for a flat batch ``(B, 6, n)`` (linear rows first); both are reshaped to the caller's
-batch shape once, here, and nothing else in the package sees its layout. pytorch-kinematics is
-imported lazily (``pip install torch_eioc[kinematics]``). Its URDF parser turns ``rpy``
-rotations into float32 quaternions, so a float64 chain whose joint origins carry rotations (the
-panda's) is exact to about ``3e-8`` m; the iiwa7 asset has none and is exact in float64.
+pytorch-kinematics parses the URDF and validates the chain (joint order, names, limits);
+:meth:`KinematicArm.kinematic_chain` returns its ``SerialChain`` (the oracle of the tests and
+the peer of the benchmark). The hot path is a fused kernel of this module over the same chain:
+the joint origins (read from the URDF in float64; pytorch-kinematics parses ``rpy`` in float32,
+which limits a float64 chain to about ``3e-8`` m) and axes are buffers, every joint rotation
+comes from Rodrigues' formula for all joints at once, and the frames are composed with one
+matrix product per joint, so FK, the Jacobian ``z_i × (p - p_i)`` and a DLS step cost a few
+dozen tensor operations for any batch (pytorch-kinematics' frames-first ``(F, B, 4, 4)``
+tensors and ``(B, 6, n)`` Jacobian never leave this module). pytorch-kinematics is imported
+lazily (``pip install torch_eioc[kinematics]``).
 
 :class:`Intervention` is the compliant human push of section 5 / Fig. 14: a task-space
 displacement or force over a window of control steps; :func:`apply_intervention` applies a
@@ -104,6 +108,92 @@ def asset_urdf(name: str) -> str:
     return path.read_text(encoding="utf-8")
 
 
+def _rpy_matrix(rpy: Sequence[float]) -> torch.Tensor:
+    """URDF ``rpy`` (fixed-axis x, y, z) as a float64 rotation ``Rz(y) Ry(p) Rx(r)``."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y),
+                              math.sin(y))  # fmt: skip
+    return torch.tensor(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ],
+        dtype=torch.float64,
+    )
+
+
+def _serial_chain(
+    urdf: str, end_link: str, joint_names: Sequence[str]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Joint origins ``(n + 1, 4, 4)`` and unit axes ``(n, 3)`` of the chain ending at ``end_link``.
+
+    Origin ``i < n`` is the fixed transform from joint ``i - 1``'s frame (the base for ``i = 0``)
+    to joint ``i``'s frame, fixed joints folded in; origin ``n`` goes from the last joint to
+    ``end_link``. Read from the URDF in float64.
+    """
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(urdf)
+    by_child = {}
+    for joint in root.iter("joint"):
+        child = joint.find("child")
+        if child is not None:
+            by_child[child.get("link")] = joint
+    path = []
+    link: str | None = end_link
+    while link in by_child:
+        joint = by_child[link]
+        path.append(joint)
+        parent = joint.find("parent")
+        link = None if parent is None else parent.get("link")
+    path.reverse()
+    offsets, axes, names = [], [], []
+    acc = torch.eye(4, dtype=torch.float64)
+    for joint in path:
+        origin = joint.find("origin")
+        xyz = (
+            [0.0, 0.0, 0.0]
+            if origin is None
+            else [float(v) for v in origin.get("xyz", "0 0 0").split()]
+        )
+        rpy = (
+            [0.0, 0.0, 0.0]
+            if origin is None
+            else [float(v) for v in origin.get("rpy", "0 0 0").split()]
+        )
+        local = torch.eye(4, dtype=torch.float64)
+        local[:3, :3] = _rpy_matrix(rpy)
+        local[:3, 3] = torch.tensor(xyz, dtype=torch.float64)
+        acc = acc @ local
+        kind = joint.get("type")
+        if kind == "fixed":
+            continue
+        if kind not in ("revolute", "continuous"):
+            raise ValueError(
+                f"joint {joint.get('name')!r} has type {kind!r}; only revolute, continuous and "
+                "fixed joints are supported"
+            )
+        axis_el = joint.find("axis")
+        axis = torch.tensor(
+            [1.0, 0.0, 0.0]
+            if axis_el is None
+            else [float(v) for v in axis_el.get("xyz", "1 0 0").split()],
+            dtype=torch.float64,
+        )
+        offsets.append(acc)
+        axes.append(axis / axis.norm())
+        names.append(joint.get("name"))
+        acc = torch.eye(4, dtype=torch.float64)
+    offsets.append(acc)
+    if tuple(names) != tuple(joint_names):
+        raise ValueError(
+            f"the URDF path to end_link={end_link!r} has joints {names}, but pytorch-kinematics "
+            f"found {list(joint_names)}"
+        )
+    return torch.stack(offsets), torch.stack(axes)
+
+
 def _velocity_limits(urdf: str, joint_names: Sequence[str]) -> list[float]:
     """The ``velocity`` attribute of every named joint's ``<limit>`` (``inf`` where absent)."""
     import xml.etree.ElementTree as ET
@@ -170,6 +260,10 @@ class KinematicArm(nn.Module):
     v_max: torch.Tensor
     q_home: torch.Tensor
     tool_offset: torch.Tensor
+    joint_origins: torch.Tensor
+    axis_skew: torch.Tensor
+    axis_skew2: torch.Tensor
+    joint_axes: torch.Tensor
 
     def __init__(
         self,
@@ -239,6 +333,22 @@ class KinematicArm(nn.Module):
         )
         self.register_buffer("q_home", home.to(**kw))
         self.register_buffer("tool_offset", torch.tensor(offset, dtype=torch.float64).to(**kw))
+        origins, axes = _serial_chain(urdf, end_link, names)
+        x, y, z = axes.unbind(-1)
+        zero = torch.zeros_like(x)
+        skew = torch.stack(
+            [
+                torch.stack([zero, -z, y], -1),
+                torch.stack([z, zero, -x], -1),
+                torch.stack([-y, x, zero], -1),
+            ],
+            -2,
+        )  # (n, 3, 3): skew(a) v = a × v
+        # the kinematic model, not learned state: buffers, but not in the state dict
+        self.register_buffer("joint_origins", origins.to(**kw), persistent=False)
+        self.register_buffer("joint_axes", axes.to(**kw), persistent=False)
+        self.register_buffer("axis_skew", skew.to(**kw), persistent=False)
+        self.register_buffer("axis_skew2", (skew @ skew).to(**kw), persistent=False)
         # pytorch-kinematics chains are not nn.Modules and convert in place: keep one per
         # (dtype, device) actually used, built from the URDF text.
         self._chains: dict[tuple[torch.dtype, torch.device], pk.SerialChain] = {
@@ -294,14 +404,25 @@ class KinematicArm(nn.Module):
         )
 
     # ------------------------------------------------------------------ kinematics
-    def _chain(self, dtype: torch.dtype, device: torch.device) -> pk.SerialChain:
-        key = (dtype, device)
+    def kinematic_chain(
+        self, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+    ) -> pk.SerialChain:
+        """The pytorch-kinematics ``SerialChain`` of this arm (flange, no tool offset).
+
+        Args:
+            dtype: Its dtype.
+            device: Its device.
+
+        Returns:
+            A chain cached per ``(dtype, device)`` (pytorch-kinematics converts chains in place).
+        """
+        key = (dtype, torch.device(device))
         chain = self._chains.get(key)
         if chain is None:
             import pytorch_kinematics as pk
 
             chain = pk.build_serial_chain_from_urdf(self.urdf, self.end_link)
-            chain = chain.to(dtype=dtype, device=device)
+            chain = chain.to(dtype=dtype, device=key[1])
             self._chains[key] = chain
         return chain
 
@@ -311,23 +432,25 @@ class KinematicArm(nn.Module):
             raise TypeError(f"{name} must be a floating-point tensor, got dtype {q.dtype}")
         return check_last_dim(name, q, self.n_joints)
 
-    def _frames(self, q: torch.Tensor) -> tuple[pk.SerialChain, torch.Tensor, torch.Tensor]:
-        """The chain, the flat joints ``(B, n)`` and all frames ``(F, B, 4, 4)`` of ``q``."""
+    def _joint_frames(self, q: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """World frames of the ``n`` joints (each ``(..., 4, 4)``) and the tool pose."""
         q = self._check_q("q", q)
-        chain = self._chain(q.dtype, q.device)
-        flat = q.reshape(-1, self.n_joints)
-        if flat.shape[0] == 0:
-            raise ValueError(f"q must hold at least one configuration, got shape {tuple(q.shape)}")
-        return chain, flat, chain.forward_kinematics_tensor(flat)
-
-    def _tool_pose(self, chain: pk.SerialChain, frames: torch.Tensor) -> torch.Tensor:
-        """Tool pose ``(B, 4, 4)`` from the flange frame of ``frames``."""
-        flange = frames[chain._serial_eef_frame_idx]  # (B, 4, 4)
-        offset = self.tool_offset.to(flange)  # (3,)
-        pos = flange[:, :3, 3] + flange[:, :3, :3] @ offset  # (B, 3)
-        return torch.cat(
-            [torch.cat([flange[:, :3, :3], pos.unsqueeze(-1)], dim=-1), flange[:, 3:]], dim=-2
-        )
+        s, c = torch.sin(q)[..., None, None], torch.cos(q)[..., None, None]  # (..., n, 1, 1)
+        skew, skew2 = self.axis_skew.to(q), self.axis_skew2.to(q)  # (n, 3, 3)
+        rot = s * skew + (1 - c) * skew2  # (..., n, 3, 3) Rodrigues, minus the identity
+        rot4 = torch.nn.functional.pad(rot, (0, 1, 0, 1))  # (..., n, 4, 4)
+        origins = self.joint_origins.to(q)  # (n + 1, 4, 4)
+        local = origins[:-1] + origins[:-1] @ rot4  # (..., n, 4, 4) origin @ [R 0; 0 1]
+        frame = local[..., 0, :, :]
+        frames = [frame]
+        for i in range(1, self.n_joints):
+            frame = frame @ local[..., i, :, :]
+            frames.append(frame)
+        flange = frame @ origins[-1]  # (..., 4, 4)
+        tool = flange[..., :3, 3] + (flange[..., :3, :3] @ self.tool_offset.to(q)[:, None])[..., 0]
+        column = torch.cat([tool, q.new_ones((*q.shape[:-1], 1))], dim=-1)  # (..., 4)
+        pose = torch.cat([flange[..., :3], column.unsqueeze(-1)], dim=-1)  # (..., 4, 4)
+        return frames, pose
 
     def fk_pose(self, q: torch.Tensor) -> torch.Tensor:
         """Homogeneous pose of the tool tip in the base frame.
@@ -340,10 +463,9 @@ class KinematicArm(nn.Module):
 
         Raises:
             TypeError: If ``q`` is not a floating-point tensor.
-            ValueError: If ``q`` does not have shape ``(..., n)`` or is empty.
+            ValueError: If ``q`` does not have shape ``(..., n)``.
         """
-        chain, _, frames = self._frames(q)
-        return self._tool_pose(chain, frames).reshape(*q.shape[:-1], 4, 4)
+        return self._joint_frames(q)[1]
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
         """Tool-tip position in the base frame.
@@ -356,15 +478,15 @@ class KinematicArm(nn.Module):
 
         Raises:
             TypeError: If ``q`` is not a floating-point tensor.
-            ValueError: If ``q`` does not have shape ``(..., n)`` or is empty.
+            ValueError: If ``q`` does not have shape ``(..., n)``.
         """
-        return self.fk_pose(q)[..., :3, 3]
+        return self._joint_frames(q)[1][..., :3, 3]
 
     def fk_and_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Tool-tip position and positional Jacobian from one FK pass.
 
-        The geometric Jacobian of pytorch-kinematics is for the flange; the tool tip adds
-        ``z_i × (p_tool - p_flange)`` to column ``i``'s linear part (``z_i`` its angular part).
+        Column ``i`` of the Jacobian is ``z_i × (p - p_i)``, with ``z_i`` joint ``i``'s axis
+        and ``p_i`` its origin in the base frame and ``p`` the tool tip.
 
         Args:
             q: Joints ``(..., n)``.
@@ -374,16 +496,15 @@ class KinematicArm(nn.Module):
 
         Raises:
             TypeError: If ``q`` is not a floating-point tensor.
-            ValueError: If ``q`` does not have shape ``(..., n)`` or is empty.
+            ValueError: If ``q`` does not have shape ``(..., n)``.
         """
-        chain, flat, frames = self._frames(q)
-        jac6 = chain.jacobian_tensor(flat, all_transforms=frames)  # (B, 6, n)
-        pose = self._tool_pose(chain, frames)  # (B, 4, 4)
-        flange = frames[chain._serial_eef_frame_idx, :, :3, 3]  # (B, 3)
-        delta = (pose[:, :3, 3] - flange).unsqueeze(-1).expand_as(jac6[:, 3:])  # (B, 3, n)
-        jac = jac6[:, :3] + torch.linalg.cross(jac6[:, 3:], delta, dim=1)  # (B, 3, n)
-        batch = q.shape[:-1]
-        return pose[:, :3, 3].reshape(*batch, 3), jac.reshape(*batch, 3, self.n_joints)
+        frames, pose = self._joint_frames(q)
+        stacked = torch.stack(frames, dim=-3)  # (..., n, 4, 4)
+        z = (stacked[..., :3, :3] @ self.joint_axes.to(q)[:, :, None])[..., 0]  # (..., n, 3)
+        tip = pose[..., :3, 3]  # (..., 3)
+        lever = tip.unsqueeze(-2) - stacked[..., :3, 3]  # (..., n, 3)
+        jac = torch.linalg.cross(z, lever, dim=-1).transpose(-1, -2)  # (..., 3, n)
+        return tip, jac
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """Positional Jacobian of the tool tip, ``∂fk(q)/∂q``.

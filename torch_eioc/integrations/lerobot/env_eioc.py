@@ -127,10 +127,12 @@ class EIOCArmEnvConfig(EnvConfig):  # type: ignore[misc]
     joints, ``observation.state``), ``environment_state`` (tool tip + task extras,
     ``observation.environment_state``) and ``action`` (joint targets).
 
-    ``create_envs`` always builds a ``SyncVectorEnv``: the arm steps in about a millisecond,
-    so the worker processes of ``AsyncVectorEnv`` (LeRobot's default for ``--eval.batch_size``
-    above 1) cost more than they save, and a forkserver worker must re-import torch and
-    pytorch-kinematics (seconds each); the point-mass env was also seen to hang there.
+    ``create_envs`` builds a ``SyncVectorEnv`` unless ``async_envs`` is set: the arm steps in
+    about a millisecond, so the worker processes of ``AsyncVectorEnv`` (LeRobot's default for
+    ``--eval.batch_size`` above 1) cost more than they save; each forkserver worker re-imports
+    torch and pytorch-kinematics (two workers took 25 s to start and step on the 2-core CI
+    machine, where 10 synchronous steps take about 30 ms). ``--env.async_envs=true`` honours
+    ``--eval.use_async_envs`` (the arm env works in ``AsyncVectorEnv``).
 
     Attributes:
         task: Gymnasium task name (the id is ``torch_eioc/<task>``).
@@ -149,6 +151,8 @@ class EIOCArmEnvConfig(EnvConfig):  # type: ignore[misc]
         intervention_stiffness: Impedance stiffness of a force push (N/m).
         intervention_damping: Impedance damping of a force push (N s/m).
         render_size: Side of the rendered frames in pixels (``lerobot-eval`` writes videos).
+        async_envs: Let ``--eval.use_async_envs`` choose ``AsyncVectorEnv`` (default: always
+            synchronous).
         env_module: Module whose import registers the task's gymnasium id (class attribute).
         task_state_dim: Number of task extras after the tool tip (class attribute).
         n_joints: Number of joints of the arms (class attribute).
@@ -174,6 +178,7 @@ class EIOCArmEnvConfig(EnvConfig):  # type: ignore[misc]
     intervention_stiffness: float = 500.0
     intervention_damping: float = 50.0
     render_size: int = 96
+    async_envs: bool = False
 
     def __post_init__(self) -> None:
         """Validate the fields and set ``features`` / ``features_map``.
@@ -258,16 +263,17 @@ class EIOCArmEnvConfig(EnvConfig):  # type: ignore[misc]
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
-        """``{type: {0: SyncVectorEnv}}`` of ``n_envs`` environments (always synchronous).
+        """``{type: {0: VectorEnv}}`` of ``n_envs`` environments (see the class docs).
 
         Args:
             n_envs: Number of environments.
-            use_async_envs: Ignored (see the class docs).
+            use_async_envs: ``AsyncVectorEnv`` if ``async_envs`` is set, else ignored.
 
         Returns:
             LeRobot's ``{suite: {task_id: VectorEnv}}`` mapping.
         """
-        return super().create_envs(n_envs, use_async_envs=False)  # type: ignore[no-any-return]
+        use_async = bool(use_async_envs and self.async_envs)
+        return super().create_envs(n_envs, use_async_envs=use_async)  # type: ignore[no-any-return]
 
 
 @EnvConfig.register_subclass("eioc_arm_reach")

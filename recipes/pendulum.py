@@ -1008,7 +1008,16 @@ def _controllers(
     setup: _Setup, model: CostToGoEnsemble, x0: torch.Tensor, reference: torch.Tensor
 ) -> list[dict[str, float | int | str]]:
     """Every controller of :data:`CONTROLLERS` on one model, each with its own temperature."""
-    rows: list[dict[str, float | int | str]] = []
+    rows: list[dict[str, float | int | str]] = [
+        {
+            "controller": "optimal (value iteration)",
+            "temperature": float("nan"),
+            "swung_up": int(swung_up(reference).sum()),
+            "starts": int(x0.shape[0]),
+            "trajectory_error": 0.0,
+            "trajectory_error_std": 0.0,
+        }
+    ]
     for name in CONTROLLERS:
         temp = _calibrate(setup, model, name)
         roll = closed_loop(

@@ -89,7 +89,7 @@ def test_quick_run_compares_the_controllers(quick_report):
     names = [c["controller"] for c in report.controllers]
     from recipes.pendulum import CONTROLLERS
 
-    assert names == list(CONTROLLERS)
+    assert names == ["optimal (value iteration)", *CONTROLLERS]
     for c in report.controllers:
         assert 0 <= c["swung_up"] <= c["starts"] and math.isfinite(c["trajectory_error"])
     assert "| soft_min |" in (out / "table.md").read_text()

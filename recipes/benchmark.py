@@ -119,7 +119,26 @@ def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
         ens, _ = fit0.fit(train)
         k = ens.n_components
         tag = f"{n_pairs} pairs, K={k}"
-        rows.append((f"fit M={members}, no EM ({tag})", _fmt(t0), "", "target 0.25 s"))
+        rows.append((f"fit M={members}, no EM, MaxEnt ({tag})", _fmt(t0), "", "target 0.25 s"))
+        t_pw0, _ = _median_time(lambda tr=train, f=fit0: f.fit(tr, dyn), cfg.repeats)
+        rows.append(
+            (
+                f"fit M={members}, no EM, passive-weighted ({tag})",
+                _fmt(t_pw0),
+                f"{t_pw0 / t0:.2f}x MaxEnt",
+                "target <= 1.5x MaxEnt",
+            )
+        )
+        exact = EnsembleIOC(EIOCConfig(**base, em_iters=0, estimator="exact", exact_steps=10))  # type: ignore[arg-type]
+        t_x, _ = _median_time(lambda tr=train, f=exact: f.fit(tr, dyn), max(1, cfg.repeats // 2))
+        rows.append(
+            (
+                f"fit M={members}, exact M-step, 10 L-BFGS ({tag})",
+                _fmt(t_x),
+                f"{t_x / t_pw0:.2f}x passive-weighted",
+                "",
+            )
+        )
         fit5 = EnsembleIOC(EIOCConfig(**base, em_iters=5, tol=0.0))  # type: ignore[arg-type]
         t_me, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr), max(1, cfg.repeats // 2))
         t_ex, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr, dyn), max(1, cfg.repeats // 2))
@@ -132,7 +151,7 @@ def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
                 GaussianMixture(k, max_iter=5, tol=0.0, reg_covar=1e-3, random_state=0).fit(data)
 
         t_sk, _ = _median_time(sk, max(1, cfg.repeats // 2))
-        for name, value in (("MaxEnt", t_me), ("exact eq. (7)", t_ex)):
+        for name, value in (("MaxEnt", t_me), ("passive-weighted, GEM on eq. (7)", t_ex)):
             rows.append(
                 (
                     f"fit + 5 EM, {name} ({tag})",

@@ -282,8 +282,12 @@ def test_bad_arguments() -> None:
     arm = KinematicArm.from_asset("iiwa7")
     with pytest.raises(ValueError, match=r"q must have shape \(\.\.\., 7\)"):
         arm.fk(torch.zeros(6))
-    with pytest.raises(TypeError, match="q must be a floating-point"):
-        arm.fk(torch.zeros(7, dtype=torch.long))
+    # the package's dtype rule: integer joint angles are promoted, complex ones rejected
+    assert arm.fk(torch.zeros(7, dtype=torch.long)).dtype == torch.get_default_dtype()
+    with pytest.raises(TypeError, match="q must be a real tensor"):
+        arm.fk(torch.zeros(7, dtype=torch.complex128))
+    with pytest.raises(ValueError, match="q must be finite"):
+        arm.fk(torch.full((7,), float("nan")))
     with pytest.raises(ValueError, match="damping"):
         arm.dls_ik_step(arm.q_home, torch.zeros(3), damping=0.0)
     with pytest.raises(ValueError, match=r"x_target must have shape \(\.\.\., 3\)"):

@@ -140,6 +140,13 @@ def _forest() -> RandomSubspaceForest:
     return RandomSubspaceForest(n_trees=3, max_depth=2, generator=gen).fit(z)
 
 
+@cache
+def _arm() -> Any:
+    from torch_eioc.sim import KinematicArm
+
+    return KinematicArm.from_asset("iiwa7")
+
+
 def _nan_f(x: torch.Tensor) -> torch.Tensor:
     return x * NAN
 
@@ -328,6 +335,8 @@ TENSOR_ENTRIES: list[TensorEntry] = [
         "trajectory",
         _VALUES,
     ),
+    ("arm.fk", lambda v: _arm().fk(v), lambda: torch.zeros(2, 7, dtype=F64), "q", _ALL),
+    ("arm.jacobian", lambda v: _arm().jacobian(v), lambda: torch.zeros(2, 7, dtype=F64), "q", _ALL),
     ("solve_lqr.A", lambda v: _solve(A=v), lambda: torch.eye(D, dtype=F64), "A", _VALUES),
     ("solve_lqr.B", lambda v: _solve(B=v), lambda: torch.eye(D, dtype=F64), "B", _VALUES),
     ("solve_lqr.Q", lambda v: _solve(Q=v), lambda: torch.eye(D, dtype=F64), "Q", _VALUES),

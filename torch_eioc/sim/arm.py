@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import torch
 from torch import nn
 
-from torch_eioc._validation import check_int, check_last_dim, check_tensor
+from torch_eioc._validation import check_int, check_last_dim, check_tensor, float_data
 
 if TYPE_CHECKING:
     import pytorch_kinematics as pk
@@ -427,10 +427,8 @@ class KinematicArm(nn.Module):
         return chain
 
     def _check_q(self, name: str, q: torch.Tensor) -> torch.Tensor:
-        check_tensor(name, q)
-        if not q.is_floating_point():
-            raise TypeError(f"{name} must be a floating-point tensor, got dtype {q.dtype}")
-        return check_last_dim(name, q, self.n_joints)
+        # the package's dtype rule: finite, floating kept, integers promoted (default dtype)
+        return check_last_dim(name, float_data(name, q)[0], self.n_joints)
 
     def _joint_frames(self, q: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
         """World frames of the ``n`` joints (each ``(..., 4, 4)``) and the tool pose."""

@@ -234,6 +234,63 @@ def test_save_errors(demos, tmp_path):
     assert not any((tmp_path / name).exists() for name in "abcdef")
 
 
+def test_overwrite_replaces_a_dataset_only(demos, tmp_path):
+    root = tmp_path / "ds"
+    save_demonstrations(demos, REPO, root=root)
+    with pytest.raises(FileExistsError, match="pass overwrite=True"):
+        save_demonstrations(demos, REPO, root=root)
+    shorter = replace(
+        demos, states=demos.states[:2], actions=demos.actions[:2], extras={}, phase=None
+    )
+    save_demonstrations(shorter, REPO, root=root, overwrite=True)
+    back = load_demonstrations(REPO, root=root)
+    assert torch.equal(back.states, shorter.states) and back.extras == {}
+    # A folder that is neither a dataset nor empty is never deleted.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="is not a LeRobot dataset"):
+        save_demonstrations(demos, REPO, root=other, overwrite=True)
+    assert (other / "notes.txt").read_text() == "keep me"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    save_demonstrations(demos, REPO, root=empty, overwrite=True)
+    assert (empty / "meta" / "info.json").is_file()
+
+
+def test_environment_state_is_stored_per_frame(demos, tmp_path):
+    from torch_eioc.sim.point_mass import point_mass_environment_state
+
+    env_state = point_mass_environment_state(demos.states)  # (N, T+1, 4)
+    root = tmp_path / "ds"
+    ds = save_demonstrations(demos, REPO, root=root, environment_state=env_state)
+    assert ds.meta.features["observation.environment_state"]["shape"] == (4,)
+    back = load_demonstrations(REPO, root=root, state_key="observation.environment_state")
+    assert torch.equal(back.states, env_state)
+    # [goal - p, obstacle - p] against its definition.
+    p = demos.states
+    goal, obstacle = torch.tensor([1.0, 0.0], dtype=F64), torch.tensor([0.5, 0.0], dtype=F64)
+    expected = torch.cat([goal - p, obstacle - p], -1)
+    torch.testing.assert_close(env_state, expected, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"environment_state must have shape \(N, T\+1, E\)"):
+        save_demonstrations(demos, REPO, root=tmp_path / "a", environment_state=env_state[:, 1:])
+    bad = env_state.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="environment_state must be finite"):
+        save_demonstrations(demos, REPO, root=tmp_path / "b", environment_state=bad)
+    with pytest.raises(ValueError, match="repeats another feature"):
+        save_demonstrations(
+            demos,
+            REPO,
+            root=tmp_path / "c",
+            environment_state=env_state,
+            environment_state_key="observation.state",
+        )
+    with pytest.raises(ValueError, match=r"positions must have shape \(\.\.\., 2\)"):
+        point_mass_environment_state(torch.zeros(3))
+    assert not any((tmp_path / name).exists() for name in "abc")
+
+
 def test_import_torch_eioc_does_not_import_lerobot():
     code = (
         "import sys, torch_eioc, torch_eioc.data.lerobot, torch_eioc.integrations; "

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -376,6 +377,9 @@ def save_demonstrations(
     extras_as_features: bool = True,
     last_action: str = "zeros",
     dtype: torch.dtype | None = None,
+    environment_state: torch.Tensor | None = None,
+    environment_state_key: str = "observation.environment_state",
+    overwrite: bool = False,
 ) -> LeRobotDataset:
     """Write demonstrations as a local, state-only LeRobot v3.0 dataset (no videos).
 
@@ -386,11 +390,16 @@ def save_demonstrations(
     demonstrations are written as aligned (``T + 1`` frames each); their original lengths are
     not stored.
 
+    LeRobot's ACT and Diffusion policies refuse a dataset whose only observation is
+    ``observation.state``; pass ``environment_state`` (for the point mass,
+    :func:`torch_eioc.sim.point_mass.point_mass_environment_state` of ``demos.states``, what its
+    environment emits) to store both keys.
+
     Args:
         demos: ``N`` demonstrations with states ``(N, T+1, D)`` and optional actions
             ``(N, T, Du)``.
         repo_id: Dataset identifier stored in the metadata (e.g. ``"local/point_mass"``).
-        root: New local folder of the dataset; must not exist yet.
+        root: Local folder of the dataset; must not exist yet unless ``overwrite``.
         fps: Frames per second (LeRobot stores an integer); default ``demos.fps``.
         robot_type: Robot type stored in the metadata.
         task: Task description of every episode, or one per episode (``N`` strings).
@@ -400,24 +409,41 @@ def save_demonstrations(
             of the same name repeated on every frame of its episode.
         last_action: Action of the last frame: ``"zeros"`` or ``"repeat"`` (of ``u_{T-1}``).
         dtype: Dtype of the stored states and actions; default: that of ``demos``.
+        environment_state: Optional per-frame environment state ``(N, T+1, E)``, stored as
+            the feature ``environment_state_key`` (in ``dtype`` if given).
+        environment_state_key: Feature name of ``environment_state``.
+        overwrite: Replace an existing dataset at ``root`` (a folder holding
+            ``meta/info.json``, or an empty folder); other existing folders are never deleted.
 
     Returns:
         The written dataset, opened read-only from ``root``.
 
     Raises:
         TypeError: If ``demos`` is not a :class:`Demonstrations`.
-        FileExistsError: If ``root`` already exists.
+        FileExistsError: If ``root`` already exists and ``overwrite`` is ``False``, or it is
+            a non-empty folder that is not a LeRobot dataset (never deleted).
         ValueError: If no integer ``fps`` is known, ``task`` has the wrong length,
-            ``last_action`` is unknown, or a feature name is reserved by LeRobot, contains
-            ``'/'`` or repeats another one.
+            ``last_action`` is unknown, ``environment_state`` has the wrong shape or is not
+            finite, or a feature name is reserved by LeRobot, contains ``'/'`` or repeats
+            another one.
     """
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be Demonstrations, got {type(demos).__name__}")
     if last_action not in _LAST_ACTIONS:
         raise ValueError(f"last_action must be one of {list(_LAST_ACTIONS)}, got {last_action!r}")
     path = Path(root)
-    if path.exists():
-        raise FileExistsError(f"root={str(path)!r} already exists; choose a new folder")
+    if path.exists() and not overwrite:
+        raise FileExistsError(
+            f"root={str(path)!r} already exists; pass overwrite=True to replace the dataset "
+            "there, or choose a new folder"
+        )
+    if path.exists() and not (
+        (path / "meta" / "info.json").is_file() or (path.is_dir() and not any(path.iterdir()))
+    ):
+        raise FileExistsError(
+            f"root={str(path)!r} exists and is not a LeRobot dataset (no meta/info.json) nor an "
+            "empty folder; overwrite=True only replaces datasets, so choose a new folder"
+        )
     rate = demos.fps if fps is None else fps
     if rate is None:
         raise ValueError("fps must be given when demos.fps is None (LeRobot stores the fps)")
@@ -448,6 +474,31 @@ def save_demonstrations(
             "names": None if demos.action_names is None else list(demos.action_names),
         }
         arrays[action_key] = torch.cat([act, pad], dim=1).numpy()  # (N, T+1, Du)
+    if environment_state is not None:
+        if not isinstance(environment_state, torch.Tensor):
+            raise TypeError(
+                "environment_state must be a tensor (N, T+1, E) or None, got "
+                f"{type(environment_state).__name__}"
+            )
+        env_state = environment_state.detach().cpu()
+        env_state = env_state if dtype is None else env_state.to(dtype)
+        if env_state.dim() != 3 or env_state.shape[:2] != (n, t1):
+            raise ValueError(
+                f"environment_state must have shape (N, T+1, E) = ({n}, {t1}, E), "
+                f"got {tuple(env_state.shape)}"
+            )
+        if env_state.is_floating_point() and not bool(torch.isfinite(env_state).all()):
+            raise ValueError("environment_state must be finite (it holds NaN or inf)")
+        if environment_state_key in features:
+            raise ValueError(
+                f"environment_state_key={environment_state_key!r} repeats another feature name"
+            )
+        features[environment_state_key] = {
+            "dtype": _numpy_dtype_name(env_state, "environment_state"),
+            "shape": (int(env_state.shape[-1]),),
+            "names": None,
+        }
+        arrays[environment_state_key] = env_state.numpy()  # (N, T+1, E)
     per_episode: dict[str, npt.NDArray[Any]] = {}
     if extras_as_features:
         for key, value in demos.extras.items():
@@ -470,6 +521,8 @@ def save_demonstrations(
 
     from lerobot.datasets import LeRobotDataset
 
+    if path.exists():  # overwrite=True, checked above to be a dataset or an empty folder
+        shutil.rmtree(path)
     with _quiet_datasets():
         dataset = LeRobotDataset.create(
             repo_id,

@@ -5,6 +5,12 @@ demonstration starts near the origin and ends near the goal ``(1, 0)``, but half
 through ``(0.5, +h)`` and half through ``(0.5, -h)``. The dynamics are a velocity-controlled
 integrator ``x' = x + dt·u`` (``f = identity``, ``B = dt·I``), so the demonstrations are optimal
 for a time-varying quadratic cost-to-go per mode.
+
+The task's geometry: the goal :data:`GOAL` ``(1, 0)`` and a disk-shaped obstacle centred at
+:data:`OBSTACLE` ``(0.5, 0)`` of radius ``detour / 2`` (the gymnasium environment of
+:mod:`torch_eioc.sim.point_mass_env` ends an episode that enters it as a failure). LeRobot
+policies that need an environment state (ACT, Diffusion) read
+:func:`point_mass_environment_state`, the goal and obstacle relative to the point.
 """
 
 from __future__ import annotations
@@ -17,7 +23,19 @@ import torch
 from torch_eioc.data import Demonstrations
 from torch_eioc.dynamics import LinearDynamics
 
-__all__ = ["PointMassConfig", "point_mass_demonstrations", "point_mass_dynamics"]
+__all__ = [
+    "GOAL",
+    "OBSTACLE",
+    "PointMassConfig",
+    "point_mass_demonstrations",
+    "point_mass_dynamics",
+    "point_mass_environment_state",
+]
+
+#: Goal position of the task.
+GOAL = (1.0, 0.0)
+#: Centre of the obstacle; its radius is ``detour / 2``.
+OBSTACLE = (0.5, 0.0)
 
 
 @dataclass(frozen=True)
@@ -67,6 +85,31 @@ def point_mass_dynamics(
     """
     eye = torch.eye(2, dtype=dtype, device=device)
     return LinearDynamics(eye, cfg.dt * eye, eye)
+
+
+def point_mass_environment_state(positions: torch.Tensor) -> torch.Tensor:
+    """The environment state of the point-mass task: goal and obstacle relative to the point.
+
+    ``[GOAL - p, OBSTACLE - p]``, what :class:`~torch_eioc.sim.point_mass_env.PointMassEnv`
+    emits as ``observation["environment_state"]`` (LeRobot's ``observation.environment_state``).
+
+    Args:
+        positions: Positions ``p`` of shape ``(..., 2)``, floating point.
+
+    Returns:
+        ``(..., 4)`` in the dtype and on the device of ``positions``.
+
+    Raises:
+        TypeError: If ``positions`` is not a floating-point tensor.
+        ValueError: If its last dimension is not 2.
+    """
+    if not isinstance(positions, torch.Tensor) or not positions.is_floating_point():
+        got = positions.dtype if isinstance(positions, torch.Tensor) else type(positions).__name__
+        raise TypeError(f"positions must be a floating-point tensor, got {got}")
+    if positions.dim() < 1 or positions.shape[-1] != 2:
+        raise ValueError(f"positions must have shape (..., 2), got {tuple(positions.shape)}")
+    anchors = positions.new_tensor([GOAL, OBSTACLE])  # (2, 2)
+    return (anchors - positions.unsqueeze(-2)).flatten(-2)  # (..., 4)
 
 
 def point_mass_demonstrations(

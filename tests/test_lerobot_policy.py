@@ -259,6 +259,8 @@ def _run(args: list[str], tmp: Path) -> subprocess.CompletedProcess[str]:
         [*args, DISCOVER], cwd=tmp, env=env, capture_output=True, text=True, timeout=240
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    # No tracebacks (torchcodec without FFmpeg used to print ~100 lines of them).
+    assert "Traceback" not in proc.stdout + proc.stderr, proc.stderr[:3000]
     return proc
 
 
@@ -312,8 +314,7 @@ def test_cli_eval_reports_a_success_rate(trained, tmp_path):
             "--policy.device=cpu",
             "--env.type=eioc_point_mass",
             "--eval.n_episodes=4",
-            "--eval.batch_size=4",
-            "--eval.use_async_envs=false",
+            "--eval.batch_size=2",  # LeRobot's default asynchronous vector env
             f"--output_dir={out}",
         ],
         tmp_path,

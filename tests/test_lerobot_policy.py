@@ -21,7 +21,7 @@ import torch
 pytest.importorskip("lerobot.policies")
 pytest.importorskip("gymnasium")
 
-from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs import PreTrainedConfig
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.envs import make_env
 from lerobot.envs.configs import EnvConfig
@@ -91,7 +91,9 @@ def test_types_are_registered():
 @pytest.mark.parametrize(
     ("overrides", "match"),
     [
-        ({"normalization_mapping": {"STATE": NormalizationMode.MEAN_STD}}, "must be IDENTITY"),
+        ({"normalization_mapping": {"STATE": "LOG"}}, "is not a valid NormalizationMode"),
+        ({"chunk_size": 0}, "chunk_size must be a positive int"),
+        ({"mode_names": ["a", "a"]}, "must not repeat"),
         ({"controller": "greedy"}, "controller must be one of"),
         ({"controller": "fixed"}, "mode must be a non-negative int"),
         ({"belief_transition": "random"}, "belief_transition must be one of"),

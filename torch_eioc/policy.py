@@ -224,6 +224,22 @@ class EIOCPolicy(nn.Module):
         """Cut the autograd history of the belief (truncated back-propagation through time)."""
         self.log_belief = self.log_belief.detach()
 
+    def episode_state(self) -> tuple[torch.Tensor, bool, tuple[int, ...] | None]:
+        """The episode state (log-belief, started, batch shape), for :meth:`set_episode_state`.
+
+        Returns:
+            An opaque tuple; the log-belief tensor is not copied (steps replace it).
+        """
+        return self.log_belief, self._started, self._batch_shape
+
+    def set_episode_state(self, state: tuple[torch.Tensor, bool, tuple[int, ...] | None]) -> None:
+        """Restore an episode state saved by :meth:`episode_state` (e.g. after a look-ahead).
+
+        Args:
+            state: The tuple returned by :meth:`episode_state`.
+        """
+        self.log_belief, self._started, self._batch_shape = state
+
     # ------------------------------------------------------------------ acting
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """Map observations to the ensemble's features.

@@ -34,9 +34,9 @@ from torch_eioc.integrations.lerobot.processor_eioc import make_eioc_pre_post_pr
 
 __all__ = [
     "EIOCPointMassEnvConfig",
-    "TorchcodecNotice",
     "LeRobotEIOCConfig",
     "LeRobotEIOCPolicy",
+    "TorchcodecNotice",
     "make_eioc_pre_post_processors",
 ]
 

@@ -23,7 +23,14 @@ __all__ = ["LeRobotEIOCConfig"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed")
 _TRANSITIONS = ("uniform", "identity", "sticky")
-_DYNAMICS = ("integrator",)
+_DYNAMICS = ("integrator", "position")
+_NORMALISATIONS = (
+    NormalizationMode.IDENTITY,
+    NormalizationMode.MEAN_STD,
+    NormalizationMode.MIN_MAX,
+    NormalizationMode.QUANTILES,
+    NormalizationMode.QUANTILE10,
+)
 
 
 def _identity_mapping() -> dict[str, Any]:
@@ -41,14 +48,29 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     """Configuration of :class:`~torch_eioc.integrations.lerobot.LeRobotEIOCPolicy`.
 
     The policy reads ``observation.state`` (``D``) and writes ``action`` (``Du``); other inputs
-    (cameras, environment state) are ignored. States and actions must stay in physical units
-    (``IDENTITY`` normalisation), because the cost-to-go ensemble, the passive dynamics and
-    the controller all live in the state space the demonstrations were recorded in.
+    (cameras, environment state) are ignored.
+
+    Normalisation. LeRobot's pre- and post-processors (:mod:`.processor_eioc`) normalise
+    ``observation.state`` and ``action`` with the dataset statistics according to
+    ``normalization_mapping`` (``IDENTITY`` by default: physical units). With any other mode
+    (``MEAN_STD``, ``MIN_MAX``, ``QUANTILES``, ``QUANTILE10``), the ensemble is fitted on, and
+    acts in, the normalised states ``x_n = (x - b_x) / a_x``; the policy keeps the per-dimension
+    affine maps of states and actions (``a``, ``b``, measured on the processors themselves) in
+    its state dict, and expresses the dynamics in those coordinates
+    (``B = dt · diag(1 / a_x)``), so the model is the same and only the units of the cost-to-go
+    change (``reg`` and the noise floor then act on normalised units).
+
+    Dynamics. ``"integrator"``: the action is a velocity, ``x' = x + dt·u``. ``"position"``:
+    the action is the next target position, ``x' = u`` (position-controlled robots); it is
+    modelled as the integrator of the velocity ``w = (u - x) / dt`` (so ``control_cost`` has the
+    same meaning in both) and the policy emits ``u = x + dt·w``. The initial fit compares the
+    recorded actions with both models and warns when the configured one does not explain them.
 
     Attributes:
         n_obs_steps: Observation steps per call; must be 1 (the mode filter keeps the history).
         normalization_mapping: LeRobot normalisation per feature type; ``STATE`` and
-            ``ACTION`` must be ``IDENTITY``.
+            ``ACTION`` may be ``IDENTITY``, ``MEAN_STD``, ``MIN_MAX``, ``QUANTILES`` or
+            ``QUANTILE10``.
         n_modes: Number of modes of Algorithm 2 (``None``: every trajectory-tree leaf).
         trajectory_trees: Trajectory-level trees ``M_ζ``.
         trajectory_candidates: Candidate tests per trajectory-level node.
@@ -72,13 +94,15 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             ``None``).
         horizon: Number of transitions ``T`` the demonstrations are phase-aligned to (and the
             phase denominator); ``None`` before the fit, which sets it to the longest episode's.
-        dynamics: Passive dynamics; ``"integrator"`` is ``x' = x + dt·u`` (``Du == D``).
+        dynamics: Passive dynamics: ``"integrator"`` (``x' = x + dt·u``) or ``"position"``
+            (``x' = u``); both need ``Du == D``.
         dt: Control period of the dynamics; ``None`` before the fit, which sets it to
             ``1 / fps`` of the dataset.
         dataset_fps: Frame rate of the training dataset, set by the fit; the fine-tuning loss
             recovers frame indices (hence phases) as ``round(timestamp · dataset_fps)``
             (``1 / dt`` if unset).
-        control_cost: ``R = control_cost · I``.
+        control_cost: ``R = control_cost · I`` on the velocity (the action of
+            ``"integrator"``, ``(u - x) / dt`` for ``"position"``).
         noise_scale: ``σ²`` of the passive noise ``Σ0 = σ² B R⁻¹ Bᵀ + noise_floor · I``.
         noise_floor: Ridge of ``Σ0``.
         controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11) or
@@ -88,6 +112,14 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         belief_transition: Mode transition of the filter (eq. 13): ``"uniform"``,
             ``"identity"`` or ``"sticky"``.
         stickiness: Diagonal of the ``"sticky"`` transition.
+        chunk_size: Actions returned by :meth:`LeRobotEIOCPolicy.predict_action_chunk` (a
+            look-ahead in the model that leaves the policy's episode state unchanged).
+        mode_names: Optional names of the modes, in the fitted mode order (set them after
+            looking at :attr:`mode_representatives`, e.g. ``--policy.mode_names='[left,right]'``
+            at evaluation); stored in ``config.json``.
+        mode_representatives: Set by the fit: for every mode, the dataset episode index of its
+            most typical demonstration (the member closest to the mode's mean trajectory).
+        mode_sizes: Set by the fit: the number of fitted episodes of every mode.
         nll_weight: Weight of the exact negative transition log-likelihood (eq. 7) in the
             training loss; uses ``(x_t, x_{t+1})`` pairs (``observation_delta_indices = [0, 1]``).
         action_weight: Weight of the mean squared error between the policy's action at
@@ -136,6 +168,12 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     belief_weighted: bool = False
     belief_transition: str = "sticky"
     stickiness: float = 0.9
+    chunk_size: int = 1
+
+    # Mode bookkeeping (filled by the fit, saved in config.json).
+    mode_names: list[str] | None = None
+    mode_representatives: list[int] | None = None
+    mode_sizes: list[int] | None = None
 
     # Fine-tuning loss and optimiser.
     nll_weight: float = 1.0
@@ -150,10 +188,10 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             raise ValueError(f"n_obs_steps must be 1 for the eioc policy, got {self.n_obs_steps}")
         for kind in ("STATE", "ACTION"):
             mode = self.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
-            if NormalizationMode(mode) is not NormalizationMode.IDENTITY:
+            if NormalizationMode(mode) not in _NORMALISATIONS:
                 raise ValueError(
-                    f"normalization_mapping[{kind!r}] must be IDENTITY (the cost-to-go and the "
-                    f"dynamics live in physical units), got {mode}"
+                    f"normalization_mapping[{kind!r}] must be one of "
+                    f"{[m.value for m in _NORMALISATIONS]}, got {mode}"
                 )
         self.eioc_config()  # validates the Algorithm 2 fields
         if self.dynamics not in _DYNAMICS:
@@ -182,6 +220,10 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             )
         if not 0.0 <= self.stickiness <= 1.0:
             raise ValueError(f"stickiness must lie in [0, 1], got {self.stickiness}")
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive int, got {self.chunk_size}")
+        if self.mode_names is not None and len(set(self.mode_names)) != len(self.mode_names):
+            raise ValueError(f"mode_names must not repeat a name, got {self.mode_names}")
         if (
             self.nll_weight < 0
             or self.action_weight < 0
@@ -256,8 +298,8 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         """Check that the inputs hold ``observation.state`` and the outputs ``action``.
 
         Raises:
-            ValueError: If a feature is missing, not a vector, or (``"integrator"``) the action
-                and state dimensions differ.
+            ValueError: If a feature is missing, not a vector, or the action and state
+                dimensions differ.
         """
         state = (self.input_features or {}).get(OBS_STATE)
         action = (self.output_features or {}).get(ACTION)
@@ -272,9 +314,10 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 f"{OBS_STATE!r} and {ACTION!r} must be vectors, got shapes {tuple(state.shape)} "
                 f"and {tuple(action.shape)}"
             )
-        if self.dynamics == "integrator" and tuple(action.shape) != tuple(state.shape):
+        if tuple(action.shape) != tuple(state.shape):
+            law = "x' = x + dt·u" if self.dynamics == "integrator" else "x' = u"
             raise ValueError(
-                f"dynamics='integrator' (x' = x + dt·u) needs {ACTION!r} of the state's shape "
+                f"dynamics={self.dynamics!r} ({law}) needs {ACTION!r} of the state's shape "
                 f"{tuple(state.shape)}, got {tuple(action.shape)}"
             )
 

@@ -7,7 +7,11 @@ Life cycle under LeRobot:
   dataset's metadata (``dataset_meta``) to ``__init__``; the policy then reads the dataset from
   ``dataset_meta.root`` with :func:`torch_eioc.data.lerobot.load_demonstrations` and runs
   Algorithm 2 (:meth:`torch_eioc.learn.EnsembleIOC.fit`) on it, before any gradient step. The
-  fit also fills in ``config.dt`` (``1 / fps``) and ``config.horizon`` (the aligned ``T``).
+  fit also fills in ``config.dt`` (``1 / fps``), ``config.horizon`` (the aligned ``T``) and the
+  mode bookkeeping (``config.mode_representatives``, ``config.mode_sizes``), and, with a
+  non-``IDENTITY`` ``normalization_mapping``, measures the affine maps of LeRobot's
+  normalisation processors on the dataset statistics and fits in normalised states (see
+  :class:`LeRobotEIOCConfig`).
 * **Fine-tuning by gradients.** :meth:`LeRobotEIOCPolicy.forward` returns the exact negative
   transition log-likelihood of eq. (7) on ``(observation.state_t, observation.state_{t+1})``
   pairs (LeRobot delivers both through ``observation_delta_indices = [0, 1]``; padded pairs at
@@ -19,14 +23,24 @@ Life cycle under LeRobot:
   indices stored in the state dict, then loads it strictly.
 * **Acting.** :meth:`LeRobotEIOCPolicy.select_action` reads ``observation.state`` ``(B, D)``,
   appends the phase ``φ = min(t / horizon, 1)`` (``t`` counts the calls since :meth:`reset`)
-  when ``phase_feature`` is on, and runs one step of the mode filter and controller.
+  when ``phase_feature`` is on, and runs one step of the mode filter and controller; it is the
+  closed-loop call that advances the episode (belief and phase). ``lerobot-eval`` uses it.
+* **Chunks.** :meth:`LeRobotEIOCPolicy.predict_action_chunk` is a look-ahead: from the current
+  episode state it takes the observation, then ``chunk_size`` steps along the model's own
+  prediction of the next states (``x_n + B w``), and returns those actions, restoring the
+  belief and the phase afterwards, so a second call on the same observation returns the same
+  chunk. On a plant that follows the model's mean exactly the chunk equals the closed-loop
+  actions.
 """
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import replace
 from typing import Any
 
 import torch
+from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import nn
@@ -44,6 +58,9 @@ __all__ = ["LeRobotEIOCPolicy"]
 
 _PREFIX = "model.ensemble.components."
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_NORM_KEYS = ("state_scale", "state_offset", "action_scale", "action_offset")
+#: Relative residual above which the fit warns that the dynamics do not explain the actions.
+_DYNAMICS_WARN = 0.5
 
 
 class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
@@ -54,7 +71,20 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         model: The wrapped :class:`~torch_eioc.policy.EIOCPolicy` (ensemble, dynamics, mode
             filter), or ``None`` until it is fitted or loaded.
         fit_report: The :class:`~torch_eioc.learn.FitReport` of the initial fit, if it ran here.
+        dynamics_residuals: After a fit here: the mean relative residual
+            ``‖x_{t+1} − x̂_{t+1}‖ / ‖x_{t+1} − x_t‖`` of the recorded actions under each
+            dynamics choice (``"integrator"``, ``"position"``).
+        state_scale: ``a_x`` ``(D,)`` of the state normalisation ``x_n = (x − b_x) / a_x``
+            (ones with ``IDENTITY``); a buffer saved in ``model.safetensors``.
+        state_offset: ``b_x`` ``(D,)``.
+        action_scale: ``a_u`` ``(Du,)`` of the action normalisation.
+        action_offset: ``b_u`` ``(Du,)``.
     """
+
+    state_scale: torch.Tensor
+    state_offset: torch.Tensor
+    action_scale: torch.Tensor
+    action_offset: torch.Tensor
 
     config_class = LeRobotEIOCConfig
     name = "eioc"
@@ -71,7 +101,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         Args:
             config: The policy configuration (its ``input_features`` and ``output_features``
                 must hold ``observation.state`` and ``action``).
-            dataset_stats: Dataset statistics (unused: states and actions are not normalised).
+            dataset_stats: Dataset statistics of LeRobot's normalisation (used with a
+                non-``IDENTITY`` ``normalization_mapping``; default: ``dataset_meta.stats``).
             dataset_meta: ``LeRobotDatasetMetadata`` of the training dataset. Given and with no
                 ``config.pretrained_path``, the ensemble is fitted by Algorithm 2 on the dataset
                 stored at ``dataset_meta.root``; otherwise the policy stays empty until
@@ -90,13 +121,24 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         self.config: LeRobotEIOCConfig = config
         self.model: EIOCPolicy | None = None
         self.fit_report: FitReport | None = None
+        self.dynamics_residuals: dict[str, float] | None = None
         self._step = 0
+        dtype = _DTYPES[config.fit_dtype]
+        for name, dim in zip(
+            _NORM_KEYS, (config.state_dim,) * 2 + (config.action_dim,) * 2, strict=True
+        ):
+            init = torch.ones if name.endswith("scale") else torch.zeros
+            self.register_buffer(name, init(dim, dtype=dtype))
         if dataset_meta is not None and config.pretrained_path is None:
-            self.fit(dataset_meta)
+            self.fit(dataset_meta, dataset_stats=dataset_stats)
 
     # ------------------------------------------------------------------ building
     def _base_dynamics(self, dtype: torch.dtype, device: torch.device | None) -> PassiveDynamics:
-        """``x' = x + dt·u`` with ``R = control_cost · I`` on the ``D`` state dimensions."""
+        """``x_n' = x_n + dt · diag(1 / a_x) · w``, ``R = control_cost · I`` on the velocity ``w``.
+
+        In physical units (``IDENTITY``: ``a_x = 1``) this is ``x' = x + dt·w``; ``w`` is the
+        action of ``"integrator"`` and ``(u − x) / dt`` for ``"position"``.
+        """
         cfg = self.config
         if cfg.dt is None:
             raise ValueError(
@@ -104,13 +146,88 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 "set --policy.dt"
             )
         eye = torch.eye(cfg.state_dim, dtype=dtype, device=device)
+        gain = torch.diag(1.0 / self.state_scale.to(dtype=dtype, device=device))
         return LinearDynamics(
             eye,
-            cfg.dt * eye,
+            cfg.dt * gain,
             cfg.control_cost * eye,
             sigma2=cfg.noise_scale,
             floor=cfg.noise_floor,
         )
+
+    # ------------------------------------------------------------------ normalisation
+    def set_normalisation(self, dataset_stats: dict[str, dict[str, Any]] | None) -> None:
+        """Measure the affine maps of LeRobot's normalisation processors on ``dataset_stats``.
+
+        The pre-processor of :func:`~.processor_eioc.make_eioc_pre_post_processors` (the one
+        ``lerobot-train`` and ``lerobot-eval`` run) is applied to the probes ``0`` and ``1``
+        of every state and action dimension, in float64; its output gives ``a`` and ``b`` of
+        ``x_n = (x − b) / a`` exactly as LeRobot computes it. With ``IDENTITY`` for both, the
+        maps are the identity and no statistics are needed.
+
+        Args:
+            dataset_stats: LeRobot's per-feature statistics (``mean``/``std``, ``min``/``max``,
+                quantiles), e.g. ``LeRobotDatasetMetadata.stats``.
+
+        Raises:
+            ValueError: If a non-``IDENTITY`` mode is configured and ``dataset_stats`` is
+                ``None`` or lacks the feature, or the measured map is not increasing.
+        """
+        from torch_eioc.integrations.lerobot.processor_eioc import make_eioc_pre_post_processors
+
+        cfg = self.config
+        keys = {"STATE": OBS_STATE, "ACTION": ACTION}
+        probes: dict[str, torch.Tensor] = {}
+        for kind, key in keys.items():
+            mode = NormalizationMode(
+                cfg.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
+            )
+            dim = cfg.state_dim if kind == "STATE" else cfg.action_dim
+            probes[key] = torch.stack([torch.zeros(dim), torch.ones(dim)]).double()  # (2, dim)
+            if mode is not NormalizationMode.IDENTITY and (
+                dataset_stats is None or key not in dataset_stats
+            ):
+                raise ValueError(
+                    f"normalization_mapping[{kind!r}] = {mode.value} needs dataset statistics "
+                    f"of {key!r} (dataset_stats), got "
+                    f"{'None' if dataset_stats is None else sorted(dataset_stats)}"
+                )
+        pre, _ = make_eioc_pre_post_processors(cfg, dataset_stats)
+        out = pre({key: probe.clone() for key, probe in probes.items()})
+        for key, prefix in ((OBS_STATE, "state"), (ACTION, "action")):
+            normed = torch.as_tensor(out[key]).detach().cpu().double().reshape(2, -1)
+            slope = normed[1] - normed[0]
+            if not bool(torch.isfinite(normed).all()) or not bool((slope > 0).all()):
+                raise ValueError(
+                    f"the normalisation of {key!r} must be an increasing affine map; measured "
+                    f"x_n(0) = {normed[0].tolist()}, x_n(1) = {normed[1].tolist()}"
+                )
+            scale = getattr(self, f"{prefix}_scale")
+            scale.copy_(1.0 / slope)
+            getattr(self, f"{prefix}_offset").copy_(-normed[0] / slope)
+
+    def _normalise_state(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x − b_x) / a_x`` in the dtype and on the device of ``x``."""
+        return (x - self.state_offset.to(x)) / self.state_scale.to(x)
+
+    def _action(self, x_n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """The normalised action for the velocity ``w`` at the normalised state ``x_n``.
+
+        ``u = w`` (``"integrator"``) or ``u = x + dt·w`` (``"position"``, ``x = a_x x_n + b_x``),
+        then ``u_n = (u − b_u) / a_u``. Differentiable.
+        """
+        if self.config.dynamics == "position":
+            assert self.config.dt is not None
+            x = x_n * self.state_scale.to(x_n) + self.state_offset.to(x_n)
+            u = x + self.config.dt * w
+        else:
+            u = w
+        return (u - self.action_offset.to(u)) / self.action_scale.to(u)
+
+    def _next_state(self, x_n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """The model's mean next normalised state ``x_n + dt · w / a_x``."""
+        assert self.config.dt is not None
+        return x_n + self.config.dt * w / self.state_scale.to(w)
 
     def _dynamics(self, dtype: torch.dtype, device: torch.device | None) -> PassiveDynamics:
         """The passive dynamics of the ensemble's space (phase-augmented if configured)."""
@@ -134,6 +251,10 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 f"{'+ phase ' if cfg.phase_feature else ''}), got {ensemble.dim}"
             )
         n_modes = ensemble.n_modes
+        if cfg.mode_names is not None and len(cfg.mode_names) != n_modes:
+            raise ValueError(
+                f"mode_names must name the {n_modes} fitted modes, got {cfg.mode_names}"
+            )
         prior = torch.full((n_modes,), 1.0 / n_modes, dtype=ref.dtype, device=ref.device)
         belief = ModeBeliefFilter(
             n_modes,
@@ -152,17 +273,26 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         )
         self._step = 0
 
-    def fit(self, dataset_meta: Any) -> FitReport:
+    def fit(
+        self, dataset_meta: Any, dataset_stats: dict[str, dict[str, Any]] | None = None
+    ) -> FitReport:
         """Initialise the ensemble by Algorithm 2 on the dataset of ``dataset_meta``.
 
-        Reads ``observation.state`` of the dataset stored at ``dataset_meta.root`` (the
-        episodes ``config.fit_episodes``, phase-aligned to ``config.horizon`` transitions or
-        the longest episode), sets ``config.dt = 1 / fps`` if unset and ``config.horizon`` to
-        the aligned ``T``, and fits the ensemble with the exact likelihood of the configured
-        dynamics.
+        Reads ``observation.state`` and ``action`` of the dataset stored at
+        ``dataset_meta.root`` (the episodes ``config.fit_episodes``, phase-aligned to
+        ``config.horizon`` transitions or the longest episode), sets ``config.dt = 1 / fps`` if
+        unset and ``config.horizon`` to the aligned ``T``, measures the normalisation
+        (:meth:`set_normalisation`), and fits the ensemble on the (normalised) states with the
+        exact likelihood of the configured dynamics. The recorded actions are compared with
+        both dynamics choices (:attr:`dynamics_residuals`; a ``UserWarning`` when the configured
+        one leaves a relative residual above 0.5). Finally it stores, per mode, the episode
+        index of the member closest to the mode's mean trajectory
+        (``config.mode_representatives``) and the mode sizes (``config.mode_sizes``).
 
         Args:
             dataset_meta: A ``LeRobotDatasetMetadata`` (``repo_id``, ``root``, ``fps``).
+            dataset_stats: Statistics for a non-``IDENTITY`` normalisation (default:
+                ``dataset_meta.stats``).
 
         Returns:
             The fit report (also stored as :attr:`fit_report`).
@@ -170,7 +300,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         Raises:
             FileNotFoundError: If the dataset is not stored locally at ``dataset_meta.root``.
             ValueError: If the dataset or the fit is unsuitable (see ``load_demonstrations``
-                and ``EnsembleIOC.fit``).
+                and ``EnsembleIOC.fit``) or the statistics are missing.
         """
         from torch_eioc.data.lerobot import load_demonstrations
 
@@ -180,7 +310,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             dataset_meta.repo_id,
             root=dataset_meta.root,
             state_key=OBS_STATE,
-            action_key=None,
+            action_key=ACTION,
             episodes=cfg.fit_episodes,
             horizon=cfg.horizon,
             dtype=dtype,
@@ -189,12 +319,63 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             cfg.dt = 1.0 / float(dataset_meta.fps)
         cfg.dataset_fps = float(dataset_meta.fps)
         cfg.horizon = demos.horizon
+        self.set_normalisation(
+            dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+        )
+        self._check_dynamics(demos.states, demos.actions)
+        normalised = replace(
+            demos, states=self._normalise_state(demos.states), actions=None, action_names=None
+        )
         ensemble, report = EnsembleIOC(cfg.eioc_config()).fit(
-            demos, self._base_dynamics(dtype, None)
+            normalised, self._base_dynamics(dtype, None)
         )
         self._set_ensemble(ensemble)
         self.fit_report = report
+        self._store_modes(normalised.states, report.mode_membership, dataset_meta)
         return report
+
+    def _check_dynamics(self, states: torch.Tensor, actions: torch.Tensor | None) -> None:
+        """Relative residuals of the recorded actions under both dynamics; warn on a mismatch."""
+        if actions is None:
+            return
+        cfg = self.config
+        assert cfg.dt is not None
+        x, x_next = states[:, :-1], states[:, 1:]  # (N, T, D)
+        step = (x_next - x).norm(dim=-1).mean().clamp_min(torch.finfo(states.dtype).tiny)
+        predicted = {"integrator": x + cfg.dt * actions, "position": actions}
+        self.dynamics_residuals = {
+            name: float((x_next - pred).norm(dim=-1).mean() / step)
+            for name, pred in predicted.items()
+        }
+        mine = self.dynamics_residuals[cfg.dynamics]
+        if mine > _DYNAMICS_WARN:
+            other = "position" if cfg.dynamics == "integrator" else "integrator"
+            warnings.warn(
+                f"the recorded actions do not follow dynamics={cfg.dynamics!r}: mean relative "
+                f"residual {mine:.3g} of the next state (dynamics={other!r}: "
+                f"{self.dynamics_residuals[other]:.3g}); set --policy.dynamics={other} if the "
+                "actions are " + ("target positions" if other == "position" else "velocities"),
+                UserWarning,
+                stacklevel=3,
+            )
+
+    def _store_modes(self, states: torch.Tensor, membership: torch.Tensor, meta: Any) -> None:
+        """``config.mode_representatives`` / ``mode_sizes`` from the fit's mode membership."""
+        cfg = self.config
+        member = membership.to(states.device, torch.bool)  # (N, S)
+        weights = member.to(states.dtype)
+        counts = weights.sum(0)  # (S,)
+        flat = states.flatten(1)  # (N, (T+1) D)
+        means = (weights.T @ flat) / counts.clamp_min(1.0)[:, None]  # (S, (T+1) D)
+        dist = torch.cdist(flat, means).masked_fill(~member, float("inf"))  # (N, S)
+        best = dist.argmin(0)  # (S,)
+        episodes = (
+            list(cfg.fit_episodes)
+            if cfg.fit_episodes is not None
+            else list(range(int(meta.total_episodes)))
+        )
+        cfg.mode_representatives = [int(episodes[int(i)]) for i in best]
+        cfg.mode_sizes = [int(c) for c in counts]
 
     def _require_model(self) -> EIOCPolicy:
         if self.model is None:
@@ -209,10 +390,12 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         """Rebuild the ensemble with the stored structure, then load the state dict.
 
         The component count ``K``, the feature dimension and the mode and member indices are
-        read from ``model.ensemble.components.*``. Only the ensemble is learned: after loading,
-        the passive dynamics, the mode filter and the controller are rebuilt from the config,
-        so command-line overrides of those fields (``--policy.controller=mixture``,
-        ``--policy.belief_transition=identity``, ...) take effect on a loaded policy.
+        read from ``model.ensemble.components.*``; a checkpoint without the normalisation
+        buffers (saved before they existed) loads with the identity normalisation. Only the
+        ensemble is learned: after loading, the passive dynamics, the mode filter and the
+        controller are rebuilt from the config, so command-line overrides of those fields
+        (``--policy.controller=mixture``, ``--policy.belief_transition=identity``, ...) take
+        effect on a loaded policy.
 
         Args:
             state_dict: A state dict saved from a :class:`LeRobotEIOCPolicy`.
@@ -228,6 +411,11 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         key = _PREFIX + "mean"
         if key not in state_dict:
             raise KeyError(f"state_dict has no {key!r}; it is not an eioc policy checkpoint")
+        missing = [name for name in _NORM_KEYS if name not in state_dict]
+        if missing:
+            state_dict = {**state_dict, **{name: getattr(self, name) for name in missing}}
+            for name in missing:
+                getattr(self, name).fill_(1.0 if name.endswith("scale") else 0.0)
         mean = state_dict[key]  # (K, D)
         modes = state_dict[_PREFIX + "mode_index"]
         members = state_dict[_PREFIX + "member_index"]
@@ -328,16 +516,59 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             )
         return torch.zeros(size)
 
+    def _step_action(self, x_n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One filter + controller step at ``x_n`` ``(B, D)``: ``(normalised action, w)``."""
+        model = self._require_model()
+        phase_step = min(self._step, self.config.horizon or 0)
+        w = model.select_action(self._features(x_n, float(phase_step)))  # (B, Du) velocity
+        self._step += 1
+        return self._action(x_n.to(w), w), w
+
     @torch.no_grad()
     def select_action(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:
         """One step of the mode filter (eq. 13) and the controller (eq. 6 or 11).
 
+        Advances the episode: the belief and the phase counter.
+
         Args:
-            batch: Holds ``observation.state`` ``(B, D)`` (or ``(D,)``) of ``B`` environments.
+            batch: Holds ``observation.state`` ``(B, D)`` (or ``(D,)``) of ``B`` environments,
+                normalised by the pre-processor.
             **kwargs: Ignored (LeRobot's optional ``noise``).
 
         Returns:
-            Actions ``(B, Du)`` in the dtype of the observation.
+            Actions ``(B, Du)`` (normalised, for the post-processor) in the dtype of the
+            observation.
+
+        Raises:
+            RuntimeError: If the policy has no ensemble yet.
+        """
+        state = self._state(batch)
+        self._require_model()
+        single = state.dim() == 1
+        obs = state.unsqueeze(0) if single else state  # (B, D)
+        action, _ = self._step_action(obs)
+        action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
+        return action[0] if single else action
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:
+        """A look-ahead of ``config.chunk_size`` actions that leaves the episode state unchanged.
+
+        The first action is the one :meth:`select_action` would return for this observation;
+        the next ones continue from the model's mean prediction of the next state,
+        ``x_n + dt · w / a_x``, with the belief filtered along the predicted states and the
+        phase advancing. Afterwards the belief and the phase counter are restored, so a second
+        call on the same observation returns the same chunk, and :meth:`select_action`
+        continues the episode as if no chunk had been asked for. (``lerobot-eval`` calls
+        :meth:`select_action`; a chunk suits LeRobot's asynchronous inference, which executes
+        the chunk open-loop.)
+
+        Args:
+            batch: See :meth:`select_action`.
+            **kwargs: Ignored.
+
+        Returns:
+            Actions ``(B, chunk_size, Du)`` (``(chunk_size, Du)`` for an unbatched state).
 
         Raises:
             RuntimeError: If the policy has no ensemble yet.
@@ -345,25 +576,20 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         state = self._state(batch)
         model = self._require_model()
         single = state.dim() == 1
-        obs = state.unsqueeze(0) if single else state  # (B, D)
-        phase_step = min(self._step, self.config.horizon or 0)
-        action = model.select_action(self._features(obs, float(phase_step)))  # (B, Du)
-        self._step += 1
-        action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
-        return action[0] if single else action
-
-    def predict_action_chunk(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:
-        """A chunk of one action (the policy is closed-loop; this advances the filter).
-
-        Args:
-            batch: See :meth:`select_action`.
-            **kwargs: Ignored.
-
-        Returns:
-            Actions ``(B, 1, Du)``.
-        """
-        action = self.select_action(batch)
-        return action.unsqueeze(-2)
+        x_n = state.unsqueeze(0) if single else state  # (B, D)
+        saved, step = model.episode_state(), self._step
+        actions: list[torch.Tensor] = []
+        try:
+            for _ in range(self.config.chunk_size):
+                action, w = self._step_action(x_n)
+                actions.append(action)
+                x_n = self._next_state(x_n.to(w), w)
+        finally:
+            model.set_episode_state(saved)
+            self._step = step
+        chunk = torch.stack(actions, dim=-2)  # (B, chunk, Du)
+        chunk = chunk.to(dtype=state.dtype if state.is_floating_point() else chunk.dtype)
+        return chunk[0] if single else chunk
 
     def forward(
         self, batch: dict[str, torch.Tensor], reduction: str = "mean"
@@ -428,7 +654,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 raise ValueError(f"batch must hold {ACTION!r} for the action term")
             target = batch[ACTION].to(dtype=ref.dtype, device=ref.device)  # (B, Du)
             model.reset(batch_size=x_now.shape[0])
-            predicted = model(self._features(x_now, frame_t))  # (B, Du)
+            x_now = x_now.to(dtype=ref.dtype, device=ref.device)
+            predicted = self._action(x_now, model(self._features(x_now, frame_t)))  # (B, Du)
             model.reset()
             err = (predicted - target).pow(2).mean(-1)  # (B,)
             info["action_mse"] = float(err.detach().mean())

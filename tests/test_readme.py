@@ -58,18 +58,29 @@ def _session(blocks: list[tuple[str, str]]) -> str:
     """A script that runs the Python blocks and the LeRobot commands in order."""
     bin_dir = Path(sys.executable).parent
     extra = [] if _plugin_installed() else [DISCOVER]
-    lines = ["import subprocess, sys", "__readme_ns = {'__name__': '__main__'}"]
+    lines = [
+        "import subprocess, sys, time",
+        "__readme_ns = {'__name__': '__main__'}",
+        "__t0 = time.perf_counter()",
+    ]
     for i, (lang, code) in enumerate(blocks):
         if lang == "python":
-            lines.append(f"print('--- README block {i} (python)', flush=True)")
+            lines.append(
+                f"print(f'--- README block {i} (python) at {{time.perf_counter() - __t0:.1f}} s',"
+                " flush=True)"
+            )
             lines.append(f"exec(compile({code!r}, 'README.md block {i}', 'exec'), __readme_ns)")
         elif lang in ("bash", "sh", "console") and (name := _lerobot_command(code)):
             command = code.replace("\\\n", " ").strip()
             command = command.replace(name, str(bin_dir / name), 1)
             flags = [*(SMOKE_FLAGS.get(name, []) if SMOKE else []), *extra]
             command = " ".join([command, *flags])
-            lines.append(f"print('--- README block {i}:', {command!r}, flush=True)")
+            lines.append(
+                f"print(f'--- README block {i} at {{time.perf_counter() - __t0:.1f}} s:', "
+                f"{command!r}, flush=True)"
+            )
             lines.append(f"subprocess.run({command!r}, shell=True, check=True)")
+    lines.append("print(f'--- end at {time.perf_counter() - __t0:.1f} s', flush=True)")
     return "\n".join(lines) + "\n"
 
 

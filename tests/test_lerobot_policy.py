@@ -316,7 +316,7 @@ def test_cli_eval_reports_a_success_rate(trained, tmp_path):
             "--policy.device=cpu",
             "--env.type=eioc_point_mass",
             "--eval.n_episodes=4",
-            "--eval.batch_size=2",  # LeRobot's default asynchronous vector env
+            "--eval.batch_size=2",  # LeRobot's default use_async_envs=true
             f"--output_dir={out}",
         ],
         tmp_path,

@@ -137,13 +137,17 @@ def test_lerobot_config_flags_reach_the_env():
 
 
 def test_async_vector_env_matches_the_sync_one():
-    """LeRobot's default ``use_async_envs=True`` (forkserver workers) builds working envs."""
+    """``use_async_envs=True`` is synchronous by default; opted in, forkserver workers work."""
     pytest.importorskip("lerobot.envs")
     from lerobot.envs import make_env as lerobot_make_env
 
     from torch_eioc.integrations.lerobot import EIOCPointMassEnvConfig
 
-    cfg = EIOCPointMassEnvConfig(episode_length=10, noise_std=0.01)
+    default = EIOCPointMassEnvConfig(episode_length=10, noise_std=0.01)
+    vec = lerobot_make_env(default, n_envs=2, use_async_envs=True)["eioc_point_mass"][0]
+    assert type(vec).__name__ == "SyncVectorEnv"  # the default runs synchronously
+    vec.close()
+    cfg = EIOCPointMassEnvConfig(episode_length=10, noise_std=0.01, allow_async=True)
     results = []
     for use_async in (True, False):
         vec = lerobot_make_env(cfg, n_envs=2, use_async_envs=use_async)["eioc_point_mass"][0]

@@ -7,17 +7,20 @@ registers :class:`~torch_eioc.sim.point_mass_env.PointMassEnv`, so no ``gym_*`` 
 needed. The observation keys ``agent_pos`` and ``environment_state`` map to
 ``observation.state`` and ``observation.environment_state``.
 
-Vector environments: :meth:`EIOCPointMassEnvConfig.create_envs` builds every copy with the
-picklable :func:`torch_eioc.sim.point_mass_env.make_env`, so LeRobot's default asynchronous
-vector env (``--eval.use_async_envs=true``, workers started by ``forkserver``) works: with
-LeRobot's own closure over ``gymnasium.make`` a worker would not have the environment
-registered. For this cheap environment the synchronous one is faster (no worker start-up, no
-inter-process copies), so ``--eval.use_async_envs=false`` is still the better choice.
+Vector environments: :meth:`EIOCPointMassEnvConfig.create_envs` runs the copies
+synchronously even under LeRobot's default ``--eval.use_async_envs=true`` (logging one line
+saying so), because a step takes microseconds while every asynchronous worker first imports
+torch (measured: 20 episodes in 60 s synchronously, 468 s with 10 workers on a loaded 2-core
+machine). ``--env.allow_async=true`` opts in to the asynchronous vector env, which works: the
+copies are built with the picklable :func:`torch_eioc.sim.point_mass_env.make_env`, so the
+``forkserver`` workers register the environment (with LeRobot's own closure over
+``gymnasium.make`` they could not find it, and ``lerobot-eval`` hung).
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,6 +66,8 @@ class EIOCPointMassEnvConfig(EnvConfig):  # type: ignore[misc]
         push_displacement: The push ``[dx, dy]``
             (``--env.push_displacement="[0.0,-0.6]"``).
         render_size: Side of the rendered frames in pixels (``lerobot-eval`` writes videos).
+        allow_async: Honour ``use_async_envs=True`` (LeRobot's default); by default the
+            copies run synchronously, which is faster for this environment.
     """
 
     task: str | None = "TwoModePointMass-v0"
@@ -79,6 +84,7 @@ class EIOCPointMassEnvConfig(EnvConfig):  # type: ignore[misc]
     push_step: int | None = None
     push_displacement: tuple[float, float] = (0.0, 0.0)
     render_size: int = 96
+    allow_async: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=_features)
     features_map: dict[str, str] = field(default_factory=_features_map)
 
@@ -138,8 +144,9 @@ class EIOCPointMassEnvConfig(EnvConfig):  # type: ignore[misc]
 
         Args:
             n_envs: Number of environments (positive).
-            use_async_envs: ``gymnasium.vector.AsyncVectorEnv`` (``forkserver`` workers) when
-                ``n_envs > 1``, else ``SyncVectorEnv``.
+            use_async_envs: With ``allow_async`` and ``n_envs > 1``,
+                ``gymnasium.vector.AsyncVectorEnv`` (``forkserver`` workers); otherwise
+                ``SyncVectorEnv`` (a request for asynchronous envs is logged and ignored).
 
         Returns:
             LeRobot's ``{suite: {task_id: vector env}}`` mapping.
@@ -158,7 +165,14 @@ class EIOCPointMassEnvConfig(EnvConfig):  # type: ignore[misc]
             make_env, disable_env_checker=self.disable_env_checker, **self.gym_kwargs
         )
         fns = [make_one] * n_envs
-        if use_async_envs and n_envs > 1:
+        if use_async_envs and n_envs > 1 and not self.allow_async:
+            logging.getLogger(__name__).info(
+                "eioc_point_mass runs its %d copies synchronously: a step takes microseconds and "
+                "each asynchronous worker would first import torch (--env.allow_async=true to "
+                "use workers anyway)",
+                n_envs,
+            )
+        if use_async_envs and n_envs > 1 and self.allow_async:
             vec: Any = gym.vector.AsyncVectorEnv(
                 fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver"
             )

@@ -59,6 +59,8 @@ __all__ = ["LeRobotEIOCPolicy"]
 _PREFIX = "model.ensemble.components."
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _NORM_KEYS = ("state_scale", "state_offset", "action_scale", "action_offset")
+#: Config fields the fit sets (broadcast from rank 0 in a distributed run).
+_FITTED_FIELDS = ("dt", "dataset_fps", "horizon", "mode_representatives", "mode_sizes")
 #: Relative residual above which the fit warns that the dynamics do not explain the actions.
 _DYNAMICS_WARN = 0.5
 
@@ -275,8 +277,14 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
 
     def fit(
         self, dataset_meta: Any, dataset_stats: dict[str, dict[str, Any]] | None = None
-    ) -> FitReport:
+    ) -> FitReport | None:
         """Initialise the ensemble by Algorithm 2 on the dataset of ``dataset_meta``.
+
+        In a distributed run (``torch.distributed`` initialised, as under ``accelerate launch``,
+        which builds the policy on every rank) the fit runs on rank 0 only; its result (the
+        state dict and the fitted config fields) is broadcast, so every rank starts from the
+        same ensemble, and the other ranks return ``None``. A failure on rank 0 is re-raised on
+        every rank.
 
         Reads ``observation.state`` and ``action`` of the dataset stored at
         ``dataset_meta.root`` (the episodes ``config.fit_episodes``, phase-aligned to
@@ -295,13 +303,49 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 ``dataset_meta.stats``).
 
         Returns:
-            The fit report (also stored as :attr:`fit_report`).
+            The fit report (also stored as :attr:`fit_report`); ``None`` on ranks other than 0.
 
         Raises:
             FileNotFoundError: If the dataset is not stored locally at ``dataset_meta.root``.
             ValueError: If the dataset or the fit is unsuitable (see ``load_demonstrations``
                 and ``EnsembleIOC.fit``) or the statistics are missing.
+            RuntimeError: On a rank other than 0 when the fit failed on rank 0.
         """
+        import torch.distributed as dist
+
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+            return self._fit_here(dataset_meta, dataset_stats)
+        payload: list[Any] = [None]
+        report: FitReport | None = None
+        error: BaseException | None = None
+        if dist.get_rank() == 0:
+            try:
+                report = self._fit_here(dataset_meta, dataset_stats)
+                payload[0] = {
+                    "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+                    "config": {name: getattr(self.config, name) for name in _FITTED_FIELDS},
+                    "dynamics_residuals": self.dynamics_residuals,
+                }
+            except Exception as exc:  # shared with the other ranks, then re-raised
+                error = exc
+                payload[0] = {"error": f"{type(exc).__name__}: {exc}"}
+        dist.broadcast_object_list(payload, src=0)
+        if error is not None:
+            raise error
+        received = payload[0]
+        if "error" in received:
+            raise RuntimeError(f"the eioc fit failed on rank 0: {received['error']}")
+        if dist.get_rank() != 0:
+            for name, value in received["config"].items():
+                setattr(self.config, name, value)
+            self.dynamics_residuals = received["dynamics_residuals"]
+            self.load_state_dict(received["state_dict"])
+        return report
+
+    def _fit_here(
+        self, dataset_meta: Any, dataset_stats: dict[str, dict[str, Any]] | None
+    ) -> FitReport:
+        """:meth:`fit` in this process."""
         from torch_eioc.data.lerobot import load_demonstrations
 
         cfg = self.config

@@ -39,9 +39,14 @@ def readme_blocks(text: str) -> list[tuple[str, str]]:
 
 
 def _lerobot_command(code: str) -> str | None:
-    """The LeRobot script a shell block runs (``lerobot-train``, ...), or ``None``."""
-    found = re.search(r"\b(lerobot-\w+)\b", code)
-    return found.group(1) if found else None
+    """The LeRobot script a shell block runs (``lerobot-train``, ...), or ``None``.
+
+    Only a block whose command (after ``VAR=value`` assignments) is a ``lerobot-*`` script.
+    """
+    words = code.split()
+    while words and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*=\S*", words[0]):
+        words.pop(0)
+    return words[0] if words and re.fullmatch(r"lerobot-\w+", words[0]) else None
 
 
 def _plugin_installed() -> bool:
@@ -103,6 +108,8 @@ def test_fence_parser():
     blocks = readme_blocks(text)
     assert [lang for lang, _ in blocks] == ["python", "bash", ""]
     assert blocks[0][1] == "a = 1\n" and _lerobot_command(blocks[1][1]) == "lerobot-train"
+    assert _lerobot_command("HF_HUB_OFFLINE=1 lerobot-eval --x") == "lerobot-eval"
+    assert _lerobot_command("accelerate launch -m x  # like lerobot-train") is None
     script = _session(blocks)
     assert "a = 1" in script and "--steps=10" in script and "output" not in script
 

@@ -1,7 +1,8 @@
 """LeRobot's own policies on our datasets and in our environment (CI-sized smoke tests).
 
 ACT and Diffusion refuse a dataset whose only observation is ``observation.state``; datasets
-written by ``save_demonstrations(..., environment_state=...)`` and the point-mass env carry
+written by ``save_demonstrations(..., frame_features={"observation.environment_state": ...})``
+and the point-mass env carry
 ``observation.environment_state`` as well. ACT is trained for a few steps with
 ``lerobot-train`` and evaluated with ``lerobot-eval`` in ``eioc_point_mass``; Diffusion (from
 the ``peers`` extra, ``diffusers``) takes a training step in-process.
@@ -55,7 +56,12 @@ def dataset_root(tmp_path_factory) -> Path:
     )
     root = tmp_path_factory.mktemp("peers") / "point_mass"
     save_demonstrations(
-        demos, REPO, root=root, environment_state=point_mass_environment_state(demos.states)
+        demos,
+        REPO,
+        root=root,
+        frame_features={
+            "observation.environment_state": point_mass_environment_state(demos.states)
+        },
     )
     return root
 

@@ -147,7 +147,7 @@ def test_async_vector_env_matches_the_sync_one():
     vec = lerobot_make_env(default, n_envs=2, use_async_envs=True)["eioc_point_mass"][0]
     assert type(vec).__name__ == "SyncVectorEnv"  # the default runs synchronously
     vec.close()
-    cfg = EIOCPointMassEnvConfig(episode_length=10, noise_std=0.01, allow_async=True)
+    cfg = EIOCPointMassEnvConfig(episode_length=10, noise_std=0.01, async_envs=True)
     results = []
     for use_async in (True, False):
         vec = lerobot_make_env(cfg, n_envs=2, use_async_envs=use_async)["eioc_point_mass"][0]

@@ -53,6 +53,7 @@ from torch_eioc.features import phase_augmented_dynamics
 from torch_eioc.integrations.lerobot.configuration_eioc import LeRobotEIOCConfig
 from torch_eioc.learn import EnsembleIOC, FitReport
 from torch_eioc.policy import EIOCPolicy
+from torch_eioc.tuning import warn_if_small_gain
 
 __all__ = ["LeRobotEIOCPolicy"]
 
@@ -291,7 +292,9 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         ``config.horizon`` transitions or the longest episode), sets ``config.dt = 1 / fps`` if
         unset and ``config.horizon`` to the aligned ``T``, measures the normalisation
         (:meth:`set_normalisation`), and fits the ensemble on the (normalised) states with the
-        exact likelihood of the configured dynamics. The recorded actions are compared with
+        exact likelihood of the configured dynamics (warning, through
+        :func:`torch_eioc.tuning.warn_if_small_gain`, when ``control_cost`` makes one control
+        step close less than half of the gap). The recorded actions are compared with
         both dynamics choices (:attr:`dynamics_residuals`; a ``UserWarning`` when the configured
         one leaves a relative residual above 0.5). Finally it stores, per mode, the episode
         index of the member closest to the mode's mean trajectory
@@ -374,6 +377,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             normalised, self._base_dynamics(dtype, None)
         )
         self._set_ensemble(ensemble)
+        assert self.model is not None
+        warn_if_small_gain(self.model.ensemble, self.model.dynamics)
         self.fit_report = report
         self._store_modes(normalised.states, report.mode_membership, dataset_meta)
         return report

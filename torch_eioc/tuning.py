@@ -60,7 +60,8 @@ def _generalised_eigenvalues(ensemble: CostToGoEnsemble, dynamics: PassiveDynami
     left = torch.linalg.solve_triangular(chol, H, upper=False)  # C⁻¹ H
     sym = torch.linalg.solve_triangular(chol, left.transpose(-1, -2), upper=False)
     sym = 0.5 * (sym + sym.transpose(-1, -2))
-    return torch.linalg.eigvalsh(sym).clamp_min(0.0)  # (K, Du)
+    eigenvalues: torch.Tensor = torch.linalg.eigvalsh(sym)
+    return eigenvalues.clamp_min(0.0)  # (K, Du)
 
 
 def step_gain(ensemble: CostToGoEnsemble, dynamics: PassiveDynamics) -> torch.Tensor:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
@@ -436,6 +437,7 @@ def save_demonstrations(
     dtype: torch.dtype | None = None,
     frame_features: Mapping[str, torch.Tensor] | None = None,
     frame_names: Mapping[str, Sequence[str]] | None = None,
+    overwrite: bool = False,
 ) -> LeRobotDataset:
     """Write demonstrations as a local, state-only LeRobot v3.0 dataset (no videos).
 
@@ -446,11 +448,16 @@ def save_demonstrations(
     demonstrations are written as aligned (``T + 1`` frames each); their original lengths are
     not stored.
 
+    LeRobot's ACT and Diffusion policies refuse a dataset whose only observation is
+    ``observation.state``; pass ``frame_features={"observation.environment_state": ...}``
+    (for the point mass, :func:`torch_eioc.sim.point_mass.point_mass_environment_state` of
+    ``demos.states``, what its environment emits) to store both keys.
+
     Args:
         demos: ``N`` demonstrations with states ``(N, T+1, D)`` and optional actions
             ``(N, T, Du)``.
         repo_id: Dataset identifier stored in the metadata (e.g. ``"local/point_mass"``).
-        root: New local folder of the dataset; must not exist yet.
+        root: Local folder of the dataset; must not exist yet unless ``overwrite``.
         fps: Frames per second (LeRobot stores an integer); default ``demos.fps``.
         robot_type: Robot type stored in the metadata.
         task: Task description of every episode, or one per episode (``N`` strings).
@@ -464,13 +471,16 @@ def save_demonstrations(
             (e.g. ``{"observation.environment_state": ...}``), stored in their own dtype;
             read back with ``load_demonstrations(..., frame_keys=...)``.
         frame_names: Optional names of the ``d`` entries of a frame feature, by feature name.
+        overwrite: Replace an existing dataset at ``root`` (a folder holding
+            ``meta/info.json``, or an empty folder); other existing folders are never deleted.
 
     Returns:
         The written dataset, opened read-only from ``root``.
 
     Raises:
         TypeError: If ``demos`` is not a :class:`Demonstrations`.
-        FileExistsError: If ``root`` already exists.
+        FileExistsError: If ``root`` already exists and ``overwrite`` is ``False``, or it is
+            a non-empty folder that is not a LeRobot dataset (never deleted).
         ValueError: If no integer ``fps`` is known, ``task`` has the wrong length,
             ``last_action`` is unknown, a frame feature does not have shape ``(N, T+1, d)``
             (or its names are not ``d``), or a feature name is reserved by LeRobot, contains
@@ -488,8 +498,18 @@ def save_demonstrations(
     if fps is not None:
         check_float("fps", fps, low=0, low_open=True)
     path = Path(root)
-    if path.exists():
-        raise FileExistsError(f"root={str(path)!r} already exists; choose a new folder")
+    if path.exists() and not overwrite:
+        raise FileExistsError(
+            f"root={str(path)!r} already exists; pass overwrite=True to replace the dataset "
+            "there, or choose a new folder"
+        )
+    if path.exists() and not (
+        (path / "meta" / "info.json").is_file() or (path.is_dir() and not any(path.iterdir()))
+    ):
+        raise FileExistsError(
+            f"root={str(path)!r} exists and is not a LeRobot dataset (no meta/info.json) nor an "
+            "empty folder; overwrite=True only replaces datasets, so choose a new folder"
+        )
     rate = demos.fps if fps is None else fps
     if rate is None:
         raise ValueError("fps must be given when demos.fps is None (LeRobot stores the fps)")
@@ -567,6 +587,8 @@ def save_demonstrations(
 
     from lerobot.datasets import LeRobotDataset
 
+    if path.exists():  # overwrite=True, checked above to be a dataset or an empty folder
+        shutil.rmtree(path)
     with _quiet_datasets():
         dataset = LeRobotDataset.create(
             repo_id,

@@ -92,7 +92,7 @@ def test_types_are_registered():
     ("overrides", "match"),
     [
         ({"normalization_mapping": {"STATE": "LOG"}}, "is not a valid NormalizationMode"),
-        ({"chunk_size": 0}, "chunk_size must be a positive int"),
+        ({"chunk_size": 0}, "chunk_size must be at least 1"),
         ({"mode_names": ["a", "a"]}, "must not repeat"),
         ({"controller": "greedy"}, "controller must be one of"),
         ({"controller": "fixed"}, "mode must be a non-negative int"),

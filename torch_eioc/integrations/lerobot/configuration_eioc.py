@@ -206,7 +206,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 parsed = NormalizationMode(mode)
             except ValueError as err:
                 raise ValueError(
-                    f"normalization_mapping[{kind!r}] is not a mode: {mode!r}"
+                    f"normalization_mapping[{kind!r}] is not a valid NormalizationMode: {mode!r}"
                 ) from err
             if parsed not in _NORMALISATIONS:
                 raise ValueError(

@@ -108,7 +108,7 @@ def test_fit_runs_once_and_reaches_every_rank(dataset_root, one_process, tmp_pat
             "-m",
             "torch.distributed.run",
             "--nproc_per_node=2",
-            "--master_port=29531",
+            f"--master_port={_free_port()}",
             str(script),
             str(dataset_root),
             str(out),
@@ -142,7 +142,7 @@ def test_accelerate_launch_two_processes_on_cpu(dataset_root, one_process, tmp_p
         "--num_machines=1",
         "--mixed_precision=no",
         "--dynamo_backend=no",
-        "--main_process_port=29533",
+        f"--main_process_port={_free_port()}",
         "-m",
         "lerobot.scripts.lerobot_train",
         "--policy.type=eioc",
@@ -175,3 +175,12 @@ def test_accelerate_launch_two_processes_on_cpu(dataset_root, one_process, tmp_p
             torch.testing.assert_close(saved, value, rtol=0, atol=1e-6)  # lr 1e-10, 2 steps
         else:
             assert torch.equal(saved, value), key
+
+
+def _free_port() -> int:
+    """A TCP port free now (fixed ports collide when test runs share a machine)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])

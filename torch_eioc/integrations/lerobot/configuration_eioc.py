@@ -15,7 +15,7 @@ from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from torch_eioc.learn import EIOCConfig
 
@@ -24,6 +24,8 @@ __all__ = ["LeRobotEIOCConfig"]
 _CONTROLLERS = ("belief", "mixture", "fixed")
 _TRANSITIONS = ("uniform", "identity", "sticky")
 _DYNAMICS = ("integrator", "position")
+_FEATURE_MAPS = ("state", "arm_task")
+_PHASES = ("clock", "progress")
 _NORMALISATIONS = (
     NormalizationMode.IDENTITY,
     NormalizationMode.MEAN_STD,
@@ -127,6 +129,29 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         optimizer_lr: Adam learning rate of ``lerobot-train`` (larger rates, e.g. ``1e-2``,
             over-shoot on the point mass and hurt control).
         optimizer_grad_clip_norm: Gradient clipping norm of ``lerobot-train``.
+        feature_map: ``"state"`` (the ensemble acts on ``observation.state``) or
+            ``"arm_task"`` (an arm dataset: ``observation.state`` = joints, ``action`` = joint
+            targets; the ensemble acts on the tool tip in a task frame by FK, plus the phase,
+            and its task-space control is mapped to joint targets by DLS IK; see
+            :mod:`.arm_eioc`). With ``"arm_task"`` the task-space model is the integrator
+            ``y' = y + dt·u`` (``dynamics`` is not used), ``normalization_mapping`` must be
+            ``IDENTITY`` and ``chunk_size`` 1.
+        arm: ``"iiwa7"`` or ``"panda"`` (``"arm_task"``).
+        tool_offset: Tool-tip position in the flange frame (m).
+        task_origin: Task-frame origin ``[x, y, z]`` in the base frame (``None``: the base).
+        task_rotation: Task axes as the columns of an orthonormal ``3 × 3`` (``None``: identity).
+        task_dims: Task-frame coordinates the ensemble sees (increasing, within ``0, 1, 2``).
+        goal_indices: Entries of ``observation.environment_state`` holding a per-episode goal
+            in the base frame (e.g. ``[3, 4, 5]`` on ``eioc_arm_reach``); the features are then
+            relative to it. ``None``: fixed task frame.
+        phase: Phase feature at run time: ``"clock"`` (``min(t / horizon, 1)``, ``t`` the steps
+            since :meth:`reset`) or ``"progress"`` (nearest point on the mean demonstration of
+            every mode, monotone; follows a delayed or pushed task). The fit uses the aligned
+            phase ``t / T`` of the demonstrations in both cases.
+        ik_iters: DLS IK steps per action.
+        ik_damping: DLS damping (m).
+        ik_posture_gain: Null-space posture gain of the IK.
+        ik_max_step: Largest joint change per action (rad) or ``None``.
     """
 
     n_obs_steps: int = 1
@@ -180,6 +205,20 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     action_weight: float = 0.0
     optimizer_lr: float = 1e-3
     optimizer_grad_clip_norm: float = 10.0
+
+    # Arm datasets (feature_map="arm_task"; torch_eioc.integrations.lerobot.arm_eioc).
+    feature_map: str = "state"
+    arm: str = "iiwa7"
+    tool_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    task_origin: list[float] | None = None
+    task_rotation: list[list[float]] | None = None
+    task_dims: list[int] = field(default_factory=lambda: [0, 1, 2])
+    goal_indices: list[int] | None = None
+    phase: str = "clock"
+    ik_iters: int = 1
+    ik_damping: float = 0.05
+    ik_posture_gain: float = 0.1
+    ik_max_step: float | None = None
 
     def __post_init__(self) -> None:
         """Validate every field; the message names the bad one."""
@@ -238,6 +277,79 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 "optimizer_grad_clip_norm must be non-negative, got "
                 f"{self.optimizer_grad_clip_norm}"
             )
+        self._validate_arm_fields()
+
+    def _validate_arm_fields(self) -> None:
+        """Validate the ``feature_map="arm_task"`` fields."""
+        if self.feature_map not in _FEATURE_MAPS:
+            raise ValueError(
+                f"feature_map must be one of {list(_FEATURE_MAPS)}, got {self.feature_map!r}"
+            )
+        if self.phase not in _PHASES:
+            raise ValueError(f"phase must be one of {list(_PHASES)}, got {self.phase!r}")
+        if len(self.tool_offset) != 3:
+            raise ValueError(f"tool_offset must hold 3 floats, got {self.tool_offset}")
+        if self.task_origin is not None and len(self.task_origin) != 3:
+            raise ValueError(f"task_origin must hold 3 floats or be None, got {self.task_origin}")
+        if self.task_rotation is not None and (
+            len(self.task_rotation) != 3 or any(len(row) != 3 for row in self.task_rotation)
+        ):
+            raise ValueError(f"task_rotation must be 3 x 3 or None, got {self.task_rotation}")
+        dims = list(self.task_dims)
+        if not dims or any(d not in (0, 1, 2) for d in dims) or dims != sorted(set(dims)):
+            raise ValueError(
+                f"task_dims must be increasing distinct entries of [0, 1, 2], got {dims}"
+            )
+        if self.goal_indices is not None and (
+            len(self.goal_indices) != 3 or any(i < 0 for i in self.goal_indices)
+        ):
+            raise ValueError(
+                f"goal_indices must be 3 non-negative indices or None, got {self.goal_indices}"
+            )
+        if isinstance(self.ik_iters, bool) or self.ik_iters < 1:
+            raise ValueError(f"ik_iters must be a positive int, got {self.ik_iters}")
+        if not self.ik_damping > 0:
+            raise ValueError(f"ik_damping must be positive, got {self.ik_damping}")
+        if not self.ik_posture_gain >= 0:
+            raise ValueError(f"ik_posture_gain must be non-negative, got {self.ik_posture_gain}")
+        if self.ik_max_step is not None and not self.ik_max_step > 0:
+            raise ValueError(f"ik_max_step must be positive or None, got {self.ik_max_step}")
+        if self.feature_map != "arm_task":
+            return
+        from torch_eioc.sim.arm import ARM_ASSETS
+
+        if self.arm not in ARM_ASSETS:
+            raise ValueError(f"arm must be one of {sorted(ARM_ASSETS)}, got {self.arm!r}")
+        if self.chunk_size != 1:
+            raise ValueError(
+                f"chunk_size must be 1 with feature_map='arm_task', got {self.chunk_size}"
+            )
+        for kind in ("STATE", "ACTION", "ENV"):
+            mode = NormalizationMode(
+                self.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
+            )
+            if mode is not NormalizationMode.IDENTITY:
+                raise ValueError(
+                    f"normalization_mapping[{kind!r}] must be IDENTITY with "
+                    f"feature_map='arm_task' (joints and tool positions in physical units), "
+                    f"got {mode.value}"
+                )
+
+    @property
+    def arm_task(self) -> bool:
+        """Whether the policy acts through the arm maps (``feature_map == "arm_task"``)."""
+        return self.feature_map == "arm_task"
+
+    @property
+    def env_state_dim(self) -> int:
+        """Size of ``observation.environment_state`` in ``input_features`` (``0`` if absent)."""
+        feature = (self.input_features or {}).get(OBS_ENV_STATE)
+        return 0 if feature is None else int(feature.shape[0])
+
+    @property
+    def feature_dim(self) -> int:
+        """Dimension of the ensemble's space (without the phase)."""
+        return len(self.task_dims) if self.arm_task else self.state_dim
 
     def eioc_config(self) -> EIOCConfig:
         """The :class:`~torch_eioc.learn.EIOCConfig` of the initial fit (Algorithm 2).
@@ -314,6 +426,25 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 f"{OBS_STATE!r} and {ACTION!r} must be vectors, got shapes {tuple(state.shape)} "
                 f"and {tuple(action.shape)}"
             )
+        if self.arm_task and self.goal_indices is not None:
+            env = (self.input_features or {}).get(OBS_ENV_STATE)
+            size = None if env is None else tuple(env.shape)
+            if size is None or len(size) != 1 or max(self.goal_indices) >= size[0]:
+                raise ValueError(
+                    f"goal_indices={self.goal_indices} need the input feature {OBS_ENV_STATE!r} "
+                    f"as a vector holding them, got shape {size}"
+                )
+        if self.arm_task:
+            from torch_eioc.sim.arm import ARM_ASSETS
+
+            n = len(ARM_ASSETS[self.arm].q_home)
+            if tuple(state.shape) != (n,) or tuple(action.shape) != (n,):
+                raise ValueError(
+                    f"feature_map='arm_task' on arm={self.arm!r} needs {OBS_STATE!r} and "
+                    f"{ACTION!r} of shape ({n},) (joints, joint targets), got "
+                    f"{tuple(state.shape)} and {tuple(action.shape)}"
+                )
+            return
         if tuple(action.shape) != tuple(state.shape):
             law = "x' = x + dt·u" if self.dynamics == "integrator" else "x' = u"
             raise ValueError(

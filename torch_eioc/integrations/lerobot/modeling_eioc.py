@@ -42,7 +42,7 @@ from typing import Any
 import torch
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import nn
 
 from torch_eioc.belief import ModeBeliefFilter
@@ -58,6 +58,7 @@ from torch_eioc.tuning import warn_if_small_gain
 __all__ = ["LeRobotEIOCPolicy"]
 
 _PREFIX = "model.ensemble.components."
+_PATHS = "arm_phase_paths"
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _NORM_KEYS = ("state_scale", "state_offset", "action_scale", "action_offset")
 #: Config fields the fit sets (broadcast from rank 0 in a distributed run).
@@ -132,6 +133,9 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         ):
             init = torch.ones if name.endswith("scale") else torch.zeros
             self.register_buffer(name, init(dim, dtype=dtype))
+        if config.arm_task and config.phase_feature and config.phase == "progress":
+            # Mean task path of every mode (M, T+1, k), set by the fit; sized on loading.
+            self.register_buffer(_PATHS, torch.zeros(0, dtype=dtype))
         if dataset_meta is not None and config.pretrained_path is None:
             self.fit(dataset_meta, dataset_stats=dataset_stats)
 
@@ -147,6 +151,15 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             raise ValueError(
                 "config.dt is unknown: fit the policy on a dataset (which sets dt = 1 / fps) or "
                 "set --policy.dt"
+            )
+        if cfg.arm_task:  # task-space integrator y' = y + dt·u (physical units)
+            eye = torch.eye(cfg.feature_dim, dtype=dtype, device=device)
+            return LinearDynamics(
+                eye,
+                cfg.dt * eye,
+                cfg.control_cost * eye,
+                sigma2=cfg.noise_scale,
+                floor=cfg.noise_floor,
             )
         eye = torch.eye(cfg.state_dim, dtype=dtype, device=device)
         gain = torch.diag(1.0 / self.state_scale.to(dtype=dtype, device=device))
@@ -247,10 +260,11 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         """Wrap ``ensemble`` with the configured dynamics, mode filter and controller."""
         cfg = self.config
         ref = ensemble.components.mean
-        expected = cfg.state_dim + int(cfg.phase_feature)
+        expected = cfg.feature_dim + int(cfg.phase_feature)
         if ensemble.dim != expected:
             raise ValueError(
-                f"the ensemble must have dimension {expected} (state_dim "
+                f"the ensemble must have dimension {expected} "
+                f"({'task_dims' if cfg.arm_task else 'state_dim'} "
                 f"{'+ phase ' if cfg.phase_feature else ''}), got {ensemble.dim}"
             )
         n_modes = ensemble.n_modes
@@ -266,6 +280,19 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             prior=prior,
             learnable=False,
         )
+        feature_map: nn.Module | None = None
+        action_map: nn.Module | None = None
+        if cfg.arm_task:
+            from torch_eioc.integrations.lerobot.arm_eioc import build_arm_task
+
+            paths = getattr(self, _PATHS, None)
+            feature_map, action_map = build_arm_task(
+                cfg,
+                env_dim=cfg.env_state_dim,
+                dtype=ref.dtype,
+                device=ref.device,
+                phase_paths=paths,
+            )
         self.model = EIOCPolicy(
             ensemble,
             self._dynamics(ref.dtype, ref.device),
@@ -273,6 +300,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             controller=cfg.controller,
             mode=cfg.mode,
             belief_weighted=cfg.belief_weighted,
+            feature_map=feature_map,
+            action_map=action_map,
         )
         self._step = 0
 
@@ -361,11 +390,14 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             episodes=cfg.fit_episodes,
             horizon=cfg.horizon,
             dtype=dtype,
+            frame_keys=(OBS_ENV_STATE,) if cfg.arm_task and cfg.env_state_dim > 0 else (),
         )
         if cfg.dt is None:
             cfg.dt = 1.0 / float(dataset_meta.fps)
         cfg.dataset_fps = float(dataset_meta.fps)
         cfg.horizon = demos.horizon
+        if cfg.arm_task:
+            return self._fit_arm(demos, dataset_meta)
         self.set_normalisation(
             dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
         )
@@ -381,6 +413,48 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         warn_if_small_gain(self.model.ensemble, self.model.dynamics)
         self.fit_report = report
         self._store_modes(normalised.states, report.mode_membership, dataset_meta)
+        return report
+
+    def _fit_arm(self, demos: Any, dataset_meta: Any) -> FitReport:
+        """Algorithm 2 in task space (``feature_map="arm_task"``): FK of the joints, + phase.
+
+        The task features of every recorded frame (tool tip in the task frame, relative to the
+        goal with ``goal_indices``) form the demonstrations; the ensemble is fitted under the
+        task-space integrator. With ``phase="progress"`` the mean feature path of every mode
+        becomes the reference of the phase estimator.
+        """
+        from torch_eioc.integrations.lerobot.arm_eioc import build_arm_task
+
+        cfg = self.config
+        joints = demos.states  # (N, T+1, n)
+        extras = [demos.extras[OBS_ENV_STATE]] if cfg.env_state_dim > 0 else []
+        obs = torch.cat([joints, *[e.to(joints) for e in extras]], dim=-1)
+        feature_map, _ = build_arm_task(  # the FK + shift part only
+            cfg, env_dim=cfg.env_state_dim, dtype=joints.dtype, device=None, phase_feature=False
+        )
+        with torch.no_grad():
+            task = feature_map.features(obs)  # (N, T+1, k)
+        task_demos = replace(
+            demos,
+            states=task,
+            actions=None,
+            action_names=None,
+            state_names=None,
+            extras={},
+        )
+        ensemble, report = EnsembleIOC(cfg.eioc_config()).fit(
+            task_demos, self._base_dynamics(joints.dtype, None)
+        )
+        if hasattr(self, _PATHS):
+            member = report.mode_membership.to(task.device, task.dtype)  # (N, S)
+            counts = member.sum(0).clamp_min(1.0)  # (S,)
+            paths = torch.einsum("ns,ntk->stk", member, task) / counts[:, None, None]
+            setattr(self, _PATHS, paths)
+        self._set_ensemble(ensemble)
+        assert self.model is not None
+        warn_if_small_gain(self.model.ensemble, self.model.dynamics)
+        self.fit_report = report
+        self._store_modes(task, report.mode_membership, dataset_meta)
         return report
 
     def _check_dynamics(self, states: torch.Tensor, actions: torch.Tensor | None) -> None:
@@ -465,6 +539,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             state_dict = {**state_dict, **{name: getattr(self, name) for name in missing}}
             for name in missing:
                 getattr(self, name).fill_(1.0 if name.endswith("scale") else 0.0)
+        if hasattr(self, _PATHS) and _PATHS in state_dict:
+            setattr(self, _PATHS, torch.zeros_like(state_dict[_PATHS]))
         mean = state_dict[key]  # (K, D)
         modes = state_dict[_PREFIX + "mode_index"]
         members = state_dict[_PREFIX + "member_index"]
@@ -486,6 +562,16 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 scale_floor=floor,
             )
             self._set_ensemble(CostToGoEnsemble(components))
+        if self.config.arm_task:
+            # The arm maps' buffers (kinematics, frame) are rebuilt from the config; the
+            # feature and action maps share them, so safetensors keeps one name of each.
+            assert self.model is not None
+            own = self.state_dict()
+            prefixes = ("model.feature_map_module.", "model.action_map.")
+            state_dict = {
+                **{k: v for k, v in own.items() if k.startswith(prefixes)},
+                **state_dict,
+            }
         result = super().load_state_dict(state_dict, strict=strict, assign=assign)
         # Only the ensemble is learned; dynamics and filter follow the (possibly overridden)
         # config, e.g. `lerobot-eval --policy.path=... --policy.belief_transition=identity`.
@@ -573,6 +659,66 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         self._step += 1
         return self._action(x_n.to(w), w), w
 
+    def _arm_obs(
+        self,
+        batch: dict[str, torch.Tensor],
+        joints: torch.Tensor,
+        step: torch.Tensor | float,
+        *,
+        known_phase: bool = False,
+    ) -> torch.Tensor:
+        """``[q, env_state, (φ)]`` ``(..., n + E (+ 1))`` for the arm feature map.
+
+        ``φ = min(step / horizon, 1)`` is appended with the clock phase, or with
+        ``known_phase`` (training frames; the feature map then uses it instead of its
+        progress estimator).
+        """
+        model = self._require_model()
+        cfg = self.config
+        ref = model.ensemble.components.mean
+        parts = [joints.to(dtype=ref.dtype, device=ref.device)]
+        if cfg.env_state_dim > 0:
+            if OBS_ENV_STATE not in batch:
+                raise KeyError(
+                    f"batch must hold {OBS_ENV_STATE!r} with feature_map='arm_task', got keys "
+                    f"{sorted(batch)}"
+                )
+            env = batch[OBS_ENV_STATE].to(dtype=ref.dtype, device=ref.device)
+            parts.append(env.reshape(*joints.shape[:-1], env.shape[-1]))
+        if cfg.phase_feature and (cfg.phase == "clock" or known_phase):
+            assert cfg.horizon is not None
+            phase = torch.as_tensor(step, dtype=ref.dtype, device=ref.device) / cfg.horizon
+            parts.append(phase.clamp(max=1.0).expand(joints.shape[:-1]).unsqueeze(-1))
+        return torch.cat(parts, dim=-1)
+
+    def _arm_step(self, batch: dict[str, torch.Tensor], joints: torch.Tensor) -> torch.Tensor:
+        """One closed-loop step on the arm: FK features, filter, control, IK; joint targets."""
+        model = self._require_model()
+        obs = self._arm_obs(batch, joints, float(min(self._step, self.config.horizon or 0)))
+        action = model.select_action(obs)  # (B, n) joint targets
+        self._step += 1
+        return action
+
+    def _train_features(
+        self,
+        batch: dict[str, torch.Tensor],
+        state: torch.Tensor,
+        index: int,
+        frame: torch.Tensor,
+    ) -> torch.Tensor:
+        """Features of the frames ``state[:, index]`` (phase ``frame / horizon``)."""
+        if not self.config.arm_task:
+            return self._features(state[:, index], frame)
+        model = self._require_model()
+        feature_map = model.feature_map_module
+        assert feature_map is not None
+        env = batch.get(OBS_ENV_STATE)
+        sub = {} if env is None else {OBS_ENV_STATE: env[:, index] if env.dim() == 3 else env}
+        if env is not None and env.dim() == 3 and index >= env.shape[1]:
+            raise ValueError(f"{OBS_ENV_STATE!r} must hold the pairs, got {tuple(env.shape)}")
+        obs = self._arm_obs(sub, state[:, index], frame, known_phase=True)
+        return feature_map(obs)  # type: ignore[no-any-return]
+
     @torch.no_grad()
     def select_action(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:
         """One step of the mode filter (eq. 13) and the controller (eq. 6 or 11).
@@ -595,6 +741,10 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         self._require_model()
         single = state.dim() == 1
         obs = state.unsqueeze(0) if single else state  # (B, D)
+        if self.config.arm_task:
+            action = self._arm_step(batch, obs)
+            action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
+            return action[0] if single else action
         action, _ = self._step_action(obs)
         action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
         return action[0] if single else action
@@ -626,6 +776,21 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         model = self._require_model()
         single = state.dim() == 1
         x_n = state.unsqueeze(0) if single else state  # (B, D)
+        if self.config.arm_task:  # chunk_size is 1: the next action, episode state restored
+            saved, step = model.episode_state(), self._step
+            estimator = getattr(model.feature_map_module, "estimator", None)
+            progress = None if estimator is None else (estimator.progress, estimator._started)
+            try:
+                action = self._arm_step(batch, x_n)
+            finally:
+                model.set_episode_state(saved)
+                self._step = step
+                if estimator is not None and progress is not None:
+                    estimator.progress, estimator._started = progress
+            chunk = action.unsqueeze(-2).to(
+                dtype=state.dtype if state.is_floating_point() else action.dtype
+            )
+            return chunk[0] if single else chunk
         saved, step = model.episode_state(), self._step
         actions: list[torch.Tensor] = []
         try:
@@ -689,8 +854,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 if pad is None
                 else (~pad[:, 1].bool()).to(dtype=ref.dtype, device=ref.device)
             )  # (B,)
-            x = self._features(state[:, 0], frame_t)
-            x_next = self._features(state[:, 1], frame_t + 1)
+            x = self._train_features(batch, state, 0, frame_t)
+            x_next = self._train_features(batch, state, 1, frame_t + 1)
             ll = transition_log_likelihood(model.ensemble, model.dynamics, x, x_next)  # (B,)
             nll = -torch.where(valid > 0, ll, torch.zeros_like(ll))
             mean_nll = nll.sum() / valid.sum().clamp_min(1.0)
@@ -704,7 +869,16 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             target = batch[ACTION].to(dtype=ref.dtype, device=ref.device)  # (B, Du)
             model.reset(batch_size=x_now.shape[0])
             x_now = x_now.to(dtype=ref.dtype, device=ref.device)
-            predicted = self._action(x_now, model(self._features(x_now, frame_t)))  # (B, Du)
+            if cfg.arm_task:  # joint targets through FK, control and IK (differentiable)
+                env_now = {
+                    key: value[:, 0] if value.dim() == 3 else value
+                    for key, value in batch.items()
+                    if key == OBS_ENV_STATE
+                }
+                # the frames' known phases t / horizon (also with phase="progress")
+                predicted = model(self._arm_obs(env_now, x_now, frame_t, known_phase=True))
+            else:
+                predicted = self._action(x_now, model(self._features(x_now, frame_t)))  # (B, Du)
             model.reset()
             err = (predicted - target).pow(2).mean(-1)  # (B,)
             info["action_mse"] = float(err.detach().mean())

@@ -33,15 +33,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
 from torch_eioc._validation import check_finite, check_tensor
 from torch_eioc.sim.metrics import dtw_distance
 
+if TYPE_CHECKING:
+    from torch_eioc.sim.arm import KinematicArm
+
 __all__ = [
     "LETTERS",
+    "ArmDemos",
     "Canvas",
     "HandwritingConfig",
     "LegibilityCheck",
@@ -49,6 +53,7 @@ __all__ = [
     "LetterVerdict",
     "letter_demonstrations",
     "letter_template",
+    "record_on_arm",
     "style_templates",
 ]
 
@@ -579,3 +584,70 @@ class LegibilityCheck:
             raise ValueError(f"margin must be at least 1, got {margin}")
         own = dtw_distance(paths, templates.to(paths)[style])  # (N,)
         return cls(templates, float(margin * torch.quantile(own, quantile)))
+
+
+# ---------------------------------------------------------------------------- on the arm
+class ArmDemos(NamedTuple):
+    """Letter demonstrations executed on a simulated arm (what a LeRobot dataset records).
+
+    Attributes:
+        joints: Measured joints ``(N, T+1, n)`` (``observation.state``).
+        actions: Joint-position commands ``(N, T, n)`` sent to the servo (``action``).
+        pen: Pen tip in canvas coordinates ``(N, T+1, 3)``, ``(u, v, w)``
+            (``observation.environment_state``).
+        letters: The canvas-space demonstrations the arm followed (labels, writers).
+    """
+
+    joints: torch.Tensor
+    actions: torch.Tensor
+    pen: torch.Tensor
+    letters: LetterDemos
+
+
+def record_on_arm(
+    arm: KinematicArm,
+    letters: LetterDemos,
+    *,
+    canvas: Canvas | None = None,
+    ik_iters: int = 20,
+    ik_tol: float = 1e-7,
+) -> ArmDemos:
+    """Write the letters with the arm: IK to the pen path, executed by the joint servo.
+
+    All demonstrations run as one batch. The arm starts at the joints that put the pen on the
+    first point (IK from :attr:`~torch_eioc.sim.arm.KinematicArm.q_home`); at every step the
+    command is the IK solution for the next pen point, warm-started at the measured joints,
+    and the servo (:meth:`~torch_eioc.sim.arm.KinematicArm.step`) executes it.
+
+    Args:
+        arm: The arm (its ``dt`` should be ``1 / letters.fps``).
+        letters: Canvas-space demonstrations ``(N, T+1, 2)``.
+        canvas: The writing plane; :class:`Canvas` defaults if ``None``.
+        ik_iters: DLS iterations per command (``>= 1``).
+        ik_tol: IK position tolerance in metres (positive).
+
+    Returns:
+        The :class:`ArmDemos`, in the arm's dtype.
+
+    Raises:
+        ValueError: If ``arm.dt`` differs from ``1 / letters.fps``.
+    """
+    canvas = Canvas() if canvas is None else canvas
+    if abs(arm.dt * letters.fps - 1.0) > 1e-9:
+        raise ValueError(
+            f"arm.dt must be 1 / letters.fps = {1.0 / letters.fps}, got {arm.dt} (the commands "
+            "would be executed at another speed than the demonstrations were written)"
+        )
+    ref = arm.q_home
+    targets = canvas.to_world(letters.paths.to(ref))  # (N, T+1, 3)
+    n, t1 = targets.shape[:2]
+    q = arm.ik(ref.expand(n, -1), targets[:, 0], iters=20 * ik_iters, tol=ik_tol)
+    joints, actions = [q], []
+    for t in range(t1 - 1):
+        command = arm.ik(q, targets[:, t + 1], iters=ik_iters, tol=ik_tol)  # (N, n)
+        q = arm.step(q, command)
+        actions.append(command)
+        joints.append(q)
+    joint_path = torch.stack(joints, 1)  # (N, T+1, n)
+    pen = canvas.to_canvas(arm.fk(joint_path))  # (N, T+1, 3)
+    return ArmDemos(joint_path, torch.stack(actions, 1), pen, letters)

@@ -64,7 +64,7 @@ def dtw_distance(a: torch.Tensor, b: torch.Tensor, *, normalize: bool = True) ->
             f"a and b must have the same point dimension D, got {a.shape[-1]} and {b.shape[-1]}"
         )
     try:
-        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])  # type: ignore[no-untyped-call]
     except RuntimeError as err:
         raise ValueError(
             f"the batch shapes of a {tuple(a.shape[:-2])} and b {tuple(b.shape[:-2])} "

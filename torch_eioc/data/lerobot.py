@@ -376,6 +376,8 @@ def save_demonstrations(
     extras_as_features: bool = True,
     last_action: str = "zeros",
     dtype: torch.dtype | None = None,
+    frame_features: Mapping[str, torch.Tensor] | None = None,
+    frame_names: Mapping[str, Sequence[str]] | None = None,
 ) -> LeRobotDataset:
     """Write demonstrations as a local, state-only LeRobot v3.0 dataset (no videos).
 
@@ -400,6 +402,11 @@ def save_demonstrations(
             of the same name repeated on every frame of its episode.
         last_action: Action of the last frame: ``"zeros"`` or ``"repeat"`` (of ``u_{T-1}``).
         dtype: Dtype of the stored states and actions; default: that of ``demos``.
+        frame_features: Further per-frame vector features ``(N, T+1, F)`` by feature name,
+            e.g. ``{"observation.environment_state": pen}`` (what LeRobot's ACT and Diffusion
+            read besides ``observation.state``); stored in their own dtype (or ``dtype``) and
+            read back with ``load_demonstrations(state_key=name)``.
+        frame_names: Names of the ``F`` entries of a frame feature, by feature name.
 
     Returns:
         The written dataset, opened read-only from ``root``.
@@ -408,8 +415,8 @@ def save_demonstrations(
         TypeError: If ``demos`` is not a :class:`Demonstrations`.
         FileExistsError: If ``root`` already exists.
         ValueError: If no integer ``fps`` is known, ``task`` has the wrong length,
-            ``last_action`` is unknown, or a feature name is reserved by LeRobot, contains
-            ``'/'`` or repeats another one.
+            ``last_action`` is unknown, a feature name is reserved by LeRobot, contains
+            ``'/'`` or repeats another one, or a frame feature is not ``(N, T+1, F)``.
     """
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be Demonstrations, got {type(demos).__name__}")
@@ -448,6 +455,30 @@ def save_demonstrations(
             "names": None if demos.action_names is None else list(demos.action_names),
         }
         arrays[action_key] = torch.cat([act, pad], dim=1).numpy()  # (N, T+1, Du)
+    names_of = {} if frame_names is None else dict(frame_names)
+    for key, value in ({} if frame_features is None else frame_features).items():
+        if key in features:
+            raise ValueError(f"frame_features[{key!r}] has the same name as another feature")
+        if not isinstance(value, torch.Tensor) or value.shape[:2] != (n, t1) or value.dim() != 3:
+            got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise ValueError(
+                f"frame_features[{key!r}] must be a tensor of shape (N, T+1, F) = ({n}, {t1}, F), "
+                f"got {got}"
+            )
+        tensor = value.detach().cpu()
+        tensor = tensor if dtype is None or not tensor.is_floating_point() else tensor.to(dtype)
+        entry_names = names_of.get(key)
+        if entry_names is not None and len(entry_names) != tensor.shape[-1]:
+            raise ValueError(
+                f"frame_names[{key!r}] must hold F = {tensor.shape[-1]} names, got "
+                f"{len(entry_names)}"
+            )
+        features[key] = {
+            "dtype": _numpy_dtype_name(tensor, f"frame_features[{key!r}]"),
+            "shape": (int(tensor.shape[-1]),),
+            "names": None if entry_names is None else [str(v) for v in entry_names],
+        }
+        arrays[key] = tensor.numpy()  # (N, T+1, F)
     per_episode: dict[str, npt.NDArray[Any]] = {}
     if extras_as_features:
         for key, value in demos.extras.items():

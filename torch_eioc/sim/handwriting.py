@@ -32,18 +32,22 @@ demonstrations, and its style is that template's.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 
 from torch_eioc._validation import check_finite, check_tensor
+from torch_eioc.data import Demonstrations
 from torch_eioc.sim.metrics import dtw_distance
 
 if TYPE_CHECKING:
     from torch_eioc.sim.arm import KinematicArm
 
 __all__ = [
+    "ENV_STATE_KEY",
+    "ENV_STATE_NAMES",
     "LETTERS",
     "ArmDemos",
     "Canvas",
@@ -54,7 +58,9 @@ __all__ = [
     "letter_demonstrations",
     "letter_template",
     "record_on_arm",
+    "save_handwriting_dataset",
     "style_templates",
+    "task_description",
 ]
 
 #: The styles of every letter, in label order (label ``i`` is ``LETTERS[letter][i]``).
@@ -651,3 +657,65 @@ def record_on_arm(
     joint_path = torch.stack(joints, 1)  # (N, T+1, n)
     pen = canvas.to_canvas(arm.fk(joint_path))  # (N, T+1, 3)
     return ArmDemos(joint_path, torch.stack(actions, 1), pen, letters)
+
+
+#: Names of the ``observation.environment_state`` entries of a handwriting dataset.
+ENV_STATE_NAMES = ("pen_u", "pen_v", "pen_w")
+#: LeRobot key of the pen state.
+ENV_STATE_KEY = "observation.environment_state"
+
+
+def task_description(letter: str) -> str:
+    """The LeRobot task string of a letter (``'write the letter "D"'``)."""
+    _check_letter(letter)
+    return f'write the letter "{letter}"'
+
+
+def save_handwriting_dataset(
+    demos: ArmDemos,
+    arm: KinematicArm,
+    root: str | os.PathLike[str],
+    *,
+    repo_id: str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Any:
+    """Write arm demonstrations as a LeRobot dataset (through the project's LeRobot writer).
+
+    Features: ``observation.state`` = joints ``(n,)`` (named after the arm's joints),
+    ``observation.environment_state`` = pen ``(u, v, w)`` on the canvas (:data:`ENV_STATE_NAMES`),
+    ``action`` = joint-position commands ``(n,)``, and the per-episode labels ``style`` and
+    ``writer`` (int64, repeated on every frame; policies ignore them). The task string is
+    :func:`task_description`.
+
+    Args:
+        demos: The recorded demonstrations.
+        arm: The arm that wrote them (joint names, robot type).
+        root: New folder of the dataset (must not exist).
+        repo_id: Dataset id; ``"local/handwriting_<letter>"`` if ``None``.
+        dtype: Stored dtype of the float features.
+
+    Returns:
+        The written ``LeRobotDataset``.
+    """
+    from torch_eioc.data.lerobot import save_demonstrations
+
+    letters = demos.letters
+    data = Demonstrations(
+        states=demos.joints,
+        actions=demos.actions,
+        state_names=arm.joint_names,
+        action_names=arm.joint_names,
+        fps=float(letters.fps),
+        extras={"style": letters.style, "writer": letters.writer},
+    )
+    return save_demonstrations(
+        data,
+        repo_id or f"local/handwriting_{letters.letter}",
+        root=root,
+        robot_type=arm.name,
+        task=task_description(letters.letter),
+        last_action="repeat",
+        dtype=dtype,
+        frame_features={ENV_STATE_KEY: demos.pen},
+        frame_names={ENV_STATE_KEY: ENV_STATE_NAMES},
+    )

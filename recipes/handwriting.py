@@ -1,0 +1,937 @@
+"""Handwriting style adaptation under a human push (section 6.2.1, Fig. 14) on a 7-DoF arm.
+
+Run ``python -m recipes.handwriting`` (full run, results in ``results/handwriting/``) or
+``python -m recipes.handwriting --quick --out-dir DIR`` (a CI-sized run of well under a minute,
+without the LeRobot peers).
+
+Pipeline (everything seeded by ``cfg.seed``):
+
+1. **Data.** For every letter of ``cfg.letters`` (the first one, "D", is the task),
+   ``n_writers x demos_per_writer`` training and ``held_out_writers x demos_per_writer``
+   held-out demonstrations from :func:`~torch_eioc.sim.handwriting.letter_demonstrations`,
+   written by the simulated arm (:func:`~torch_eioc.sim.handwriting.record_on_arm`: IK to the
+   pen path, joint servo) and saved as LeRobot datasets (``observation.state`` = joints,
+   ``observation.environment_state`` = pen ``(u, v, w)`` on the canvas, ``action`` = joint
+   targets) under ``out_dir/datasets``. Everything below trains from those datasets, read back
+   from disk.
+2. **Style discovery.** Algorithm 2 with ``S`` modes on the pen's canvas coordinates (computed
+   from the recorded joints by forward kinematics) plus the phase; the adjusted Rand index of
+   the learner's trajectory modes against the generator's style labels, with k-means on the
+   flattened trajectories as the baseline; plus a stress case with strong writer size
+   variation.
+3. **Reproduction.** For each style, the arm starts at the style's start with the belief on
+   that style and writes without a push: DTW to the style's mean demonstration, legibility and
+   style of the result, and the end-effector tracking error of the commanded task-space path.
+4. **Adaptation (Fig. 14).** The arm starts in style A ("stem-first"); early in the stroke a
+   push (randomised magnitude, start, direction) guides the pen the way style B would go
+   (right, along the top of the bowl). Success: the finished letter is legible and of style B
+   (:class:`~torch_eioc.sim.handwriting.LegibilityCheck`, threshold calibrated on held-out
+   demonstrations). The same trials without the push measure whether a policy keeps its
+   style when nobody intervenes. Conditions: the EIOC belief policy with a sticky transition
+   prior, the spring-like fixed-mode tracker (Fig. 5 left), the uniform-``T`` multi-mode
+   behaviour cloner, and LeRobot's ACT (and Diffusion) trained by ``lerobot-train`` on the same
+   dataset and run by ``lerobot-eval`` on the ``eioc_handwriting`` env.
+5. **Figures.** Fig. 14-style snapshots (reference paths with lightness = mode belief, the
+   executed path, the push window) and the belief over time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torch_eioc import (
+    Demonstrations,
+    EIOCConfig,
+    EnsembleIOC,
+    ModeBeliefFilter,
+    adjusted_rand_index,
+    kmeans,
+)
+from torch_eioc.data.lerobot import load_demonstrations
+from torch_eioc.dynamics import LinearDynamics
+from torch_eioc.policy import EIOCPolicy
+from torch_eioc.sim import handwriting as hw
+from torch_eioc.sim.arm import Intervention, InterventionBatch, KinematicArm, apply_intervention
+from torch_eioc.sim.metrics import SuccessRate, dtw_distance, success_rate
+
+__all__ = [
+    "HandwritingRecipeConfig",
+    "HandwritingReport",
+    "main",
+    "quick_config",
+    "render_table",
+]
+
+_REPO = Path(__file__).resolve().parents[1]
+F64 = torch.float64
+
+
+# ---------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class HandwritingRecipeConfig:
+    """Settings of the handwriting recipe (defaults: the full run).
+
+    Attributes:
+        out_dir: Directory of the datasets, figures, ``table.md`` and ``metrics.json``
+            (relative paths are taken from the current directory).
+        arm: Shipped arm, ``"iiwa7"`` or ``"panda"``.
+        letters: Letters written and used for style discovery; the first is the adaptation
+            task (its styles 0 and 1 are A and B).
+        n_writers: Simulated writers of the training set.
+        demos_per_writer: Demonstrations per writer.
+        held_out_writers: Writers of the held-out set (legibility calibration).
+        horizon: Transitions ``T`` per demonstration.
+        fps: Control frequency (the arm's ``dt = 1 / fps``).
+        episode_steps: Steps of a reproduction / adaptation episode (``>= horizon``).
+        n_repro: Reproduction episodes per style.
+        n_trials: Randomised adaptation trials per condition.
+        push_magnitude: Range (m) of the push magnitude, uniform.
+        push_start: Range of the push's first step, uniform over the integers.
+        push_duration: Steps of the push.
+        push_angle: Half-range (degrees) of the push direction around ``+u``, uniform.
+        start_std: Standard deviation (m) of the initial pen offset on the canvas.
+        legibility_margin: Margin of the legibility threshold over the held-out demonstrations.
+        stickiness: Diagonal of the sticky transition prior.
+        prior_a: Initial belief in style A (the rest spread over the other styles).
+        state_trees: State-level trees per mode ``M_x``.
+        min_leaf: Minimum state pairs per leaf.
+        max_depth: Depth of the state-level trees.
+        em_iters: EM iterations.
+        reg: Covariance ridge.
+        noise_scale: ``σ²`` of the passive noise of the pen integrator.
+        size_stress: Writer log-scale std of the style-discovery stress case (0: skip it).
+        peers: LeRobot peers trained with ``lerobot-train``: ``"act"`` and/or ``"diffusion"``.
+        act_steps: Training steps of ACT.
+        diffusion_steps: Training steps of Diffusion.
+        peer_batch: Batch size of the peers' training.
+        peer_eval_batch: ``--eval.batch_size`` of ``lerobot-eval``.
+        seed: Seed of the data, the fits and the trials.
+        threads: ``torch.set_num_threads`` for the run (``None``: leave as is).
+    """
+
+    out_dir: str = "results/handwriting"
+    arm: str = "iiwa7"
+    letters: tuple[str, ...] = ("D", "O", "U")
+    n_writers: int = 60
+    demos_per_writer: int = 2
+    held_out_writers: int = 20
+    horizon: int = 100
+    fps: int = 20
+    episode_steps: int = 130
+    n_repro: int = 20
+    n_trials: int = 50
+    push_magnitude: tuple[float, float] = (0.015, 0.03)
+    push_start: tuple[int, int] = (6, 12)
+    push_duration: int = 10
+    push_angle: float = 15.0
+    start_std: float = 0.001
+    legibility_margin: float = 1.5
+    stickiness: float = 0.9
+    prior_a: float = 0.98
+    state_trees: int = 5
+    min_leaf: int = 20
+    max_depth: int = 4
+    em_iters: int = 3
+    reg: float = 1e-6
+    noise_scale: float = 1.0
+    size_stress: float = 0.3
+    peers: tuple[str, ...] = ("act", "diffusion")
+    act_steps: int = 2000
+    diffusion_steps: int = 300
+    peer_batch: int = 32
+    peer_eval_batch: int = 10
+    seed: int = 0
+    threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        """Validate the fields; the message names the bad one."""
+        if not self.letters or any(letter not in hw.LETTERS for letter in self.letters):
+            raise ValueError(
+                f"letters must be keys of LETTERS {sorted(hw.LETTERS)}, got {self.letters}"
+            )
+        if self.arm not in ("iiwa7", "panda"):
+            raise ValueError(f"arm must be 'iiwa7' or 'panda', got {self.arm!r}")
+        for name in ("n_writers", "demos_per_writer", "held_out_writers", "n_repro", "n_trials",
+                     "push_duration", "state_trees", "min_leaf", "fps", "peer_batch",
+                     "peer_eval_batch"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.horizon < 2 or self.episode_steps < self.horizon:
+            raise ValueError(
+                f"horizon must be >= 2 and episode_steps >= horizon, got {self.horizon} and "
+                f"{self.episode_steps}"
+            )
+        lo, hi = self.push_magnitude
+        if not 0 < lo <= hi:
+            raise ValueError(
+                f"push_magnitude must be a range 0 < lo <= hi, got {self.push_magnitude}"
+            )
+        s0, s1 = self.push_start
+        if not 0 <= s0 <= s1 or s1 + self.push_duration >= self.horizon:
+            raise ValueError(f"push_start must be a range inside the stroke, got {self.push_start}")
+        if not 0.0 < self.prior_a < 1.0 or not 0.0 <= self.stickiness <= 1.0:
+            raise ValueError(f"prior_a must be in (0, 1) and stickiness in [0, 1], got {self}")
+        unknown = sorted(set(self.peers) - {"act", "diffusion"})
+        if unknown:
+            raise ValueError(f"peers must be among ('act', 'diffusion'), got {unknown}")
+
+
+def quick_config(**overrides: Any) -> HandwritingRecipeConfig:
+    """A CI-sized configuration (well under a minute, no LeRobot peers).
+
+    Args:
+        **overrides: Fields to change.
+
+    Returns:
+        The configuration.
+    """
+    base = HandwritingRecipeConfig(
+        out_dir="results/handwriting-quick",
+        letters=("D",),
+        n_writers=10,
+        held_out_writers=4,
+        horizon=40,
+        episode_steps=52,
+        n_repro=3,
+        n_trials=6,
+        push_start=(3, 5),
+        push_duration=5,
+        push_magnitude=(0.02, 0.03),
+        state_trees=2,
+        em_iters=1,
+        size_stress=0.0,
+        peers=(),
+    )
+    return replace(base, **overrides)
+
+
+# ---------------------------------------------------------------------------- results
+@dataclass
+class DiscoveryRow:
+    """Style discovery on one data set.
+
+    Attributes:
+        name: Data set name (the letter, or the stress case).
+        n_demos: Number of demonstrations.
+        n_styles: Number of styles.
+        ari_eioc: ARI of the learner's trajectory modes.
+        ari_kmeans: ARI of k-means on the flattened trajectories.
+        seconds: Fit time of the learner.
+    """
+
+    name: str
+    n_demos: int
+    n_styles: int
+    ari_eioc: float
+    ari_kmeans: float
+    seconds: float
+
+
+@dataclass
+class ReproductionRow:
+    """Reproduction of one style without a push.
+
+    Attributes:
+        style: Style name.
+        episodes: Number of episodes.
+        dtw_mean: Mean DTW (m) of the written path to the style's mean demonstration.
+        dtw_demos: The same for the held-out demonstrations of that style (reference).
+        correct: Rate of legible letters of this style, with its Wilson interval.
+        tracking_mean: Mean end-effector error (m) to the commanded task-space target.
+        tracking_max: Largest such error (m).
+    """
+
+    style: str
+    episodes: int
+    dtw_mean: float
+    dtw_demos: float
+    correct: SuccessRate
+    tracking_mean: float
+    tracking_max: float
+
+
+@dataclass
+class AdaptationRow:
+    """One condition of the adaptation experiment.
+
+    Attributes:
+        name: Condition name.
+        adapted: Pushed trials ending in a legible style-B letter.
+        kept: The same trials without the push ending in a legible style-A letter.
+        legible_push: Pushed trials ending in any legible letter.
+        via: How the trials ran (``"env loop"`` or ``"lerobot-eval"``).
+        seconds: Wall time of the trials (and training, for the peers).
+        notes: Settings.
+    """
+
+    name: str
+    adapted: SuccessRate
+    kept: SuccessRate | None
+    legible_push: SuccessRate | None
+    via: str
+    seconds: float
+    notes: str = ""
+
+
+@dataclass
+class HandwritingReport:
+    """Everything the recipe measured.
+
+    Attributes:
+        config: The configuration.
+        discovery: Style discovery rows.
+        reproduction: Reproduction rows (one per style of the task letter).
+        adaptation: Adaptation rows (one per condition).
+        threshold: The calibrated legibility threshold (m).
+        files: Written files.
+        timings: Seconds per stage.
+    """
+
+    config: HandwritingRecipeConfig
+    discovery: list[DiscoveryRow] = field(default_factory=list)
+    reproduction: list[ReproductionRow] = field(default_factory=list)
+    adaptation: list[AdaptationRow] = field(default_factory=list)
+    threshold: float = math.nan
+    files: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------- data
+@dataclass
+class _LetterData:
+    letter: str
+    root: Path
+    repo_id: str
+    pen: torch.Tensor  # (N, T+1, 2) canvas, from FK of the joints read back from the dataset
+    style: torch.Tensor  # (N,)
+    held_pen: torch.Tensor  # (M, T+1, 2) held-out, executed by the arm
+    held_style: torch.Tensor  # (M,)
+
+
+def _arm(cfg: HandwritingRecipeConfig) -> KinematicArm:
+    return KinematicArm.from_asset(cfg.arm, dtype=F64, dt=1.0 / cfg.fps, tool_offset=(0, 0, 0.1))
+
+
+def _pen(arm: KinematicArm, canvas: hw.Canvas, joints: torch.Tensor) -> torch.Tensor:
+    """Pen canvas coordinates ``(..., 2)`` of joints ``(..., n)`` (forward kinematics)."""
+    return canvas.to_canvas(arm.fk(joints))[..., :2]
+
+
+def _letters(
+    cfg: HandwritingRecipeConfig, letter: str, writers: int, gen: torch.Generator, **kw: Any
+) -> hw.LetterDemos:
+    task = hw.HandwritingConfig(
+        letter=letter,
+        n_writers=writers,
+        demos_per_writer=cfg.demos_per_writer,
+        horizon=cfg.horizon,
+        fps=cfg.fps,
+        **kw,
+    )
+    return hw.letter_demonstrations(task, generator=gen)
+
+
+def _data(
+    cfg: HandwritingRecipeConfig, arm: KinematicArm, canvas: hw.Canvas, out: Path
+) -> list[_LetterData]:
+    """Write every letter's training set as a LeRobot dataset and read it back."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    root_dir = out / "datasets"
+    if root_dir.exists():
+        shutil.rmtree(root_dir)
+    root_dir.mkdir(parents=True)
+    result = []
+    for letter in cfg.letters:
+        train = hw.record_on_arm(arm, _letters(cfg, letter, cfg.n_writers, gen), canvas=canvas)
+        held = hw.record_on_arm(
+            arm, _letters(cfg, letter, cfg.held_out_writers, gen), canvas=canvas
+        )
+        repo_id = f"local/handwriting_{letter}"
+        root = root_dir / f"handwriting_{letter}"
+        hw.save_handwriting_dataset(train, arm, root, repo_id=repo_id)
+        back = load_demonstrations(repo_id, root=root, extra_keys=("style",), dtype=F64)
+        pen = _pen(arm, canvas, back.states)  # the learner sees FK of the stored joints
+        result.append(
+            _LetterData(
+                letter,
+                root,
+                repo_id,
+                pen,
+                back.extras["style"],
+                held.pen[..., :2],
+                held.letters.style,
+            )
+        )
+    return result
+
+
+# ---------------------------------------------------------------------------- learner
+def _dynamics(cfg: HandwritingRecipeConfig) -> LinearDynamics:
+    """The pen as a velocity-controlled integrator on the canvas, ``x' = x + dt·u``."""
+    eye = torch.eye(2, dtype=F64)
+    return LinearDynamics(eye, eye / cfg.fps, eye, sigma2=cfg.noise_scale, floor=1e-8)
+
+
+def _fit(cfg: HandwritingRecipeConfig, pen: torch.Tensor, n_modes: int) -> tuple[Any, Any, float]:
+    learner = EnsembleIOC(
+        EIOCConfig(
+            n_modes=n_modes,
+            phase_feature=True,
+            dtype="float64",
+            state_trees=cfg.state_trees,
+            min_leaf=cfg.min_leaf,
+            max_depth=cfg.max_depth,
+            em_iters=cfg.em_iters,
+            reg=cfg.reg,
+            seed=cfg.seed,
+        )
+    )
+    t0 = time.perf_counter()
+    ensemble, report = learner.fit(Demonstrations(states=pen, fps=float(cfg.fps)), _dynamics(cfg))
+    return ensemble, report, time.perf_counter() - t0
+
+
+def _discovery_row(
+    cfg: HandwritingRecipeConfig, name: str, pen: torch.Tensor, style: torch.Tensor
+) -> tuple[DiscoveryRow, Any, Any]:
+    n_styles = int(style.max()) + 1
+    ensemble, report, seconds = _fit(cfg, pen, n_styles)
+    labels = report.mode_membership.long().argmax(1)
+    km = kmeans(
+        pen.reshape(pen.shape[0], -1), n_styles, generator=torch.Generator().manual_seed(cfg.seed)
+    )
+    row = DiscoveryRow(
+        name,
+        int(pen.shape[0]),
+        n_styles,
+        adjusted_rand_index(labels, style),
+        adjusted_rand_index(km.labels, style),
+        seconds,
+    )
+    return row, ensemble, report
+
+
+# ---------------------------------------------------------------------------- rollouts
+@dataclass
+class _Rollout:
+    pen: torch.Tensor  # (B, L+1, 2) canvas
+    target: torch.Tensor  # (B, L, 2) commanded task-space targets
+    belief: torch.Tensor  # (B, L, S)
+    active: torch.Tensor  # (B, L) push active at the step
+
+
+@dataclass
+class _Task:
+    """The learned task: ensemble, dynamics, mode -> style map and reference paths."""
+
+    ensemble: Any
+    dynamics: Any  # phase-augmented
+    mode_style: torch.Tensor  # (S,) style of every learned mode
+    style_mode: torch.Tensor  # (S,) learned mode of every style
+    mean_paths: torch.Tensor  # (S, T+1, 2) mean demonstration of every style
+
+
+def _policy(
+    cfg: HandwritingRecipeConfig, task: _Task, controller: str, transition: str, start_style: int
+) -> EIOCPolicy:
+    n_modes = task.ensemble.n_modes
+    mode_a = int(task.style_mode[start_style])
+    prior = torch.full((n_modes,), (1 - cfg.prior_a) / max(n_modes - 1, 1), dtype=F64)
+    prior[mode_a] = cfg.prior_a
+    belief = ModeBeliefFilter(
+        n_modes, transition=transition, stickiness=cfg.stickiness, prior=prior, learnable=False
+    )
+    return EIOCPolicy(
+        task.ensemble,
+        task.dynamics,
+        belief_filter=belief,
+        controller=controller,
+        mode=mode_a if controller == "fixed" else None,
+    )
+
+
+def _start_joints(
+    cfg: HandwritingRecipeConfig,
+    arm: KinematicArm,
+    canvas: hw.Canvas,
+    start: torch.Tensor,
+    n: int,
+    gen: torch.Generator,
+) -> torch.Tensor:
+    """Joints ``(n, 7)`` with the pen at ``start`` ``(2,)`` plus Gaussian jitter."""
+    uv = start + cfg.start_std * torch.randn(n, 2, generator=gen, dtype=F64)
+    return arm.ik(arm.q_home.expand(n, -1), canvas.to_world(uv), iters=400, tol=1e-8)
+
+
+def _rollout(
+    cfg: HandwritingRecipeConfig,
+    arm: KinematicArm,
+    canvas: hw.Canvas,
+    policy: EIOCPolicy,
+    q0: torch.Tensor,
+    pushes: InterventionBatch,
+) -> _Rollout:
+    """Run the EIOC policy on the arm: pen features -> belief + eq. (6) -> DLS joint targets."""
+    n = q0.shape[0]
+    dt = 1.0 / cfg.fps
+    policy.reset(n)
+    q, setpoint = q0, q0
+    pens, targets, beliefs, actives = [_pen(arm, canvas, q)], [], [], []
+    for t in range(cfg.episode_steps):
+        x = pens[-1]
+        phase = torch.full((n, 1), min(t / cfg.horizon, 1.0), dtype=F64)
+        u = policy.select_action(torch.cat([x, phase], -1))  # (n, 2) pen velocity
+        target = x + dt * u
+        command = arm.ik(q, canvas.to_world(target), iters=5, tol=1e-8)  # DLS to joint targets
+        q_servo = arm.step(setpoint, command)
+        res = apply_intervention(arm, pushes, t, q, setpoint, q_servo)
+        q, setpoint = res.q, res.setpoint
+        pens.append(_pen(arm, canvas, q))
+        targets.append(target)
+        beliefs.append(policy.belief)
+        actives.append(res.active)
+    return _Rollout(
+        torch.stack(pens, 1),
+        torch.stack(targets, 1),
+        torch.stack(beliefs, 1),
+        torch.stack(actives, 1),
+    )
+
+
+def _pushes(
+    cfg: HandwritingRecipeConfig, canvas: hw.Canvas, n: int, gen: torch.Generator, *, enabled: bool
+) -> tuple[InterventionBatch, list[Intervention]]:
+    """``n`` randomised pushes towards style B (``+u`` on the canvas, jittered)."""
+    origin, rot = canvas.frame()
+    items: list[Intervention] = []
+    lo, hi = cfg.push_magnitude
+    for _ in range(n):
+        angle = math.radians(cfg.push_angle) * (
+            2 * float(torch.rand((), generator=gen, dtype=F64)) - 1
+        )
+        magnitude = lo + (hi - lo) * float(torch.rand((), generator=gen, dtype=F64))
+        start = int(torch.randint(cfg.push_start[0], cfg.push_start[1] + 1, (), generator=gen))
+        direction = math.cos(angle) * rot[:, 0] + math.sin(angle) * rot[:, 1]
+        items.append(
+            Intervention(
+                direction=tuple(float(v) for v in direction),
+                magnitude=magnitude if enabled else 0.0,
+                start_step=start,
+                duration=cfg.push_duration,
+                kind="displacement",
+            )
+        )
+    return InterventionBatch.stack(items, dtype=F64), items
+
+
+# ---------------------------------------------------------------------------- experiments
+def _task(cfg: HandwritingRecipeConfig, data: _LetterData, ensemble: Any, report: Any) -> _Task:
+    labels = report.mode_membership.long().argmax(1)  # (N,)
+    n_styles = int(data.style.max()) + 1
+    # every style's mode: the mode most of its demonstrations got (and the inverse map)
+    counts = torch.zeros(n_styles, ensemble.n_modes, dtype=torch.long)
+    counts.index_put_((data.style, labels), torch.ones_like(labels), accumulate=True)
+    style_mode = counts.argmax(1)
+    mode_style = counts.argmax(0)
+    means = torch.stack([data.pen[data.style == s].mean(0) for s in range(n_styles)])
+    return _Task(ensemble, report.dynamics, mode_style, style_mode, means)
+
+
+def _reproduction(
+    cfg: HandwritingRecipeConfig,
+    arm: KinematicArm,
+    canvas: hw.Canvas,
+    task: _Task,
+    data: _LetterData,
+    check: hw.LegibilityCheck,
+) -> tuple[list[ReproductionRow], dict[int, _Rollout]]:
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    rows, rollouts = [], {}
+    names = hw.LETTERS[data.letter]
+    for s, name in enumerate(names):
+        start = hw.letter_template(data.letter, name, 2)[0]
+        q0 = _start_joints(cfg, arm, canvas, start, cfg.n_repro, gen)
+        none, _ = _pushes(cfg, canvas, cfg.n_repro, gen, enabled=False)
+        roll = _rollout(cfg, arm, canvas, _policy(cfg, task, "belief", "sticky", s), q0, none)
+        verdict = check.classify(roll.pen)
+        dtw = dtw_distance(roll.pen, task.mean_paths[s])
+        held = data.held_pen[data.held_style == s]
+        err = (roll.pen[:, 1:] - roll.target).norm(dim=-1)  # (n, L) commanded vs reached
+        rows.append(
+            ReproductionRow(
+                name,
+                cfg.n_repro,
+                float(dtw.mean()),
+                float(dtw_distance(held, task.mean_paths[s]).mean()),
+                success_rate(verdict.legible & (verdict.style == s)),
+                float(err.mean()),
+                float(err.max()),
+            )
+        )
+        rollouts[s] = roll
+    return rows, rollouts
+
+
+_EIOC_CONDITIONS = (
+    ("EIOC, sticky T (belief policy)", "belief", "sticky"),
+    ("fixed-mode tracker (spring, Fig. 5 left)", "fixed", "sticky"),
+    ("uniform T (multi-mode behaviour cloner)", "belief", "uniform"),
+)
+
+
+def _adaptation(
+    cfg: HandwritingRecipeConfig,
+    arm: KinematicArm,
+    canvas: hw.Canvas,
+    task: _Task,
+    data: _LetterData,
+    check: hw.LegibilityCheck,
+) -> tuple[list[AdaptationRow], dict[str, tuple[_Rollout, list[Intervention]]]]:
+    """Style A start, push towards B; the same trials (same seeds) with and without the push."""
+    gen = torch.Generator().manual_seed(cfg.seed + 2)
+    names = hw.LETTERS[data.letter]
+    start = hw.letter_template(data.letter, names[0], 2)[0]
+    q0 = _start_joints(cfg, arm, canvas, start, cfg.n_trials, gen)
+    state = gen.get_state()
+    pushes, items = _pushes(cfg, canvas, cfg.n_trials, gen, enabled=True)
+    gen.set_state(state)
+    none, _ = _pushes(cfg, canvas, cfg.n_trials, gen, enabled=False)
+    rows, logs = [], {}
+    for name, controller, transition in _EIOC_CONDITIONS:
+        t0 = time.perf_counter()
+        pushed = _rollout(
+            cfg, arm, canvas, _policy(cfg, task, controller, transition, 0), q0, pushes
+        )
+        alone = _rollout(cfg, arm, canvas, _policy(cfg, task, controller, transition, 0), q0, none)
+        vp, va = check.classify(pushed.pen), check.classify(alone.pen)
+        rows.append(
+            AdaptationRow(
+                name,
+                success_rate(vp.legible & (vp.style == 1)),
+                success_rate(va.legible & (va.style == 0)),
+                success_rate(vp.legible),
+                "env loop",
+                time.perf_counter() - t0,
+                f"stickiness {cfg.stickiness}"
+                if transition == "sticky" and controller == "belief"
+                else "",
+            )
+        )
+        logs[name] = (pushed, items)
+    return rows, logs
+
+
+def main(cfg: HandwritingRecipeConfig) -> HandwritingReport:
+    """Run the recipe (see the module docs).
+
+    Args:
+        cfg: Settings.
+
+    Returns:
+        The :class:`HandwritingReport`; ``table.md``, ``metrics.json`` and the figures are
+        written to ``cfg.out_dir``.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    report = HandwritingReport(cfg)
+    arm, canvas = _arm(cfg), hw.Canvas()
+    t0 = time.perf_counter()
+    data = _data(cfg, arm, canvas, out)
+    report.timings["data"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    fits = {}
+    for d in data:
+        row, ensemble, fit = _discovery_row(cfg, d.letter, d.pen, d.style)
+        report.discovery.append(row)
+        fits[d.letter] = (ensemble, fit)
+    if cfg.size_stress > 0:
+        gen = torch.Generator().manual_seed(cfg.seed + 3)
+        letter = cfg.letters[0]
+        stress = hw.record_on_arm(
+            arm,
+            _letters(cfg, letter, cfg.n_writers, gen, scale_std=cfg.size_stress, offset_std=0.02),
+            canvas=canvas,
+        )
+        row, _, _ = _discovery_row(
+            cfg,
+            f"{letter}, writer size std {cfg.size_stress}",
+            stress.pen[..., :2],
+            stress.letters.style,
+        )
+        report.discovery.append(row)
+    report.timings["discovery"] = time.perf_counter() - t0
+
+    main_data = data[0]
+    task = _task(cfg, main_data, *fits[main_data.letter])
+    templates = hw.style_templates(main_data.letter)
+    check = hw.LegibilityCheck.calibrate(
+        templates, main_data.held_pen, main_data.held_style, margin=cfg.legibility_margin
+    )
+    report.threshold = check.threshold
+
+    t0 = time.perf_counter()
+    report.reproduction, repro = _reproduction(cfg, arm, canvas, task, main_data, check)
+    report.timings["reproduction"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    report.adaptation, logs = _adaptation(cfg, arm, canvas, task, main_data, check)
+    report.timings["adaptation"] = time.perf_counter() - t0
+    for peer in cfg.peers:
+        t0 = time.perf_counter()
+        report.adaptation.append(_peer(cfg, peer, main_data, out))
+        report.timings[peer] = time.perf_counter() - t0
+
+    report.files += _plots(cfg, task, main_data, data, fits, logs, repro, out)
+    (out / "table.md").write_text(render_table(report))
+    (out / "metrics.json").write_text(json.dumps(_jsonable(report), indent=2))
+    report.files += [str(out / "table.md"), str(out / "metrics.json")]
+    return report
+
+
+# ---------------------------------------------------------------------------- LeRobot peers
+def _peer(cfg: HandwritingRecipeConfig, peer: str, data: _LetterData, out: Path) -> AdaptationRow:
+    raise NotImplementedError(peer)
+
+
+# ---------------------------------------------------------------------------- output
+def _rate(rate: SuccessRate | None) -> str:
+    if rate is None:
+        return "—"
+    return f"{100 * rate.rate:.0f}% [{100 * rate.low:.0f}, {100 * rate.high:.0f}] ({rate.successes}/{rate.trials})"
+
+
+def render_table(report: HandwritingReport) -> str:
+    """The report as markdown tables (style discovery, reproduction, adaptation).
+
+    Args:
+        report: A report of :func:`main`.
+
+    Returns:
+        Markdown text.
+    """
+    cfg = report.config
+    lines = [
+        f"## Handwriting on the simulated {cfg.arm} ({cfg.n_writers} writers x "
+        f"{cfg.demos_per_writer}, T = {cfg.horizon} at {cfg.fps} Hz)",
+        "",
+        "### Style discovery (adjusted Rand index vs the generator's labels)",
+        "",
+        "| data | demos | styles | EIOC trajectory modes | k-means (flattened) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for r in report.discovery:
+        lines.append(
+            f"| {r.name} | {r.n_demos} | {r.n_styles} | {r.ari_eioc:.3f} | {r.ari_kmeans:.3f} |"
+        )
+    lines += [
+        "",
+        f"### Reproduction without a push ({report.config.letters[0]}, belief policy started in "
+        "the style)",
+        "",
+        "| style | DTW to mean demo (mm) | held-out demos' DTW (mm) | legible, right style | "
+        "tracking error mean / max (mm) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for r in report.reproduction:
+        lines.append(
+            f"| {r.style} | {1e3 * r.dtw_mean:.2f} | {1e3 * r.dtw_demos:.2f} | {_rate(r.correct)} | "
+            f"{1e3 * r.tracking_mean:.4f} / {1e3 * r.tracking_max:.4f} |"
+        )
+    lo, hi = cfg.push_magnitude
+    lines += [
+        "",
+        f"### Adaptation (Fig. 14): start in style A, push towards B ({1e3 * lo:.0f}-{1e3 * hi:.0f} mm "
+        f"over {cfg.push_duration} steps from step {cfg.push_start[0]}-{cfg.push_start[1]}, "
+        f"±{cfg.push_angle:.0f}°); {cfg.n_trials} trials, 95% Wilson intervals; legibility "
+        f"threshold {1e3 * report.threshold:.1f} mm DTW",
+        "",
+        "| condition | pushed: legible style B (success) | not pushed: legible style A | "
+        "pushed: legible at all | run by |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for r in report.adaptation:
+        lines.append(
+            f"| {r.name} | {_rate(r.adapted)} | {_rate(r.kept)} | {_rate(r.legible_push)} | {r.via} |"
+        )
+    notes = [f"- {r.name}: {r.notes}" for r in report.adaptation if r.notes]
+    if notes:
+        lines += ["", *notes]
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(report: HandwritingReport) -> dict[str, Any]:
+    def conv(value: Any) -> Any:
+        if isinstance(value, SuccessRate):
+            return value._asdict()
+        if isinstance(value, dict):
+            return {k: conv(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [conv(v) for v in value]
+        return value
+
+    return {
+        "config": conv(asdict(report.config)),
+        "discovery": [conv(asdict(r)) for r in report.discovery],
+        "reproduction": [conv(asdict(r)) for r in report.reproduction],
+        "adaptation": [conv(asdict(r)) for r in report.adaptation],
+        "threshold": report.threshold,
+        "timings": report.timings,
+    }
+
+
+def _save(fig: Any, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def _plots(
+    cfg: HandwritingRecipeConfig,
+    task: _Task,
+    main_data: _LetterData,
+    data: list[_LetterData],
+    fits: dict[str, Any],
+    logs: dict[str, tuple[_Rollout, list[Intervention]]],
+    repro: dict[int, _Rollout],
+    out: Path,
+) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    mm = 1e3
+    # 1. demonstrations coloured by the learner's modes
+    fig, axes = plt.subplots(1, len(data), figsize=(3.6 * len(data), 3.8), squeeze=False)
+    for ax, d in zip(axes[0], data, strict=True):
+        labels = fits[d.letter][1].mode_membership.long().argmax(1)
+        for path, lab in zip(d.pen, labels, strict=True):
+            ax.plot(mm * path[:, 0], mm * path[:, 1], color=f"C{int(lab)}", lw=0.5, alpha=0.6)
+        for s, name in enumerate(hw.LETTERS[d.letter]):
+            t = hw.letter_template(d.letter, name)
+            ax.annotate("", xy=(mm * t[6, 0], mm * t[6, 1]), xytext=(mm * t[0, 0], mm * t[0, 1]),
+                        arrowprops={"arrowstyle": "->", "color": "k"})  # fmt: skip
+        ax.set_aspect("equal")
+        ax.set_title(f'"{d.letter}": {d.pen.shape[0]} demos, colour = learned mode', fontsize=9)
+        ax.set_xlabel("u (mm)")
+    axes[0, 0].set_ylabel("v (mm)")
+    fig.tight_layout()
+    files.append(_save(fig, out / "styles.png"))
+
+    # 2. Fig. 14: snapshots of one pushed EIOC trial and of the fixed-mode tracker
+    names = hw.LETTERS[main_data.letter]
+    rows = [n for n in logs if not n.startswith("uniform")]
+    fig, axes = plt.subplots(len(rows), 4, figsize=(13, 3.5 * len(rows)), squeeze=False)
+    for r, name in enumerate(rows):
+        roll, items = logs[name]
+        i = 0
+        push = items[i]
+        start, end = push.start_step, push.start_step + push.duration
+        steps = [
+            max(start - 1, 0),
+            (start + end) // 2,
+            min(end + 8, cfg.episode_steps),
+            cfg.episode_steps,
+        ]
+        for c, t in enumerate(steps):
+            ax = axes[r, c]
+            b = roll.belief[i, max(t - 1, 0)]  # (S,)
+            phase = min(t / cfg.horizon, 1.0)
+            k = round(phase * cfg.horizon)
+            for s in range(len(names)):
+                weight = float(b[int(task.style_mode[s])])
+                ref = task.mean_paths[s]
+                ax.plot(mm * ref[:, 0], mm * ref[:, 1], color=f"C{s}", lw=2.5,
+                        alpha=0.12 + 0.88 * weight, label=f"{names[s]} ({weight:.2f})")  # fmt: skip
+                ax.plot(mm * ref[k, 0], mm * ref[k, 1], "*", color=f"C{s}", ms=12,
+                        alpha=0.12 + 0.88 * weight)  # fmt: skip
+            pen = roll.pen[i, : t + 1]
+            ax.plot(mm * pen[:, 0], mm * pen[:, 1], "k-", lw=1.3)
+            window = roll.pen[i, start : min(end, t) + 1]
+            if t >= start and window.shape[0] > 1:
+                ax.plot(
+                    mm * window[:, 0], mm * window[:, 1], "-", color="crimson", lw=3, label="push"
+                )
+            ax.set_aspect("equal")
+            ax.set_title(f"{name.split(' (')[0]}, step {t}", fontsize=9)
+            ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    files.append(_save(fig, out / "fig14_adaptation.png"))
+
+    # 3. belief in style B over time
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    mode_b = int(task.style_mode[1])
+    for c, (name, (roll, items)) in enumerate(logs.items()):
+        pb = roll.belief[..., mode_b]  # (B, L)
+        steps = torch.arange(1, pb.shape[1] + 1)
+        ax.plot(steps, pb.mean(0), color=f"C{c}", lw=2, label=name)
+        for i in range(min(5, pb.shape[0])):
+            ax.plot(steps, pb[i], color=f"C{c}", lw=0.5, alpha=0.4)
+    push = next(iter(logs.values()))[1][0]
+    ax.axvspan(cfg.push_start[0], cfg.push_start[1] + cfg.push_duration, color="crimson", alpha=0.1,
+               label="push windows")  # fmt: skip
+    ax.set_xlabel("step")
+    ax.set_ylabel("belief in style B")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    ax.set_title("mode belief under the push (thin: single trials, thick: mean)", fontsize=9)
+    fig.tight_layout()
+    files.append(_save(fig, out / "belief.png"))
+    del push
+
+    # 4. reproduction of each style
+    fig, axes = plt.subplots(1, len(repro), figsize=(3.6 * len(repro), 3.8), squeeze=False)
+    for ax, (s, roll) in zip(axes[0], repro.items(), strict=True):
+        ax.plot(mm * task.mean_paths[s][:, 0], mm * task.mean_paths[s][:, 1], color=f"C{s}", lw=4,
+                alpha=0.3, label="mean demonstration")  # fmt: skip
+        for path in roll.pen:
+            ax.plot(mm * path[:, 0], mm * path[:, 1], "k-", lw=0.6)
+        ax.set_aspect("equal")
+        ax.set_title(f"reproduction: {names[s]}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    files.append(_save(fig, out / "reproduction.png"))
+    return files
+
+
+def _parse(argv: Sequence[str] | None = None) -> HandwritingRecipeConfig:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n", 1)[0])
+    parser.add_argument("--quick", action="store_true", help="CI-sized run (< 60 s, no peers)")
+    parser.add_argument("--out-dir", default=None, help="output directory")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--arm", default=None, choices=["iiwa7", "panda"])
+    parser.add_argument("--peers", default=None, help="comma-separated: act,diffusion (or none)")
+    parser.add_argument("--trials", type=int, default=None, help="adaptation trials per condition")
+    args = parser.parse_args(argv)
+    cfg = quick_config() if args.quick else HandwritingRecipeConfig()
+    changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
+    if args.out_dir is not None:
+        changes["out_dir"] = args.out_dir
+    if args.arm is not None:
+        changes["arm"] = args.arm
+    if args.peers is not None:
+        changes["peers"] = tuple(p for p in args.peers.split(",") if p and p != "none")
+    if args.trials is not None:
+        changes["n_trials"] = args.trials
+    return replace(cfg, **changes)
+
+
+if __name__ == "__main__":
+    result = main(_parse())
+    print(render_table(result))

@@ -22,6 +22,7 @@ from torch_eioc.sim.handwriting import (
     ENV_STATE_NAMES,
     Canvas,
     HandwritingConfig,
+    environment_state,
     letter_demonstrations,
     record_on_arm,
     save_handwriting_dataset,
@@ -78,7 +79,8 @@ def test_lerobot_round_trip_is_exact(recorded, dataset_root):
     assert torch.equal(back.extras["writer"], recorded.letters.writer)
     assert back.fps == 20.0 and back.state_names[0].startswith("iiwa7")
     pen = load_demonstrations(REPO, root=dataset_root, state_key=ENV_STATE_KEY, action_key=None)
-    assert torch.equal(pen.states, recorded.pen)
+    assert torch.equal(pen.states, environment_state(recorded.pen))
+    torch.testing.assert_close(pen.states[..., 3:], recorded.pen[..., :2], rtol=0, atol=0)
     assert pen.state_names == ENV_STATE_NAMES
     info = json.loads((dataset_root / "meta" / "info.json").read_text())
     assert info["robot_type"] == "iiwa7"
@@ -131,5 +133,5 @@ def test_act_trains_on_the_dataset(dataset_root, tmp_path):
     config = json.loads((model / "config.json").read_text())
     assert config["type"] == "act"
     assert config["input_features"]["observation.state"]["shape"] == [7]
-    assert config["input_features"][ENV_STATE_KEY]["shape"] == [3]
+    assert config["input_features"][ENV_STATE_KEY]["shape"] == [5]
     assert config["output_features"]["action"]["shape"] == [7]

@@ -55,6 +55,7 @@ __all__ = [
     "LegibilityCheck",
     "LetterDemos",
     "LetterVerdict",
+    "environment_state",
     "letter_demonstrations",
     "letter_template",
     "record_on_arm",
@@ -659,10 +660,25 @@ def record_on_arm(
     return ArmDemos(joint_path, torch.stack(actions, 1), pen, letters)
 
 
-#: Names of the ``observation.environment_state`` entries of a handwriting dataset.
-ENV_STATE_NAMES = ("pen_u", "pen_v", "pen_w")
+#: Names of the ``observation.environment_state`` entries of a handwriting dataset and env:
+#: the tool (pen) tip in the robot's base frame, then the pen on the canvas.
+ENV_STATE_NAMES = ("tool_x", "tool_y", "tool_z", "pen_u", "pen_v")
 #: LeRobot key of the pen state.
 ENV_STATE_KEY = "observation.environment_state"
+
+
+def environment_state(pen: torch.Tensor, canvas: Canvas | None = None) -> torch.Tensor:
+    """The ``environment_state`` of pen positions: tool tip in the base frame, then ``(u, v)``.
+
+    Args:
+        pen: Pen canvas coordinates ``(..., 3)`` (``u, v, w``).
+        canvas: The canvas (:class:`Canvas` defaults if ``None``).
+
+    Returns:
+        ``(..., 5)``, see :data:`ENV_STATE_NAMES`.
+    """
+    canvas = Canvas() if canvas is None else canvas
+    return torch.cat([canvas.to_world(pen), pen[..., :2]], -1)
 
 
 def task_description(letter: str) -> str:
@@ -676,13 +692,16 @@ def save_handwriting_dataset(
     arm: KinematicArm,
     root: str | os.PathLike[str],
     *,
+    canvas: Canvas | None = None,
     repo_id: str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Any:
     """Write arm demonstrations as a LeRobot dataset (through the project's LeRobot writer).
 
     Features: ``observation.state`` = joints ``(n,)`` (named after the arm's joints),
-    ``observation.environment_state`` = pen ``(u, v, w)`` on the canvas (:data:`ENV_STATE_NAMES`),
+    ``observation.environment_state`` = the tool tip in the base frame and the pen ``(u, v)``
+    on the canvas (:data:`ENV_STATE_NAMES`; what
+    :class:`~torch_eioc.sim.handwriting_env.HandwritingEnv` observes),
     ``action`` = joint-position commands ``(n,)``, and the per-episode labels ``style`` and
     ``writer`` (int64, repeated on every frame; policies ignore them). The task string is
     :func:`task_description`.
@@ -691,6 +710,7 @@ def save_handwriting_dataset(
         demos: The recorded demonstrations.
         arm: The arm that wrote them (joint names, robot type).
         root: New folder of the dataset (must not exist).
+        canvas: The canvas of ``demos.pen`` (:class:`Canvas` defaults if ``None``).
         repo_id: Dataset id; ``"local/handwriting_<letter>"`` if ``None``.
         dtype: Stored dtype of the float features.
 
@@ -716,6 +736,6 @@ def save_handwriting_dataset(
         task=task_description(letters.letter),
         last_action="repeat",
         dtype=dtype,
-        frame_features={ENV_STATE_KEY: demos.pen},
+        frame_features={ENV_STATE_KEY: environment_state(demos.pen, canvas)},
         frame_names={ENV_STATE_KEY: ENV_STATE_NAMES},
     )

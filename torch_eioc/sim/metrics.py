@@ -15,6 +15,7 @@ import math
 from statistics import NormalDist
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from torch_eioc._validation import check_finite, check_tensor
@@ -64,8 +65,8 @@ def dtw_distance(a: torch.Tensor, b: torch.Tensor, *, normalize: bool = True) ->
             f"a and b must have the same point dimension D, got {a.shape[-1]} and {b.shape[-1]}"
         )
     try:
-        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])  # type: ignore[no-untyped-call]
-    except RuntimeError as err:
+        batch = torch.Size(np.broadcast_shapes(tuple(a.shape[:-2]), tuple(b.shape[:-2])))
+    except ValueError as err:
         raise ValueError(
             f"the batch shapes of a {tuple(a.shape[:-2])} and b {tuple(b.shape[:-2])} "
             "do not broadcast"

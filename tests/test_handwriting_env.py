@@ -54,7 +54,7 @@ def test_replaying_a_demonstration_writes_its_letter(demo, index):
     env = HandwritingEnv(episode_steps=30, success_style=style)
     obs, _ = env.reset(seed=0, options={"q0": demo.joints[index, 0].numpy()})
     for t in range(30):
-        obs, reward, terminated, _, info = env.step(demo.actions[index, t].numpy())
+        _obs, reward, terminated, _, info = env.step(demo.actions[index, t].numpy())
         assert terminated == (t == 29)
     np.testing.assert_allclose(env.pen_path, demo.pen[index, :, :2].numpy(), atol=1e-9)
     assert info["letter_style"] == style and info["letter_legible"] and info["is_success"]
@@ -89,7 +89,7 @@ def test_randomised_push_is_seeded_paired_and_moves_the_pen():
     for seed in range(6):
         obs, info = env.reset(seed=seed)
         obs_none, info_none = none.reset(seed=seed)
-        again, info_again = env.reset(seed=seed)
+        _again, info_again = env.reset(seed=seed)
         np.testing.assert_array_equal(obs["agent_pos"], obs_none["agent_pos"])  # paired trials
         assert info_again["intervention"] == info["intervention"]
         assert info_none["intervention"]["magnitude"] == 0.0
@@ -141,7 +141,7 @@ def test_lerobot_env_config_builds_the_env():
     assert cfg.features["agent_pos"].shape == (7,)
     envs = make_env(cfg, n_envs=2)
     vec = next(iter(next(iter(envs.values())).values()))
-    obs, info = vec.reset(seed=[0, 1])
+    obs, _info = vec.reset(seed=[0, 1])
     assert obs["environment_state"].shape == (2, 5)
     inner = vec.envs[0].unwrapped
     assert isinstance(inner, HandwritingEnv) and inner.episode_steps == 12 and inner.dt == 0.05

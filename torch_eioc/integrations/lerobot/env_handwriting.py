@@ -1,4 +1,4 @@
-"""LeRobot environment config of the handwriting task (``--env.type=eioc_handwriting``).
+r"""LeRobot environment config of the handwriting task (``--env.type=eioc_handwriting``).
 
 The task is :class:`~torch_eioc.sim.handwriting_env.HandwritingEnv` (gymnasium id
 ``torch_eioc/Handwriting-v0``): write a letter on the canvas with the arm's pen, judged at the

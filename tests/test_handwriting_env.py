@@ -52,7 +52,7 @@ def test_observation_is_the_datasets_convention(demo):
 def test_replaying_a_demonstration_writes_its_letter(demo, index):
     style = demo.letters.style_names[int(demo.letters.style[index])]
     env = HandwritingEnv(episode_steps=30, success_style=style)
-    obs, _ = env.reset(seed=0, options={"q0": demo.joints[index, 0].numpy()})
+    env.reset(seed=0, options={"q0": demo.joints[index, 0].numpy()})
     for t in range(30):
         _obs, reward, terminated, _, info = env.step(demo.actions[index, t].numpy())
         assert terminated == (t == 29)

@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from torch_eioc import (
@@ -61,7 +62,8 @@ from torch_eioc.data.lerobot import load_demonstrations
 from torch_eioc.dynamics import LinearDynamics
 from torch_eioc.policy import EIOCPolicy
 from torch_eioc.sim import handwriting as hw
-from torch_eioc.sim.arm import Intervention, InterventionBatch, KinematicArm, apply_intervention
+from torch_eioc.sim.arm import KinematicArm
+from torch_eioc.sim.handwriting_env import HandwritingEnv
 from torch_eioc.sim.metrics import SuccessRate, dtw_distance, success_rate
 
 __all__ = [
@@ -428,6 +430,10 @@ class _Rollout:
     target: torch.Tensor  # (B, L, 2) commanded task-space targets
     belief: torch.Tensor  # (B, L, S)
     active: torch.Tensor  # (B, L) push active at the step
+    pushes: list[dict[str, Any]]  # the episode's push of every trial
+    legible: torch.Tensor  # (B,) bool, judged by the env
+    style: torch.Tensor  # (B,) long, nearest style, judged by the env
+    success: torch.Tensor  # (B,) bool, the env's is_success
 
 
 @dataclass
@@ -460,78 +466,81 @@ def _policy(
     )
 
 
-def _start_joints(
-    cfg: HandwritingRecipeConfig,
-    arm: KinematicArm,
-    canvas: hw.Canvas,
-    start: torch.Tensor,
-    n: int,
-    gen: torch.Generator,
-) -> torch.Tensor:
-    """Joints ``(n, 7)`` with the pen at ``start`` ``(2,)`` plus Gaussian jitter."""
-    uv = start + cfg.start_std * torch.randn(n, 2, generator=gen, dtype=F64)
-    return arm.ik(arm.q_home.expand(n, -1), canvas.to_world(uv), iters=400, tol=1e-8)
+def _env_kwargs(
+    cfg: HandwritingRecipeConfig, threshold: float, *, success_style: str | None, pushed: bool
+) -> dict[str, Any]:
+    """Arguments of :class:`HandwritingEnv` (and, by name, of the ``eioc_handwriting`` config)."""
+    return {
+        "arm": cfg.arm,
+        "letter": cfg.letters[0],
+        "success_style": success_style,
+        "legibility_threshold": threshold,
+        "episode_steps": cfg.episode_steps,
+        "pen_start_std": cfg.start_std,
+        "push_magnitude": cfg.push_magnitude if pushed else (0.0, 0.0),
+        "push_start": cfg.push_start,
+        "push_duration": cfg.push_duration,
+        "push_direction": (1.0, 0.0),
+        "push_angle": cfg.push_angle,
+        "dt": 1.0 / cfg.fps,
+        "tool_offset": (0.0, 0.0, 0.1),
+        "render_mode": None,
+    }
 
 
 def _rollout(
     cfg: HandwritingRecipeConfig,
-    arm: KinematicArm,
-    canvas: hw.Canvas,
     policy: EIOCPolicy,
-    q0: torch.Tensor,
-    pushes: InterventionBatch,
+    env_kwargs: dict[str, Any],
+    seeds: Sequence[int],
 ) -> _Rollout:
-    """Run the EIOC policy on the arm: pen features -> belief + eq. (6) -> DLS joint targets."""
-    n = q0.shape[0]
+    """Run the EIOC policy in one :class:`HandwritingEnv` per seed, batched across them.
+
+    Every step: pen ``(u, v)`` by forward kinematics of the observed joints and the phase
+    ``t / T`` -> mode belief (eq. 13) and the pen velocity of eq. (6) -> the task-space target
+    ``x + dt·u`` -> joint targets by DLS IK (the action the env executes).
+    """
+    envs = [HandwritingEnv(**env_kwargs) for _ in seeds]
+    arm, canvas = envs[0].arm, envs[0].canvas
     dt = 1.0 / cfg.fps
+    joints, pushes = [], []
+    for env, seed in zip(envs, seeds, strict=True):
+        obs, info = env.reset(seed=int(seed))
+        joints.append(obs["agent_pos"])
+        pushes.append(info["intervention"])
+    q = torch.as_tensor(np.stack(joints), dtype=F64)  # (B, n)
+    n = q.shape[0]
     policy.reset(n)
-    q, setpoint = q0, q0
     pens, targets, beliefs, actives = [_pen(arm, canvas, q)], [], [], []
+    infos: list[dict[str, Any]] = []
     for t in range(cfg.episode_steps):
         x = pens[-1]
         phase = torch.full((n, 1), min(t / cfg.horizon, 1.0), dtype=F64)
-        u = policy.select_action(torch.cat([x, phase], -1))  # (n, 2) pen velocity
+        u = policy.select_action(torch.cat([x, phase], -1))  # (B, 2) pen velocity
         target = x + dt * u
-        command = arm.ik(q, canvas.to_world(target), iters=5, tol=1e-8)  # DLS to joint targets
-        q_servo = arm.step(setpoint, command)
-        res = apply_intervention(arm, pushes, t, q, setpoint, q_servo)
-        q, setpoint = res.q, res.setpoint
+        command = arm.ik(q, canvas.to_world(target), iters=5, tol=1e-8)  # (B, n) DLS
+        joints, infos, active = [], [], []
+        for env, action in zip(envs, command.numpy(), strict=True):
+            obs, _, _, _, info = env.step(action)
+            joints.append(obs["agent_pos"])
+            infos.append(info)
+            active.append(info["intervention_active"])
+        q = torch.as_tensor(np.stack(joints), dtype=F64)
         pens.append(_pen(arm, canvas, q))
         targets.append(target)
         beliefs.append(policy.belief)
-        actives.append(res.active)
+        actives.append(torch.tensor(active))
+    styles = list(envs[0].style_names)
     return _Rollout(
         torch.stack(pens, 1),
         torch.stack(targets, 1),
         torch.stack(beliefs, 1),
         torch.stack(actives, 1),
+        pushes,
+        torch.tensor([bool(i["letter_legible"]) for i in infos]),
+        torch.tensor([styles.index(i["letter_style"]) for i in infos]),
+        torch.tensor([bool(i["is_success"]) for i in infos]),
     )
-
-
-def _pushes(
-    cfg: HandwritingRecipeConfig, canvas: hw.Canvas, n: int, gen: torch.Generator, *, enabled: bool
-) -> tuple[InterventionBatch, list[Intervention]]:
-    """``n`` randomised pushes towards style B (``+u`` on the canvas, jittered)."""
-    origin, rot = canvas.frame()
-    items: list[Intervention] = []
-    lo, hi = cfg.push_magnitude
-    for _ in range(n):
-        angle = math.radians(cfg.push_angle) * (
-            2 * float(torch.rand((), generator=gen, dtype=F64)) - 1
-        )
-        magnitude = lo + (hi - lo) * float(torch.rand((), generator=gen, dtype=F64))
-        start = int(torch.randint(cfg.push_start[0], cfg.push_start[1] + 1, (), generator=gen))
-        direction = math.cos(angle) * rot[:, 0] + math.sin(angle) * rot[:, 1]
-        items.append(
-            Intervention(
-                direction=tuple(float(v) for v in direction),
-                magnitude=magnitude if enabled else 0.0,
-                start_step=start,
-                duration=cfg.push_duration,
-                kind="displacement",
-            )
-        )
-    return InterventionBatch.stack(items, dtype=F64), items
 
 
 # ---------------------------------------------------------------------------- experiments
@@ -548,32 +557,24 @@ def _task(cfg: HandwritingRecipeConfig, data: _LetterData, ensemble: Any, report
 
 
 def _reproduction(
-    cfg: HandwritingRecipeConfig,
-    arm: KinematicArm,
-    canvas: hw.Canvas,
-    task: _Task,
-    data: _LetterData,
-    check: hw.LegibilityCheck,
+    cfg: HandwritingRecipeConfig, task: _Task, data: _LetterData, threshold: float
 ) -> tuple[list[ReproductionRow], dict[int, _Rollout]]:
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
     rows, rollouts = [], {}
     names = hw.LETTERS[data.letter]
+    seeds = range(cfg.seed + 10_000, cfg.seed + 10_000 + cfg.n_repro)
     for s, name in enumerate(names):
-        start = hw.letter_template(data.letter, name, 2)[0]
-        q0 = _start_joints(cfg, arm, canvas, start, cfg.n_repro, gen)
-        none, _ = _pushes(cfg, canvas, cfg.n_repro, gen, enabled=False)
-        roll = _rollout(cfg, arm, canvas, _policy(cfg, task, "belief", "sticky", s), q0, none)
-        verdict = check.classify(roll.pen)
+        kwargs = _env_kwargs(cfg, threshold, success_style=name, pushed=False)
+        roll = _rollout(cfg, _policy(cfg, task, "belief", "sticky", s), kwargs, seeds)
         dtw = dtw_distance(roll.pen, task.mean_paths[s])
         held = data.held_pen[data.held_style == s]
-        err = (roll.pen[:, 1:] - roll.target).norm(dim=-1)  # (n, L) commanded vs reached
+        err = (roll.pen[:, 1:] - roll.target).norm(dim=-1)  # (B, L) commanded vs reached
         rows.append(
             ReproductionRow(
                 name,
                 cfg.n_repro,
                 float(dtw.mean()),
                 float(dtw_distance(held, task.mean_paths[s]).mean()),
-                success_rate(verdict.legible & (verdict.style == s)),
+                success_rate(roll.success),
                 float(err.mean()),
                 float(err.max()),
             )
@@ -590,44 +591,40 @@ _EIOC_CONDITIONS = (
 
 
 def _adaptation(
-    cfg: HandwritingRecipeConfig,
-    arm: KinematicArm,
-    canvas: hw.Canvas,
-    task: _Task,
-    data: _LetterData,
-    check: hw.LegibilityCheck,
-) -> tuple[list[AdaptationRow], dict[str, tuple[_Rollout, list[Intervention]]]]:
+    cfg: HandwritingRecipeConfig, task: _Task, threshold: float
+) -> tuple[list[AdaptationRow], dict[str, _Rollout]]:
     """Style A start, push towards B; the same trials (same seeds) with and without the push."""
-    gen = torch.Generator().manual_seed(cfg.seed + 2)
-    names = hw.LETTERS[data.letter]
-    start = hw.letter_template(data.letter, names[0], 2)[0]
-    q0 = _start_joints(cfg, arm, canvas, start, cfg.n_trials, gen)
-    state = gen.get_state()
-    pushes, items = _pushes(cfg, canvas, cfg.n_trials, gen, enabled=True)
-    gen.set_state(state)
-    none, _ = _pushes(cfg, canvas, cfg.n_trials, gen, enabled=False)
+    names = hw.LETTERS[cfg.letters[0]]
+    seeds = range(cfg.seed, cfg.seed + cfg.n_trials)
     rows, logs = [], {}
     for name, controller, transition in _EIOC_CONDITIONS:
         t0 = time.perf_counter()
         pushed = _rollout(
-            cfg, arm, canvas, _policy(cfg, task, controller, transition, 0), q0, pushes
+            cfg,
+            _policy(cfg, task, controller, transition, 0),
+            _env_kwargs(cfg, threshold, success_style=names[1], pushed=True),
+            seeds,
         )
-        alone = _rollout(cfg, arm, canvas, _policy(cfg, task, controller, transition, 0), q0, none)
-        vp, va = check.classify(pushed.pen), check.classify(alone.pen)
+        alone = _rollout(
+            cfg,
+            _policy(cfg, task, controller, transition, 0),
+            _env_kwargs(cfg, threshold, success_style=names[0], pushed=False),
+            seeds,
+        )
         rows.append(
             AdaptationRow(
                 name,
-                success_rate(vp.legible & (vp.style == 1)),
-                success_rate(va.legible & (va.style == 0)),
-                success_rate(vp.legible),
+                success_rate(pushed.success),
+                success_rate(alone.success),
+                success_rate(pushed.legible),
                 "env loop",
                 time.perf_counter() - t0,
-                f"stickiness {cfg.stickiness}"
+                f"stickiness {cfg.stickiness}, prior {cfg.prior_a} on A"
                 if transition == "sticky" and controller == "belief"
                 else "",
             )
         )
-        logs[name] = (pushed, items)
+        logs[name] = pushed
     return rows, logs
 
 
@@ -683,14 +680,14 @@ def main(cfg: HandwritingRecipeConfig) -> HandwritingReport:
     report.threshold = check.threshold
 
     t0 = time.perf_counter()
-    report.reproduction, repro = _reproduction(cfg, arm, canvas, task, main_data, check)
+    report.reproduction, repro = _reproduction(cfg, task, main_data, check.threshold)
     report.timings["reproduction"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    report.adaptation, logs = _adaptation(cfg, arm, canvas, task, main_data, check)
+    report.adaptation, logs = _adaptation(cfg, task, check.threshold)
     report.timings["adaptation"] = time.perf_counter() - t0
     for peer in cfg.peers:
         t0 = time.perf_counter()
-        report.adaptation.append(_peer(cfg, peer, main_data, out))
+        report.adaptation.append(_peer(cfg, peer, main_data, check.threshold, out))
         report.timings[peer] = time.perf_counter() - t0
 
     report.files += _plots(cfg, task, main_data, data, fits, logs, repro, out)
@@ -701,7 +698,9 @@ def main(cfg: HandwritingRecipeConfig) -> HandwritingReport:
 
 
 # ---------------------------------------------------------------------------- LeRobot peers
-def _peer(cfg: HandwritingRecipeConfig, peer: str, data: _LetterData, out: Path) -> AdaptationRow:
+def _peer(
+    cfg: HandwritingRecipeConfig, peer: str, data: _LetterData, threshold: float, out: Path
+) -> AdaptationRow:
     raise NotImplementedError(peer)
 
 
@@ -805,7 +804,7 @@ def _plots(
     main_data: _LetterData,
     data: list[_LetterData],
     fits: dict[str, Any],
-    logs: dict[str, tuple[_Rollout, list[Intervention]]],
+    logs: dict[str, _Rollout],
     repro: dict[int, _Rollout],
     out: Path,
 ) -> list[str]:
@@ -822,7 +821,7 @@ def _plots(
         labels = fits[d.letter][1].mode_membership.long().argmax(1)
         for path, lab in zip(d.pen, labels, strict=True):
             ax.plot(mm * path[:, 0], mm * path[:, 1], color=f"C{int(lab)}", lw=0.5, alpha=0.6)
-        for s, name in enumerate(hw.LETTERS[d.letter]):
+        for name in hw.LETTERS[d.letter]:
             t = hw.letter_template(d.letter, name)
             ax.annotate("", xy=(mm * t[6, 0], mm * t[6, 1]), xytext=(mm * t[0, 0], mm * t[0, 1]),
                         arrowprops={"arrowstyle": "->", "color": "k"})  # fmt: skip
@@ -838,10 +837,10 @@ def _plots(
     rows = [n for n in logs if not n.startswith("uniform")]
     fig, axes = plt.subplots(len(rows), 4, figsize=(13, 3.5 * len(rows)), squeeze=False)
     for r, name in enumerate(rows):
-        roll, items = logs[name]
+        roll = logs[name]
         i = 0
-        push = items[i]
-        start, end = push.start_step, push.start_step + push.duration
+        push = roll.pushes[i]
+        start, end = push["start_step"], push["start_step"] + push["duration"]
         steps = [
             max(start - 1, 0),
             (start + end) // 2,
@@ -876,13 +875,12 @@ def _plots(
     # 3. belief in style B over time
     fig, ax = plt.subplots(figsize=(7, 3.5))
     mode_b = int(task.style_mode[1])
-    for c, (name, (roll, items)) in enumerate(logs.items()):
+    for c, (name, roll) in enumerate(logs.items()):
         pb = roll.belief[..., mode_b]  # (B, L)
         steps = torch.arange(1, pb.shape[1] + 1)
         ax.plot(steps, pb.mean(0), color=f"C{c}", lw=2, label=name)
         for i in range(min(5, pb.shape[0])):
             ax.plot(steps, pb[i], color=f"C{c}", lw=0.5, alpha=0.4)
-    push = next(iter(logs.values()))[1][0]
     ax.axvspan(cfg.push_start[0], cfg.push_start[1] + cfg.push_duration, color="crimson", alpha=0.1,
                label="push windows")  # fmt: skip
     ax.set_xlabel("step")
@@ -892,7 +890,6 @@ def _plots(
     ax.set_title("mode belief under the push (thin: single trials, thick: mean)", fontsize=9)
     fig.tight_layout()
     files.append(_save(fig, out / "belief.png"))
-    del push
 
     # 4. reproduction of each style
     fig, axes = plt.subplots(1, len(repro), figsize=(3.6 * len(repro), 3.8), squeeze=False)

@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from torch_eioc import (
     Demonstrations,
@@ -60,6 +61,7 @@ from torch_eioc import (
 )
 from torch_eioc.data.lerobot import load_demonstrations
 from torch_eioc.dynamics import LinearDynamics
+from torch_eioc.features import ArmTaskFeatures, PhaseEstimator, TaskToJointAction
 from torch_eioc.policy import EIOCPolicy
 from torch_eioc.sim import handwriting as hw
 from torch_eioc.sim.arm import KinematicArm
@@ -111,6 +113,8 @@ class HandwritingRecipeConfig:
         em_iters: EM iterations.
         reg: Covariance ridge.
         noise_scale: ``σ²`` of the passive noise of the pen integrator.
+        ik_iters: DLS steps per action of the EIOC policy's action map.
+        ik_damping: DLS damping (m) of the action map.
         size_stress: Writer log-scale std of the style-discovery stress case (0: skip it).
         peers: LeRobot peers trained with ``lerobot-train``: ``"act"`` and/or ``"diffusion"``.
         act_steps: Training steps of ACT.
@@ -146,6 +150,8 @@ class HandwritingRecipeConfig:
     em_iters: int = 3
     reg: float = 1e-6
     noise_scale: float = 1.0
+    ik_iters: int = 2
+    ik_damping: float = 0.01
     size_stress: float = 0.3
     peers: tuple[str, ...] = ("act", "diffusion")
     act_steps: int = 2000
@@ -200,16 +206,17 @@ def quick_config(**overrides: Any) -> HandwritingRecipeConfig:
     base = HandwritingRecipeConfig(
         out_dir="results/handwriting-quick",
         letters=("D",),
-        n_writers=10,
-        held_out_writers=4,
-        horizon=40,
-        episode_steps=52,
-        n_repro=3,
-        n_trials=6,
+        n_writers=6,
+        held_out_writers=3,
+        horizon=30,
+        episode_steps=36,
+        n_repro=2,
+        n_trials=4,
         push_start=(3, 5),
         push_duration=5,
         push_magnitude=(0.02, 0.03),
         state_trees=2,
+        min_leaf=10,
         em_iters=1,
         size_stress=0.0,
         peers=(),
@@ -324,11 +331,6 @@ def _arm(cfg: HandwritingRecipeConfig) -> KinematicArm:
     return KinematicArm.from_asset(cfg.arm, dtype=F64, dt=1.0 / cfg.fps, tool_offset=(0, 0, 0.1))
 
 
-def _pen(arm: KinematicArm, canvas: hw.Canvas, joints: torch.Tensor) -> torch.Tensor:
-    """Pen canvas coordinates ``(..., 2)`` of joints ``(..., n)`` (forward kinematics)."""
-    return canvas.to_canvas(arm.fk(joints))[..., :2]
-
-
 def _letters(
     cfg: HandwritingRecipeConfig, letter: str, writers: int, gen: torch.Generator, **kw: Any
 ) -> hw.LetterDemos:
@@ -362,7 +364,8 @@ def _data(
         root = root_dir / f"handwriting_{letter}"
         hw.save_handwriting_dataset(train, arm, root, repo_id=repo_id)
         back = load_demonstrations(repo_id, root=root, extra_keys=("style",), dtype=F64)
-        pen = _pen(arm, canvas, back.states)  # the learner sees FK of the stored joints
+        with torch.no_grad():  # the learner sees the pen by FK of the stored joints
+            pen = _features(arm, canvas, None)(back.states)
         result.append(
             _LetterData(
                 letter,
@@ -427,7 +430,8 @@ def _discovery_row(
 @dataclass
 class _Rollout:
     pen: torch.Tensor  # (B, L+1, 2) canvas
-    target: torch.Tensor  # (B, L, 2) commanded task-space targets
+    error: torch.Tensor  # (B, L) distance (m) of the reached tool tip to the commanded target
+    phase: torch.Tensor  # (B, L) the policy's phase feature
     belief: torch.Tensor  # (B, L, S)
     active: torch.Tensor  # (B, L) push active at the step
     pushes: list[dict[str, Any]]  # the episode's push of every trial
@@ -440,6 +444,8 @@ class _Rollout:
 class _Task:
     """The learned task: ensemble, dynamics, mode -> style map and reference paths."""
 
+    arm: KinematicArm
+    canvas: hw.Canvas
     ensemble: Any
     dynamics: Any  # phase-augmented
     mode_style: torch.Tensor  # (S,) style of every learned mode
@@ -447,9 +453,38 @@ class _Task:
     mean_paths: torch.Tensor  # (S, T+1, 2) mean demonstration of every style
 
 
+class _Recorder(nn.Module):
+    """The action map, keeping the last task features and tool target (for the metrics)."""
+
+    def __init__(self, inner: TaskToJointAction) -> None:
+        super().__init__()
+        self.inner = inner
+        self.features: torch.Tensor | None = None
+        self.target: torch.Tensor | None = None
+
+    def forward(
+        self, obs: torch.Tensor, features: torch.Tensor, control: torch.Tensor
+    ) -> torch.Tensor:
+        self.features = features.detach()
+        self.target = self.inner.tool_target(obs, features, control).detach()
+        return self.inner(obs, features, control)
+
+
+def _features(arm: KinematicArm, canvas: hw.Canvas, paths: torch.Tensor | None) -> ArmTaskFeatures:
+    """Joints -> pen ``(u, v)`` on the canvas (FK), plus the progress phase along ``paths``."""
+    origin, rot = canvas.frame()
+    phase = None if paths is None else PhaseEstimator(paths)
+    return ArmTaskFeatures(arm, origin=origin, rotation=rot, dims=(0, 1), phase=phase)
+
+
 def _policy(
-    cfg: HandwritingRecipeConfig, task: _Task, controller: str, transition: str, start_style: int
+    cfg: HandwritingRecipeConfig,
+    task: _Task,
+    controller: str,
+    transition: str,
+    start_style: int,
 ) -> EIOCPolicy:
+    """EIOC policy on joints: ArmTaskFeatures -> belief + eq. (6) -> TaskToJointAction."""
     n_modes = task.ensemble.n_modes
     mode_a = int(task.style_mode[start_style])
     prior = torch.full((n_modes,), (1 - cfg.prior_a) / max(n_modes - 1, 1), dtype=F64)
@@ -457,12 +492,16 @@ def _policy(
     belief = ModeBeliefFilter(
         n_modes, transition=transition, stickiness=cfg.stickiness, prior=prior, learnable=False
     )
+    features = _features(task.arm, task.canvas, task.mean_paths)
+    action = TaskToJointAction(features, hold=0.0, ik_iters=cfg.ik_iters, damping=cfg.ik_damping)
     return EIOCPolicy(
         task.ensemble,
         task.dynamics,
         belief_filter=belief,
         controller=controller,
         mode=mode_a if controller == "fixed" else None,
+        feature_map=features,
+        action_map=_Recorder(action),
     )
 
 
@@ -488,6 +527,18 @@ def _env_kwargs(
     }
 
 
+_ENV_POOL: dict[str, list[HandwritingEnv]] = {}
+
+
+def _envs(env_kwargs: dict[str, Any], n: int) -> list[HandwritingEnv]:
+    """``n`` environments with these arguments, built once and reused (``reset`` re-seeds)."""
+    key = json.dumps(env_kwargs, sort_keys=True, default=str)
+    pool = _ENV_POOL.setdefault(key, [])
+    while len(pool) < n:
+        pool.append(HandwritingEnv(**env_kwargs))
+    return pool[:n]
+
+
 def _rollout(
     cfg: HandwritingRecipeConfig,
     policy: EIOCPolicy,
@@ -496,44 +547,43 @@ def _rollout(
 ) -> _Rollout:
     """Run the EIOC policy in one :class:`HandwritingEnv` per seed, batched across them.
 
-    Every step: pen ``(u, v)`` by forward kinematics of the observed joints and the phase
-    ``t / T`` -> mode belief (eq. 13) and the pen velocity of eq. (6) -> the task-space target
-    ``x + dt·u`` -> joint targets by DLS IK (the action the env executes).
+    The policy reads the joints (``agent_pos``) and returns joint targets (the env's action):
+    features by FK + progress phase, mode belief (eq. 13), pen velocity of eq. (6), DLS IK.
     """
-    envs = [HandwritingEnv(**env_kwargs) for _ in seeds]
-    arm, canvas = envs[0].arm, envs[0].canvas
-    dt = 1.0 / cfg.fps
+    envs = _envs(env_kwargs, len(seeds))
+    recorder = policy.action_map
+    assert isinstance(recorder, _Recorder)
+    arm = recorder.inner.features.arm
     joints, pushes = [], []
     for env, seed in zip(envs, seeds, strict=True):
         obs, info = env.reset(seed=int(seed))
         joints.append(obs["agent_pos"])
         pushes.append(info["intervention"])
     q = torch.as_tensor(np.stack(joints), dtype=F64)  # (B, n)
-    n = q.shape[0]
-    policy.reset(n)
-    pens, targets, beliefs, actives = [_pen(arm, canvas, q)], [], [], []
+    policy.reset(q.shape[0])
+    pens = [torch.as_tensor(np.stack([e.pen_path[-1] for e in envs]))]
+    targets, errors, phases, beliefs, actives = [], [], [], [], []
     infos: list[dict[str, Any]] = []
-    for t in range(cfg.episode_steps):
-        x = pens[-1]
-        phase = torch.full((n, 1), min(t / cfg.horizon, 1.0), dtype=F64)
-        u = policy.select_action(torch.cat([x, phase], -1))  # (B, 2) pen velocity
-        target = x + dt * u
-        command = arm.ik(q, canvas.to_world(target), iters=5, tol=1e-8)  # (B, n) DLS
-        joints, infos, active = [], [], []
+    for _ in range(cfg.episode_steps):
+        command = policy.select_action(q)  # (B, n) joint targets
+        assert recorder.target is not None and recorder.features is not None
+        joints, infos = [], []
         for env, action in zip(envs, command.numpy(), strict=True):
             obs, _, _, _, info = env.step(action)
             joints.append(obs["agent_pos"])
             infos.append(info)
-            active.append(info["intervention_active"])
         q = torch.as_tensor(np.stack(joints), dtype=F64)
-        pens.append(_pen(arm, canvas, q))
-        targets.append(target)
+        pens.append(torch.as_tensor(np.stack([e.pen_path[-1] for e in envs])))
+        targets.append(recorder.target)
+        errors.append((arm.fk(q) - recorder.target).norm(dim=-1))
+        phases.append(recorder.features[:, -1])
         beliefs.append(policy.belief)
-        actives.append(torch.tensor(active))
+        actives.append(torch.tensor([bool(i["intervention_active"]) for i in infos]))
     styles = list(envs[0].style_names)
     return _Rollout(
         torch.stack(pens, 1),
-        torch.stack(targets, 1),
+        torch.stack(errors, 1),
+        torch.stack(phases, 1),
         torch.stack(beliefs, 1),
         torch.stack(actives, 1),
         pushes,
@@ -553,7 +603,7 @@ def _task(cfg: HandwritingRecipeConfig, data: _LetterData, ensemble: Any, report
     style_mode = counts.argmax(1)
     mode_style = counts.argmax(0)
     means = torch.stack([data.pen[data.style == s].mean(0) for s in range(n_styles)])
-    return _Task(ensemble, report.dynamics, mode_style, style_mode, means)
+    return _Task(_arm(cfg), hw.Canvas(), ensemble, report.dynamics, mode_style, style_mode, means)
 
 
 def _reproduction(
@@ -567,7 +617,7 @@ def _reproduction(
         roll = _rollout(cfg, _policy(cfg, task, "belief", "sticky", s), kwargs, seeds)
         dtw = dtw_distance(roll.pen, task.mean_paths[s])
         held = data.held_pen[data.held_style == s]
-        err = (roll.pen[:, 1:] - roll.target).norm(dim=-1)  # (B, L) commanded vs reached
+        err = roll.error  # (B, L) commanded vs reached, no push here
         rows.append(
             ReproductionRow(
                 name,
@@ -690,6 +740,7 @@ def main(cfg: HandwritingRecipeConfig) -> HandwritingReport:
         report.adaptation.append(_peer(cfg, peer, main_data, check.threshold, out))
         report.timings[peer] = time.perf_counter() - t0
 
+    _ENV_POOL.clear()
     report.files += _plots(cfg, task, main_data, data, fits, logs, repro, out)
     (out / "table.md").write_text(render_table(report))
     (out / "metrics.json").write_text(json.dumps(_jsonable(report), indent=2))

@@ -11,9 +11,9 @@ Pipeline (everything seeded by ``cfg.seed``):
    held-out demonstrations from :func:`~torch_eioc.sim.handwriting.letter_demonstrations`,
    written by the simulated arm (:func:`~torch_eioc.sim.handwriting.record_on_arm`: IK to the
    pen path, joint servo) and saved as LeRobot datasets (``observation.state`` = joints,
-   ``observation.environment_state`` = pen ``(u, v, w)`` on the canvas, ``action`` = joint
-   targets) under ``out_dir/datasets``. Everything below trains from those datasets, read back
-   from disk.
+   ``observation.environment_state`` = tool tip and pen ``(u, v)`` on the canvas, ``action`` =
+   joint targets) under ``out_dir/work/datasets``. Everything below trains from those datasets,
+   read back from disk.
 2. **Style discovery.** Algorithm 2 with ``S`` modes on the pen's canvas coordinates (computed
    from the recorded joints by forward kinematics) plus the phase; the adjusted Rand index of
    the learner's trajectory modes against the generator's style labels, with k-means on the
@@ -40,7 +40,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -86,8 +89,9 @@ class HandwritingRecipeConfig:
     """Settings of the handwriting recipe (defaults: the full run).
 
     Attributes:
-        out_dir: Directory of the datasets, figures, ``table.md`` and ``metrics.json``
-            (relative paths are taken from the current directory).
+        out_dir: Directory of the figures, ``table.md`` and ``metrics.json`` (relative paths
+            are taken from the current directory); the LeRobot datasets and the peers'
+            checkpoints and logs go to its ``work/`` folder (not versioned).
         arm: Shipped arm, ``"iiwa7"`` or ``"panda"``.
         letters: Letters written and used for style discovery; the first is the adaptation
             task (its styles 0 and 1 are A and B).
@@ -154,7 +158,7 @@ class HandwritingRecipeConfig:
     ik_damping: float = 0.01
     size_stress: float = 0.3
     peers: tuple[str, ...] = ("act", "diffusion")
-    act_steps: int = 2000
+    act_steps: int = 1000
     diffusion_steps: int = 300
     peer_batch: int = 32
     peer_eval_batch: int = 10
@@ -350,7 +354,7 @@ def _data(
 ) -> list[_LetterData]:
     """Write every letter's training set as a LeRobot dataset and read it back."""
     gen = torch.Generator().manual_seed(cfg.seed)
-    root_dir = out / "datasets"
+    root_dir = out / "work" / "datasets"
     if root_dir.exists():
         shutil.rmtree(root_dir)
     root_dir.mkdir(parents=True)
@@ -749,10 +753,144 @@ def main(cfg: HandwritingRecipeConfig) -> HandwritingReport:
 
 
 # ---------------------------------------------------------------------------- LeRobot peers
+_PEER_FLAGS: dict[str, list[str]] = {
+    # ACT and Diffusion at the sizes that train on two CPU cores in minutes (shared/notes/peers.md)
+    "act": [
+        "--policy.type=act",
+        "--policy.chunk_size=10",
+        "--policy.n_action_steps=10",
+        "--policy.dim_model=64",
+        "--policy.dim_feedforward=256",
+        "--policy.n_heads=4",
+        "--policy.n_encoder_layers=2",
+        "--policy.n_vae_encoder_layers=2",
+        "--policy.optimizer_lr=1e-3",
+    ],
+    "diffusion": [
+        "--policy.type=diffusion",
+        "--policy.horizon=16",
+        "--policy.n_action_steps=8",
+        "--policy.n_obs_steps=2",
+        "--policy.down_dims=[64,128]",
+        "--policy.num_inference_steps=10",
+        "--policy.scheduler_warmup_steps=20",
+    ],
+}
+_PEER_NAMES = {"act": "LeRobot ACT", "diffusion": "LeRobot Diffusion"}
+
+
+def _cli(name: str) -> str:
+    path = Path(sys.executable).parent / name
+    found = str(path) if path.exists() else shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f"{name} is not installed next to {sys.executable}")
+    return found
+
+
+def _run_cli(args: list[str], log: Path) -> None:
+    """Run a LeRobot command line offline on CPU, with this checkout on the import path."""
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "OMP_NUM_THREADS": "1",
+        "WANDB_MODE": "disabled",
+        "PYTHONPATH": os.pathsep.join([str(_REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    with log.open("w") as fh:
+        proc = subprocess.run(args, env=env, stdout=fh, stderr=subprocess.STDOUT, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{args[0]} failed (exit {proc.returncode}); see {log}")
+
+
+def _eval_flags(
+    cfg: HandwritingRecipeConfig, threshold: float, *, success: str, pushed: bool
+) -> list[str]:
+    kw = _env_kwargs(cfg, threshold, success_style=success, pushed=pushed)
+    lo, hi = kw["push_magnitude"]
+    return [
+        "--env.type=eioc_handwriting",
+        f"--env.arm={cfg.arm}",
+        f"--env.fps={cfg.fps}",
+        f"--env.episode_length={cfg.episode_steps}",
+        f"--env.letter={kw['letter']}",
+        f"--env.success_style={success}",
+        f"--env.legibility_threshold={threshold!r}",
+        f"--env.pen_start_std={cfg.start_std!r}",
+        f"--env.push_magnitude=[{lo!r},{hi!r}]",
+        f"--env.push_start=[{cfg.push_start[0]},{cfg.push_start[1]}]",
+        f"--env.push_duration={cfg.push_duration}",
+        f"--env.push_angle={cfg.push_angle!r}",
+        "--env.discover_packages_path=torch_eioc.integrations.lerobot",
+    ]
+
+
 def _peer(
     cfg: HandwritingRecipeConfig, peer: str, data: _LetterData, threshold: float, out: Path
 ) -> AdaptationRow:
-    raise NotImplementedError(peer)
+    """Train a LeRobot policy with ``lerobot-train`` and run the trials with ``lerobot-eval``."""
+    t0 = time.perf_counter()
+    work = out / "work" / "peers" / peer
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    _run_cli(
+        [
+            _cli("lerobot-train"),
+            *_PEER_FLAGS[peer],
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            f"--dataset.repo_id={data.repo_id}",
+            f"--dataset.root={data.root}",
+            f"--output_dir={work / 'train'}",
+            f"--steps={steps}",
+            f"--batch_size={cfg.peer_batch}",
+            f"--save_freq={steps}",
+            f"--log_freq={max(steps // 10, 1)}",
+            "--num_workers=0",
+            f"--seed={cfg.seed}",
+            "--wandb.enable=false",
+        ],
+        work / "train.log",
+    )
+    model = work / "train" / "checkpoints" / "last" / "pretrained_model"
+    names = hw.LETTERS[data.letter]
+    flags = {}
+    for key, success, pushed in (("pushed", names[1], True), ("alone", names[0], False)):
+        _run_cli(
+            [
+                _cli("lerobot-eval"),
+                f"--policy.path={model}",
+                "--policy.device=cpu",
+                *_eval_flags(cfg, threshold, success=success, pushed=pushed),
+                f"--eval.n_episodes={cfg.n_trials}",
+                f"--eval.batch_size={min(cfg.peer_eval_batch, cfg.n_trials)}",
+                "--eval.use_async_envs=false",
+                f"--seed={cfg.seed}",
+                f"--output_dir={work / key}",
+            ],
+            work / f"eval_{key}.log",
+        )
+        flags[key] = _episode_successes(work / key / "eval_info.json", cfg.n_trials)
+    size = " ".join(f.removeprefix("--policy.") for f in _PEER_FLAGS[peer][1:])
+    return AdaptationRow(
+        _PEER_NAMES[peer],
+        success_rate(flags["pushed"]),
+        success_rate(flags["alone"]),
+        None,
+        "lerobot-train + lerobot-eval",
+        time.perf_counter() - t0,
+        f"{steps} steps, batch {cfg.peer_batch}, {size}",
+    )
+
+
+def _episode_successes(path: Path, n: int) -> torch.Tensor:
+    """Per-episode successes ``(n,)`` (episode order = seed order) from ``eval_info.json``."""
+    info = json.loads(path.read_text())
+    successes = [bool(v) for task in info["per_task"] for v in task["metrics"]["successes"]]
+    if len(successes) != n:
+        raise RuntimeError(f"{path} holds {len(successes)} episodes, expected {n}")
+    return torch.tensor(successes)
 
 
 # ---------------------------------------------------------------------------- output

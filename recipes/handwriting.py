@@ -471,7 +471,8 @@ class _Recorder(nn.Module):
     ) -> torch.Tensor:
         self.features = features.detach()
         self.target = self.inner.tool_target(obs, features, control).detach()
-        return self.inner(obs, features, control)
+        action: torch.Tensor = self.inner(obs, features, control)
+        return action
 
 
 def _features(arm: KinematicArm, canvas: hw.Canvas, paths: torch.Tensor | None) -> ArmTaskFeatures:
@@ -897,7 +898,8 @@ def _episode_successes(path: Path, n: int) -> torch.Tensor:
 def _rate(rate: SuccessRate | None) -> str:
     if rate is None:
         return "—"
-    return f"{100 * rate.rate:.0f}% [{100 * rate.low:.0f}, {100 * rate.high:.0f}] ({rate.successes}/{rate.trials})"
+    ci = f"[{100 * rate.low:.0f}, {100 * rate.high:.0f}]"
+    return f"{100 * rate.rate:.0f}% {ci} ({rate.successes}/{rate.trials})"
 
 
 def render_table(report: HandwritingReport) -> str:
@@ -932,15 +934,17 @@ def render_table(report: HandwritingReport) -> str:
         "tracking error mean / max (mm) |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for r in report.reproduction:
+    for rp in report.reproduction:
         lines.append(
-            f"| {r.style} | {1e3 * r.dtw_mean:.2f} | {1e3 * r.dtw_demos:.2f} | {_rate(r.correct)} | "
-            f"{1e3 * r.tracking_mean:.4f} / {1e3 * r.tracking_max:.4f} |"
+            f"| {rp.style} | {1e3 * rp.dtw_mean:.2f} | {1e3 * rp.dtw_demos:.2f} | "
+            f"{_rate(rp.correct)} | "
+            f"{1e3 * rp.tracking_mean:.4f} / {1e3 * rp.tracking_max:.4f} |"
         )
     lo, hi = cfg.push_magnitude
     lines += [
         "",
-        f"### Adaptation (Fig. 14): start in style A, push towards B ({1e3 * lo:.0f}-{1e3 * hi:.0f} mm "
+        "### Adaptation (Fig. 14): start in style A, push towards B "
+        f"({1e3 * lo:.0f}-{1e3 * hi:.0f} mm "
         f"over {cfg.push_duration} steps from step {cfg.push_start[0]}-{cfg.push_start[1]}, "
         f"±{cfg.push_angle:.0f}°); {cfg.n_trials} trials, 95% Wilson intervals; legibility "
         f"threshold {1e3 * report.threshold:.1f} mm DTW",
@@ -949,11 +953,12 @@ def render_table(report: HandwritingReport) -> str:
         "pushed: legible at all | run by |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for r in report.adaptation:
+    for ra in report.adaptation:
         lines.append(
-            f"| {r.name} | {_rate(r.adapted)} | {_rate(r.kept)} | {_rate(r.legible_push)} | {r.via} |"
+            f"| {ra.name} | {_rate(ra.adapted)} | {_rate(ra.kept)} | {_rate(ra.legible_push)} | "
+            f"{ra.via} |"
         )
-    notes = [f"- {r.name}: {r.notes}" for r in report.adaptation if r.notes]
+    notes = [f"- {ra.name}: {ra.notes}" for ra in report.adaptation if ra.notes]
     if notes:
         lines += ["", *notes]
     return "\n".join(lines) + "\n"
@@ -1066,10 +1071,10 @@ def _plots(
     mode_b = int(task.style_mode[1])
     for c, (name, roll) in enumerate(logs.items()):
         pb = roll.belief[..., mode_b]  # (B, L)
-        steps = torch.arange(1, pb.shape[1] + 1)
-        ax.plot(steps, pb.mean(0), color=f"C{c}", lw=2, label=name)
+        x_steps = torch.arange(1, pb.shape[1] + 1)
+        ax.plot(x_steps, pb.mean(0), color=f"C{c}", lw=2, label=name)
         for i in range(min(5, pb.shape[0])):
-            ax.plot(steps, pb[i], color=f"C{c}", lw=0.5, alpha=0.4)
+            ax.plot(x_steps, pb[i], color=f"C{c}", lw=0.5, alpha=0.4)
     ax.axvspan(cfg.push_start[0], cfg.push_start[1] + cfg.push_duration, color="crimson", alpha=0.1,
                label="push windows")  # fmt: skip
     ax.set_xlabel("step")

@@ -69,6 +69,11 @@ def test_dt_must_match_the_letters(recorded):
     slow = KinematicArm.from_asset("iiwa7", dtype=F64, dt=0.01)
     with pytest.raises(ValueError, match=r"arm\.dt"):
         record_on_arm(slow, recorded.letters)
+    arm = KinematicArm.from_asset("iiwa7", dtype=F64, dt=0.05)
+    with pytest.raises(ValueError, match="ik_iters"):
+        record_on_arm(arm, recorded.letters, ik_iters=0)
+    with pytest.raises(TypeError, match="letters"):
+        record_on_arm(arm, recorded.letters.paths)
 
 
 def test_lerobot_round_trip_is_exact(recorded, dataset_root):

@@ -637,8 +637,16 @@ def record_on_arm(
         The :class:`ArmDemos`, in the arm's dtype.
 
     Raises:
-        ValueError: If ``arm.dt`` differs from ``1 / letters.fps``.
+        TypeError: If ``letters`` is not :class:`LetterDemos`.
+        ValueError: If ``arm.dt`` differs from ``1 / letters.fps``, or ``ik_iters`` /
+            ``ik_tol`` is out of range.
     """
+    if not isinstance(letters, LetterDemos):
+        raise TypeError(f"letters must be LetterDemos, got {type(letters).__name__}")
+    if isinstance(ik_iters, bool) or not isinstance(ik_iters, int) or ik_iters < 1:
+        raise ValueError(f"ik_iters must be a positive int, got {ik_iters!r}")
+    if not ik_tol > 0:
+        raise ValueError(f"ik_tol must be positive, got {ik_tol}")
     canvas = Canvas() if canvas is None else canvas
     if abs(arm.dt * letters.fps - 1.0) > 1e-9:
         raise ValueError(
@@ -736,6 +744,6 @@ def save_handwriting_dataset(
         task=task_description(letters.letter),
         last_action="repeat",
         dtype=dtype,
-        frame_features={ENV_STATE_KEY: environment_state(demos.pen, canvas)},
+        frame_features={ENV_STATE_KEY: environment_state(demos.pen, canvas).to(dtype)},
         frame_names={ENV_STATE_KEY: ENV_STATE_NAMES},
     )

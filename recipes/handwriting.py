@@ -119,6 +119,11 @@ class HandwritingRecipeConfig:
         noise_scale: ``σ²`` of the passive noise of the pen integrator.
         ik_iters: DLS steps per action of the EIOC policy's action map.
         ik_damping: DLS damping (m) of the action map.
+        phase: Phase feature of the EIOC policies: ``"clock"`` (``min(t / T, 1)``) or
+            ``"progress"`` (the library's ``PhaseEstimator`` along the mean paths).
+        progress_row: Also run the EIOC belief policy with the other phase (a table row).
+        reuse_peers: Read the peers' results from an earlier run's ``work/peers`` (same
+            configuration) instead of training and evaluating them again.
         size_stress: Writer log-scale std of the style-discovery stress case (0: skip it).
         peers: LeRobot peers trained with ``lerobot-train``: ``"act"`` and/or ``"diffusion"``.
         act_steps: Training steps of ACT.
@@ -156,6 +161,9 @@ class HandwritingRecipeConfig:
     noise_scale: float = 1.0
     ik_iters: int = 2
     ik_damping: float = 0.01
+    phase: str = "clock"
+    progress_row: bool = True
+    reuse_peers: bool = False
     size_stress: float = 0.3
     peers: tuple[str, ...] = ("act", "diffusion")
     act_steps: int = 1000
@@ -193,6 +201,8 @@ class HandwritingRecipeConfig:
             raise ValueError(f"push_start must be a range inside the stroke, got {self.push_start}")
         if not 0.0 < self.prior_a < 1.0 or not 0.0 <= self.stickiness <= 1.0:
             raise ValueError(f"prior_a must be in (0, 1) and stickiness in [0, 1], got {self}")
+        if self.phase not in ("clock", "progress"):
+            raise ValueError(f"phase must be 'clock' or 'progress', got {self.phase!r}")
         unknown = sorted(set(self.peers) - {"act", "diffusion"})
         if unknown:
             raise ValueError(f"peers must be among ('act', 'diffusion'), got {unknown}")
@@ -222,6 +232,7 @@ def quick_config(**overrides: Any) -> HandwritingRecipeConfig:
         state_trees=2,
         min_leaf=10,
         em_iters=1,
+        progress_row=False,
         size_stress=0.0,
         peers=(),
     )
@@ -475,6 +486,18 @@ class _Recorder(nn.Module):
         return action
 
 
+class _ClockPhase(nn.Module):
+    """Features whose phase is the observation's last entry (``min(t / T, 1)``, the step clock)."""
+
+    def __init__(self, features: ArmTaskFeatures) -> None:
+        super().__init__()
+        self.features = features
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.features(obs[..., :-1], phase=obs[..., -1])
+        return out
+
+
 def _features(arm: KinematicArm, canvas: hw.Canvas, paths: torch.Tensor | None) -> ArmTaskFeatures:
     """Joints -> pen ``(u, v)`` on the canvas (FK), plus the progress phase along ``paths``."""
     origin, rot = canvas.frame()
@@ -488,8 +511,14 @@ def _policy(
     controller: str,
     transition: str,
     start_style: int,
+    phase: str = "clock",
 ) -> EIOCPolicy:
-    """EIOC policy on joints: ArmTaskFeatures -> belief + eq. (6) -> TaskToJointAction."""
+    """EIOC policy on joints: ArmTaskFeatures -> belief + eq. (6) -> TaskToJointAction.
+
+    ``phase="clock"``: the phase feature is ``min(t / T, 1)`` (the observation carries it after
+    the joints); ``"progress"``: the library's :class:`PhaseEstimator` along the styles' mean
+    paths (the observation is the joints only).
+    """
     n_modes = task.ensemble.n_modes
     mode_a = int(task.style_mode[start_style])
     prior = torch.full((n_modes,), (1 - cfg.prior_a) / max(n_modes - 1, 1), dtype=F64)
@@ -499,15 +528,17 @@ def _policy(
     )
     features = _features(task.arm, task.canvas, task.mean_paths)
     action = TaskToJointAction(features, hold=0.0, ik_iters=cfg.ik_iters, damping=cfg.ik_damping)
-    return EIOCPolicy(
+    policy = EIOCPolicy(
         task.ensemble,
         task.dynamics,
         belief_filter=belief,
         controller=controller,
         mode=mode_a if controller == "fixed" else None,
-        feature_map=features,
+        feature_map=_ClockPhase(features) if phase == "clock" else features,
         action_map=_Recorder(action),
     )
+    policy.clock_phase = phase == "clock"  # type: ignore[assignment]
+    return policy
 
 
 def _env_kwargs(
@@ -569,8 +600,13 @@ def _rollout(
     pens = [torch.as_tensor(np.stack([e.pen_path[-1] for e in envs]))]
     targets, errors, phases, beliefs, actives = [], [], [], [], []
     infos: list[dict[str, Any]] = []
-    for _ in range(cfg.episode_steps):
-        command = policy.select_action(q)  # (B, n) joint targets
+    clock = bool(getattr(policy, "clock_phase", False))
+    for t in range(cfg.episode_steps):
+        if clock:
+            phase = torch.full((q.shape[0], 1), min(t / cfg.horizon, 1.0), dtype=F64)
+            command = policy.select_action(torch.cat([q, phase], -1))  # (B, n) joint targets
+        else:
+            command = policy.select_action(q)
         assert recorder.target is not None and recorder.features is not None
         joints, infos = [], []
         for env, action in zip(envs, command.numpy(), strict=True):
@@ -619,7 +655,7 @@ def _reproduction(
     seeds = range(cfg.seed + 10_000, cfg.seed + 10_000 + cfg.n_repro)
     for s, name in enumerate(names):
         kwargs = _env_kwargs(cfg, threshold, success_style=name, pushed=False)
-        roll = _rollout(cfg, _policy(cfg, task, "belief", "sticky", s), kwargs, seeds)
+        roll = _rollout(cfg, _policy(cfg, task, "belief", "sticky", s, cfg.phase), kwargs, seeds)
         dtw = dtw_distance(roll.pen, task.mean_paths[s])
         held = data.held_pen[data.held_style == s]
         err = roll.error  # (B, L) commanded vs reached, no push here
@@ -639,9 +675,10 @@ def _reproduction(
 
 
 _EIOC_CONDITIONS = (
-    ("EIOC, sticky T (belief policy)", "belief", "sticky"),
-    ("fixed-mode tracker (spring, Fig. 5 left)", "fixed", "sticky"),
-    ("uniform T (multi-mode behaviour cloner)", "belief", "uniform"),
+    ("EIOC, sticky T (belief policy)", "belief", "sticky", None),
+    ("fixed-mode tracker (spring, Fig. 5 left)", "fixed", "sticky", None),
+    ("uniform T (multi-mode behaviour cloner)", "belief", "uniform", None),
+    ("EIOC, sticky T, progress phase (PhaseEstimator)", "belief", "sticky", "progress"),
 )
 
 
@@ -652,17 +689,20 @@ def _adaptation(
     names = hw.LETTERS[cfg.letters[0]]
     seeds = range(cfg.seed, cfg.seed + cfg.n_trials)
     rows, logs = [], {}
-    for name, controller, transition in _EIOC_CONDITIONS:
+    for name, controller, transition, phase_kind in _EIOC_CONDITIONS:
+        phase = cfg.phase if phase_kind is None else phase_kind
+        if phase_kind is not None and (phase_kind == cfg.phase or not cfg.progress_row):
+            continue
         t0 = time.perf_counter()
         pushed = _rollout(
             cfg,
-            _policy(cfg, task, controller, transition, 0),
+            _policy(cfg, task, controller, transition, 0, phase),
             _env_kwargs(cfg, threshold, success_style=names[1], pushed=True),
             seeds,
         )
         alone = _rollout(
             cfg,
-            _policy(cfg, task, controller, transition, 0),
+            _policy(cfg, task, controller, transition, 0, phase),
             _env_kwargs(cfg, threshold, success_style=names[0], pushed=False),
             seeds,
         )
@@ -679,7 +719,8 @@ def _adaptation(
                 else "",
             )
         )
-        logs[name] = pushed
+        if phase_kind is None:
+            logs[name] = pushed
     return rows, logs
 
 
@@ -831,10 +872,25 @@ def _peer(
     """Train a LeRobot policy with ``lerobot-train`` and run the trials with ``lerobot-eval``."""
     t0 = time.perf_counter()
     work = out / "work" / "peers" / peer
+    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    names = hw.LETTERS[data.letter]
+    size = " ".join(f.removeprefix("--policy.") for f in _PEER_FLAGS[peer][1:])
+    done = all((work / key / "eval_info.json").is_file() for key in ("pushed", "alone"))
+    if cfg.reuse_peers and done:
+        return AdaptationRow(
+            _PEER_NAMES[peer],
+            success_rate(_episode_successes(work / "pushed" / "eval_info.json", cfg.n_trials)),
+            success_rate(_episode_successes(work / "alone" / "eval_info.json", cfg.n_trials)),
+            None,
+            "lerobot-train + lerobot-eval",
+            json.loads((work / "seconds.json").read_text())
+            if (work / "seconds.json").is_file()
+            else 0.0,
+            f"{steps} steps, batch {cfg.peer_batch}, {size}",
+        )
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
     _run_cli(
         [
             _cli("lerobot-train"),
@@ -855,7 +911,6 @@ def _peer(
         work / "train.log",
     )
     model = work / "train" / "checkpoints" / "last" / "pretrained_model"
-    names = hw.LETTERS[data.letter]
     flags = {}
     for key, success, pushed in (("pushed", names[1], True), ("alone", names[0], False)):
         _run_cli(
@@ -873,14 +928,15 @@ def _peer(
             work / f"eval_{key}.log",
         )
         flags[key] = _episode_successes(work / key / "eval_info.json", cfg.n_trials)
-    size = " ".join(f.removeprefix("--policy.") for f in _PEER_FLAGS[peer][1:])
+    seconds = time.perf_counter() - t0
+    (work / "seconds.json").write_text(json.dumps(seconds))
     return AdaptationRow(
         _PEER_NAMES[peer],
         success_rate(flags["pushed"]),
         success_rate(flags["alone"]),
         None,
         "lerobot-train + lerobot-eval",
-        time.perf_counter() - t0,
+        seconds,
         f"{steps} steps, batch {cfg.peer_batch}, {size}",
     )
 
@@ -1044,8 +1100,7 @@ def _plots(
         for c, t in enumerate(steps):
             ax = axes[r, c]
             b = roll.belief[i, max(t - 1, 0)]  # (S,)
-            phase = min(t / cfg.horizon, 1.0)
-            k = round(phase * cfg.horizon)
+            k = round(float(roll.phase[i, max(t - 1, 0)]) * cfg.horizon)  # the policy's phase
             for s in range(len(names)):
                 weight = float(b[int(task.style_mode[s])])
                 ref = task.mean_paths[s]
@@ -1109,6 +1164,7 @@ def _parse(argv: Sequence[str] | None = None) -> HandwritingRecipeConfig:
     parser.add_argument("--arm", default=None, choices=["iiwa7", "panda"])
     parser.add_argument("--peers", default=None, help="comma-separated: act,diffusion (or none)")
     parser.add_argument("--trials", type=int, default=None, help="adaptation trials per condition")
+    parser.add_argument("--reuse-peers", action="store_true", help="reuse work/peers results")
     args = parser.parse_args(argv)
     cfg = quick_config() if args.quick else HandwritingRecipeConfig()
     changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
@@ -1120,6 +1176,8 @@ def _parse(argv: Sequence[str] | None = None) -> HandwritingRecipeConfig:
         changes["peers"] = tuple(p for p in args.peers.split(",") if p and p != "none")
     if args.trials is not None:
         changes["n_trials"] = args.trials
+    if args.reuse_peers:
+        changes["reuse_peers"] = True
     return replace(cfg, **changes)
 
 

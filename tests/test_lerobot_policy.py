@@ -21,7 +21,7 @@ import torch
 pytest.importorskip("lerobot.policies")
 pytest.importorskip("gymnasium")
 
-from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs import PreTrainedConfig
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.envs import make_env
 from lerobot.envs.configs import EnvConfig
@@ -91,7 +91,9 @@ def test_types_are_registered():
 @pytest.mark.parametrize(
     ("overrides", "match"),
     [
-        ({"normalization_mapping": {"STATE": NormalizationMode.MEAN_STD}}, "must be IDENTITY"),
+        ({"normalization_mapping": {"STATE": "LOG"}}, "is not a valid NormalizationMode"),
+        ({"chunk_size": 0}, "chunk_size must be a positive int"),
+        ({"mode_names": ["a", "a"]}, "must not repeat"),
         ({"controller": "greedy"}, "controller must be one of"),
         ({"controller": "fixed"}, "mode must be a non-negative int"),
         ({"belief_transition": "random"}, "belief_transition must be one of"),
@@ -259,6 +261,8 @@ def _run(args: list[str], tmp: Path) -> subprocess.CompletedProcess[str]:
         [*args, DISCOVER], cwd=tmp, env=env, capture_output=True, text=True, timeout=240
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    # No tracebacks (torchcodec without FFmpeg used to print ~100 lines of them).
+    assert "Traceback" not in proc.stdout + proc.stderr, proc.stderr[:3000]
     return proc
 
 
@@ -312,8 +316,7 @@ def test_cli_eval_reports_a_success_rate(trained, tmp_path):
             "--policy.device=cpu",
             "--env.type=eioc_point_mass",
             "--eval.n_episodes=4",
-            "--eval.batch_size=4",
-            "--eval.use_async_envs=false",
+            "--eval.batch_size=2",  # LeRobot's default use_async_envs=true
             f"--output_dir={out}",
         ],
         tmp_path,

@@ -34,6 +34,7 @@ __all__ = [
     "apply_quadratic_form",
     "mahalanobis",
     "quadratic_form_weights",
+    "shrink_covariance",
     "weighted_moments",
 ]
 
@@ -58,6 +59,38 @@ def _block_mask(dim: int, blocks: Sequence[int] | None, device: torch.device) ->
         torch.arange(len(sizes), device=device), torch.tensor(sizes, device=device)
     )
     return labels[:, None] == labels[None, :]
+
+
+def shrink_covariance(
+    cov: torch.Tensor, shrinkage: float, *, blocks: Sequence[int] | None = None
+) -> torch.Tensor:
+    """Shrink every diagonal block of covariances towards its mean variance.
+
+    ``C_b ↦ (1 - α) C_b + α (tr C_b / d_b) I`` for every block ``b`` of ``blocks`` (the whole
+    matrix if ``None``); off-block entries are scaled by ``1 - α``. This is Ledoit & Wolf's
+    shrinkage target per block: it keeps a block's total variance and lifts the thin directions
+    of an estimate from few samples.
+
+    Args:
+        cov: Covariances ``(..., D, D)``.
+        shrinkage: ``α`` in ``[0, 1]`` (``1``: isotropic blocks).
+        blocks: Block sizes summing to ``D``, or ``None`` for one block.
+
+    Returns:
+        Shrunk covariances ``(..., D, D)``.
+
+    Raises:
+        ValueError: If ``shrinkage`` is outside ``[0, 1]`` or ``blocks`` do not sum to ``D``.
+    """
+    check_tensor("cov", cov)
+    if not 0.0 <= shrinkage <= 1.0:
+        raise ValueError(f"shrinkage must lie in [0, 1], got {shrinkage}")
+    if cov.dim() < 2 or cov.shape[-1] != cov.shape[-2]:
+        raise ValueError(f"cov must have shape (..., D, D), got {tuple(cov.shape)}")
+    mask = _block_mask(cov.shape[-1], blocks, cov.device)
+    share = mask.to(cov.dtype) / mask.sum(-1, keepdim=True).to(cov.dtype)  # (D, D)
+    level = torch.diagonal(cov, dim1=-2, dim2=-1) @ share  # (..., D) mean variance per block
+    return (1.0 - shrinkage) * cov + shrinkage * torch.diag_embed(level)
 
 
 def weighted_moments(
@@ -333,11 +366,16 @@ class QuadraticCostToGo(nn.Module):
         member_index: torch.Tensor | None = None,
         blocks: Sequence[int] | None = None,
         scale_floor: float = 1e-6,
+        shrinkage: float = 0.0,
     ) -> QuadraticCostToGo:
         """MaxEnt fit from moments: ``μ_k = mean_k`` and ``Λ_k⁻¹ = cov_k + reg·I``.
 
         With ``blocks`` the off-block entries of ``cov`` are dropped, which is the
-        maximum-likelihood block-diagonal Gaussian for the same data.
+        maximum-likelihood block-diagonal Gaussian for the same data. With ``shrinkage = α``
+        every diagonal block ``C_b`` (the whole matrix without ``blocks``) is first shrunk
+        towards its mean variance, ``(1 - α) C_b + α (tr C_b / d_b) I`` (Ledoit & Wolf's
+        target): a few samples in a block give a rank-deficient ``C_b`` whose thin directions
+        would otherwise dominate (``α = 1``: isotropic blocks).
 
         Args:
             mean: Means of shape ``(K, D)``.
@@ -349,13 +387,15 @@ class QuadraticCostToGo(nn.Module):
             member_index: See ``__init__``.
             blocks: See ``__init__``.
             scale_floor: See ``__init__``.
+            shrinkage: ``α`` in ``[0, 1]``, see above.
 
         Returns:
             The fitted components.
 
         Raises:
             ValueError: If a regularised covariance is not positive definite, ``reg`` is
-                negative, or the weights are negative or do not sum to a positive value.
+                negative, ``shrinkage`` is outside ``[0, 1]``, or the weights are negative or
+                do not sum to a positive value.
         """
         check_tensor("cov", cov)
         check_tensor("mean", mean)
@@ -366,10 +406,14 @@ class QuadraticCostToGo(nn.Module):
             )
         if not reg >= 0:
             raise ValueError(f"reg must be non-negative, got {reg}")
+        if not 0.0 <= shrinkage <= 1.0:
+            raise ValueError(f"shrinkage must lie in [0, 1], got {shrinkage}")
         check_finite("cov", cov)
         dim = mean.shape[-1]
         mask = _block_mask(dim, blocks, mean.device)
         cov = torch.where(mask, 0.5 * (cov + cov.transpose(-1, -2)), torch.zeros_like(cov))
+        if shrinkage > 0:
+            cov = shrink_covariance(cov, shrinkage, blocks=blocks)
         cov = cov + reg * torch.eye(dim, dtype=cov.dtype, device=cov.device)
         chol, info = torch.linalg.cholesky_ex(cov)
         if bool((info > 0).any()):

@@ -28,14 +28,21 @@ from torch_eioc._validation import check_last_dim, check_tensor
 from torch_eioc.dynamics import PassiveDynamics
 
 if TYPE_CHECKING:
+    from torch_eioc.dynamics import LinearDynamics
+    from torch_eioc.ensemble import CostToGoEnsemble
     from torch_eioc.sim.arm import KinematicArm
 
 __all__ = [
     "ArmTaskFeatures",
+    "FrameToJointAction",
     "PhaseEstimator",
+    "TaskFrameFeatures",
     "TaskToJointAction",
     "append_phase",
+    "frame_coordinates",
+    "frame_dynamics",
     "phase_augmented_dynamics",
+    "task_parameterised_ensemble",
 ]
 
 
@@ -574,3 +581,384 @@ class TaskToJointAction(nn.Module):
                 max_step=self.max_step,
             )
         return q
+
+
+# ---------------------------------------------------------------------- task-parameterised frames
+def _check_rotations(rotations: torch.Tensor | None, n_frames: int) -> torch.Tensor | None:
+    if rotations is None:
+        return None
+    check_tensor("rotations", rotations)
+    if rotations.shape != (n_frames, 3, 3):
+        raise ValueError(
+            f"rotations must have shape (F, 3, 3) = ({n_frames}, 3, 3), "
+            f"got {tuple(rotations.shape)}"
+        )
+    eye = torch.eye(3, dtype=rotations.dtype, device=rotations.device)
+    ortho = rotations.transpose(-1, -2) @ rotations
+    if not torch.allclose(ortho, eye.expand_as(ortho), atol=1e-5):
+        raise ValueError("rotations must be orthonormal (the columns are every frame's axes)")
+    return rotations
+
+
+def frame_coordinates(
+    points: torch.Tensor, origins: torch.Tensor, rotations: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Points expressed in every landmark frame, concatenated (the features of Fig. 17).
+
+    Frame ``j`` has origin ``o_j`` and axes the columns of ``R_j``; a base-frame point ``p`` has
+    the coordinates ``R_jᵀ (p - o_j)`` in it.
+
+    Args:
+        points: Base-frame points ``(..., 3)``.
+        origins: Frame origins ``(..., F, 3)`` (batch dims broadcast with ``points``').
+        rotations: Frame axes ``(F, 3, 3)`` (fixed), or ``None`` for axis-aligned frames.
+
+    Returns:
+        ``[R_1ᵀ (p - o_1), ..., R_Fᵀ (p - o_F)]`` ``(..., 3F)``.
+
+    Raises:
+        ValueError: On bad shapes or non-orthonormal rotations.
+    """
+    check_tensor("points", points)
+    check_tensor("origins", origins)
+    check_last_dim("points", points, 3)
+    if origins.dim() < 2 or origins.shape[-1] != 3:
+        raise ValueError(f"origins must have shape (..., F, 3), got {tuple(origins.shape)}")
+    rel = points.unsqueeze(-2) - origins.to(points)  # (..., F, 3)
+    rot = _check_rotations(rotations, origins.shape[-2])
+    if rot is not None:
+        rel = (rel.unsqueeze(-2) @ rot.to(points)).squeeze(-2)  # row-vector Rᵀ (p - o)
+    return rel.flatten(-2)
+
+
+def frame_dynamics(
+    n_frames: int,
+    dt: float,
+    *,
+    rotations: torch.Tensor | None = None,
+    control_weight: float = 1.0,
+    sigma2: float = 1.0,
+    floor: float = 1e-6,
+    dtype: torch.dtype = torch.float64,
+) -> LinearDynamics:
+    """Passive dynamics of the frame features when the tool moves with velocity ``u``.
+
+    The tool steps by ``dt · u`` (``u`` ``(3,)`` in the base frame) and the landmarks stay put,
+    so every frame's coordinates step by ``dt R_jᵀ u``: ``x' = x + B u`` with
+    ``B = dt [R_1ᵀ; ...; R_Fᵀ]`` ``(3F, 3)``, ``R = control_weight · I``. ``Σ0 = σ² B R⁻¹ Bᵀ +
+    floor · I`` is rank 3 plus the floor (the frames move together).
+    :func:`phase_augmented_dynamics` (or :attr:`EIOCConfig.phase_feature`) adds the phase.
+
+    Args:
+        n_frames: Number of frames ``F`` (``>= 1``).
+        dt: Control period (positive).
+        rotations: Frame axes ``(F, 3, 3)`` or ``None`` (axis-aligned).
+        control_weight: Scale of ``R`` (positive).
+        sigma2: ``σ²`` of ``Σ0`` (positive).
+        floor: Ridge of ``Σ0`` (positive).
+        dtype: Floating dtype.
+
+    Returns:
+        The :class:`~torch_eioc.dynamics.LinearDynamics` on ``3F`` dimensions.
+
+    Raises:
+        ValueError: If an argument is out of range.
+    """
+    from torch_eioc.dynamics import LinearDynamics
+
+    if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 1:
+        raise ValueError(f"n_frames must be a positive int, got {n_frames!r}")
+    if not dt > 0 or not control_weight > 0:
+        raise ValueError(f"dt and control_weight must be positive, got {dt} and {control_weight}")
+    rot = _check_rotations(rotations, n_frames)
+    eye = torch.eye(3, dtype=dtype)
+    gains = eye.expand(n_frames, 3, 3) if rot is None else rot.to(dtype).transpose(-1, -2)
+    B = dt * gains.reshape(3 * n_frames, 3)
+    dim = 3 * n_frames
+    return LinearDynamics(
+        torch.eye(dim, dtype=dtype), B, control_weight * eye, sigma2=sigma2, floor=floor
+    )
+
+
+class TaskFrameFeatures(nn.Module):
+    """Joints and landmark poses → the tool in every landmark frame, plus a phase (eq. 15).
+
+    The task-parameterised state of section 6.2.2 (Fig. 17): the tool tip ``p = fk(q)`` is
+    expressed in each of ``F`` landmark frames whose origins the observation carries (e.g.
+    ``observation.environment_state`` holding the layout) and, optionally, followed by a phase
+    read from the observation, so the features are
+    ``[R_1ᵀ (p - o_1), ..., R_Fᵀ (p - o_F), φ]`` of size ``3F (+ 1)``. The cost-to-go over them
+    is block-diagonal per frame (:attr:`blocks`, the ``EIOCConfig.blocks`` of the learner), so
+    it factorises over the frames and the frame in which the demonstrations agree dominates.
+
+    The observation layout is ``obs[..., :n]`` the joints, ``obs[..., frames_at : frames_at +
+    3F]`` the frame origins in the base frame (landmark by landmark, ``x, y, z``) and
+    ``obs[..., phase_at]`` the phase.
+
+    Args:
+        arm: The :class:`~torch_eioc.sim.arm.KinematicArm` (a submodule).
+        n_frames: Number of frames ``F``.
+        frames_at: Index in the observation of the first origin coordinate.
+        phase_at: Index of the phase in the observation, or ``None`` for no phase feature.
+        rotations: Fixed frame axes ``(F, 3, 3)`` (columns), or ``None`` for axis-aligned
+            frames.
+
+    Raises:
+        TypeError: If ``arm`` is not a ``KinematicArm``.
+        ValueError: On bad indices or rotations.
+    """
+
+    rotations: torch.Tensor | None
+
+    def __init__(
+        self,
+        arm: KinematicArm,
+        n_frames: int,
+        *,
+        frames_at: int,
+        phase_at: int | None = None,
+        rotations: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        from torch_eioc.sim.arm import KinematicArm
+
+        if not isinstance(arm, KinematicArm):
+            raise TypeError(f"arm must be a KinematicArm, got {type(arm).__name__}")
+        for name, value, low in (("n_frames", n_frames, 1), ("frames_at", frames_at, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+        if phase_at is not None and (
+            isinstance(phase_at, bool) or not isinstance(phase_at, int) or phase_at < 0
+        ):
+            raise ValueError(f"phase_at must be a non-negative int or None, got {phase_at!r}")
+        rot = _check_rotations(rotations, n_frames)
+        self.arm = arm
+        self.n_frames = n_frames
+        self.frames_at = frames_at
+        self.phase_at = phase_at
+        self.register_buffer("rotations", None if rot is None else rot.detach().clone())
+
+    @property
+    def dim(self) -> int:
+        """Feature dimension ``3F`` (``+ 1`` with a phase)."""
+        return 3 * self.n_frames + int(self.phase_at is not None)
+
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        """Block sizes of the block-diagonal precision: ``3`` per frame, ``1`` for the phase."""
+        return (3,) * self.n_frames + ((1,) if self.phase_at is not None else ())
+
+    @property
+    def obs_dim(self) -> int:
+        """Smallest observation size the layout needs."""
+        last = max(self.arm.n_joints, self.frames_at + 3 * self.n_frames)
+        return last if self.phase_at is None else max(last, self.phase_at + 1)
+
+    def origins(self, obs: torch.Tensor) -> torch.Tensor:
+        """Frame origins ``(..., F, 3)`` of observations ``(..., D_obs)``."""
+        block = obs[..., self.frames_at : self.frames_at + 3 * self.n_frames]
+        return block.reshape(*obs.shape[:-1], self.n_frames, 3)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Features of observations.
+
+        Args:
+            obs: Observations ``(..., D_obs)`` laid out as in the class docs.
+
+        Returns:
+            Features ``(..., 3F)`` or ``(..., 3F + 1)``.
+
+        Raises:
+            ValueError: If ``obs`` is too short for the layout.
+        """
+        check_tensor("obs", obs)
+        if obs.dim() == 0 or obs.shape[-1] < self.obs_dim:
+            raise ValueError(
+                f"obs must have shape (..., D_obs >= {self.obs_dim}), got {tuple(obs.shape)}"
+            )
+        n = self.arm.n_joints
+        p = self.arm.fk(obs[..., :n])  # (..., 3)
+        x = frame_coordinates(p, self.origins(obs).to(p), self.rotations)
+        if self.phase_at is None:
+            return x
+        return torch.cat([x, obs[..., self.phase_at : self.phase_at + 1].to(x)], dim=-1)
+
+
+class FrameToJointAction(nn.Module):
+    """Tool-velocity control of :func:`frame_dynamics` → joint targets through DLS IK.
+
+    The control ``u`` of the frame features is the tool's base-frame velocity, so the tool
+    target is ``fk(q) + dt · u``, reached by ``ik_iters``
+    :meth:`~torch_eioc.sim.arm.KinematicArm.dls_ik_step` iterations from the observed joints.
+
+    Args:
+        features: The feature map (its arm).
+        dt: Step of the control (positive; the arm's ``dt`` if ``None``).
+        ik_iters: DLS iterations (``>= 1``).
+        damping: DLS damping (m, positive).
+        posture_gain: Null-space posture gain (``>= 0``).
+        max_speed: Largest tool speed (m/s) of a target, or ``None``.
+
+    Raises:
+        TypeError: If ``features`` is not a :class:`TaskFrameFeatures`.
+        ValueError: If an option is out of range.
+    """
+
+    def __init__(
+        self,
+        features: TaskFrameFeatures,
+        *,
+        dt: float | None = None,
+        ik_iters: int = 4,
+        damping: float = 0.01,
+        posture_gain: float = 0.05,
+        max_speed: float | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(features, TaskFrameFeatures):
+            raise TypeError(f"features must be a TaskFrameFeatures, got {type(features).__name__}")
+        step = features.arm.dt if dt is None else float(dt)
+        if not step > 0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        if isinstance(ik_iters, bool) or not isinstance(ik_iters, int) or ik_iters < 1:
+            raise ValueError(f"ik_iters must be a positive int, got {ik_iters!r}")
+        if not damping > 0 or not posture_gain >= 0:
+            raise ValueError(
+                f"damping must be positive and posture_gain >= 0, got {damping}, {posture_gain}"
+            )
+        if max_speed is not None and not max_speed > 0:
+            raise ValueError(f"max_speed must be positive or None, got {max_speed}")
+        self.features = features
+        self.dt = step
+        self.ik_iters = ik_iters
+        self.damping = float(damping)
+        self.posture_gain = float(posture_gain)
+        self.max_speed = None if max_speed is None else float(max_speed)
+
+    def tool_target(self, obs: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """The tool target ``fk(q) + dt · u`` ``(..., 3)`` (speed-limited)."""
+        check_last_dim("control", control, 3)
+        arm = self.features.arm
+        q = obs[..., : arm.n_joints]
+        u = control.to(q)
+        if self.max_speed is not None:
+            speed = u.norm(dim=-1, keepdim=True)
+            u = u * (self.max_speed / speed.clamp_min(self.max_speed))
+        return arm.fk(q) + self.dt * u
+
+    def forward(
+        self, obs: torch.Tensor, features: torch.Tensor, control: torch.Tensor
+    ) -> torch.Tensor:
+        """Joint targets ``(..., n)`` for the controls ``(..., 3)`` at observations ``obs``.
+
+        Args:
+            obs: Observations ``(..., D_obs)`` (the joints first).
+            features: Their features (unused; the signature of an ``EIOCPolicy`` action map).
+            control: Tool velocities ``(..., 3)``.
+
+        Returns:
+            Joint targets within the limits.
+        """
+        check_tensor("obs", obs)
+        arm = self.features.arm
+        target = self.tool_target(obs, control)
+        q = obs[..., : arm.n_joints].to(target)
+        for _ in range(self.ik_iters):
+            q = arm.dls_ik_step(q, target, damping=self.damping, posture_gain=self.posture_gain)
+        return q
+
+
+def task_parameterised_ensemble(
+    ensemble: CostToGoEnsemble, n_frames: int, *, null_precision: float = 1e-3
+) -> CostToGoEnsemble:
+    """Task-parameterised inference: every component as a product of its frame Gaussians.
+
+    A component fitted on :class:`TaskFrameFeatures` ``x = [x_1, ..., x_F, z]`` (``x_j = p -
+    o_j`` the tool in frame ``j`` (axis-aligned), ``z`` further features such as the phase)
+    with a block-diagonal precision ``blockdiag(Λ_1, ..., Λ_F, Λ_z)`` scores the 3F frame
+    coordinates as ``F`` independent observations. In a given layout they all derive from the
+    one tool position ``p``, and TP-GMM inference (Calinon 2015) scores ``p`` by the product
+    of the frame Gaussians, renormalised: ``N(p; m, Λ̄⁻¹)`` with ``Λ̄ = Σ_j Λ_j`` and
+    ``m = Λ̄⁻¹ Σ_j Λ_j (o_j + μ_j)`` — the density of the tool given the layout, free of the
+    layout-dependent constant ``½ Σ_j ‖o_j + μ_j - m‖²_{Λ_j}`` by which the frames disagree
+    (which the raw density adds, and which swamps the mode evidence in an unseen layout).
+
+    The returned ensemble has, for every component, the same mean and, over the frame
+    coordinates, the precision ``P = Wᵀ Λ̄ W + ε Π`` with ``W = [Λ̄⁻¹ Λ_1, ..., Λ̄⁻¹ Λ_F]``
+    (``(3, 3F)``, so ``W (x - μ) = p - m`` for every ``x`` of any layout) and ``Π`` the
+    projector on the null space of ``W``; ``ε = null_precision · det(W Wᵀ)^{-1/(3F-3)}``
+    makes ``det P = det Λ̄ · null_precision^{3F-3}`` for every component. So, for every ``x``
+    that a layout allows, its costs are ``-log N(p; m_k, Λ̄_k⁻¹) - log N(z; μ_z, Λ_z⁻¹)``
+    up to one constant shared by all components (and ``½ ε ‖Π (x - μ)‖²``, below
+    ``null_precision`` times the squared distances): mode costs, beliefs, responsibilities
+    and the LQ controls of the ensemble are those of the product model. The weights, modes and
+    members are kept; the other features ``z`` keep their blocks.
+
+    Args:
+        ensemble: An ensemble on ``3F + k`` features whose precisions are block-diagonal with
+            ``3 × 3`` frame blocks first (e.g. fitted with ``EIOCConfig(blocks=(3,) * F +
+            (1,))``).
+        n_frames: Number of frames ``F >= 2``.
+        null_precision: Precision (positive, small) given to the feature directions that no
+            tool position reaches.
+
+    Returns:
+        The product-of-Gaussians ensemble on the same features (float64 internally, cast back).
+
+    Raises:
+        TypeError: If ``ensemble`` is not a :class:`~torch_eioc.ensemble.CostToGoEnsemble`.
+        ValueError: If the dimensions or the block structure do not match ``n_frames``.
+    """
+    from torch_eioc.cost import QuadraticCostToGo
+    from torch_eioc.ensemble import CostToGoEnsemble
+
+    if not isinstance(ensemble, CostToGoEnsemble):
+        raise TypeError(f"ensemble must be a CostToGoEnsemble, got {type(ensemble).__name__}")
+    if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 2:
+        raise ValueError(f"n_frames must be an int >= 2, got {n_frames!r}")
+    if not null_precision > 0:
+        raise ValueError(f"null_precision must be positive, got {null_precision}")
+    comps = ensemble.components
+    d, dim = 3 * n_frames, comps.dim
+    if dim < d:
+        raise ValueError(f"the ensemble has {dim} features, fewer than 3 * n_frames = {d}")
+    with torch.no_grad():
+        cov = comps.covariance().to(torch.float64)  # (K, D, D)
+        frame_cov = cov[:, :d, :d]
+        off = frame_cov.clone()
+        for j in range(n_frames):
+            off[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] = 0.0
+        scale = frame_cov.abs().amax().clamp_min(1e-300)
+        leak = torch.cat([off.flatten(1), cov[:, :d, d:].flatten(1)], 1).abs()
+        if bool((leak > 1e-9 * scale).any()):
+            raise ValueError(
+                "ensemble must have block-diagonal covariances with 3 x 3 frame blocks first "
+                "(fit with EIOCConfig(blocks=(3,) * n_frames + ...))"
+            )
+        blocks = torch.stack(
+            [torch.linalg.inv(frame_cov[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3])
+             for j in range(n_frames)], 1
+        )  # (K, F, 3, 3) frame precisions  # fmt: skip
+        total = blocks.sum(1)  # (K, 3, 3)
+        gains = torch.linalg.solve(total.unsqueeze(1), blocks)  # (K, F, 3, 3)
+        w = torch.cat(list(gains.unbind(1)), dim=-1)  # (K, 3, 3F)
+        wwt = w @ w.transpose(-1, -2)  # (K, 3, 3)
+        eye = torch.eye(d, dtype=torch.float64, device=cov.device)
+        null = eye - w.transpose(-1, -2) @ torch.linalg.solve(wwt, w)  # (K, 3F, 3F)
+        eps = null_precision * torch.linalg.det(wwt).pow(-1.0 / (d - 3))  # (K,)
+        # P⁻¹ = W⁺ Λ̄⁻¹ W⁺ᵀ + Π / ε with W⁺ = Wᵀ (W Wᵀ)⁻¹ (P's two parts act on
+        # complementary subspaces)
+        pinv = w.transpose(-1, -2) @ torch.linalg.inv(wwt)  # (K, 3F, 3)
+        new_cov = cov.clone()
+        new_cov[:, :d, :d] = (
+            pinv @ torch.linalg.inv(total) @ pinv.transpose(-1, -2) + null / eps[:, None, None]
+        )
+        result = QuadraticCostToGo.from_moments(
+            comps.mean.detach().to(torch.float64),
+            new_cov,
+            comps.log_weights().detach().to(torch.float64).exp(),
+            mode_index=comps.mode_index,
+            member_index=comps.member_index,
+            scale_floor=min(comps.scale_floor, 1e-9),
+        )
+    return CostToGoEnsemble(result.to(comps.mean.dtype))

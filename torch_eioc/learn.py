@@ -63,7 +63,7 @@ import torch
 
 from torch_eioc._validation import check_finite, check_tensor, segment_logsumexp
 from torch_eioc.cluster import spectral_clustering
-from torch_eioc.cost import QuadraticCostToGo, weighted_moments
+from torch_eioc.cost import QuadraticCostToGo, shrink_covariance, weighted_moments
 from torch_eioc.data import Demonstrations
 from torch_eioc.dynamics import (
     PassiveDynamics,
@@ -123,6 +123,13 @@ class EIOCConfig:
         phase_feature: Append the phase to the state (finite-horizon tasks).
         phase_noise: Passive noise variance of the phase when ``phase_feature``.
         scale_floor: Floor of the covariance Cholesky diagonal (see ``QuadraticCostToGo``).
+        shrinkage: Shrinkage ``α ∈ [0, 1]`` of every (block of every) MaxEnt covariance towards
+            its mean variance before ``reg`` (see ``QuadraticCostToGo.from_moments``), in the
+            tree fits and every EM step; for few demonstrations per mode.
+        blocks: Sizes of consecutive blocks of the (phase-augmented) state; every covariance
+            and precision is block-diagonal over them through the tree fits, EM, the exact
+            M-step and fine-tuning (e.g. ``(3,) * F + (1,)`` for the task-parameterised
+            features of eq. 15 with a phase). ``None``: full covariances.
         seed: Seed of every random choice.
         device: Device of the fit (``None``: the demonstrations' device).
         dtype: ``"float32"`` or ``"float64"``.
@@ -148,6 +155,9 @@ class EIOCConfig:
     phase_feature: bool = False
     phase_noise: float = 1e-6
     scale_floor: float = 1e-6
+    blocks: tuple[int, ...] | None = None
+    split_dims: tuple[int, ...] | None = None
+    shrinkage: float = 0.0
     seed: int = 0
     device: str | None = None
     dtype: str = "float32"
@@ -173,12 +183,22 @@ class EIOCConfig:
             raise ValueError(
                 f"estimator must be one of {ESTIMATORS} or None, got {self.estimator!r}"
             )
+        if not 0.0 <= self.shrinkage <= 1.0:
+            raise ValueError(f"shrinkage must be in [0, 1], got {self.shrinkage}")
         if not 0.0 <= self.passive_ess <= 1.0:
             raise ValueError(f"passive_ess must be in [0, 1], got {self.passive_ess}")
         if self.exact_steps < 0:
             raise ValueError(f"exact_steps must be non-negative, got {self.exact_steps}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if self.blocks is not None:
+            if not self.blocks or any(
+                isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in self.blocks
+            ):
+                raise ValueError(
+                    f"blocks must be a tuple of positive ints or None, got {self.blocks}"
+                )
+            object.__setattr__(self, "blocks", tuple(self.blocks))
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -549,6 +569,24 @@ class EnsembleIOC:
             raise ValueError(f"spectral clustering left a mode empty (n_modes={cfg.n_modes})")
         return onehot, forest
 
+    def _given_modes(self, labels: torch.Tensor, n: int, device: torch.device) -> torch.Tensor:
+        """``(N, S)`` one-hot membership of known mode labels (validated)."""
+        check_tensor("mode_labels", labels)
+        n_modes = self.config.n_modes
+        if n_modes is None or labels.shape != (n,) or labels.is_floating_point():
+            raise ValueError(
+                f"mode_labels must be integers of shape (N,) = ({n},) with n_modes set, got "
+                f"{tuple(labels.shape)} {labels.dtype} and n_modes={n_modes}"
+            )
+        labels = labels.to(device).long()
+        counts = torch.bincount(labels.clamp(0, n_modes - 1), minlength=n_modes)
+        if bool(((labels < 0) | (labels >= n_modes)).any()) or bool((counts == 0).any()):
+            raise ValueError(
+                f"mode_labels must cover every mode in [0, {n_modes}) and nothing else, "
+                f"got {labels.tolist()}"
+            )
+        return torch.nn.functional.one_hot(labels, n_modes).bool()
+
     def _estimator(self, dynamics: PassiveDynamics | None) -> str:
         estimator = self.config.estimator
         if estimator is None:
@@ -562,7 +600,11 @@ class EnsembleIOC:
 
     # ------------------------------------------------------------------ fit
     def fit(
-        self, demos: Demonstrations, dynamics: PassiveDynamics | None = None
+        self,
+        demos: Demonstrations,
+        dynamics: PassiveDynamics | None = None,
+        *,
+        mode_labels: torch.Tensor | None = None,
     ) -> tuple[CostToGoEnsemble, FitReport]:
         """Run Algorithm 2 on the demonstrations.
 
@@ -570,6 +612,9 @@ class EnsembleIOC:
             demos: ``N`` phase-aligned demonstrations with states ``(N, T+1, D)``.
             dynamics: Passive dynamics on the ``D``-dimensional state for the exact likelihood
                 of eq. (7); ``None`` fits the MaxEnt ("MEIOC") variant.
+            mode_labels: Known mode of every demonstration ``(N,)`` (integers in ``[0, S)``,
+                every mode present, ``S = n_modes``): skips the trajectory clustering (e.g.
+                perfectly clustered data, or a clustering of other features).
 
         Returns:
             ``(ensemble, report)``; the ensemble lives on the configured device and dtype, on
@@ -586,17 +631,25 @@ class EnsembleIOC:
         estimator = self._estimator(dynamics)
         states, dyn = self._prepare(demos, dynamics)
         n, t1, dim = states.shape
+        if cfg.blocks is not None and sum(cfg.blocks) != dim:
+            raise ValueError(
+                f"blocks must sum to the state dimension {dim} (with the phase if "
+                f"phase_feature), got {cfg.blocks} (sum {sum(cfg.blocks)})"
+            )
         if cfg.n_modes is not None and cfg.n_modes > n:
             raise ValueError(
                 f"n_modes ({cfg.n_modes}) must not exceed the number of trajectories ({n})"
             )
-        if cfg.n_modes != 1 and n < cfg.trajectory_min_leaf:
+        if cfg.n_modes != 1 and mode_labels is None and n < cfg.trajectory_min_leaf:
             raise ValueError(
                 f"demos must hold at least trajectory_min_leaf={cfg.trajectory_min_leaf} "
                 f"trajectories, got {n}"
             )
         gen = torch.Generator(device=states.device).manual_seed(cfg.seed)
-        membership, traj_forest = self._modes(states, gen)  # (N, S)
+        if mode_labels is None:
+            membership, traj_forest = self._modes(states, gen)  # (N, S)
+        else:
+            membership, traj_forest = self._given_modes(mode_labels, n, states.device), None
         t_modes = time.perf_counter()
 
         horizon = t1 - 1
@@ -624,7 +677,7 @@ class EnsembleIOC:
                 max_depth=cfg.max_depth,
                 reg=cfg.reg,
                 generator=gen,
-            ).fit(x_next[idx])
+            ).fit(x_next[idx] if cfg.split_dims is None else x_next[idx][:, list(cfg.split_dims)])
             forests.append(forest)
             leaves = forest.train_leaves_ + forest.leaf_offsets + offset  # (P_s, M_x)
             rows.append(idx[:, None].expand_as(leaves).reshape(-1))
@@ -676,7 +729,9 @@ class EnsembleIOC:
             reg=cfg.reg,
             mode_index=mode_index,
             member_index=member_index,
+            blocks=cfg.blocks,
             scale_floor=cfg.scale_floor,
+            shrinkage=cfg.shrinkage,
         )
         t_init = time.perf_counter()
 
@@ -756,6 +811,8 @@ class EnsembleIOC:
                 _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights)
                 within_new = _passive_within(em.log_p0, resp, member_index, n_members)
                 em_stats = (ess, tau)
+            if cfg.shrinkage > 0:
+                cov_new = shrink_covariance(cov_new, cfg.shrinkage, blocks=comps.blocks)
             cov_new = cov_new + cfg.reg * eye
             # Generalised EM: accept per member if its exact log-likelihood does not decrease,
             # otherwise halve the step towards the old parameters (only pending members are
@@ -768,7 +825,7 @@ class EnsembleIOC:
                 trial_cov = cov[sel] + alpha * (cov_new[sel] - cov[sel])
                 trial_within = within[sel] + alpha * (within_new[sel] - within[sel])
                 trial = QuadraticCostToGo.from_moments(
-                    trial_mean, trial_cov, scale_floor=comps.scale_floor
+                    trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
                 )
                 t_cost, t_log_z = em.terms(trial)
                 t_ll = em.member_log_likelihood(
@@ -804,6 +861,7 @@ class EnsembleIOC:
             log_w.exp(),
             mode_index=comps.mode_index,
             member_index=member_index,
+            blocks=comps.blocks,
             scale_floor=comps.scale_floor,
         )
         return result, history, n_iter, converged, backtracks, em_stats

@@ -9,7 +9,8 @@ Importing this package imports LeRobot and registers, with LeRobot's config regi
   processors`` in ``processor_*``);
 * the environment types ``"eioc_point_mass"`` (:class:`EIOCPointMassEnvConfig`) and
   ``"eioc_arm_reach"`` (:class:`EIOCArmReachEnvConfig`, on the arm tasks' base
-  :class:`EIOCArmEnvConfig`), in ``env_eioc``.
+  :class:`EIOCArmEnvConfig`), in ``env_eioc``, and ``"eioc_mail_delivery"``
+  (:class:`EIOCMailDeliveryEnvConfig`, ``env_mail_delivery``).
 
 LeRobot's command-line tools find them through the plugin distribution ``lerobot_policy_eioc``
 (``plugins/lerobot_policy_eioc``; every ``lerobot-*`` script imports installed distributions
@@ -25,12 +26,14 @@ from torch_eioc.integrations.lerobot.env_eioc import (
     EIOCArmReachEnvConfig,
     EIOCPointMassEnvConfig,
 )
+from torch_eioc.integrations.lerobot.env_mail_delivery import EIOCMailDeliveryEnvConfig
 from torch_eioc.integrations.lerobot.modeling_eioc import LeRobotEIOCPolicy
 from torch_eioc.integrations.lerobot.processor_eioc import make_eioc_pre_post_processors
 
 __all__ = [
     "EIOCArmEnvConfig",
     "EIOCArmReachEnvConfig",
+    "EIOCMailDeliveryEnvConfig",
     "EIOCPointMassEnvConfig",
     "LeRobotEIOCConfig",
     "LeRobotEIOCPolicy",

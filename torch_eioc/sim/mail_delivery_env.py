@@ -3,8 +3,9 @@
 :class:`MailDeliveryEnv` is an :class:`~torch_eioc.sim.arm_env.ArmEnv`: the action is a
 joint-position target, tracked by the arm's servo (with its motor noise). Every reset draws,
 from the environment's random generator and in this order whatever the options, a layout
-(:func:`~torch_eioc.sim.mail_delivery.sample_layouts`), the robot's commanded mode (if
-``robot_mode`` is ``None``), a mailbox move and a human push, so that a seed fixes the trial
+(:func:`~torch_eioc.sim.mail_delivery.sample_layouts`), the robot's commanded mode (used if
+``robot_mode`` is ``None``), the human's mode (used if ``random_human``), a mailbox move and a
+human push, so that a seed fixes the trial
 and ``lerobot-eval``'s seeds give paired randomised trials. ``environment_state`` is
 ``[tool (3), layout (18), phase (1), commanded mode one-hot (3)]``
 (:data:`~torch_eioc.sim.mail_delivery.ENV_STATE_NAMES`), what the demonstrations record; the
@@ -119,6 +120,7 @@ class MailDeliveryEnv(ArmEnv):
         horizon: int = 80,
         robot_mode: int | None = None,
         human_mode: int | None = None,
+        random_human: bool = False,
         ranges: LayoutRanges | None = None,
         regions: Regions | None = None,
         move_magnitude: Sequence[float] = (0.0, 0.0),
@@ -136,6 +138,8 @@ class MailDeliveryEnv(ArmEnv):
             horizon: Nominal task steps ``T`` (the demonstrations' length, ``>= 1``).
             robot_mode: Commanded mode in ``[0, 3)``, or ``None`` to draw one per episode.
             human_mode: Human's mode in ``[0, 3)``, or ``None`` for no human.
+            random_human: Draw the human's mode per episode (uniform; overrides
+                ``human_mode``), e.g. for all (robot, human) pairs in one ``lerobot-eval`` run.
             ranges: Layout boxes and separation (defaults if ``None``).
             regions: Visit radii (defaults if ``None``).
             move_magnitude: Range (m) of the mailbox jump; ``(0, 0)`` for none.
@@ -156,6 +160,7 @@ class MailDeliveryEnv(ArmEnv):
             raise ValueError(f"horizon must be a positive int, got {horizon!r}")
         self.robot_mode_option = _mode("robot_mode", robot_mode, True)
         self.human_mode_option = _mode("human_mode", human_mode, True)
+        self.random_human = bool(random_human)
         self.move_magnitude = _range("move_magnitude", move_magnitude, 0.0, math.inf)
         self.move_phase = _range("move_phase", move_phase, 0.0, math.inf)
         self.push_phase = _range("push_phase", push_phase, 0.0, math.inf)
@@ -207,7 +212,7 @@ class MailDeliveryEnv(ArmEnv):
         """Draw the layout, the mode, the mailbox move and the push (see the module docs)."""
         gen = torch.Generator().manual_seed(int(self.np_random.integers(2**62)))
         layout = sample_layouts(1, ranges=self.ranges, generator=gen)[0].numpy()
-        drawn_mode = int(torch.randint(N_MODES, (1,), generator=gen))
+        drawn_mode, drawn_human = (int(v) for v in torch.randint(N_MODES, (2,), generator=gen))
         push_u = torch.rand(2, generator=gen, dtype=_F64).numpy()
         if "layout" in options:
             layout = np.asarray(options["layout"], dtype=np.float64)
@@ -218,7 +223,9 @@ class MailDeliveryEnv(ArmEnv):
                 )
         mode = options.get("robot_mode", self.robot_mode_option)
         self.robot_mode = drawn_mode if mode is None else _mode("robot_mode", mode, False) or 0
-        human = options.get("human_mode", self.human_mode_option)
+        human = options.get(
+            "human_mode", drawn_human if self.random_human else self.human_mode_option
+        )
         self.human_mode = _mode("human_mode", human, True)
         self.layout = layout.copy()
         box = MODE_ROUTES[self.robot_mode][2]

@@ -34,6 +34,7 @@ class EIOCMailDeliveryEnvConfig(EIOCArmEnvConfig):
         horizon: Nominal steps of the task (the phase reaches 1 there).
         robot_mode: Commanded mode (``None``: drawn per episode).
         human_mode: The simulated human's mode (``None``: no human).
+        random_human: Draw the human's mode per episode (all pairs in one run).
         move_magnitude: ``[lo, hi]`` (m) of the target mailbox's move (``[0, 0]``: none).
         move_phase: ``[lo, hi]`` of the move's first step, as a fraction of ``horizon``.
         move_duration: Steps over which the mailbox slides.
@@ -51,6 +52,7 @@ class EIOCMailDeliveryEnvConfig(EIOCArmEnvConfig):
     horizon: int = 80
     robot_mode: int | None = None
     human_mode: int | None = None
+    random_human: bool = False
     move_magnitude: list[float] = field(default_factory=lambda: [0.0, 0.0])
     move_phase: list[float] = field(default_factory=lambda: [0.65, 0.8])
     move_duration: int = 10
@@ -64,6 +66,7 @@ class EIOCMailDeliveryEnvConfig(EIOCArmEnvConfig):
             "horizon": self.horizon,
             "robot_mode": self.robot_mode,
             "human_mode": self.human_mode,
+            "random_human": self.random_human,
             "move_magnitude": tuple(self.move_magnitude),
             "move_phase": tuple(self.move_phase),
             "move_duration": self.move_duration,

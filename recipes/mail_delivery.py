@@ -1,0 +1,1265 @@
+"""Mail delivery on the simulated 7-DoF arm (section 6.2.2: Tables 2 and 3, Figs. 18, 20-24).
+
+Run ``python -m recipes.mail_delivery`` (full run, results in ``results/mail_delivery/``) or
+``python -m recipes.mail_delivery --quick --out-dir DIR`` (a CI-sized smoke run, no LeRobot
+peers).
+
+Pipeline (everything seeded by ``cfg.seed``):
+
+1. **Data.** ``n_per_mode`` demonstrations per mode (12 in all, as in the paper) and a larger
+   set of ``large_per_mode`` per mode, each in its own random layout
+   (:func:`~torch_eioc.sim.mail_delivery.sample_layouts`), by the scripted demonstrator
+   executed on the arm, written as LeRobot datasets (``observation.state`` = joints,
+   ``observation.environment_state`` = tool, layout, phase, commanded mode, ``action`` = joint
+   targets) and read back from disk. The learner's features are the tool (forward kinematics
+   of the stored joints) in the six landmark frames (:func:`~torch_eioc.features.frame_coordinates`)
+   plus the phase.
+2. **Clustering (Fig. 18).** k-means on the flattened features (best of ``kmeans_inits``
+   k-means++ restarts) and spectral clustering of the random-trees embedding
+   (:class:`~torch_eioc.partition.RandomSubspaceForest`, entropy per phase and frame), scored
+   by the adjusted Rand index against the demonstrated modes.
+3. **Methods.** *EIOC* (the proposed policy): per mode an ensemble of ``members`` local
+   models (random-subspace trees over the phase, passive-weighted estimator, block-diagonal
+   per-frame precisions shrunk towards isotropy), task-parameterised inference
+   (:func:`~torch_eioc.features.task_parameterised_ensemble`), the belief filter with the
+   paper's ``T`` and the LQ control of the believed mode, in
+   :class:`~torch_eioc.policy.EIOCPolicy` with the arm feature and action maps
+   (:class:`~torch_eioc.features.TaskFrameFeatures`,
+   :class:`~torch_eioc.features.FrameToJointAction`). *Baseline*: the paper's multi-mode
+   behaviour cloner, a task-parameterised GMM per mode (one tree's phase partition refined by
+   EM, same features and inference) on the perfectly clustered data, following the most likely
+   mode at every step (uniform ``T``). Both are fitted on the demonstrated modes (the paper's
+   baseline is given perfect clusters; EIOC's own clustering is scored in step 2 and, in the
+   full run, used for an extra row). LeRobot's *ACT* and *Diffusion* are trained by
+   ``lerobot-train`` on the same datasets and run by ``lerobot-eval``.
+4. **Table 2.** Unseen random layouts, the arm's motor noise, the target mailbox moved on the
+   fly; success (the mail, then the mode's via area only, then its mailbox) per commanded mode.
+   **Table 3.** Every (robot mode, human mode) pair: after the via area a simulated human
+   guides the tool towards the human's mailbox for a window; success is the human's route
+   when compatible (equal modes, or 1 and 2, which share the orange area) and the robot's own
+   otherwise. Both tables are run in :class:`~torch_eioc.sim.mail_delivery_env.MailDeliveryEnv`
+   with the same seeds for every method (paired trials), 95% Wilson intervals.
+
+The transition ``T = [[1, 0, 0], [0, .8, .2], [0, .2, .8]]`` needs a time base, which the paper
+does not give: ``transition_period`` is the time (s) over which ``T`` applies, and the filter
+uses ``T^(dt / period)`` per control step (the full run also reports ``T`` per 0.1 s step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torch_eioc import (
+    Demonstrations,
+    EIOCConfig,
+    EIOCPolicy,
+    EnsembleIOC,
+    ModeBeliefFilter,
+    adjusted_rand_index,
+    kmeans,
+    spectral_clustering,
+)
+from torch_eioc.data.lerobot import load_demonstrations
+from torch_eioc.features import (
+    FrameToJointAction,
+    TaskFrameFeatures,
+    frame_coordinates,
+    frame_dynamics,
+    task_parameterised_ensemble,
+)
+from torch_eioc.partition import RandomSubspaceForest
+from torch_eioc.sim import mail_delivery as md
+from torch_eioc.sim.arm import KinematicArm
+from torch_eioc.sim.mail_delivery_env import MailDeliveryEnv
+from torch_eioc.sim.metrics import SuccessRate, success_rate
+
+__all__ = ["MailRecipeConfig", "MailReport", "main", "quick_config", "render_table"]
+
+F64 = torch.float64
+ENV_STATE = "observation.environment_state"
+N_FRAMES = md.N_LANDMARKS
+#: The paper's latent transition (section 6.2.2).
+PAPER_T = ((1.0, 0.0, 0.0), (0.0, 0.8, 0.2), (0.0, 0.2, 0.8))
+_PEERS = ("act", "diffusion")
+
+
+# ---------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class MailRecipeConfig:
+    """Settings of the mail-delivery recipe (defaults: the full run).
+
+    Attributes:
+        out_dir: Directory of the datasets, figures, ``table.md`` and ``metrics.json``.
+        arm: Shipped arm.
+        n_per_mode: Demonstrations per mode of the main dataset (4: the paper's 12).
+        large_per_mode: Demonstrations per mode of the larger dataset (``0``: none).
+        horizon: Transitions ``T`` of a demonstration.
+        fps: Control frequency.
+        episode_steps: Step limit of a trial.
+        table2_layouts: Trials per commanded mode of Table 2 (at least).
+        table3_trials: Trials per (robot, human) cell of Table 3 (at least).
+        motor_noise: Motor noise of the trials (rad per step).
+        move_magnitude: Range (m) of the mailbox move of Table 2.
+        push_fraction: Range of the human's push as a share of the distance to the mailbox.
+        push_phase: Range of the push's first step (fraction of ``horizon``).
+        push_duration: Steps of the push.
+        members: Ensemble members per mode (trees) of EIOC.
+        min_leaf: Minimum pairs per local model.
+        max_depth: Depth of the state-level trees.
+        em_iters: EM iterations.
+        reg: Covariance ridge.
+        shrinkage: Shrinkage of the per-frame covariance blocks towards isotropy.
+        control_weight: Scale of the control cost ``R``.
+        max_speed: Largest tool speed (m/s) of a command.
+        transition: The belief transition ``T`` (EIOC).
+        transition_period: Seconds over which ``T`` applies.
+        per_step_row: Also run EIOC with ``T`` per control step (full run).
+        own_clustering_row: Also run EIOC fitted on its own clustering (Table 2).
+        cluster_trees: Trees of the random-trees embedding.
+        cluster_candidates: Candidate tests per node.
+        cluster_min_leaf: Minimum demonstrations per leaf.
+        cluster_depth: Depth of the clustering trees.
+        cluster_stride: Phase subsampling of the clustering features.
+        kmeans_inits: k-means restarts.
+        peers: LeRobot peers (``"act"``, ``"diffusion"``).
+        act_steps: Training steps of ACT.
+        diffusion_steps: Training steps of Diffusion.
+        peer_batch: Training batch size of the peers.
+        peer_eval_batch: ``--eval.batch_size`` of ``lerobot-eval``.
+        seed: Seed of the data, the fits and the trials.
+        threads: ``torch.set_num_threads`` for the run (``None``: leave as is).
+    """
+
+    out_dir: str = "results/mail_delivery"
+    arm: str = "iiwa7"
+    n_per_mode: int = 4
+    large_per_mode: int = 20
+    horizon: int = 80
+    fps: int = 10
+    episode_steps: int = 130
+    table2_layouts: int = 50
+    table3_trials: int = 30
+    motor_noise: float = 0.003
+    move_magnitude: tuple[float, float] = (0.05, 0.08)
+    push_fraction: tuple[float, float] = (0.6, 0.8)
+    push_phase: tuple[float, float] = (0.74, 0.8)
+    push_duration: int = 8
+    members: int = 10
+    min_leaf: int = 10
+    max_depth: int = 4
+    em_iters: int = 3
+    reg: float = 1e-5
+    shrinkage: float = 1.0
+    control_weight: float = 1.0
+    max_speed: float = 0.6
+    transition: tuple[tuple[float, ...], ...] = PAPER_T
+    transition_period: float = 1.0
+    per_step_row: bool = True
+    own_clustering_row: bool = True
+    cluster_trees: int = 1000
+    cluster_candidates: int = 20
+    cluster_min_leaf: int = 4
+    cluster_depth: int = 3
+    cluster_stride: int = 4
+    kmeans_inits: int = 500
+    peers: tuple[str, ...] = _PEERS
+    act_steps: int = 1500
+    diffusion_steps: int = 300
+    peer_batch: int = 32
+    peer_eval_batch: int = 10
+    seed: int = 0
+    threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        """Validate the fields; the message names the bad one."""
+        for name in ("n_per_mode", "fps", "table2_layouts", "table3_trials", "push_duration",
+                     "members", "min_leaf", "cluster_trees", "cluster_candidates",
+                     "cluster_min_leaf", "cluster_stride", "kmeans_inits", "peer_batch",
+                     "peer_eval_batch", "act_steps", "diffusion_steps"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.large_per_mode < 0:
+            raise ValueError(f"large_per_mode must be >= 0, got {self.large_per_mode}")
+        if self.horizon < 12 or self.episode_steps < self.horizon:
+            raise ValueError(
+                f"horizon must be >= 12 and episode_steps >= horizon, got {self.horizon} and "
+                f"{self.episode_steps}"
+            )
+        unknown = sorted(set(self.peers) - set(_PEERS))
+        if unknown:
+            raise ValueError(f"peers must be among {_PEERS}, got {unknown}")
+        if not self.transition_period > 0:
+            raise ValueError(f"transition_period must be positive, got {self.transition_period}")
+        t = torch.tensor(self.transition, dtype=F64)
+        if t.shape != (md.N_MODES, md.N_MODES) or bool((t < 0).any()):
+            raise ValueError(f"transition must be a non-negative 3 x 3 matrix, got {t.tolist()}")
+        if not torch.allclose(t.sum(-1), torch.ones(md.N_MODES, dtype=F64)):
+            raise ValueError(f"transition must be row-stochastic, got {t.tolist()}")
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return 1.0 / self.fps
+
+
+def quick_config(**overrides: Any) -> MailRecipeConfig:
+    """A CI-sized configuration (no LeRobot peers, one trial per cell).
+
+    Args:
+        **overrides: Fields to change.
+
+    Returns:
+        The configuration.
+    """
+    base = MailRecipeConfig(
+        out_dir="results/mail_delivery-quick",
+        large_per_mode=0,
+        table2_layouts=1,
+        table3_trials=1,
+        members=4,
+        per_step_row=False,
+        own_clustering_row=False,
+        cluster_trees=20,
+        kmeans_inits=20,
+        peers=(),
+    )
+    return replace(base, **overrides)
+
+
+# ---------------------------------------------------------------------------- results
+@dataclass
+class ClusterRow:
+    """Trajectory clustering of one dataset (Fig. 18).
+
+    Attributes:
+        n_demos: Demonstrations.
+        ari_forest: ARI of the random-trees embedding (spectral clustering).
+        ari_kmeans: ARI of k-means on the flattened features.
+        trees: Trees of the embedding.
+        seconds: Time of the embedding and its clustering.
+    """
+
+    n_demos: int
+    ari_forest: float
+    ari_kmeans: float
+    trees: int
+    seconds: float
+
+
+@dataclass
+class TableRow:
+    """One method on Table 2 or 3.
+
+    Attributes:
+        name: Method.
+        cells: Success per commanded mode (Table 2, 3 entries) or per (robot, human) pair
+            (Table 3, 3 x 3 entries, row-major: robot mode, then human mode).
+        overall: Success over all trials.
+        via: How the trials ran (``"env loop"`` or ``"lerobot-eval"``).
+        seconds: Time of the trials (and training, for the peers).
+        notes: Settings.
+    """
+
+    name: str
+    cells: list[SuccessRate]
+    overall: SuccessRate
+    via: str
+    seconds: float
+    notes: str = ""
+
+
+@dataclass
+class MailReport:
+    """Everything the recipe measured.
+
+    Attributes:
+        config: The configuration.
+        clustering: Clustering rows (one per dataset).
+        table2: Table 2 rows.
+        table3: Table 3 rows.
+        files: Written files.
+        timings: Seconds per stage.
+    """
+
+    config: MailRecipeConfig
+    clustering: list[ClusterRow] = field(default_factory=list)
+    table2: list[TableRow] = field(default_factory=list)
+    table3: list[TableRow] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------- data
+@dataclass
+class _Data:
+    name: str
+    root: Path
+    repo_id: str
+    joints: torch.Tensor  # (N, T+1, n) read back from the dataset
+    modes: torch.Tensor  # (N,)
+    layouts: torch.Tensor  # (N, 6, 3)
+    tool: torch.Tensor  # (N, T+1, 3) FK of the stored joints
+    features: torch.Tensor  # (N, T+1, 18)
+
+
+def _arm(cfg: MailRecipeConfig) -> KinematicArm:
+    return KinematicArm.from_asset(cfg.arm, dtype=F64, dt=cfg.dt)
+
+
+def _demonstrator(cfg: MailRecipeConfig) -> md.DemonstratorConfig:
+    return md.DemonstratorConfig(horizon=cfg.horizon, fps=cfg.fps)
+
+
+def _dataset(
+    cfg: MailRecipeConfig, arm: KinematicArm, per_mode: int, seed: int, out: Path, name: str
+) -> _Data:
+    """Record ``3 * per_mode`` demonstrations, write them, and read them back from disk."""
+    gen = torch.Generator().manual_seed(seed)
+    n = md.N_MODES * per_mode
+    layouts = md.sample_layouts(n, generator=gen)
+    modes = torch.arange(n) % md.N_MODES
+    rec = md.record_demonstrations(arm, layouts, modes, config=_demonstrator(cfg), generator=gen)
+    root = out / "datasets" / name
+    if root.exists():
+        shutil.rmtree(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    repo_id = f"local/{name}"
+    md.save_mail_dataset(rec, root, repo_id=repo_id, robot_type=cfg.arm)
+    back = load_demonstrations(
+        repo_id, root=root, frame_keys=(ENV_STATE,), extra_keys=("mode",), dtype=F64
+    )
+    env_state = back.extras[ENV_STATE]  # (N, T+1, 25)
+    back_layouts = env_state[:, 0, 3:21].reshape(n, N_FRAMES, 3)
+    tool = arm.fk(back.states)
+    return _Data(
+        name,
+        root,
+        repo_id,
+        back.states,
+        back.extras["mode"].long(),
+        back_layouts,
+        tool,
+        frame_coordinates(tool, back_layouts.unsqueeze(1)),
+    )
+
+
+# ---------------------------------------------------------------------------- clustering
+def _clustering(
+    cfg: MailRecipeConfig, data: _Data
+) -> tuple[ClusterRow, torch.Tensor, torch.Tensor]:
+    """ARIs of the random-trees embedding and of k-means; their labels."""
+    x = data.features[:, :: cfg.cluster_stride]  # (N, P, 18)
+    n, phases, dim = x.shape
+    z = x.reshape(n, -1)
+    # one entropy group per (phase, frame): the block-diagonal structure of eq. (15)
+    groups = (torch.arange(phases)[:, None] * N_FRAMES + torch.arange(dim)[None] // 3).reshape(-1)
+    t0 = time.perf_counter()
+    forest = RandomSubspaceForest(
+        n_trees=cfg.cluster_trees,
+        n_candidates=cfg.cluster_candidates,
+        min_leaf=cfg.cluster_min_leaf,
+        max_depth=cfg.cluster_depth,
+        reg=1e-6,
+        feature_groups=groups,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    ).fit(z)
+    forest_labels = spectral_clustering(
+        forest.affinity(z), md.N_MODES, generator=torch.Generator().manual_seed(cfg.seed)
+    )
+    seconds = time.perf_counter() - t0
+    km = kmeans(
+        data.features.reshape(n, -1),
+        md.N_MODES,
+        n_init=cfg.kmeans_inits,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+    row = ClusterRow(
+        n,
+        adjusted_rand_index(forest_labels, data.modes),
+        adjusted_rand_index(km.labels, data.modes),
+        cfg.cluster_trees,
+        seconds,
+    )
+    return row, forest_labels, km.labels
+
+
+def _match_labels(labels: torch.Tensor, modes: torch.Tensor) -> torch.Tensor:
+    """Relabel clusters to the task modes by the permutation with the largest agreement."""
+    import itertools
+
+    best, best_perm = -1, tuple(range(md.N_MODES))
+    for perm in itertools.permutations(range(md.N_MODES)):
+        agree = int((torch.tensor(perm)[labels] == modes).sum())
+        if agree > best:
+            best, best_perm = agree, perm
+    return torch.tensor(best_perm)[labels]
+
+
+# ---------------------------------------------------------------------------- methods
+@dataclass
+class _Method:
+    name: str
+    ensemble: Any  # task-parameterised ensemble (19 features)
+    raw: Any  # the fitted, block-diagonal ensemble
+    dynamics: Any  # phase-augmented frame dynamics
+    transition: torch.Tensor | None  # per-step T, or None for uniform
+    notes: str = ""
+
+
+def transition_per_step(transition: torch.Tensor, dt: float, period: float) -> torch.Tensor:
+    """``T^(dt / period)``: the per-step transition of a ``T`` that applies over ``period``.
+
+    Computed by eigendecomposition (``T`` diagonalisable with positive eigenvalues, e.g. the
+    paper's symmetric one); entries below ``1e-12`` are set to zero and the rows renormalised.
+
+    Args:
+        transition: Row-stochastic ``(S, S)``.
+        dt: Control period (s).
+        period: Time (s) over which ``transition`` applies.
+
+    Returns:
+        Row-stochastic ``(S, S)``.
+
+    Raises:
+        ValueError: If the power is not a real stochastic matrix.
+    """
+    values, vectors = torch.linalg.eig(transition.to(F64))
+    if bool((values.imag.abs() > 1e-12).any()) or bool((values.real <= 0).any()):
+        raise ValueError(f"transition needs real positive eigenvalues, got {values.tolist()}")
+    power = vectors @ torch.diag(values ** (dt / period)) @ torch.linalg.inv(vectors)
+    if bool((power.imag.abs() > 1e-9).any()):
+        raise ValueError("transition ** (dt / period) is not real")
+    out = power.real.clamp_min(0.0)
+    out = torch.where(out < 1e-12, torch.zeros_like(out), out)
+    return out / out.sum(-1, keepdim=True)
+
+
+def _fit(
+    cfg: MailRecipeConfig,
+    data: _Data,
+    labels: torch.Tensor,
+    *,
+    members: int,
+    gmm: bool,
+) -> tuple[Any, Any, Any]:
+    """Fit per-mode local models on the frame features; the TP and raw ensembles."""
+    learner = EnsembleIOC(
+        EIOCConfig(
+            n_modes=md.N_MODES,
+            state_trees=members,
+            min_leaf=cfg.min_leaf,
+            max_depth=cfg.max_depth,
+            em_iters=cfg.em_iters if not gmm else max(cfg.em_iters, 10),
+            reg=cfg.reg,
+            phase_feature=True,
+            blocks=(3,) * N_FRAMES + (1,),
+            split_dims=(3 * N_FRAMES,),
+            shrinkage=cfg.shrinkage,
+            estimator="maxent" if gmm else None,
+            dtype="float64",
+            seed=cfg.seed,
+        )
+    )
+    dyn = frame_dynamics(N_FRAMES, cfg.dt, control_weight=cfg.control_weight)
+    demos = Demonstrations(states=data.features, fps=float(cfg.fps))
+    ensemble, report = learner.fit(demos, None if gmm else dyn, mode_labels=labels)
+    augmented = report.dynamics
+    if augmented is None:  # the GMM is fitted without dynamics; control uses the same ones
+        from torch_eioc.features import phase_augmented_dynamics
+
+        augmented = phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=1e-6)
+    return task_parameterised_ensemble(ensemble, N_FRAMES), ensemble, augmented
+
+
+def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> list[_Method]:
+    t_paper = torch.tensor(cfg.transition, dtype=F64)
+    t_step = transition_per_step(t_paper, cfg.dt, cfg.transition_period)
+    eioc, raw, dyn = _fit(cfg, data, data.modes, members=cfg.members, gmm=False)
+    methods = [
+        _Method(
+            "EIOC (proposed)",
+            eioc,
+            raw,
+            dyn,
+            t_step,
+            f"{cfg.members} members per mode, paper's T per {cfg.transition_period:g} s "
+            f"(per step: switch {float(t_step[1, 2]):.3f})",
+        )
+    ]
+    gmm, gmm_raw, gmm_dyn = _fit(cfg, data, data.modes, members=1, gmm=True)
+    methods.append(
+        _Method(
+            "baseline: multi-mode behaviour cloner (TP-GMM, most likely mode)",
+            gmm,
+            gmm_raw,
+            gmm_dyn,
+            None,
+            "one GMM per mode on the true clusters, uniform T",
+        )
+    )
+    if cfg.per_step_row:
+        methods.append(
+            _Method(
+                "EIOC, paper's T per 0.1 s step",
+                eioc,
+                raw,
+                dyn,
+                t_paper,
+                "the same ensembles; T applied at every control step",
+            )
+        )
+    if own is not None:
+        own_eioc, own_raw, own_dyn = _fit(cfg, data, own, members=cfg.members, gmm=False)
+        methods.append(
+            _Method(
+                "EIOC on its own clustering",
+                own_eioc,
+                own_raw,
+                own_dyn,
+                t_step,
+                "modes from the random-trees embedding (matched to the task modes)",
+            )
+        )
+    return methods
+
+
+# ---------------------------------------------------------------------------- trials
+def _env_kwargs(cfg: MailRecipeConfig, table: int) -> dict[str, Any]:
+    """Arguments of :class:`MailDeliveryEnv` for Table 2 or 3 (and, by name, of the config)."""
+    kwargs: dict[str, Any] = {
+        "arm": cfg.arm,
+        "horizon": cfg.horizon,
+        "dt": cfg.dt,
+        "motor_noise": cfg.motor_noise,
+        "robot_mode": None,
+        "push_fraction": cfg.push_fraction,
+        "push_phase": cfg.push_phase,
+        "push_duration": cfg.push_duration,
+        "render_mode": None,
+    }
+    if table == 2:
+        kwargs["move_magnitude"] = cfg.move_magnitude
+    else:
+        kwargs["random_human"] = True
+    return kwargs
+
+
+def _trial_seeds(
+    cfg: MailRecipeConfig, table: int, start: int, per_cell: int
+) -> tuple[list[int], list[tuple[int, int]]]:
+    """Trial seeds with at least ``per_cell`` trials in every cell, and each seed's cell.
+
+    With LeRobot peers the seeds are contiguous from ``start`` (``lerobot-eval`` runs
+    ``start, start + 1, ...``), a multiple of the eval batch; without, exactly the first
+    ``per_cell`` seeds of every cell. A cell is ``(robot mode, human mode)`` (``-1``: no human).
+    """
+    env = MailDeliveryEnv(**_env_kwargs(cfg, table))
+    cells: list[tuple[int, int]] = []
+    seed = start
+    need = md.N_MODES if table == 2 else md.N_MODES**2
+
+    def draw() -> None:
+        nonlocal seed
+        _, info = env.reset(seed=seed)
+        cells.append((int(info["robot_mode"]), int(info["human_mode"])))
+        seed += 1
+
+    while True:
+        draw()
+        counts = {c: cells.count(c) for c in set(cells)}
+        if len(counts) == need and min(counts.values()) >= per_cell:
+            break
+    if not cfg.peers:
+        taken: dict[tuple[int, int], int] = {}
+        keep = []
+        for i, cell in enumerate(cells):
+            if taken.get(cell, 0) < per_cell:
+                taken[cell] = taken.get(cell, 0) + 1
+                keep.append(i)
+        return [start + i for i in keep], [cells[i] for i in keep]
+    batch = min(cfg.peer_eval_batch, len(cells))
+    while len(cells) % batch:
+        draw()
+    return list(range(start, seed)), cells
+
+
+@dataclass
+class _Rollout:
+    success: torch.Tensor  # (B,) bool
+    delivered: torch.Tensor  # (B,) long
+    robot: torch.Tensor  # (B,)
+    human: torch.Tensor  # (B,) (-1: none)
+    tool: list[np.ndarray]  # per trial (L+1, 3)
+    belief: list[np.ndarray]  # per trial (L, S)
+    costs: list[np.ndarray]  # per trial (L, S) mode costs of the observed states
+    layouts: list[np.ndarray]  # per trial (L+1, 6, 3)
+    push_step: torch.Tensor  # (B,)
+    moved_step: torch.Tensor  # (B,)
+
+
+def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int) -> EIOCPolicy:
+    prior = torch.zeros(md.N_MODES, dtype=F64)
+    prior[mode] = 1.0
+    transition: torch.Tensor | str = "uniform" if method.transition is None else method.transition
+    belief = ModeBeliefFilter(md.N_MODES, transition=transition, prior=prior, learnable=False)
+    n = arm.n_joints
+    features = TaskFrameFeatures(arm, N_FRAMES, frames_at=n + 3, phase_at=n + 3 + 3 * N_FRAMES)
+    action = FrameToJointAction(features, max_speed=cfg.max_speed)
+    return EIOCPolicy(
+        method.ensemble,
+        method.dynamics,
+        belief_filter=belief,
+        controller="belief",
+        feature_map=features,
+        action_map=action,
+    )
+
+
+def _rollout(
+    cfg: MailRecipeConfig, method: _Method, env_kwargs: dict[str, Any], seeds: Sequence[int]
+) -> _Rollout:
+    """Run the method's policy in one env per seed, batched over the trials of each mode."""
+    envs = [MailDeliveryEnv(**env_kwargs) for _ in seeds]
+    first = [env.reset(seed=int(seed)) for env, seed in zip(envs, seeds, strict=True)]
+    obs = [o for o, _ in first]
+    robot = torch.tensor([info["robot_mode"] for _, info in first])
+    human = torch.tensor([info["human_mode"] for _, info in first])
+    arm = envs[0].arm
+    b = len(seeds)
+    done = np.zeros(b, dtype=bool)
+    success = np.zeros(b, dtype=bool)
+    beliefs: list[list[np.ndarray]] = [[] for _ in range(b)]
+    costs: list[list[np.ndarray]] = [[] for _ in range(b)]
+    layouts: list[list[np.ndarray]] = [[env.layout.copy()] for env in envs]
+    for mode in range(md.N_MODES):
+        idx = (robot == mode).nonzero().flatten().tolist()
+        if not idx:
+            continue
+        policy = _policy(cfg, method, arm, mode)
+        policy.reset(len(idx))
+        for _ in range(cfg.episode_steps):
+            active = [i for i in idx if not done[i]]
+            if not active:
+                break
+            o = torch.as_tensor(
+                np.stack(
+                    [
+                        np.concatenate([obs[i]["agent_pos"], obs[i]["environment_state"]])
+                        for i in idx
+                    ]
+                )
+            )
+            action = policy.select_action(o).numpy()
+            belief = policy.belief.numpy()
+            with torch.no_grad():
+                mode_costs = method.ensemble.mode_costs(policy.features(o)).numpy()
+            for row, i in enumerate(idx):
+                if done[i]:
+                    continue
+                beliefs[i].append(belief[row])
+                costs[i].append(mode_costs[row])
+                obs[i], _, terminated, _, info = envs[i].step(action[row].astype(np.float32))
+                layouts[i].append(envs[i].layout.copy())
+                if terminated:
+                    done[i], success[i] = True, bool(info["is_success"])
+    return _Rollout(
+        torch.from_numpy(success),
+        torch.tensor([env.delivered for env in envs]),
+        robot,
+        human,
+        [np.asarray(env._trail) for env in envs],
+        [np.stack(v) for v in beliefs],
+        [np.stack(v) for v in costs],
+        [np.stack(v) for v in layouts],
+        torch.tensor([env._push_step for env in envs]),
+        torch.tensor([env._moved_step for env in envs]),
+    )
+
+
+def _table2_row(name: str, success: torch.Tensor, robot: torch.Tensor, **kw: Any) -> TableRow:
+    cells = [success_rate(success[robot == m]) for m in range(md.N_MODES)]
+    return TableRow(name, cells, success_rate(success), **kw)
+
+
+def _table3_row(
+    name: str, success: torch.Tensor, robot: torch.Tensor, human: torch.Tensor, **kw: Any
+) -> TableRow:
+    cells = [
+        success_rate(success[(robot == r) & (human == h)])
+        for r in range(md.N_MODES)
+        for h in range(md.N_MODES)
+    ]
+    return TableRow(name, cells, success_rate(success), **kw)
+
+
+# ---------------------------------------------------------------------------- LeRobot peers
+def _cli(name: str) -> str:
+    path = Path(sys.executable).parent / name
+    found = str(path) if path.exists() else shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f"{name} is not installed next to {sys.executable}")
+    return found
+
+
+def _run_cli(args: list[str], log: Path) -> None:
+    root = Path(__file__).resolve().parents[1]
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "OMP_NUM_THREADS": "1",
+        "WANDB_MODE": "disabled",
+        "PYTHONPATH": os.pathsep.join(
+            [
+                str(root),
+                str(root / "plugins" / "lerobot_policy_eioc"),
+                os.environ.get("PYTHONPATH", ""),
+            ]
+        ),
+    }
+    with log.open("w") as handle:
+        proc = subprocess.run(
+            [*args, "--env.discover_packages_path=torch_eioc.integrations.lerobot"]
+            if "lerobot-eval" in args[0]
+            else args,
+            env=env,
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+    if proc.returncode != 0:
+        raise RuntimeError(f"{args[0]} failed ({proc.returncode}); see {log}")
+
+
+def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
+    if peer == "act":
+        return [
+            "--policy.type=act",
+            "--policy.chunk_size=10",
+            "--policy.n_action_steps=5",
+            "--policy.dim_model=64",
+            "--policy.dim_feedforward=256",
+            "--policy.n_heads=4",
+            "--policy.n_encoder_layers=2",
+            "--policy.n_vae_encoder_layers=2",
+            "--policy.optimizer_lr=1e-3",
+            f"--steps={cfg.act_steps}",
+        ]
+    return [
+        "--policy.type=diffusion",
+        "--policy.horizon=16",
+        "--policy.n_action_steps=8",
+        "--policy.n_obs_steps=2",
+        "--policy.down_dims=[64,128]",
+        "--policy.num_inference_steps=10",
+        "--policy.scheduler_warmup_steps=20",
+        f"--steps={cfg.diffusion_steps}",
+    ]
+
+
+def _train_peer(cfg: MailRecipeConfig, peer: str, data: _Data, out: Path) -> Path:
+    run = out / "peers" / f"{peer}_{data.name}"
+    if run.exists():
+        shutil.rmtree(run)
+    run.parent.mkdir(parents=True, exist_ok=True)
+    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    _run_cli(
+        [
+            _cli("lerobot-train"),
+            *_peer_args(cfg, peer),
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            f"--dataset.repo_id={data.repo_id}",
+            f"--dataset.root={data.root}",
+            f"--output_dir={run}",
+            f"--batch_size={cfg.peer_batch}",
+            f"--save_freq={steps}",
+            f"--log_freq={max(steps // 10, 1)}",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            f"--seed={cfg.seed}",
+        ],
+        run.parent / f"{peer}_{data.name}_train.log",
+    )
+    return run / "checkpoints" / "last" / "pretrained_model"
+
+
+def _eval_peer(
+    cfg: MailRecipeConfig, checkpoint: Path, table: int, seeds: list[int], out: Path, tag: str
+) -> torch.Tensor:
+    """``lerobot-eval`` on the table's env over the seeds; per-trial success ``(B,)``."""
+    run = out / "peers" / f"eval_{tag}_table{table}"
+    if run.exists():
+        shutil.rmtree(run)
+    kw = _env_kwargs(cfg, table)
+    flags = [
+        "--env.type=eioc_mail_delivery",
+        f"--env.arm={cfg.arm}",
+        f"--env.horizon={cfg.horizon}",
+        f"--env.fps={cfg.fps}",
+        f"--env.episode_length={cfg.episode_steps}",
+        f"--env.motor_noise={cfg.motor_noise}",
+        f"--env.push_fraction=[{cfg.push_fraction[0]},{cfg.push_fraction[1]}]",
+        f"--env.push_phase=[{cfg.push_phase[0]},{cfg.push_phase[1]}]",
+        f"--env.push_duration={cfg.push_duration}",
+    ]
+    if table == 2:
+        lo, hi = kw["move_magnitude"]
+        flags.append(f"--env.move_magnitude=[{lo},{hi}]")
+    else:
+        flags.append("--env.random_human=true")
+    _run_cli(
+        [
+            _cli("lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            *flags,
+            f"--eval.n_episodes={len(seeds)}",
+            f"--eval.batch_size={min(cfg.peer_eval_batch, len(seeds))}",
+            "--eval.use_async_envs=false",
+            f"--seed={seeds[0]}",
+            f"--output_dir={run}",
+        ],
+        run.parent / f"eval_{tag}_table{table}.log",
+    )
+    info = json.loads((run / "eval_info.json").read_text())
+    successes = info["per_task"][0]["metrics"]["successes"]
+    return torch.tensor([bool(s) for s in successes])
+
+
+# ---------------------------------------------------------------------------- main
+def main(cfg: MailRecipeConfig) -> MailReport:
+    """Run the recipe (see the module docs).
+
+    Args:
+        cfg: Settings.
+
+    Returns:
+        The :class:`MailReport`; ``table.md``, ``metrics.json`` and the figures are written to
+        ``cfg.out_dir``.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    report = MailReport(cfg)
+    arm = _arm(cfg)
+
+    t0 = time.perf_counter()
+    small = _dataset(cfg, arm, cfg.n_per_mode, cfg.seed, out, f"mail_{md.N_MODES * cfg.n_per_mode}")
+    datasets = [small]
+    if cfg.large_per_mode > 0:
+        datasets.append(
+            _dataset(
+                cfg,
+                arm,
+                cfg.large_per_mode,
+                cfg.seed + 1,
+                out,
+                f"mail_{md.N_MODES * cfg.large_per_mode}",
+            )
+        )
+    report.timings["data"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    labels: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    for data in datasets:
+        row, forest_labels, km_labels = _clustering(cfg, data)
+        report.clustering.append(row)
+        labels[data.name] = (forest_labels, km_labels)
+    report.timings["clustering"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    own = _match_labels(labels[small.name][0], small.modes) if cfg.own_clustering_row else None
+    if own is not None and bool((torch.bincount(own, minlength=md.N_MODES) == 0).any()):
+        own = None
+    methods = _methods(cfg, small, own)
+    if len(datasets) > 1:
+        big, big_raw, big_dyn = _fit(
+            cfg, datasets[1], datasets[1].modes, members=cfg.members, gmm=False
+        )
+        methods.append(
+            _Method(
+                f"EIOC ({datasets[1].joints.shape[0]} demonstrations)",
+                big,
+                big_raw,
+                big_dyn,
+                methods[0].transition,
+                "as EIOC (proposed), on the larger dataset",
+            )
+        )
+    report.timings["fit"] = time.perf_counter() - t0
+
+    seeds2, cells2 = _trial_seeds(cfg, 2, cfg.seed + 20_000, cfg.table2_layouts)
+    seeds3, cells3 = _trial_seeds(cfg, 3, cfg.seed + 30_000, cfg.table3_trials)
+    robot2 = torch.tensor([c[0] for c in cells2])
+    robot3 = torch.tensor([c[0] for c in cells3])
+    human3 = torch.tensor([c[1] for c in cells3])
+    logs: dict[str, dict[int, _Rollout]] = {}
+    for method in methods:
+        t0 = time.perf_counter()
+        roll2 = _rollout(cfg, method, _env_kwargs(cfg, 2), seeds2)
+        report.table2.append(
+            _table2_row(
+                method.name,
+                roll2.success,
+                roll2.robot,
+                via="env loop",
+                seconds=time.perf_counter() - t0,
+                notes=method.notes,
+            )
+        )
+        skip3 = method.name.startswith("EIOC on its own")
+        roll3 = None
+        if not skip3:
+            t0 = time.perf_counter()
+            roll3 = _rollout(cfg, method, _env_kwargs(cfg, 3), seeds3)
+            report.table3.append(
+                _table3_row(
+                    method.name,
+                    roll3.success,
+                    roll3.robot,
+                    roll3.human,
+                    via="env loop",
+                    seconds=time.perf_counter() - t0,
+                    notes=method.notes,
+                )
+            )
+        logs[method.name] = {2: roll2} | ({} if roll3 is None else {3: roll3})
+    report.timings["trials"] = sum(r.seconds for r in report.table2 + report.table3)
+
+    for peer in cfg.peers:
+        for data in datasets:
+            t0 = time.perf_counter()
+            checkpoint = _train_peer(cfg, peer, data, out)
+            trained = time.perf_counter() - t0
+            label = "ACT" if peer == "act" else "Diffusion"
+            name = f"LeRobot {label} ({data.joints.shape[0]} demonstrations)"
+            t0 = time.perf_counter()
+            s2 = _eval_peer(cfg, checkpoint, 2, seeds2, out, f"{peer}_{data.name}")
+            report.table2.append(
+                _table2_row(
+                    name,
+                    s2,
+                    robot2,
+                    via="lerobot-eval",
+                    seconds=trained + time.perf_counter() - t0,
+                    notes=f"trained {trained:.0f} s",
+                )
+            )
+            if data is small:
+                t0 = time.perf_counter()
+                s3 = _eval_peer(cfg, checkpoint, 3, seeds3, out, f"{peer}_{data.name}")
+                report.table3.append(
+                    _table3_row(
+                        name,
+                        s3,
+                        robot3,
+                        human3,
+                        via="lerobot-eval",
+                        seconds=time.perf_counter() - t0,
+                    )
+                )
+            report.timings[f"{peer}_{data.name}"] = time.perf_counter() - t0 + trained
+
+    report.files += _plots(cfg, small, labels[small.name], methods, logs, out)
+    (out / "table.md").write_text(render_table(report))
+    (out / "metrics.json").write_text(json.dumps(_jsonable(report), indent=2))
+    report.files += [str(out / "table.md"), str(out / "metrics.json")]
+    return report
+
+
+# ---------------------------------------------------------------------------- output
+def _rate(rate: SuccessRate) -> str:
+    return (
+        f"{100 * rate.rate:.0f}% [{100 * rate.low:.0f}, {100 * rate.high:.0f}] "
+        f"({rate.successes}/{rate.trials})"
+    )
+
+
+def render_table(report: MailReport) -> str:
+    """The report as markdown (clustering, Table 2, Table 3).
+
+    Args:
+        report: A report of :func:`main`.
+
+    Returns:
+        Markdown text.
+    """
+    cfg = report.config
+    lines = [
+        f"## Mail delivery on the simulated {cfg.arm} (T = {cfg.horizon} at {cfg.fps} Hz, "
+        f"motor noise {cfg.motor_noise} rad/step)",
+        "",
+        "### Trajectory clustering (Fig. 18; adjusted Rand index vs the demonstrated modes)",
+        "",
+        "| demonstrations | random-trees embedding | k-means (flattened, best of "
+        f"{cfg.kmeans_inits}) | trees |",
+        "| --- | --- | --- | --- |",
+    ]
+    for c in report.clustering:
+        lines.append(f"| {c.n_demos} | {c.ari_forest:.3f} | {c.ari_kmeans:.3f} | {c.trees} |")
+    lo, hi = cfg.move_magnitude
+    lines += [
+        "",
+        f"### Table 2: unseen random layouts, motor noise, target mailbox moved {100 * lo:.0f}-"
+        f"{100 * hi:.0f} cm on the fly (paper: baseline 1/5, 0/5, 0/5; proposed 5/5, 5/5, 4/5)",
+        "",
+        "| method | mode 0 | mode 1 | mode 2 | all | run by |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in report.table2:
+        cells = " | ".join(_rate(c) for c in r.cells)
+        lines.append(f"| {r.name} | {cells} | {_rate(r.overall)} | {r.via} |")
+    f0, f1 = cfg.push_fraction
+    lines += [
+        "",
+        f"### Table 3: a human guides the tool {100 * f0:.0f}-{100 * f1:.0f}% of the way to the "
+        "human's mailbox after the via area (R = robot's mode, H = human's; success = the "
+        "human's route if compatible, else the robot's). Paper: 42/45.",
+        "",
+        "| method | " + " | ".join(f"R{r} H{h}" for r in range(3) for h in range(3)) + " | all |",
+        "| --- " * 11 + "|",
+    ]
+    for r in report.table3:
+        cells = " | ".join(f"{100 * c.rate:.0f}% ({c.successes}/{c.trials})" for c in r.cells)
+        lines.append(f"| {r.name} | {cells} | {_rate(r.overall)} |")
+    notes = [f"- {r.name}: {r.notes}" for r in report.table2 if r.notes]
+    if notes:
+        lines += ["", "Notes:", *notes]
+    lines += ["", "95% Wilson intervals in brackets; every method ran the same seeds (paired)."]
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(report: MailReport) -> dict[str, Any]:
+    def conv(value: Any) -> Any:
+        if isinstance(value, SuccessRate):
+            return value._asdict()
+        if isinstance(value, dict):
+            return {k: conv(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [conv(v) for v in value]
+        return value
+
+    return {
+        "config": conv(asdict(report.config)),
+        "clustering": [conv(asdict(r)) for r in report.clustering],
+        "table2": [conv(asdict(r)) for r in report.table2],
+        "table3": [conv(asdict(r)) for r in report.table3],
+        "timings": report.timings,
+    }
+
+
+def _save(fig: Any, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+_LANDMARK_STYLE = (
+    ("mail", "saddlebrown", "s"),
+    ("cyan", "c", "o"),
+    ("orange", "orange", "o"),
+    ("mailbox 0", "navy", "^"),
+    ("mailbox 1", "purple", "^"),
+    ("mailbox 2", "green", "^"),
+)
+
+
+def _draw_layout(ax: Any, layout: np.ndarray, *, legend: bool = False) -> None:
+    for (name, colour, marker), point in zip(_LANDMARK_STYLE, layout, strict=True):
+        ax.plot(
+            point[0], point[1], marker, color=colour, ms=11, mec="k", label=name if legend else None
+        )
+
+
+def _plots(
+    cfg: MailRecipeConfig,
+    data: _Data,
+    labels: tuple[torch.Tensor, torch.Tensor],
+    methods: list[_Method],
+    logs: dict[str, dict[int, _Rollout]],
+    out: Path,
+) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files: list[str] = []
+    # Fig. 18: demonstrations in the mailbox-0 frame (x-y), coloured by the clusterings
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
+    rel = data.features[..., 9:11].numpy()  # the tool in the mailbox-0 frame, x-y
+    forest_labels, km_labels = labels
+    for ax, lab, title in (
+        (axes[0], km_labels, "k-means"),
+        (axes[1], forest_labels, "random embedding"),
+    ):
+        for i in range(rel.shape[0]):
+            ax.plot(rel[i, :, 0], rel[i, :, 1], ":", color=f"C{int(lab[i])}", lw=1.5)
+            ax.plot(rel[i, -1, 0], rel[i, -1, 1], "o", color=f"C{int(data.modes[i])}", ms=5)
+        ax.set_title(f"{title} (dots: the true mode's colour at the end)", fontsize=9)
+        ax.set_xlabel("x in the mailbox-0 frame (m)")
+        ax.set_aspect("equal")
+    axes[0].set_ylabel("y in the mailbox-0 frame (m)")
+    fig.tight_layout()
+    files.append(_save(fig, out / "fig18_clustering.png"))
+
+    eioc, base = methods[0].name, methods[1].name
+
+    def belief_plot(ax: Any, roll: _Rollout, i: int, title: str) -> None:
+        bel = roll.belief[i]
+        for s in range(md.N_MODES):
+            ax.plot(bel[:, s], color=f"C{s}", lw=2, label=f"mode {s}")
+        marks = (
+            (int(roll.push_step[i]), "push", "crimson"),
+            (int(roll.moved_step[i]), "mailbox moves", "grey"),
+        )
+        for step, label, colour in marks:  # fmt: skip
+            if step >= 0:
+                ax.axvline(step, color=colour, ls="--", lw=1, label=label)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("step")
+        ax.set_ylabel("belief")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7)
+
+    def path_plot(ax: Any, roll: _Rollout, i: int, title: str) -> None:
+        lay = roll.layouts[i]
+        _draw_layout(ax, lay[0], legend=True)
+        if int(roll.moved_step[i]) >= 0:
+            ax.plot(lay[-1][:, 0], lay[-1][:, 1], "x", color="k", ms=8)
+        tool = roll.tool[i]
+        ax.plot(tool[:, 0], tool[:, 1], "k-", lw=1.2)
+        if int(roll.push_step[i]) >= 0:
+            p = int(roll.push_step[i])
+            seg = tool[p : p + cfg.push_duration + 1]
+            ax.plot(seg[:, 0], seg[:, 1], "-", color="crimson", lw=3, label="push")
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=6, loc="lower left")
+
+    def pick(roll: _Rollout, robot: int, human: int | None = None) -> int:
+        mask = roll.robot == robot
+        if human is not None:
+            mask &= roll.human == human
+        idx = mask.nonzero().flatten()
+        return int(idx[0]) if idx.numel() else 0
+
+    # Figs. 19/20: the baseline's path and mode history; Fig. 21: EIOC's
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    for row, name in enumerate((base, eioc)):
+        roll = logs[name][2]
+        i = pick(roll, 1)
+        ok = "success" if bool(roll.success[i]) else "failure"
+        path_plot(axes[row, 0], roll, i, f"{name.split(':')[0]}: mode 1 commanded ({ok})")
+        belief_plot(axes[row, 1], roll, i, "mode belief (Fig. 20 / 21)")
+    fig.tight_layout()
+    files.append(_save(fig, out / "fig20_21_belief.png"))
+
+    # Figs. 22/23: rejection (R1 -> H0) and yielding (R1 -> H2) with EIOC
+    roll3 = logs[eioc].get(3)
+    if roll3 is not None:
+        fig, axes = plt.subplots(2, 3, figsize=(14, 8))
+        for row, (human, label) in enumerate(((0, "reject: H wants mailbox 0"),
+                                               (2, "yield: H wants mailbox 2"))):  # fmt: skip
+            i = pick(roll3, 1, human)
+            ok = "success" if bool(roll3.success[i]) else "failure"
+            path_plot(axes[row, 0], roll3, i, f"{label} ({ok})")
+            belief_plot(axes[row, 1], roll3, i, "estimated mode belief")
+            cost = roll3.costs[i]
+            ax = axes[row, 2]
+            for s in range(md.N_MODES):
+                ax.plot(-cost[:, s] + cost.min(-1), color=f"C{s}", lw=1.5, label=f"mode {s}")
+            if int(roll3.push_step[i]) >= 0:
+                ax.axvline(int(roll3.push_step[i]), color="crimson", ls="--", lw=1)
+            ax.set_ylim(-40, 2)
+            ax.set_xlabel("step")
+            ax.set_ylabel("log-likelihood - best")
+            ax.set_title("observation likelihood -J_s (Fig. 22d / 23d)", fontsize=9)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        files.append(_save(fig, out / "fig22_23_intervention.png"))
+
+    # Fig. 24: the cost-to-go with mode, time and z collapsed, on the first Table 2 layout
+    roll2 = logs[eioc][2]
+    layout = roll2.layouts[0][0]
+    xs = np.linspace(0.3, 0.8, 50)
+    ys = np.linspace(-0.55, 0.55, 100)
+    zs = np.linspace(0.14, 0.26, 3)
+    phases = np.linspace(0.0, 1.0, 11)
+    gx, gy = np.meshgrid(xs, ys)
+    ens = methods[0].ensemble
+    pts = torch.from_numpy(np.stack(np.meshgrid(xs, ys, zs, indexing="xy"), -1).reshape(-1, 3))
+    feats = frame_coordinates(pts, torch.from_numpy(layout))  # (P, 18)
+    with torch.no_grad():
+        logp = torch.stack(
+            [
+                -ens.mode_costs(torch.cat([feats, torch.full_like(feats[:, :1], float(ph))], -1))
+                for ph in phases
+            ]
+        )  # (phases, P, S)
+        logp = torch.logsumexp(logp, dim=(0, 2)).reshape(len(ys), len(xs), len(zs))
+        collapsed = -torch.logsumexp(logp, dim=-1).numpy()  # (ny, nx)
+    fig, ax = plt.subplots(figsize=(5.5, 8))
+    cs = ax.contour(
+        gx,
+        gy,
+        collapsed,
+        levels=np.linspace(collapsed.min(), np.percentile(collapsed, 60), 25),
+        cmap="viridis",
+    )
+    fig.colorbar(cs, ax=ax, label="cost-to-go (mode, phase, z collapsed)")
+    _draw_layout(ax, layout, legend=True)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Fig. 24: learned cost-to-go of EIOC on an unseen layout", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    files.append(_save(fig, out / "fig24_cost.png"))
+    return files
+
+
+def _parse(argv: Sequence[str] | None = None) -> MailRecipeConfig:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n", 1)[0])
+    parser.add_argument("--quick", action="store_true", help="CI-sized run (no peers)")
+    parser.add_argument("--out-dir", default=None, help="output directory")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--peers", default=None, help="comma-separated: act,diffusion (or none)")
+    parser.add_argument("--table2-layouts", type=int, default=None)
+    parser.add_argument("--table3-trials", type=int, default=None)
+    parser.add_argument("--act-steps", type=int, default=None)
+    parser.add_argument("--diffusion-steps", type=int, default=None)
+    args = parser.parse_args(argv)
+    cfg = quick_config() if args.quick else MailRecipeConfig()
+    changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
+    if args.out_dir is not None:
+        changes["out_dir"] = args.out_dir
+    if args.peers is not None:
+        changes["peers"] = tuple(p for p in args.peers.split(",") if p and p != "none")
+    for key in ("table2_layouts", "table3_trials", "act_steps", "diffusion_steps"):
+        value = getattr(args, key)
+        if value is not None:
+            changes[key] = value
+    return replace(cfg, **changes)
+
+
+if __name__ == "__main__":
+    result = main(_parse())
+    print(render_table(result))

@@ -176,8 +176,8 @@ class MailRecipeConfig:
     cluster_stride: int = 4
     kmeans_inits: int = 500
     peers: tuple[str, ...] = _PEERS
-    act_steps: int = 1500
-    diffusion_steps: int = 300
+    act_steps: int = 2000
+    diffusion_steps: int = 1000
     peer_batch: int = 32
     peer_eval_batch: int = 10
     seed: int = 0

@@ -124,11 +124,13 @@ class MailRecipeConfig:
         shrinkage: Shrinkage of the per-frame covariance blocks towards isotropy.
         control_weight: Scale of the control cost ``R``.
         max_speed: Largest tool speed (m/s) of a command.
+        ik_iters: DLS iterations per command.
         transition: The belief transition ``T`` (EIOC).
         transition_period: Seconds over which ``T`` applies.
         per_step_row: Also run EIOC with ``T`` per control step (full run).
         own_clustering_row: Also run EIOC fitted on its own clustering (Table 2).
-        cluster_trees: Trees of the random-trees embedding.
+        cluster_trees: Trees of the random-trees embedding (main dataset).
+        cluster_trees_large: Trees of the embedding of the larger dataset.
         cluster_candidates: Candidate tests per node.
         cluster_min_leaf: Minimum demonstrations per leaf.
         cluster_depth: Depth of the clustering trees.
@@ -165,11 +167,13 @@ class MailRecipeConfig:
     shrinkage: float = 1.0
     control_weight: float = 1.0
     max_speed: float = 0.6
+    ik_iters: int = 4
     transition: tuple[tuple[float, ...], ...] = PAPER_T
     transition_period: float = 1.0
     per_step_row: bool = True
     own_clustering_row: bool = True
     cluster_trees: int = 1000
+    cluster_trees_large: int = 300
     cluster_candidates: int = 20
     cluster_min_leaf: int = 4
     cluster_depth: int = 3
@@ -185,8 +189,8 @@ class MailRecipeConfig:
 
     def __post_init__(self) -> None:
         """Validate the fields; the message names the bad one."""
-        for name in ("n_per_mode", "fps", "table2_layouts", "table3_trials", "push_duration",
-                     "members", "min_leaf", "cluster_trees", "cluster_candidates",
+        for name in ("n_per_mode", "fps", "ik_iters", "table2_layouts", "table3_trials",
+                     "push_duration", "members", "min_leaf", "cluster_trees", "cluster_candidates",
                      "cluster_min_leaf", "cluster_stride", "kmeans_inits", "peer_batch",
                      "peer_eval_batch", "act_steps", "diffusion_steps"):  # fmt: skip
             if getattr(self, name) < 1:
@@ -227,12 +231,15 @@ def quick_config(**overrides: Any) -> MailRecipeConfig:
     base = MailRecipeConfig(
         out_dir="results/mail_delivery-quick",
         large_per_mode=0,
+        episode_steps=110,
+        ik_iters=2,
         table2_layouts=1,
         table3_trials=1,
         members=4,
         per_step_row=False,
         own_clustering_row=False,
         cluster_trees=20,
+        cluster_trees_large=20,
         kmeans_inits=20,
         peers=(),
     )
@@ -290,6 +297,7 @@ class MailReport:
         clustering: Clustering rows (one per dataset).
         table2: Table 2 rows.
         table3: Table 3 rows.
+        notes: Problems met (e.g. a peer that failed to train).
         files: Written files.
         timings: Seconds per stage.
     """
@@ -298,6 +306,7 @@ class MailReport:
     clustering: list[ClusterRow] = field(default_factory=list)
     table2: list[TableRow] = field(default_factory=list)
     table3: list[TableRow] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -358,7 +367,7 @@ def _dataset(
 
 # ---------------------------------------------------------------------------- clustering
 def _clustering(
-    cfg: MailRecipeConfig, data: _Data
+    cfg: MailRecipeConfig, data: _Data, trees: int
 ) -> tuple[ClusterRow, torch.Tensor, torch.Tensor]:
     """ARIs of the random-trees embedding and of k-means; their labels."""
     x = data.features[:, :: cfg.cluster_stride]  # (N, P, 18)
@@ -368,7 +377,7 @@ def _clustering(
     groups = (torch.arange(phases)[:, None] * N_FRAMES + torch.arange(dim)[None] // 3).reshape(-1)
     t0 = time.perf_counter()
     forest = RandomSubspaceForest(
-        n_trees=cfg.cluster_trees,
+        n_trees=trees,
         n_candidates=cfg.cluster_candidates,
         min_leaf=cfg.cluster_min_leaf,
         max_depth=cfg.cluster_depth,
@@ -390,7 +399,7 @@ def _clustering(
         n,
         adjusted_rand_index(forest_labels, data.modes),
         adjusted_rand_index(km.labels, data.modes),
-        cfg.cluster_trees,
+        trees,
         seconds,
     )
     return row, forest_labels, km.labels
@@ -617,7 +626,7 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
     belief = ModeBeliefFilter(md.N_MODES, transition=transition, prior=prior, learnable=False)
     n = arm.n_joints
     features = TaskFrameFeatures(arm, N_FRAMES, frames_at=n + 3, phase_at=n + 3 + 3 * N_FRAMES)
-    action = FrameToJointAction(features, max_speed=cfg.max_speed)
+    action = FrameToJointAction(features, ik_iters=cfg.ik_iters, max_speed=cfg.max_speed)
     return EIOCPolicy(
         method.ensemble,
         method.dynamics,
@@ -839,6 +848,50 @@ def _eval_peer(
     return torch.tensor([bool(s) for s in successes])
 
 
+def _peer_rows(
+    cfg: MailRecipeConfig,
+    report: MailReport,
+    peer: str,
+    data: _Data,
+    small: _Data,
+    out: Path,
+    trials2: tuple[list[int], torch.Tensor],
+    trials3: tuple[list[int], torch.Tensor, torch.Tensor],
+) -> None:
+    """Train a peer on a dataset and add its Table 2 (and, on the main dataset, 3) rows."""
+    t0 = time.perf_counter()
+    checkpoint = _train_peer(cfg, peer, data, out)
+    trained = time.perf_counter() - t0
+    label = "ACT" if peer == "act" else "Diffusion"
+    name = f"LeRobot {label} ({data.joints.shape[0]} demonstrations)"
+    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    t0 = time.perf_counter()
+    s2 = _eval_peer(cfg, checkpoint, 2, trials2[0], out, f"{peer}_{data.name}")
+    report.table2.append(
+        _table2_row(
+            name,
+            s2,
+            trials2[1],
+            via="lerobot-eval",
+            seconds=trained + time.perf_counter() - t0,
+            notes=f"{steps} training steps in {trained:.0f} s",
+        )
+    )
+    if data is small:
+        t0 = time.perf_counter()
+        s3 = _eval_peer(cfg, checkpoint, 3, trials3[0], out, f"{peer}_{data.name}")
+        report.table3.append(
+            _table3_row(
+                name,
+                s3,
+                trials3[1],
+                trials3[2],
+                via="lerobot-eval",
+                seconds=time.perf_counter() - t0,
+            )
+        )
+
+
 # ---------------------------------------------------------------------------- main
 def main(cfg: MailRecipeConfig) -> MailReport:
     """Run the recipe (see the module docs).
@@ -876,10 +929,12 @@ def main(cfg: MailRecipeConfig) -> MailReport:
     t0 = time.perf_counter()
     labels: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for data in datasets:
-        row, forest_labels, km_labels = _clustering(cfg, data)
+        trees = cfg.cluster_trees if data is small else cfg.cluster_trees_large
+        row, forest_labels, km_labels = _clustering(cfg, data, trees)
         report.clustering.append(row)
         labels[data.name] = (forest_labels, km_labels)
     report.timings["clustering"] = time.perf_counter() - t0
+    _write(report, out)
 
     t0 = time.perf_counter()
     own = _match_labels(labels[small.name][0], small.modes) if cfg.own_clustering_row else None
@@ -938,47 +993,28 @@ def main(cfg: MailRecipeConfig) -> MailReport:
                 )
             )
         logs[method.name] = {2: roll2} | ({} if roll3 is None else {3: roll3})
+        _write(report, out)
     report.timings["trials"] = sum(r.seconds for r in report.table2 + report.table3)
+    report.files += _plots(cfg, small, labels[small.name], methods, logs, out)
 
     for peer in cfg.peers:
         for data in datasets:
-            t0 = time.perf_counter()
-            checkpoint = _train_peer(cfg, peer, data, out)
-            trained = time.perf_counter() - t0
-            label = "ACT" if peer == "act" else "Diffusion"
-            name = f"LeRobot {label} ({data.joints.shape[0]} demonstrations)"
-            t0 = time.perf_counter()
-            s2 = _eval_peer(cfg, checkpoint, 2, seeds2, out, f"{peer}_{data.name}")
-            report.table2.append(
-                _table2_row(
-                    name,
-                    s2,
-                    robot2,
-                    via="lerobot-eval",
-                    seconds=trained + time.perf_counter() - t0,
-                    notes=f"trained {trained:.0f} s",
+            try:
+                _peer_rows(
+                    cfg, report, peer, data, small, out, (seeds2, robot2), (seeds3, robot3, human3)
                 )
-            )
-            if data is small:
-                t0 = time.perf_counter()
-                s3 = _eval_peer(cfg, checkpoint, 3, seeds3, out, f"{peer}_{data.name}")
-                report.table3.append(
-                    _table3_row(
-                        name,
-                        s3,
-                        robot3,
-                        human3,
-                        via="lerobot-eval",
-                        seconds=time.perf_counter() - t0,
-                    )
-                )
-            report.timings[f"{peer}_{data.name}"] = time.perf_counter() - t0 + trained
-
-    report.files += _plots(cfg, small, labels[small.name], methods, logs, out)
-    (out / "table.md").write_text(render_table(report))
-    (out / "metrics.json").write_text(json.dumps(_jsonable(report), indent=2))
+            except (RuntimeError, FileNotFoundError, KeyError, ValueError) as err:
+                report.notes.append(f"{peer} on {data.name} failed: {err}")
+            _write(report, out)
+    _write(report, out)
     report.files += [str(out / "table.md"), str(out / "metrics.json")]
     return report
+
+
+def _write(report: MailReport, out: Path) -> None:
+    """Write ``table.md`` and ``metrics.json`` (after every stage, so a long run keeps them)."""
+    (out / "table.md").write_text(render_table(report))
+    (out / "metrics.json").write_text(json.dumps(_jsonable(report), indent=2))
 
 
 # ---------------------------------------------------------------------------- output
@@ -1037,6 +1073,7 @@ def render_table(report: MailReport) -> str:
         cells = " | ".join(f"{100 * c.rate:.0f}% ({c.successes}/{c.trials})" for c in r.cells)
         lines.append(f"| {r.name} | {cells} | {_rate(r.overall)} |")
     notes = [f"- {r.name}: {r.notes}" for r in report.table2 if r.notes]
+    notes += [f"- {note}" for note in report.notes]
     if notes:
         lines += ["", "Notes:", *notes]
     lines += ["", "95% Wilson intervals in brackets; every method ran the same seeds (paired)."]
@@ -1058,6 +1095,7 @@ def _jsonable(report: MailReport) -> dict[str, Any]:
         "clustering": [conv(asdict(r)) for r in report.clustering],
         "table2": [conv(asdict(r)) for r in report.table2],
         "table3": [conv(asdict(r)) for r in report.table3],
+        "notes": report.notes,
         "timings": report.timings,
     }
 

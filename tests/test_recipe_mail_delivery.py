@@ -1,0 +1,54 @@
+"""Smoke test of recipes/mail_delivery.py on its quick configuration, and its helpers."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+pytest.importorskip("pytorch_kinematics")
+pytest.importorskip("lerobot.datasets")
+
+from recipes.mail_delivery import MailRecipeConfig, main, quick_config, transition_per_step
+
+
+def test_quick_recipe_writes_both_tables(tmp_path):
+    report = main(quick_config(out_dir=str(tmp_path)))
+    names = [r.name for r in report.table2]
+    assert names[0].startswith("EIOC") and names[1].startswith("baseline")
+    assert [r.name for r in report.table3] == names
+    for row in report.table2:
+        assert len(row.cells) == 3 and all(c.trials >= 1 for c in row.cells)
+    for row in report.table3:
+        assert len(row.cells) == 9 and all(c.trials >= 1 for c in row.cells)
+        assert row.overall.trials == sum(c.trials for c in row.cells)
+    text = (tmp_path / "table.md").read_text()
+    assert "### Table 2" in text and "### Table 3" in text and "R2 H1" in text
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert len(saved["table2"]) == len(report.table2) and len(saved["clustering"]) == 1
+    assert -1.0 <= saved["clustering"][0]["ari_forest"] <= 1.0
+    for name in ("fig18_clustering.png", "fig20_21_belief.png", "fig22_23_intervention.png",
+                 "fig24_cost.png"):  # fmt: skip
+        assert (tmp_path / name).stat().st_size > 1000, name
+
+
+def test_transition_per_step_is_a_matrix_root():
+    paper = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.8, 0.2], [0.0, 0.2, 0.8]], dtype=torch.float64)
+    step = transition_per_step(paper, 0.1, 1.0)
+    torch.testing.assert_close(torch.linalg.matrix_power(step, 10), paper)
+    torch.testing.assert_close(step.sum(-1), torch.ones(3, dtype=torch.float64))
+    # closed form of the 2 x 2 block: diagonal (1 + 0.6 ** 0.1) / 2
+    assert abs(float(step[1, 1]) - (1 + 0.6**0.1) / 2) < 1e-12 and float(step[0, 1]) == 0.0
+    torch.testing.assert_close(transition_per_step(paper, 1.0, 1.0), paper)
+    with pytest.raises(ValueError, match="eigenvalues"):
+        transition_per_step(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), 0.1, 1.0)
+
+
+def test_config_rejects_bad_fields():
+    with pytest.raises(ValueError, match="peers"):
+        MailRecipeConfig(peers=("pi0",))
+    with pytest.raises(ValueError, match="transition"):
+        MailRecipeConfig(transition=((1.0, 0.0, 0.0), (0.0, 0.5, 0.6), (0.0, 0.2, 0.8)))
+    with pytest.raises(ValueError, match="episode_steps"):
+        MailRecipeConfig(episode_steps=10)

@@ -11,6 +11,8 @@ Importing this package imports LeRobot and registers, with LeRobot's config regi
   ``"eioc_arm_reach"`` (:class:`EIOCArmReachEnvConfig`, on the arm tasks' base
   :class:`EIOCArmEnvConfig`), in ``env_eioc``, and ``"eioc_handwriting"``
   (:class:`EIOCHandwritingEnvConfig`, ``env_handwriting``).
+  :class:`EIOCArmEnvConfig`), in ``env_eioc``, and ``"eioc_mail_delivery"``
+  (:class:`EIOCMailDeliveryEnvConfig`, ``env_mail_delivery``).
 
 LeRobot's command-line tools find them through the plugin distribution ``lerobot_policy_eioc``
 (``plugins/lerobot_policy_eioc``; every ``lerobot-*`` script imports installed distributions
@@ -37,6 +39,7 @@ from torch_eioc.integrations.lerobot.env_eioc import (
     EIOCPointMassEnvConfig,
 )
 from torch_eioc.integrations.lerobot.env_handwriting import EIOCHandwritingEnvConfig
+from torch_eioc.integrations.lerobot.env_mail_delivery import EIOCMailDeliveryEnvConfig
 from torch_eioc.integrations.lerobot.modeling_eioc import LeRobotEIOCPolicy
 from torch_eioc.integrations.lerobot.processor_eioc import make_eioc_pre_post_processors
 
@@ -44,6 +47,7 @@ __all__ = [
     "EIOCArmEnvConfig",
     "EIOCArmReachEnvConfig",
     "EIOCHandwritingEnvConfig",
+    "EIOCMailDeliveryEnvConfig",
     "EIOCPointMassEnvConfig",
     "LeRobotEIOCConfig",
     "LeRobotEIOCPolicy",

@@ -181,7 +181,7 @@ class EIOCConfig:
                 ``phase_feature="false"``).
             ValueError: On a field out of range.
         """
-        validate_fields(self, _CONFIG_SPECS, every_field=False)
+        validate_fields(self, _CONFIG_SPECS)
         if self.device is not None:
             try:
                 torch.device(self.device)
@@ -230,6 +230,8 @@ _CONFIG_SPECS: dict[str, Spec] = {
     "passive_ess": Spec("float", low=0, high=1),
     "exact_steps": Spec("int", low=0),
     "shrinkage": Spec("float", low=0, high=1),
+    "blocks": Spec("ints", low=1, optional=True),
+    "split_dims": Spec("ints", low=0, optional=True),
     "phase_feature": Spec("bool"),
     "phase_noise": Spec("float", low=0, low_open=True),
     "scale_floor": Spec("float", low=0, low_open=True),

@@ -1,27 +1,19 @@
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 from conftest import random_components, random_spd
 
-import torch_eioc.control as control_module
+import torch_eioc.control.solver as solver_module
 from torch_eioc import lqr
 from torch_eioc.control import (
-    _FAST_ERROR,
     FiniteHorizonLQR,
     LQRSolution,
+    MixtureSolver,
     NextStateTarget,
-    _fast_accurate,
-    _fast_decrease,
-    _fast_eval,
-    _fast_features,
-    _fast_lq_model,
-    _fast_lq_solve,
-    _fast_mode_costs,
-    _FastSub,
-    _lq_model,
-    _lq_solve,
     lq_control,
     next_state_target,
     phase_lqr_costs,
@@ -273,7 +265,10 @@ def test_lq_control_reaches_a_local_minimum_from_any_start(n_starts):
         assert float(torch.linalg.eigvalsh(hess).min()) > -1e-8
 
 
-# ---------------------------------------------------------------------- the fast path of eq. (6)
+# ---------------------------------------------------------------------- the solver's fast path
+FAST_ERROR = 1e-3  # the documented bound on the rounding error of an expanded cost
+
+
 def _fast_problem(seed: int, *, k: int = 9, n_modes: int = 3, n: int = 40):
     gen = torch.Generator().manual_seed(seed)
     dim, du = 3, 2
@@ -281,46 +276,36 @@ def _fast_problem(seed: int, *, k: int = 9, n_modes: int = 3, n: int = 40):
     dyn = _dynamics(dim, du, gen, scale=1.2)
     x = 1.5 * torch.randn(n, dim, generator=gen, dtype=F64)
     mode = torch.randint(0, n_modes, (n,), generator=gen)
-    with torch.no_grad():
-        model = _lq_model(ens, dyn)
-        fm = _fast_lq_model(model, F64)
-        x1, phi = _fast_features(fm, dyn.passive(x))
-    return ens, dyn, x, mode, model, fm, x1, phi
-
-
-def _fast_sub(fm, x1, phi, mode: int) -> _FastSub:
-    kp = fm.lw[mode].shape[0]
-    qs = phi @ fm.w_f[mode]
-    return _FastSub(qs[:, :kp].unsqueeze(1), x1 @ fm.w_a[mode], mode, x1)
+    return ens, dyn, x, mode
 
 
 @pytest.mark.parametrize("n_starts", [0, 1, 4])
 @pytest.mark.parametrize(("k", "n_modes"), [(9, 3), (5, 4)])  # modes of 3 and of 2, 1, 1, 1
 @pytest.mark.parametrize("few_ops", [True, False])
-def test_fast_lq_solve_matches_exact_path(n_starts, k, n_modes, few_ops, monkeypatch):
-    _, dyn, x, mode, model, fm, x1, phi = _fast_problem(22 + k, k=k, n_modes=n_modes)
-    monkeypatch.setattr(control_module, "_FAST_CHUNK", 8)  # several chunks per mode
+def test_expanded_solve_matches_exact_path(n_starts, k, n_modes, few_ops, monkeypatch):
+    ens, dyn, x, mode = _fast_problem(22 + k, k=k, n_modes=n_modes)
+    monkeypatch.setattr(solver_module, "_CHUNK", 8)  # several chunks per mode
     if not few_ops:
-        monkeypatch.setattr(control_module, "_FAST_SMALL", 0)
+        monkeypatch.setattr(solver_module, "_SMALL", 0)
+    fast, exact = MixtureSolver(ens, dyn), MixtureSolver(ens, dyn, expanded=False)
+    kw = {"max_iter": 50, "tol": 1e-10, "n_starts": n_starts}
     with torch.no_grad():
-        kw = {"max_iter": 50, "tol": 1e-10, "n_starts": n_starts}
-        ref = _lq_solve(model, dyn.passive(x), mode=mode, beta=None, **kw)
-        u = _fast_lq_solve(fm, x1, phi, mode, **kw)
+        ref = exact.solve(x, mode=mode, **kw)
+        out = fast.solve(x, mode=mode, **kw)
         single = torch.cat(
-            [
-                _fast_lq_solve(fm, x1[i : i + 1], phi[i : i + 1], mode[i : i + 1], **kw)
-                for i in range(6)
-            ]
+            [fast.solve(x[i : i + 1], mode=mode[i : i + 1], **kw).u for i in range(6)]
         )
-    torch.testing.assert_close(u, ref, rtol=0, atol=1e-10)
-    torch.testing.assert_close(single, u[:6], rtol=0, atol=1e-12)  # batched equals looped
+    assert out.expansion == F64 and ref.expansion is None
+    torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-10)
+    assert bool(out.converged.all()) and bool(ref.converged.all())
+    torch.testing.assert_close(single, out.u[:6], rtol=0, atol=1e-12)  # batched equals looped
 
 
-def test_fast_lq_solve_matches_lbfgs():
+def test_expanded_solve_matches_lbfgs():
     gen = torch.Generator().manual_seed(30)
-    ens, dyn, x, mode, _, fm, x1, phi = _fast_problem(30, k=8, n_modes=2, n=4)
+    ens, dyn, x, mode = _fast_problem(30, k=8, n_modes=2, n=4)
     with torch.no_grad():
-        u = _fast_lq_solve(fm, x1, phi, mode, max_iter=50, tol=1e-10, n_starts=4)
+        u = MixtureSolver(ens, dyn).solve(x, mode=mode, max_iter=50, tol=1e-10).u
     for i in range(4):
         obj = _one_step_objective(ens, dyn, x[i], mode=int(mode[i]))
         ref = _lbfgs_min(obj, 2, gen)
@@ -329,36 +314,48 @@ def test_fast_lq_solve_matches_lbfgs():
 
 
 @pytest.mark.parametrize("few_ops", [True, False])
-def test_fast_eval_is_the_objective_with_its_derivatives(few_ops, monkeypatch):
+@pytest.mark.parametrize("grad", [False, True])
+def test_objective_is_the_objective_with_its_derivatives(few_ops, grad, monkeypatch):
     if not few_ops:
-        monkeypatch.setattr(control_module, "_FAST_SMALL", 0)
-    ens, dyn, x, _, _, fm, x1, phi = _fast_problem(31, n=3)
+        monkeypatch.setattr(solver_module, "_SMALL", 0)
+    ens, dyn, x, _ = _fast_problem(31, n=3)
     gen = torch.Generator().manual_seed(31)
     v = torch.randn(3, 2, generator=gen, dtype=F64)
-    for s in range(3):
-        with torch.no_grad():
-            ev = _fast_eval(fm, _fast_sub(fm, x1, phi, s), v)
+    solver = MixtureSolver(ens, dyn)
+    belief = torch.softmax(torch.randn(3, 3, generator=gen, dtype=F64), -1)
+    for s in [0, 1, 2, None]:
+        kw = {"mode": s} if s is not None else {"belief": belief, "belief_weighted": True}
+        with torch.set_grad_enabled(grad):
+            out = solver.objective(x, v, **kw)
         for i in range(3):
-            obj = _one_step_objective(ens, dyn, x[i], mode=s)
+            b = None if s is not None else belief[i]
+            obj = _one_step_objective(ens, dyn, x[i], mode=s, belief=b)
             vi = v[i].clone().requires_grad_(True)
-            (grad,) = torch.autograd.grad(obj(vi), vi)
+            (g,) = torch.autograd.grad(obj(vi), vi)
             hess = torch.autograd.functional.hessian(lambda w, obj=obj: obj(w), v[i])
-            torch.testing.assert_close(ev.value[i], obj(v[i]).detach(), rtol=0, atol=1e-10)
-            torch.testing.assert_close(ev.grad[i], grad, rtol=0, atol=1e-10)
-            torch.testing.assert_close(ev.hess[i], hess, rtol=0, atol=1e-10)
+            torch.testing.assert_close(
+                out.value[i].detach(), obj(v[i]).detach(), rtol=0, atol=1e-10
+            )
+            torch.testing.assert_close(out.grad[i].detach(), g, rtol=0, atol=1e-10)
+            torch.testing.assert_close(out.hess[i].detach(), hess, rtol=0, atol=1e-10)
 
 
-def test_fast_decrease_is_exact_for_tiny_steps():
-    ens, dyn, x, _, _, fm, x1, phi = _fast_problem(32, n=3)
+def test_exact_decrease_for_tiny_steps():
+    """The Armijo re-test's decrease (internal) is exact where F's rounding is not."""
+    ens, dyn, x, _ = _fast_problem(32, n=3)
     gen = torch.Generator().manual_seed(32)
     v = torch.randn(3, 2, generator=gen, dtype=F64)
-    sub = _fast_sub(fm, x1, phi, 1)
+    solver = MixtureSolver(ens, dyn)
     with torch.no_grad():
-        ev = _fast_eval(fm, sub, v)
+        c = solver._compile()
+        f = dyn.passive(x)
+        feats = solver._features(c, f)
+        g, t = solver._problem(c, ("mode", 1), F64, feats, f, None, None)
+        ev = solver_module._evaluate(g, t, v)
     for scale in (1e-2, 1e-7):
         d = scale * torch.randn(3, 2, generator=gen, dtype=F64)
         with torch.no_grad():
-            dec = _fast_decrease(fm, sub, v, ev, d)
+            dec = solver_module._decrease(g, t, v, ev, d)
         for i in range(3):
             obj = _one_step_objective(ens, dyn, x[i], mode=1)
             if scale > 1e-3:  # the difference of two objective values is accurate here
@@ -371,32 +368,34 @@ def test_fast_decrease_is_exact_for_tiny_steps():
 
 
 @pytest.mark.parametrize("batch", [1, 7])
-def test_fast_mode_costs_are_the_ensemble_mode_costs(batch):
-    ens, _, x, _, _, fm, _, _ = _fast_problem(33, n=batch)
+def test_expanded_mode_costs_are_the_ensemble_mode_costs(batch):
+    ens, dyn, x, _ = _fast_problem(33, n=batch)
+    solver = MixtureSolver(ens, dyn)
     with torch.no_grad():
-        _, phi = _fast_features(fm, x)
-        costs = _fast_mode_costs(fm, phi)
+        costs = solver.mode_costs(x)
     torch.testing.assert_close(costs, ens.mode_costs(x).detach(), rtol=0, atol=1e-10)
+    torch.testing.assert_close(solver.mode_costs(x), ens.mode_costs(x), rtol=0, atol=1e-12)
 
 
-def test_fast_accuracy_bound_holds_and_flags_far_states():
+def test_expansion_accuracy_bound_holds_and_flags_far_states():
     gen = torch.Generator().manual_seed(34)
     dim = 3
     ens = _ensemble(9, dim, gen, n_modes=3, spread=1.5)
     dyn = _dynamics(dim, 2, gen)
+    ens32, dyn32 = copy.deepcopy(ens).to(torch.float32), copy.deepcopy(dyn).to(torch.float32)
+    solver = MixtureSolver(ens32, dyn32)
+    ref_solver = MixtureSolver(ens, dyn, expanded=False)
     with torch.no_grad():
-        model32 = _lq_model(ens.to(torch.float32), dyn.to(torch.float32))
-        fm32 = _fast_lq_model(model32, torch.float32)
-        fm64 = _fast_lq_model(model32, F64)
-        for offset, accurate in ((0.0, True), (3e3, False)):
+        for offset, dtype in ((0.0, torch.float32), (3e3, F64), (3e9, None)):
             x = offset + 2.0 * torch.randn(50, dim, generator=gen, dtype=F64)
-            x1, phi = _fast_features(fm32, x.float())
-            assert _fast_accurate(fm32, x1) is accurate
-            assert _fast_accurate(fm64, _fast_features(fm64, x)[0])  # float64 always is here
-            if accurate:  # the bound holds: the expanded float32 costs are this close
-                ref = ens.to(F64).mode_costs(x.float().double())
-                err = (_fast_mode_costs(fm32, phi).double() - ref).abs().max()
-                assert float(err) <= _FAST_ERROR
+            out = solver.solve(x.float(), mode=1)
+            assert out.expansion == dtype
+            ref = ref_solver.solve(x.float().double(), mode=1)
+            torch.testing.assert_close(out.u.double(), ref.u, rtol=1e-3, atol=1e-3)
+            if dtype == torch.float32:  # the bound holds: the expanded float32 costs are close
+                ref_costs = ens.mode_costs(x.float().double())
+                err = (solver.mode_costs(x.float()).double() - ref_costs).abs().max()
+                assert float(err) <= FAST_ERROR
 
 
 def test_lq_control_bad_inputs():

@@ -8,7 +8,7 @@ from conftest import random_components, random_spd
 from torch import nn
 
 from torch_eioc.belief import ModeBeliefFilter
-from torch_eioc.control import _fast_accurate, _fast_features, lq_control, soft_min_control
+from torch_eioc.control import lq_control, soft_min_control
 from torch_eioc.dynamics import PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.policy import EIOCPolicy
@@ -231,8 +231,9 @@ def test_select_action_fast_path_equals_the_exact_forward(controller):
     ens, dyn, gen = _parts(9)
     policy = EIOCPolicy(ens, dyn, controller=controller, mode=2 if controller == "fixed" else None)
     obs = 1.5 * torch.randn(4, 12, DIM, generator=gen, dtype=F64)
-    fast = _rollout(policy, obs)  # no autograd: the expanded (fast) solver
-    assert policy._cache is not None and F64 in policy._cache.fast
+    fast = _rollout(policy, obs)  # no autograd: the expanded (fast) quadratics
+    with torch.no_grad():
+        assert policy.solver.solve(obs[-1], mode=2).expansion == F64
     belief = policy.belief.clone()
     exact = _rollout(policy, obs, grad=True).detach()  # autograd: the exact solver
     torch.testing.assert_close(fast, exact, rtol=0, atol=1e-12)
@@ -247,17 +248,18 @@ def test_far_observations_fall_back_to_double_or_the_exact_solver():
     # float32: the expanded costs would lose too many digits, float64 is used instead
     policy = EIOCPolicy(ens.to(torch.float32), dyn.to(torch.float32), controller="fixed", mode=1)
     u = policy.select_action(obs.float())
-    assert u.dtype == torch.float32 and policy._cache is not None
-    assert set(policy._cache.fast) == {torch.float32, F64}
+    assert u.dtype == torch.float32
+    with torch.no_grad():
+        assert policy.solver.solve(obs.float(), mode=1).expansion == F64
+        assert policy.solver.solve(obs.float() - offset.float(), mode=1).expansion == torch.float32
     torch.testing.assert_close(u.double(), ref, rtol=1e-4, atol=1e-4)
     # too far even for float64: the exact solver
     ens64, dyn64, _ = _parts(10)
     far = 1e7 + obs
     policy = EIOCPolicy(ens64, dyn64, controller="fixed", mode=1)
     u = policy.select_action(far)
-    assert policy._cache is not None
-    fm = policy._cache.fast[F64]
-    assert not _fast_accurate(fm, _fast_features(fm, far)[0])
+    with torch.no_grad():
+        assert policy.solver.solve(far, mode=1).expansion is None
     torch.testing.assert_close(u, lq_control(ens64, dyn64, far, mode=1).detach(), rtol=1e-9, atol=0)
 
 

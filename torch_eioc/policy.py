@@ -10,43 +10,19 @@ starts a new episode.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from torch_eioc._validation import check_tensor
 from torch_eioc.belief import ModeBeliefFilter
-from torch_eioc.control import (
-    _check_solver_options,
-    _fast_accurate,
-    _fast_features,
-    _fast_lq_model,
-    _fast_lq_solve,
-    _fast_mode_costs,
-    _FastLQ,
-    _lq_model,
-    _lq_solve,
-    _LQModel,
-    _model_costs,
-    _segment_lse,
-    _subset_model,
-    soft_min_control,
-)
+from torch_eioc.control.solver import MixtureSolver, check_solver_options
 from torch_eioc.dynamics import PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = ["EIOCPolicy"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed")
-
-
-class _Cache(NamedTuple):
-    refs: list[torch.Tensor]  # keeps the storages alive, so their addresses stay unique
-    key: tuple[object, ...]  # the scale floor and (data_ptr, version) of every tensor used
-    model: _LQModel
-    mode_models: tuple[_LQModel, ...]
-    fast: dict[torch.dtype, _FastLQ]  # the expanded weights, built on first use per dtype
 
 
 class EIOCPolicy(nn.Module):
@@ -81,19 +57,15 @@ class EIOCPolicy(nn.Module):
     bit-for-bit those of the original. Observations are converted to the dtype and device of
     the ensemble.
 
-    Speed: :meth:`select_action` caches everything that depends only on the parameters
-    (precisions, ``Bᵀ Λ_k B``, ``(R + Bᵀ Λ_k B)⁻¹``, within-mode weights, and the weights of the
-    expanded quadratics below) until a parameter or buffer of the ensemble or the dynamics
-    changes (in place, by ``load_state_dict`` or by ``.to()``). Without autograd every
-    component cost is a quadratic in ``[x - c, 1]``, so the evidence ``J_s(x)`` (the values of
-    ``ensemble.mode_costs``) and, for the ``"belief"`` and ``"fixed"`` controllers, the control
-    terms at ``f(x)`` are one matrix product each, and the Newton iteration of
-    :func:`~torch_eioc.control.lq_control` runs in the control space on each believed mode's
-    components only (the states grouped by mode). The expansion rounds to about
-    ``eps (sqrt(λ_max) ‖x - c‖ + ‖μ_k - c‖_Λ)²``; where that could exceed ``1e-3`` (states far
-    from the components for the dtype) the step is computed in float64, or, if even that is
-    not enough, with the exact per-component path that :meth:`forward` uses. The result is the
-    same as :meth:`forward`'s up to rounding.
+    Speed: every controller goes through one :class:`~torch_eioc.control.MixtureSolver`
+    (``policy.solver``), which compiles the ensemble and the dynamics into per-component
+    quadratics in the control once and re-builds them only when a parameter or buffer changes
+    (in place, by ``load_state_dict`` or by ``.to()``). Without autograd the evidence ``J_s(x)``
+    and the control terms at ``f(x)`` come from expanded quadratics (a few matrix products)
+    where they are accurate in the ensemble's dtype, else in float64, else from the exact
+    per-component terms; the Newton iteration runs on each believed mode's components only.
+    :meth:`forward` runs the same iteration and then one differentiable Newton step, so its
+    actions equal :meth:`select_action`'s up to rounding.
 
     Args:
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.
@@ -109,6 +81,10 @@ class EIOCPolicy(nn.Module):
         tol: Its relative step tolerance (``> 0``); ``sqrt(eps)`` of the dtype if ``None``.
         n_starts: Its number of single-component starting points (``>= 0``); ``1`` skips
             comparing them (faster, occasionally a worse local minimum).
+        warm_start: Also try the previous action of the episode as a starting point (the
+            lowest objective among the candidates wins): fewer Newton iterations in a fast
+            control loop, where consecutive states are close. Off by default, so that every
+            action is exactly :func:`~torch_eioc.control.lq_control`'s.
 
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter`` or ``feature_map`` has the
@@ -133,6 +109,7 @@ class EIOCPolicy(nn.Module):
         max_iter: int = 20,
         tol: float | None = None,
         n_starts: int = 4,
+        warm_start: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -166,7 +143,7 @@ class EIOCPolicy(nn.Module):
                 f"belief_filter must have n_modes={n_modes} (the ensemble's), "
                 f"got {belief_filter.n_modes}"
             )
-        _check_solver_options(max_iter, tol, n_starts, ref.dtype)
+        check_solver_options(max_iter, tol, n_starts, ref.dtype)
         if feature_map is not None and not callable(feature_map):
             raise TypeError(f"feature_map must be callable, got {type(feature_map).__name__}")
         self.ensemble = ensemble
@@ -186,7 +163,9 @@ class EIOCPolicy(nn.Module):
         self.n_starts = n_starts
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
-        self._cache: _Cache | None = None
+        self.solver = MixtureSolver(ensemble, dynamics)
+        self.warm_start = bool(warm_start)
+        self._last_u: torch.Tensor | None = None
         self.register_buffer("log_belief", belief_filter.initial_log_belief(), persistent=False)
 
     # ------------------------------------------------------------------ episode state
@@ -217,6 +196,7 @@ class EIOCPolicy(nn.Module):
             raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
+        self._last_u = None
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
         self.log_belief = prior.to(self.log_belief.device)
 
@@ -245,7 +225,8 @@ class EIOCPolicy(nn.Module):
         if obs.dim() < 1:
             raise ValueError(f"obs must have shape (..., D_obs), got {tuple(obs.shape)}")
         ref = self.ensemble.components.mean
-        obs = obs.to(dtype=ref.dtype, device=ref.device)
+        if obs.dtype != ref.dtype or obs.device != ref.device:
+            obs = obs.to(dtype=ref.dtype, device=ref.device)
         fn = self.feature_map_module if self.feature_map_module is not None else self._feature_fn
         x = obs if fn is None else fn(obs)
         dim = self.ensemble.dim
@@ -256,61 +237,6 @@ class EIOCPolicy(nn.Module):
                 f"obs has shape {tuple(obs.shape)} and its features {got}"
             )
         return x
-
-    def _model_tensors(self) -> list[torch.Tensor]:
-        """The tensors :func:`~torch_eioc.control._lq_model` reads (the cache key)."""
-        comps = self.ensemble.components
-        return [
-            comps.mean,
-            comps.raw_scale_tril,
-            comps.weight_logits,
-            comps.mode_index,
-            comps.tril_mask,
-            self.dynamics.B,
-            self.dynamics.R,
-        ]
-
-    def _model(self) -> tuple[_LQModel, tuple[_LQModel, ...] | None]:
-        """Parameter-only control terms; cached between :meth:`select_action` calls.
-
-        Under autograd they are rebuilt on every call (so gradients flow). Without it the cache
-        is keyed by the storage and the in-place version counter of every parameter and buffer
-        it depends on (an optimiser step, ``load_state_dict`` or ``.to()`` invalidates it) and
-        keeps those storages alive, so a freed address cannot be reused by a new tensor.
-        """
-        if torch.is_grad_enabled():
-            return _lq_model(self.ensemble, self.dynamics), None
-        tensors = self._model_tensors()
-        key = (
-            self.ensemble.components.scale_floor,
-            *((t.data_ptr(), t._version) for t in tensors),
-        )
-        if self._cache is None or self._cache.key != key:
-            model = _lq_model(self.ensemble, self.dynamics)
-            subsets = tuple(_subset_model(model, s) for s in range(self.n_modes))
-            self._cache = _Cache([t.detach() for t in tensors], key, model, subsets, {})
-        return self._cache.model, self._cache.mode_models
-
-    def _fast_terms(
-        self, points: torch.Tensor
-    ) -> tuple[_FastLQ, torch.Tensor, torch.Tensor] | None:
-        """Expanded weights and the features ``x1``, ``φ`` of ``points`` ``(M, D)``, if accurate.
-
-        Tried in the points' dtype, then (for a lower precision, off MPS) in float64; ``None``
-        if neither is accurate enough (the exact path is then used). Needs the cache.
-        """
-        assert self._cache is not None
-        dtypes = [points.dtype]
-        if points.dtype != torch.float64 and points.device.type != "mps":
-            dtypes.append(torch.float64)
-        for dtype in dtypes:
-            fm = self._cache.fast.get(dtype)
-            if fm is None:
-                fm = self._cache.fast[dtype] = _fast_lq_model(self._cache.model, dtype)
-            x1, phi = _fast_features(fm, points.to(dtype))
-            if _fast_accurate(fm, x1):
-                return fm, x1, phi
-        return None
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.features(obs)
@@ -324,24 +250,8 @@ class EIOCPolicy(nn.Module):
             raise ValueError(
                 f"obs must have batch shape {self._batch_shape} (set by reset), got {batch}"
             )
-        model, mode_models = self._model()
-        dim = self.ensemble.dim
-        x_flat = x.reshape(-1, dim)  # (N, D)
-        n_batch = x_flat.shape[0]
-        f = self.dynamics.passive(x_flat)  # (N, D)
-        fast_control = self.controller != "mixture" and not self.belief_weighted
-        # the evidence at x and (for the LQ controllers) the control terms at f(x)
-        points = torch.cat([x_flat, f]) if fast_control else x_flat  # (2N or N, D)
-        fast = None if torch.is_grad_enabled() else self._fast_terms(points)
-        if fast is not None:  # expanded quadratics: one product for all components
-            fm, x1, phi = fast
-            costs = _fast_mode_costs(fm, phi[:n_batch]).to(x.dtype).reshape(*batch, self.n_modes)
-            terms = None
-        else:  # component costs at x (evidence) and at f(x) (control) in one product
-            comp_costs, comp_y = _model_costs(model, torch.cat([x_flat, f]))  # (2N, K), (K, 2N, D)
-            log_w_costs = model.log_w_mode - comp_costs[:n_batch]
-            costs = -_segment_lse(log_w_costs, model.pad).reshape(*batch, self.n_modes)
-            terms = (comp_costs[n_batch:], comp_y[:, n_batch:])
+        solver = self.solver
+        costs = solver.mode_costs(x)  # (..., S), the evidence J_s(x)
         if self._started:
             log_belief = self.belief_filter.step(self.log_belief, costs)
         else:
@@ -351,45 +261,27 @@ class EIOCPolicy(nn.Module):
         self._started = True
         self._batch_shape = batch
         if self.controller == "mixture":
-            return soft_min_control(self.ensemble, self.dynamics, x)
-        tol = torch.finfo(x.dtype).eps ** 0.5 if self.tol is None else self.tol
-        choice: int | torch.Tensor | None
-        beta: torch.Tensor | None = None
-        if self.controller == "fixed":
-            assert self.mode is not None
-            choice = self.mode
-        elif self.belief_weighted:
-            choice, beta = None, log_belief.reshape(-1, self.n_modes).exp()  # (N, S)
-        else:
-            choice = log_belief.reshape(-1, self.n_modes).argmax(-1)  # (N,)
-        if fast is not None and fast_control:
-            if isinstance(choice, torch.Tensor):
-                mode = choice
+            return solver.soft_min(x)
+        v0 = self._last_u if self.warm_start else None
+        mode: int | torch.Tensor | None = self.mode
+        belief = None
+        if self.controller == "belief":
+            if self.belief_weighted:
+                mode, belief = None, log_belief.exp()
             else:
-                assert choice is not None
-                mode = torch.full((n_batch,), choice, dtype=torch.long, device=x.device)
-            u = _fast_lq_solve(
-                fm,
-                x1[n_batch:],
-                phi[n_batch:],
-                mode,
-                max_iter=self.max_iter,
-                tol=tol,
-                n_starts=self.n_starts,
-            ).to(x.dtype)
-        else:
-            u = _lq_solve(
-                model,
-                f,
-                mode=choice,
-                beta=beta,
-                max_iter=self.max_iter,
-                tol=tol,
-                n_starts=self.n_starts,
-                mode_models=mode_models,
-                terms=terms,
-            )
-        return u.reshape(*batch, self.dynamics.control_dim)
+                mode = log_belief.argmax(-1)
+        u = solver.solve(
+            x,
+            mode=mode,
+            belief=belief,
+            belief_weighted=belief is not None,
+            max_iter=self.max_iter,
+            tol=self.tol,
+            n_starts=self.n_starts,
+            v0=v0,
+        ).u
+        self._last_u = u.detach()
+        return u
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """One differentiable policy step (updates the belief).

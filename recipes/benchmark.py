@@ -12,7 +12,8 @@ Rows:
 - the LQR layer against mpc.pytorch's LQR (batch 256, T = 100, n = 4, m = 2, float64),
   forward and forward + backward, with the max abs difference of the controls;
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
-  (median and p99) and 1,024 environments.
+  (median and p99; cold, and warm-started on drifting observations) and 1,024 environments,
+  each also in dispatch floors (the best timing of a 4-element add, measured in the same run).
 """
 
 from __future__ import annotations
@@ -68,6 +69,8 @@ def _median_time(
 
 
 def _fmt(seconds: float) -> str:
+    if seconds < 1e-3:
+        return f"{seconds * 1e6:.0f} us"
     return f"{seconds * 1e3:.1f} ms" if seconds < 1 else f"{seconds:.2f} s"
 
 
@@ -263,13 +266,32 @@ def bench_lqr(cfg: BenchmarkConfig) -> list[Row]:
     return rows
 
 
-def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
-    """Policy step latency (belief update + LQ control), S=3, K=240, D=18, Du=7."""
-    try:
-        from torch_eioc.policy import EIOCPolicy
-    except ImportError:
-        return [("policy step", "policy module missing", "", "")]
+def dispatch_floor(repeats: int = 7, calls: int = 1000) -> float:
+    """The per-op dispatch floor: the best of ``repeats`` mean timings of a 4-element add.
+
+    Args:
+        repeats: Number of timings (the best is returned).
+        calls: Adds per timing.
+
+    Returns:
+        Seconds per add.
+    """
+    a, b = torch.randn(4), torch.randn(4)
+    for _ in range(calls):
+        a + b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            a + b
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best
+
+
+def _mail_size_policy(warm_start: bool = False):  # type: ignore[no-untyped-def]
+    """The benchmark's mail-delivery-size policy: S=3, K=240, D=18, Du=7, float32."""
     from torch_eioc import CostToGoEnsemble, LinearDynamics, QuadraticCostToGo
+    from torch_eioc.policy import EIOCPolicy
 
     gen = torch.Generator().manual_seed(3)
     s, k, d, du = 3, 240, 18, 7
@@ -279,22 +301,49 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
         torch.randn(k, d, generator=gen), cov, mode_index=torch.arange(k) % s
     )
     dyn = LinearDynamics(torch.eye(d), 0.01 * torch.randn(d, du, generator=gen), torch.eye(du))
+    policy = EIOCPolicy(CostToGoEnsemble(comps), dyn, controller="belief", warm_start=warm_start)
+    return policy, gen
+
+
+def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
+    """Policy step latency (belief update + LQ control), S=3, K=240, D=18, Du=7, float32.
+
+    Every latency is also given in dispatch floors (:func:`dispatch_floor`, measured in the
+    same run), which makes numbers from busy and quiet machines comparable. Rows: one
+    environment with a fixed observation (the iteration starts cold at every call), one
+    environment in a 1 kHz-like loop (observations drifting by ``1e-3`` per call) with
+    ``warm_start=True``, and 1,024 environments.
+    """
     rows: list[Row] = []
+    threads = torch.get_num_threads()
+    floor = dispatch_floor()
+    rows.append(
+        (f"dispatch floor (4-element add), {threads} thread(s)", f"{floor * 1e6:.2f} us", "", "")
+    )
+    cases = [("1 env, cold start", 1, False), ("1 env, drifting obs, warm start", 1, True)]
+    cases.append(("1024 envs", 1024, False))
     with torch.no_grad():
-        policy = EIOCPolicy(CostToGoEnsemble(comps), dyn, controller="belief")
-        for batch in (1, 1024):
+        for name, batch, warm in cases:
+            policy, gen = _mail_size_policy(warm)
             policy.reset(batch_size=batch)
-            obs = torch.randn(batch, d, generator=gen)
-            n_calls = (200 if batch == 1 else 5) if cfg.quick else (1000 if batch == 1 else 50)
-            median, times = _median_time(lambda o=obs: policy.select_action(o), n_calls, warmup=10)
+            obs0 = torch.randn(batch, 18, generator=gen)
+            drift = 1e-3 * torch.randn(batch, 18, generator=gen) if warm else None
+            n_calls = (200 if batch == 1 else 5) if cfg.quick else (2000 if batch == 1 else 50)
+            observations = [
+                obs0 if drift is None else obs0 + (i % 200) * drift for i in range(n_calls + 10)
+            ]
+            it = iter(observations)
+            median, times = _median_time(
+                lambda p=policy, o=it: p.select_action(next(o)), n_calls, 10
+            )
             p99 = sorted(times)[int(0.99 * (len(times) - 1))]
-            target = "target p99 1 ms" if batch == 1 else "target 5 ms"
-            ratio = f"{0.182 / median:.0f}x vs original BFGS (182 ms)" if batch == 1 else ""
+            target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
             rows.append(
                 (
-                    f"policy step, {batch} env(s)",
-                    f"median {_fmt(median)}, p99 {_fmt(p99)}",
-                    ratio,
+                    f"policy step, {name}",
+                    f"median {_fmt(median)} ({median / floor:.0f} floors), "
+                    f"p99 {_fmt(p99)} ({p99 / floor:.0f} floors)",
+                    "",
                     target,
                 )
             )

@@ -3,9 +3,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.optimize
 import torch
 
-from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
+from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, box_qp, solve_lqr
 
 DT = torch.float64
 
@@ -483,3 +484,260 @@ def test_shared_dynamics_with_batched_costs_match_kkt() -> None:
         x_kkt, u_kkt = _kkt_solution({k: v.numpy() for k, v in one.items()})
         torch.testing.assert_close(sol.u[i], torch.from_numpy(u_kkt), atol=1e-9, rtol=0)
         torch.testing.assert_close(sol.x[i], torch.from_numpy(x_kkt), atol=1e-9, rtol=0)
+
+
+# ---------------------------------------------------------------------- cross terms, bounds, cost
+def _general(gen: torch.Generator, batch: tuple[int, ...], T: int, n: int, m: int):
+    """A problem with cross terms ``uᵀ S x`` and linear terms, jointly convex stage costs."""
+    pr = _problem(gen, batch, T, n, m)
+    joint = _spd(gen, *batch, T, n + m, n + m)  # [[Q, Sᵀ], [S, R]] positive definite
+    pr["Q"], pr["R"] = joint[..., :n, :n], joint[..., n:, n:]
+    pr["S"] = joint[..., n:, :n]
+    pr["s"] = torch.randn(*batch, T, m, generator=gen, dtype=DT)
+    pr["q"] = torch.randn(*batch, T, n, generator=gen, dtype=DT)
+    pr["q_T"] = torch.randn(*batch, n, generator=gen, dtype=DT)
+    return pr
+
+
+def _objective(pr: dict[str, np.ndarray], x: np.ndarray, u: np.ndarray) -> float:
+    """The objective of solve_lqr evaluated directly (numpy)."""
+    T = u.shape[0]
+    val = 0.0
+    for t in range(T):
+        dx = x[t] - pr["r"][t]
+        val += 0.5 * dx @ pr["Q"][t] @ dx + 0.5 * u[t] @ pr["R"][t] @ u[t]
+        val += u[t] @ pr["S"][t] @ x[t] + pr["s"][t] @ u[t] + pr["q"][t] @ x[t]
+    dT = x[T] - pr["r_T"]
+    return float(val + 0.5 * dT @ pr["Q_T"] @ dT + pr["q_T"] @ x[T])
+
+
+def _dense_qp(pr: dict[str, np.ndarray]):
+    """The problem over z = [x_0..x_T, u_0..u_{T-1}]: ½ zᵀ H z + gᵀ z, C z = d (numpy)."""
+    A, B, Q, R, S = pr["A"], pr["B"], pr["Q"], pr["R"], pr["S"]
+    T, n, m = B.shape
+    nx, nz = (T + 1) * n, (T + 1) * n + T * m
+    H, g = np.zeros((nz, nz)), np.zeros(nz)
+    for t in range(T):
+        xs, us = slice(t * n, (t + 1) * n), slice(nx + t * m, nx + (t + 1) * m)
+        H[xs, xs] = Q[t]
+        H[us, us] = R[t]
+        H[us, xs] = S[t]
+        H[xs, us] = S[t].T
+        g[xs] = -Q[t] @ pr["r"][t] + pr["q"][t]
+        g[us] = pr["s"][t]
+    H[T * n : nx, T * n : nx] = pr["Q_T"]
+    g[T * n : nx] = -pr["Q_T"] @ pr["r_T"] + pr["q_T"]
+    C, d = np.zeros(((T + 1) * n, nz)), np.zeros((T + 1) * n)
+    C[:n, :n], d[:n] = np.eye(n), pr["x0"]
+    for t in range(T):
+        rows = slice((t + 1) * n, (t + 2) * n)
+        C[rows, (t + 1) * n : (t + 2) * n] = np.eye(n)
+        C[rows, t * n : (t + 1) * n] = -A[t]
+        C[rows, nx + t * m : nx + (t + 1) * m] = -B[t]
+        d[rows] = pr["c"][t]
+    return H, g, C, d, nx
+
+
+def _kwargs(pr: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in pr.items() if k not in ("A", "B", "Q", "R")}
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_cross_and_linear_terms_match_kkt(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    T, n, m = 5, 3, 2
+    pr = _general(gen, (), T, n, m)
+    sol = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **_kwargs(pr))
+    prn = {k: v.numpy() for k, v in pr.items()}
+    H, g, C, d, nx = _dense_qp(prn)
+    nc = C.shape[0]
+    z = np.linalg.solve(np.block([[H, C.T], [C, np.zeros((nc, nc))]]), np.concatenate([-g, d]))
+    x_kkt, u_kkt = z[:nx].reshape(T + 1, n), z[nx : H.shape[0]].reshape(T, m)
+    assert sol.x is not None and sol.u is not None and sol.cost is not None
+    torch.testing.assert_close(sol.u, torch.from_numpy(u_kkt), atol=1e-9, rtol=0)
+    torch.testing.assert_close(sol.x, torch.from_numpy(x_kkt), atol=1e-9, rtol=0)
+    torch.testing.assert_close(sol.K[0] @ pr["x0"] + sol.k[0], sol.u[0], atol=1e-10, rtol=0)
+    ref_cost = torch.tensor(_objective(prn, x_kkt, u_kkt), dtype=DT)
+    torch.testing.assert_close(sol.cost, ref_cost, atol=1e-9, rtol=0)
+
+
+def test_cost_of_plain_tracking_problem() -> None:
+    gen = torch.Generator().manual_seed(13)
+    T, n, m = 4, 3, 2
+    pr = _problem(gen, (2,), T, n, m)
+    sol = solve_lqr(**pr)
+    assert sol.x is not None and sol.u is not None and sol.cost is not None
+    for i in range(2):
+        prn = {k: v[i].numpy() for k, v in pr.items()}
+        prn |= {"S": np.zeros((T, m, n)), "s": np.zeros((T, m)), "q": np.zeros((T, n))}
+        prn["q_T"] = np.zeros(n)
+        ref = _objective(prn, sol.x[i].numpy(), sol.u[i].numpy())
+        assert abs(float(sol.cost[i]) - ref) < 1e-10
+
+
+def test_cross_terms_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(14)
+    T, n, m = 3, 3, 2
+    pr = _general(gen, (), T, n, m)
+    names = ["A", "B", "Q", "R", "S", "s", "q", "q_T", "x0"]
+    inputs = tuple(pr[k].clone().requires_grad_(True) for k in names)
+
+    def fn(*args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        kw = dict(zip(names, args, strict=True))
+        rest = {k: v for k, v in pr.items() if k not in kw}
+        sol = solve_lqr(kw.pop("A"), kw.pop("B"), kw.pop("Q"), kw.pop("R"), **kw, **rest)
+        assert sol.x is not None and sol.u is not None and sol.cost is not None
+        return sol.K, sol.k, sol.x, sol.u, sol.cost
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def _box_problem(seed: int, batch: tuple[int, ...] = (), T: int = 5, n: int = 3, m: int = 2):
+    gen = torch.Generator().manual_seed(seed)
+    pr = _general(gen, batch, T, n, m)
+    pr["u_lower"] = -0.3 - 0.2 * torch.rand(*batch, T, m, generator=gen, dtype=DT)
+    pr["u_upper"] = 0.2 + 0.2 * torch.rand(*batch, T, m, generator=gen, dtype=DT)
+    return pr
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_box_constrained_matches_scipy_qp(seed: int) -> None:
+    pr = _box_problem(seed)
+    sol = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **_kwargs(pr))
+    prn = {k: v.numpy() for k, v in pr.items()}
+    H, g, C, d, nx = _dense_qp(prn)
+    T, m = prn["u_lower"].shape
+    # eliminate the states: [x; u] = N u + z0 with x = Cx⁻¹ (d - Cu u), then a box QP in u
+    cx, cu = C[:, :nx], C[:, nx:]
+    N = np.vstack([-np.linalg.solve(cx, cu), np.eye(T * m)])
+    z0 = np.concatenate([np.linalg.solve(cx, d), np.zeros(T * m)])
+    hu, gu = N.T @ H @ N, N.T @ (H @ z0 + g)
+    res = scipy.optimize.minimize(
+        lambda v: 0.5 * v @ hu @ v + gu @ v,
+        np.zeros(T * m),
+        jac=lambda v: hu @ v + gu,
+        bounds=list(zip(prn["u_lower"].ravel(), prn["u_upper"].ravel(), strict=True)),
+        method="L-BFGS-B",
+        options={"ftol": 1e-16, "gtol": 1e-13, "maxiter": 10000},
+    )
+    res.x = N @ res.x + z0
+    assert res.success
+    u_ref = torch.from_numpy(res.x[nx:].reshape(T, m))
+    assert sol.u is not None and sol.cost is not None
+    active = (sol.u <= pr["u_lower"] + 1e-12) | (sol.u >= pr["u_upper"] - 1e-12)
+    assert bool(active.any()) and not bool(active.all())  # the bounds matter here
+    torch.testing.assert_close(sol.u, u_ref, atol=1e-6, rtol=0)
+    assert float(sol.cost) <= _objective(prn, res.x[:nx].reshape(-1, prn["x0"].shape[0]),
+                                         res.x[nx:].reshape(T, m)) + 1e-9  # fmt: skip
+    assert bool((sol.u >= pr["u_lower"] - 1e-12).all() and (sol.u <= pr["u_upper"] + 1e-12).all())
+
+
+def test_box_constrained_batched_equals_looped_and_wide_bounds_are_inactive() -> None:
+    pr = _box_problem(24, batch=(3,))
+    sol = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **_kwargs(pr))
+    assert sol.u is not None
+    for i in range(3):
+        one = {k: v[i] for k, v in pr.items()}
+        single = solve_lqr(one["A"], one["B"], one["Q"], one["R"], **_kwargs(one))
+        assert single.u is not None
+        torch.testing.assert_close(sol.u[i], single.u, atol=1e-12, rtol=0)
+    wide = dict(pr, u_lower=pr["u_lower"] - 100.0, u_upper=pr["u_upper"] + 100.0)
+    free = {k: v for k, v in pr.items() if k not in ("u_lower", "u_upper")}
+    a = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **_kwargs(wide))
+    b = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **_kwargs(free))
+    torch.testing.assert_close(a.u, b.u, atol=1e-12, rtol=0)
+    torch.testing.assert_close(a.K, b.K, atol=1e-12, rtol=0)
+    # a warm start at the solution gives the same solution
+    warm = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], u_init=sol.u, **_kwargs(pr))
+    torch.testing.assert_close(warm.u, sol.u, atol=1e-12, rtol=0)
+
+
+def test_box_constrained_gradcheck() -> None:
+    pr = _box_problem(25, T=4)
+    names = ["A", "B", "Q", "R", "S", "s", "q", "x0", "u_lower", "u_upper"]
+    inputs = tuple(pr[k].clone().requires_grad_(True) for k in names)
+    sol = solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **_kwargs(pr))
+    assert sol.u is not None
+    active = (sol.u <= pr["u_lower"] + 1e-12) | (sol.u >= pr["u_upper"] - 1e-12)
+    assert bool(active.any()) and not bool(active.all())
+
+    def fn(*args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        kw = dict(zip(names, args, strict=True))
+        rest = {k: v for k, v in pr.items() if k not in kw}
+        out = solve_lqr(kw.pop("A"), kw.pop("B"), kw.pop("Q"), kw.pop("R"), **kw, **rest)
+        assert out.x is not None and out.u is not None and out.cost is not None
+        return out.x, out.u, out.cost
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # mpc.pytorch uses deprecated torch.lu
+def test_box_constrained_matches_mpc_pytorch() -> None:
+    pytest.importorskip("mpc")
+    from mpc import mpc as mpc_mod
+
+    nb, T, n, m = 2, 6, 3, 2
+    gen = torch.Generator().manual_seed(26)
+    pr = _problem(gen, (nb,), T, n, m)
+    lo, hi = -0.25, 0.25
+    C = torch.zeros(T + 1, nb, n + m, n + m, dtype=DT)
+    cc = torch.zeros(T + 1, nb, n + m, dtype=DT)
+    Qtm = pr["Q"].transpose(0, 1)
+    C[:T, :, :n, :n] = Qtm
+    C[:T, :, n:, n:] = pr["R"].transpose(0, 1)
+    C[T, :, :n, :n] = pr["Q_T"]
+    C[T, :, n:, n:] = torch.eye(m, dtype=DT)  # the extra last control: free, unpenalised cost-wise
+    cc[:T, :, :n] = -(Qtm @ pr["r"].transpose(0, 1).unsqueeze(-1)).squeeze(-1)
+    cc[T, :, :n] = -(pr["Q_T"] @ pr["r_T"].unsqueeze(-1)).squeeze(-1)
+    F = torch.cat([pr["A"], pr["B"]], dim=-1).transpose(0, 1)
+    _, u_m, _ = mpc_mod.MPC(
+        n, m, T + 1, u_lower=lo, u_upper=hi, lqr_iter=100, eps=1e-10, backprop=False,
+        exit_unconverged=False, verbose=-1, n_batch=nb,
+    )(pr["x0"], mpc_mod.QuadCost(C, cc), mpc_mod.LinDx(F, pr["c"].transpose(0, 1)))  # fmt: skip
+    sol = solve_lqr(
+        **pr, u_lower=torch.full((m,), lo, dtype=DT), u_upper=torch.full((m,), hi, dtype=DT)
+    )
+    assert sol.u is not None
+    torch.testing.assert_close(sol.u, u_m[:T].transpose(0, 1), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("batch", [(), (4,)])
+def test_box_qp_matches_scipy_and_gradcheck(batch: tuple[int, ...]) -> None:
+    gen = torch.Generator().manual_seed(27)
+    m = 4
+    H = _spd(gen, *batch, m, m)
+    g = 2.0 * torch.randn(*batch, m, generator=gen, dtype=DT)
+    lower = -0.5 * torch.rand(*batch, m, generator=gen, dtype=DT)
+    upper = 0.5 * torch.rand(*batch, m, generator=gen, dtype=DT)
+    out = box_qp(H, g, lower, upper)
+    assert bool(out.converged.all())
+    for idx in np.ndindex(*batch):
+        h, gg = H[idx].numpy(), g[idx].numpy()
+        res = scipy.optimize.minimize(
+            lambda z, h=h, gg=gg: 0.5 * z @ h @ z + gg @ z,
+            np.zeros(m),
+            jac=lambda z, h=h, gg=gg: h @ z + gg,
+            bounds=list(zip(lower[idx].numpy(), upper[idx].numpy(), strict=True)),
+            method="L-BFGS-B",
+            options={"ftol": 1e-15, "gtol": 1e-12},
+        )
+        torch.testing.assert_close(out.x[idx], torch.from_numpy(res.x), atol=1e-7, rtol=0)
+    inputs = tuple(t.clone().requires_grad_(True) for t in (H, g, lower, upper))
+    assert torch.autograd.gradcheck(lambda *a: box_qp(*a).x, inputs, eps=1e-6, atol=1e-6)
+
+
+def test_bounded_bad_inputs() -> None:
+    gen = torch.Generator().manual_seed(28)
+    pr = _box_problem(28)
+    kw = _kwargs(pr)
+    with pytest.raises(ValueError, match="x0"):
+        solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **{k: v for k, v in kw.items() if k != "x0"})
+    with pytest.raises(ValueError, match="u_lower"):
+        solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **dict(kw, u_lower=pr["u_upper"] + 1.0))
+    with pytest.raises(ValueError, match="S must have shape"):
+        solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **dict(kw, S=pr["S"][..., :1]))
+    with pytest.raises(ValueError, match="max_iter"):
+        solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], max_iter=0, **kw)
+    with pytest.raises(ValueError, match="lower"):
+        box_qp(_spd(gen, 2, 2), torch.zeros(2, dtype=DT), torch.ones(2, dtype=DT),
+               torch.zeros(2, dtype=DT))  # fmt: skip

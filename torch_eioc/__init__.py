@@ -11,7 +11,9 @@ from __future__ import annotations
 from torch_eioc.belief import ModeBeliefFilter
 from torch_eioc.cluster import adjusted_rand_index, kmeans, spectral_clustering
 from torch_eioc.control import (
+    MixtureSolver,
     NextStateTarget,
+    OneStepSolution,
     PhaseLQRCosts,
     PhaseQuadratic,
     lq_control,
@@ -38,14 +40,16 @@ from torch_eioc.dynamics import (
 )
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import append_phase, phase_augmented_dynamics
+from torch_eioc.ilqr import ILQRSolution, RecedingHorizonMPC, ilqr
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
-from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
+from torch_eioc.lqr import BoxQPSolution, FiniteHorizonLQR, LQRSolution, box_qp, solve_lqr
 from torch_eioc.partition import RandomSubspaceForest
 from torch_eioc.policy import EIOCPolicy
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BoxQPSolution",
     "CostToGoEnsemble",
     "Demonstrations",
     "EIOCConfig",
@@ -54,19 +58,25 @@ __all__ = [
     "FinetuneReport",
     "FiniteHorizonLQR",
     "FitReport",
+    "ILQRSolution",
     "LQRSolution",
     "LinearDynamics",
+    "MixtureSolver",
     "ModeBeliefFilter",
     "NextStateTarget",
+    "OneStepSolution",
     "PassiveDynamics",
     "PhaseLQRCosts",
     "PhaseQuadratic",
     "QuadraticCostToGo",
     "RandomSubspaceForest",
+    "RecedingHorizonMPC",
     "__version__",
     "adjusted_rand_index",
     "align_to_phase",
     "append_phase",
+    "box_qp",
+    "ilqr",
     "kmeans",
     "load_demonstrations",
     "log_partition",

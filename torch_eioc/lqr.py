@@ -24,13 +24,22 @@ every step of the recursion.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, Literal, NamedTuple, cast
 
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-__all__ = ["FiniteHorizonLQR", "LQRSolution", "solve_lqr"]
+__all__ = [
+    "BoxDDPBackward",
+    "BoxQPSolution",
+    "FiniteHorizonLQR",
+    "LQRSolution",
+    "box_ddp_backward",
+    "box_qp",
+    "solve_lqr",
+]
 
 Backward = Literal["analytic", "autograd"]
 _BACKWARDS = ("analytic", "autograd")
@@ -51,6 +60,8 @@ class LQRSolution(NamedTuple):
         p: Cost-to-go linear terms ``(B..., T+1, n)``; ``V_t(x) = ½ xᵀ P_t x + p_tᵀ x + const``.
         x: Optimal state rollout ``(B..., T+1, n)`` from ``x0``, or ``None`` without ``x0``.
         u: Optimal controls ``(B..., T, m)`` along the rollout, or ``None`` without ``x0``.
+        cost: The optimal value of the objective ``(B...)`` (with all constants), or ``None``
+            without ``x0``.
     """
 
     K: torch.Tensor
@@ -59,6 +70,7 @@ class LQRSolution(NamedTuple):
     p: torch.Tensor
     x: torch.Tensor | None
     u: torch.Tensor | None
+    cost: torch.Tensor | None = None
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -527,7 +539,7 @@ def _kkt_backward(
     return grads
 
 
-def solve_lqr(
+def _solve_affine(
     A: torch.Tensor,
     B: torch.Tensor,
     Q: torch.Tensor,
@@ -540,78 +552,14 @@ def solve_lqr(
     x0: torch.Tensor | None = None,
     horizon: int | None = None,
     backward: Backward = "analytic",
+    q: torch.Tensor | None = None,
+    q_T: torch.Tensor | None = None,
 ) -> LQRSolution:
-    """Solve a finite-horizon, time-varying affine LQR problem by the Riccati recursion.
+    """The Riccati solve of :func:`solve_lqr` without cross terms or bounds.
 
-    Implements the Riccati recursion of footnote 1 for the LQR model of eq. (5) and the optimal
-    controller of eq. (6), generalised to time-varying affine dynamics
-    ``x_{t+1} = A_t x_t + B_t u_t + c_t``, stage costs
-    ``½ (x_t - r_t)ᵀ Q_t (x_t - r_t) + ½ u_tᵀ R_t u_t`` for ``t = 0..T-1`` and the terminal cost
-    ``½ (x_T - r_T)ᵀ Q_T (x_T - r_T)``. Going backwards from ``P_T = Q_T``, ``p_T = -Q_T r_T``,
-
-    .. code-block:: text
-
-        H_t = R_t + B_tᵀ P_{t+1} B_t                     (solved, never inverted)
-        K_t = -H_t⁻¹ B_tᵀ P_{t+1} A_t
-        k_t = -H_t⁻¹ B_tᵀ (P_{t+1} c_t + p_{t+1})
-        P_t = Q_t + A_tᵀ P_{t+1} A_t + (B_tᵀ P_{t+1} A_t)ᵀ K_t
-        p_t = -Q_t r_t + A_tᵀ (P_{t+1} c_t + p_{t+1}) + (B_tᵀ P_{t+1} A_t)ᵀ k_t
-
-    (all four computed together from one stacked product per step), then rolling out
-    ``u_t = K_t x_t + k_t``, ``x_{t+1} = A_t x_t + B_t u_t + c_t`` from ``x0``. With
-    ``c = r = 0`` and constant matrices, ``K_0`` tends to the infinite-horizon (discrete
-    algebraic Riccati) gain as ``T`` grows. The loop is over time only; batches are tensor
-    operations, and dynamics shared by the batch cost one matrix product per step.
-
-    Gradients: with ``backward="analytic"`` (the default) and ``x0`` given, gradients of the
-    rollout ``x``, ``u`` with respect to every input come from the KKT backward pass of Amos et
-    al. (2018): one more LQR with the same gains, solved on the incoming gradients, and outer
-    products of the primal and dual trajectories (cheaper than the forward pass; no graph of
-    the recursion is recorded).
-    Gradients through ``K``, ``k``, ``P`` or ``p`` are also supported there (by
-    back-propagating through a recomputed recursion); higher-order gradients are not (use
-    ``backward="autograd"``). With ``backward="autograd"``, or without ``x0``, autograd
-    differentiates the recursion itself.
-
-    Time axis and broadcasting: a matrix argument (``A``, ``B``, ``Q``, ``R``) is either
-    *time-varying* with shape ``(..., T, a, b)`` or *time-invariant* with exactly two
-    dimensions ``(a, b)``; a vector argument (``r``, ``c``) is ``(..., T, n)`` or exactly
-    ``(n,)``. A batched time-invariant argument therefore needs an explicit time axis of size
-    ``T`` (e.g. ``R[..., None, :, :].expand(..., T, m, m)``, a view that copies nothing: the
-    solver works on expanded arguments without materialising them). The horizon ``T`` is read
-    from the time-varying arguments (they must agree) or from ``horizon``. All leading batch
-    dimensions (``Q_T``, ``r_T`` and ``x0`` included) broadcast against each other; the
-    recursion runs on the batch shape of the arguments other than ``x0``. Only the symmetric
-    parts of ``Q``, ``R`` and ``Q_T`` are used.
-
-    Args:
-        A: State transition matrices ``(..., T, n, n)`` or ``(n, n)``.
-        B: Control matrices ``(..., T, n, m)`` or ``(n, m)``.
-        Q: State cost weights ``(..., T, n, n)`` or ``(n, n)`` (PSD in a well-posed problem).
-        R: Control cost weights ``(..., T, m, m)`` or ``(m, m)``; must be positive definite.
-        r: Reference states ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
-        c: Dynamics offsets ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
-        Q_T: Terminal state cost weight ``(..., n, n)``; zeros (no terminal cost) when ``None``.
-        r_T: Terminal reference state ``(..., n)``; zeros when ``None``.
-        x0: Initial states ``(..., n)``; when given, the optimal trajectory is rolled out.
-        horizon: The horizon ``T``; needed only when no argument carries a time axis, and
-            checked against the arguments when it is given.
-        backward: ``"analytic"`` (KKT backward pass for the rollout, see above) or
-            ``"autograd"`` (back-propagate through the recursion; supports higher-order
-            gradients).
-
-    Returns:
-        An :class:`LQRSolution` with gains ``K (B..., T, m, n)``, feedforward ``k (B..., T, m)``,
-        cost-to-go ``P (B..., T+1, n, n)``, ``p (B..., T+1, n)`` and, when ``x0`` is given, the
-        rollout ``x (B..., T+1, n)``, ``u (B..., T, m)``; ``B...`` is the broadcast batch shape.
-        ``K``, ``k``, ``P``, ``p`` are views of time-major storage (expanded over batch
-        dimensions that only ``x0`` has), so they are not contiguous.
-
-    Raises:
-        TypeError: If an argument is not a floating tensor of ``A``'s dtype and device.
-        ValueError: If a shape is wrong, the horizons or batch shapes disagree, ``R`` is not
-            positive definite, ``R + Bᵀ P B`` loses positive definiteness during the
-            recursion (an indefinite ``Q`` or ``Q_T``), or ``backward`` is unknown.
+    ``q`` ``(..., T, n)`` / ``(n,)`` and ``q_T`` ``(..., n)`` are linear state costs added to
+    ``-Q r`` and ``-Q_T r_T``; the other arguments are those of :func:`solve_lqr` (validated
+    here). Returns the solution without its cost.
     """
     # ---- validation -------------------------------------------------------------------------
     if backward not in _BACKWARDS:
@@ -647,8 +595,13 @@ def solve_lqr(
     if x0 is not None:
         _check_tensor("x0", x0, A)
         _check_event("x0", x0, (n,), f"(..., {n})")
+    q_ = zeros_n if q is None else _check_tensor("q", q, A)
+    _check_event("q", q_, (n,), f"(..., T, {n}) or ({n},)")
+    qT = zeros_n if q_T is None else _check_tensor("q_T", q_T, A)
+    _check_event("q_T", qT, (n,), f"(..., {n})")
 
     timed = {"A": (A, 2), "B": (B, 2), "Q": (Q, 2), "R": (R, 2), "r": (r_, 1), "c": (c_, 1)}
+    timed["q"] = (q_, 1)
     horizons = {name: t.shape[-e - 1] for name, (t, e) in timed.items() if t.ndim > e}
     if horizon is not None:
         if horizon < 1:
@@ -671,6 +624,7 @@ def solve_lqr(
     }
     batch_of["Q_T"] = tuple(QT.shape[:-2])
     batch_of["r_T"] = tuple(rT.shape[:-1])
+    batch_of["q_T"] = tuple(qT.shape[:-1])
     if x0 is not None:
         batch_of["x0"] = tuple(x0.shape[:-1])
     batch = _broadcast_batch(batch_of)
@@ -685,8 +639,8 @@ def solve_lqr(
     if bool((torch.linalg.cholesky_ex(Rs.detach()).info > 0).any()):
         raise ValueError("R must be positive definite (its Cholesky factorisation failed)")
     At, Bt, Qc = timeline(A, 2), timeline(B, 2), timeline(Q, 2)
-    rt, ct = timeline(r_, 1), timeline(c_, 1)
-    QTs, rTc = _sym(_compact(QT, 2)), _compact(rT, 1)
+    rt, ct, qt = timeline(r_, 1), timeline(c_, 1), timeline(q_, 1)
+    QTs, rTc, qTc = _sym(_compact(QT, 2)), _compact(rT, 1), _compact(qT, 1)
     pbatch = _broadcast_batch(
         {
             "A": At.shape[:-3],
@@ -697,6 +651,8 @@ def solve_lqr(
             "c": ct.shape[:-2],
             "Q_T": QTs.shape[:-2],
             "r_T": rTc.shape[:-1],
+            "q": qt.shape[:-2],
+            "q_T": qTc.shape[:-1],
         }
     )
     bmap = _BatchMap(batch, pbatch)
@@ -721,13 +677,17 @@ def solve_lqr(
     F = torch.cat(  # [[B A c], [0 0 1]], time-major and contiguous, (T|1, bp|1, n+1, m+n+1)
         [torch.cat([Bb, Ab, cb], dim=-1), e_row.expand(*Bb.shape[:-2], 1, m + n + 1)], dim=-2
     )
-    PT = torch.cat(lead(QTs, -_mv(QTs, rTc).unsqueeze(-1), event=2), dim=-1)  # (..., n, n+1)
+    pT = -_mv(QTs, rTc) if q_T is None else qTc - _mv(QTs, rTc)
+    PT = torch.cat(lead(QTs, pT.unsqueeze(-1), event=2), dim=-1)  # (..., n, n+1)
     PT = PT.expand(*bmap.pbatch, n, n + 1).reshape(bmap.bp, n, n + 1)
     Rf, Qf = flat(Rs, 2).contiguous(), flat(Qc, 2).contiguous()
     qf: torch.Tensor | None = None
     if r is not None:  # q = -½ (Q + Qᵀ) r, without materialising the symmetric part of a batched Q
         rf = flat(rt, 1)
         qf = (-0.5 * (_mmv(Qf, rf) + _mmv(Qf.transpose(-1, -2), rf))).contiguous()
+    if q is not None:
+        qq = flat(qt, 1)
+        qf = qq.contiguous() if qf is None else (qf + qq).contiguous()
 
     # ---- solve ------------------------------------------------------------------------------
     x_all: torch.Tensor | None = None
@@ -755,6 +715,681 @@ def solve_lqr(
     if x_all is None or u_all is None:
         return LQRSolution(K, k, P, p, None, None)
     return LQRSolution(K, k, P, p, x_all.reshape(*batch, T + 1, n), u_all.reshape(*batch, T, m))
+
+
+class BoxQPSolution(NamedTuple):
+    """Result of :func:`box_qp`.
+
+    Attributes:
+        x: Minimisers ``(..., m)``.
+        free: Whether each coordinate is free (not held at a bound by the optimality
+            conditions) ``(..., m)`` (bool).
+        iterations: Projected-Newton iterations performed.
+        converged: Whether every problem met the tolerance ``(...)`` (bool).
+    """
+
+    x: torch.Tensor
+    free: torch.Tensor
+    iterations: int
+    converged: torch.Tensor
+
+
+def _masked_hessian(H: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """``H`` on the free coordinates, identity on the clamped ones ``(..., m, m)``."""
+    both = free.unsqueeze(-1) & free.unsqueeze(-2)
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+    return torch.where(both, H, eye)
+
+
+def _clamped_set(
+    x: torch.Tensor, grad: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, eps: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ε-active set: within ``eps`` of a bound with the gradient pointing outwards.
+
+    Returns the masks of the coordinates held at the lower and at the upper bound.
+    """
+    return (x - lower <= eps) & (grad > 0), (upper - x <= eps) & (grad < 0)
+
+
+def _box_qp(
+    Hd: torch.Tensor,
+    gd: torch.Tensor,
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+    x_init: torch.Tensor | None,
+    max_iter: int,
+    tol: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor]:
+    """The projected-Newton iteration of :func:`box_qp` (validated, broadcast, no autograd).
+
+    Returns ``x``, the masks of the coordinates at the lower and upper bounds, the iterations
+    and whether each problem converged.
+    """
+    batch = gd.shape[:-1]
+    scale = 1.0 + gd.abs().amax(-1)  # (...)
+    if x_init is None:
+        x = -torch.linalg.solve(Hd, gd.unsqueeze(-1)).squeeze(-1)
+    else:
+        x = x_init
+    x = torch.maximum(torch.minimum(x, hi), lo)
+    # ε-active sets (Bertsekas): coordinates this close to a bound count as on it
+    eps = tol * (
+        1.0
+        + torch.where(torch.isfinite(lo), lo.abs(), 0.0).maximum(
+            torch.where(torch.isfinite(hi), hi.abs(), 0.0)
+        )
+    )
+    converged = torch.zeros(batch, dtype=torch.bool, device=x.device)
+    iterations = 0
+    for it in range(1, max_iter + 1):
+        iterations = it
+        grad = _mv(Hd, x) + gd
+        at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
+        x = torch.where(at_lo, lo, torch.where(at_hi, hi, x))  # snap onto the bounds
+        free = ~(at_lo | at_hi)
+        pg = x - torch.maximum(torch.minimum(x - grad, hi), lo)
+        converged = pg.abs().amax(-1) <= tol * scale
+        if bool(converged.all()):
+            break
+        step = torch.linalg.solve(_masked_hessian(Hd, free), (grad * free).unsqueeze(-1))
+        d = -step.squeeze(-1)  # zero on the clamped coordinates
+        value = 0.5 * (x * _mv(Hd, x)).sum(-1) + (gd * x).sum(-1)
+        alpha = torch.ones(batch, dtype=x.dtype, device=x.device)
+        done = converged.clone()
+        new_x = x
+        for _ in range(20):  # Armijo along the projection arc
+            cand = torch.maximum(torch.minimum(x + alpha.unsqueeze(-1) * d, hi), lo)
+            cand_value = 0.5 * (cand * _mv(Hd, cand)).sum(-1) + (gd * cand).sum(-1)
+            ok = cand_value <= value + 1e-4 * (grad * (cand - x)).sum(-1)
+            new_x = torch.where((ok & ~done).unsqueeze(-1), cand, new_x)
+            done = done | ok
+            if bool(done.all()):
+                break
+            alpha = torch.where(done, alpha, 0.5 * alpha)
+        x = new_x
+    grad = _mv(Hd, x) + gd
+    at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
+    x = torch.where(at_lo, lo, torch.where(at_hi, hi, x))
+    return x, at_lo, at_hi, iterations, converged
+
+
+def box_qp(
+    H: torch.Tensor,
+    g: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    *,
+    x_init: torch.Tensor | None = None,
+    max_iter: int = 50,
+    tol: float | None = None,
+) -> BoxQPSolution:
+    """Box-constrained QP ``min ½ xᵀ H x + gᵀ x  s.t.  lower <= x <= upper`` (projected Newton).
+
+    Bertsekas' projected Newton method (as in mpc.pytorch's ``pnqp``), batched: at every
+    iteration the coordinates held at a bound (``x = lower`` with ``∂ > 0`` or ``x = upper`` with
+    ``∂ < 0``) are fixed, a Newton step is taken on the free ones, and the step is projected onto
+    the box with an Armijo backtracking along the projection arc. It stops when the projected
+    gradient ``x - clamp(x - ∇, lower, upper)`` is below ``tol`` (max-norm). Bounds may be
+    infinite.
+
+    Gradients (implicit, with the final active set fixed): the free coordinates are
+    ``-H_ff⁻¹ (g_f + H_fc x_c)``, the clamped ones the bounds, so ``x`` is differentiable in
+    ``H``, ``g`` and the bounds (exact where the active set is strictly complementary).
+
+    Args:
+        H: Symmetric positive-definite matrices ``(..., m, m)``.
+        g: Linear terms ``(..., m)``.
+        lower: Lower bounds ``(..., m)`` (broadcasting; ``-inf`` allowed).
+        upper: Upper bounds ``(..., m)`` (``>= lower``; ``+inf`` allowed).
+        x_init: Starting points ``(..., m)`` (clamped into the box); the unconstrained
+            minimisers if ``None``.
+        max_iter: Maximum number of iterations (``>= 1``).
+        tol: Tolerance on the projected gradient; ``sqrt(eps)`` of the dtype (scaled by
+            ``1 + max |g|``) if ``None``.
+
+    Returns:
+        A :class:`BoxQPSolution` with ``x (..., m)``, ``free (..., m)``, ``iterations`` and
+        ``converged (...)``.
+
+    Raises:
+        TypeError: If an argument is not a floating tensor of ``H``'s dtype and device.
+        ValueError: If the shapes disagree, ``lower > upper`` somewhere, ``H`` is not
+            positive definite or ``max_iter < 1``.
+    """
+    if not isinstance(H, torch.Tensor) or not H.is_floating_point():
+        raise TypeError(f"H must be a floating-point torch.Tensor, got {type(H).__name__}")
+    if H.ndim < 2 or H.shape[-1] != H.shape[-2]:
+        raise ValueError(f"H must have shape (..., m, m), got {tuple(H.shape)}")
+    m = H.shape[-1]
+    for name, value in (("g", g), ("lower", lower), ("upper", upper), ("x_init", x_init)):
+        if value is not None:
+            _check_tensor(name, value, H)
+            _check_event(name, value, (m,), f"(..., {m})")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    batch = torch.broadcast_shapes(  # type: ignore[no-untyped-call]
+        H.shape[:-2], g.shape[:-1], lower.shape[:-1], upper.shape[:-1]
+    )
+    H = _sym(H).expand(*batch, m, m)
+    g, lower, upper = (t.expand(*batch, m) for t in (g, lower, upper))
+    if bool((lower > upper).any()):
+        raise ValueError("lower must not exceed upper")
+    if bool((torch.linalg.cholesky_ex(H.detach()).info > 0).any()):
+        raise ValueError("H must be positive definite")
+    if tol is None:
+        tol = torch.finfo(H.dtype).eps ** 0.5
+    with torch.no_grad():
+        x, at_lo, at_hi, iterations, converged = _box_qp(
+            H.detach(), g.detach(), lower.detach(), upper.detach(),
+            None if x_init is None else x_init.detach().expand(*batch, m), max_iter, tol,
+        )  # fmt: skip
+        free = ~(at_lo | at_hi)
+    if not torch.is_grad_enabled() or not any(t.requires_grad for t in (H, g, lower, upper)):
+        return BoxQPSolution(x, free, iterations, converged)
+    # implicit gradient with the active set fixed: x_f = -H_ff⁻¹ (g_f + H_fc x_c)
+    at_bound = torch.where(at_lo, lower, upper)
+    fixed = torch.where(free, torch.zeros_like(at_bound), at_bound)  # x_c, zeros elsewhere
+    rhs = (g + _mv(H, fixed)) * free
+    x_free = -torch.linalg.solve(_masked_hessian(H, free), rhs.unsqueeze(-1)).squeeze(-1)
+    return BoxQPSolution(torch.where(free, x_free, fixed), free, iterations, converged)
+
+
+def _stage_cost(
+    x: torch.Tensor,
+    u: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+) -> torch.Tensor:
+    """The objective of :func:`solve_lqr` ``(B...)`` at ``x (B..., T+1, n)``, ``u (B..., T, m)``."""
+    xs, xT = x[..., :-1, :], x[..., -1, :]
+    dx = xs if r is None else xs - r
+    cost = 0.5 * (dx.unsqueeze(-2) @ Q @ dx.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    cost = cost + 0.5 * (u.unsqueeze(-2) @ R @ u.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    if S is not None:
+        cost = cost + (u.unsqueeze(-2) @ S @ xs.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    if s is not None:
+        cost = cost + (s * u).sum(-1)
+    if q is not None:
+        cost = cost + (q * xs).sum(-1)
+    total = cost.sum(-1)
+    if Q_T is not None:
+        dT = xT if r_T is None else xT - r_T
+        total = total + 0.5 * (dT.unsqueeze(-2) @ Q_T @ dT.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    if q_T is not None:
+        total = total + (q_T * xT).sum(-1)
+    return total
+
+
+def _vector_arg(name: str, value: torch.Tensor | None, A: torch.Tensor, size: int) -> None:
+    if value is not None:
+        _check_tensor(name, value, A)
+        _check_event(name, value, (size,), f"(..., T, {size}) or ({size},)")
+
+
+def solve_lqr(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    *,
+    r: torch.Tensor | None = None,
+    c: torch.Tensor | None = None,
+    Q_T: torch.Tensor | None = None,
+    r_T: torch.Tensor | None = None,
+    x0: torch.Tensor | None = None,
+    horizon: int | None = None,
+    backward: Backward = "analytic",
+    S: torch.Tensor | None = None,
+    s: torch.Tensor | None = None,
+    q: torch.Tensor | None = None,
+    q_T: torch.Tensor | None = None,
+    u_lower: torch.Tensor | None = None,
+    u_upper: torch.Tensor | None = None,
+    u_init: torch.Tensor | None = None,
+    max_iter: int = 50,
+    tol: float | None = None,
+) -> LQRSolution:
+    """Solve a finite-horizon, time-varying affine LQR problem by the Riccati recursion.
+
+    Implements the Riccati recursion of footnote 1 for the LQR model of eq. (5) and the optimal
+    controller of eq. (6), generalised to time-varying affine dynamics
+    ``x_{t+1} = A_t x_t + B_t u_t + c_t``, stage costs
+
+    .. code-block:: text
+
+        ½ (x_t - r_t)ᵀ Q_t (x_t - r_t) + ½ u_tᵀ R_t u_t + u_tᵀ S_t x_t + s_tᵀ u_t + q_tᵀ x_t
+
+    for ``t = 0..T-1``, the terminal cost ``½ (x_T - r_T)ᵀ Q_T (x_T - r_T) + q_Tᵀ x_T`` and,
+    optionally, box bounds ``u_lower <= u_t <= u_upper``. Without bounds, going backwards from
+    ``P_T = Q_T``, ``p_T = q_T - Q_T r_T``,
+
+    .. code-block:: text
+
+        H_t = R_t + B_tᵀ P_{t+1} B_t                     (solved, never inverted)
+        K_t = -H_t⁻¹ (B_tᵀ P_{t+1} A_t + S_t)
+        k_t = -H_t⁻¹ (B_tᵀ (P_{t+1} c_t + p_{t+1}) + s_t)
+        P_t = Q_t + A_tᵀ P_{t+1} A_t + (B_tᵀ P_{t+1} A_t + S_t)ᵀ K_t
+        p_t = q_t - Q_t r_t + A_tᵀ (P_{t+1} c_t + p_{t+1}) + (B_tᵀ P_{t+1} A_t + S_t)ᵀ k_t
+
+    (computed with the cross terms eliminated, ``u = ũ - R⁻¹ (S x + s)``, from one stacked
+    product per step), then rolling out ``u_t = K_t x_t + k_t`` from ``x0``. With ``c = r = 0``
+    and constant matrices, ``K_0`` tends to the infinite-horizon (discrete algebraic Riccati)
+    gain as ``T`` grows. The loop is over time only; batches are tensor operations.
+
+    Bounds (needs ``x0``): the problem is a convex QP, solved by control-limited DDP (Tassa et
+    al. 2014, as mpc.pytorch): each iteration runs the backward recursion with the box QP of
+    every step solved by projected Newton (:func:`box_qp`; the gains are restricted to the free
+    coordinates) and a forward rollout with clamped controls and a backtracking line search on
+    the objective, starting from ``u_init`` (a warm start, clamped; zeros if ``None``), until the
+    controls change by less than ``tol``. The solution is then re-solved as the equality-
+    constrained LQR with the final active set held at the bounds, which gives it exactly (to
+    rounding) and differentiably: gradients follow the KKT conditions with the active set fixed
+    (as mpc.pytorch), the clamped controls being the bounds. ``K`` has zero rows on the clamped
+    coordinates, and ``P``, ``p`` are the cost-to-go of that LQR.
+
+    Gradients: with ``backward="analytic"`` (the default) and ``x0`` given, gradients of the
+    rollout ``x``, ``u`` with respect to every input come from the KKT backward pass of Amos et
+    al. (2018): one more LQR with the same gains, solved on the incoming gradients, and outer
+    products of the primal and dual (costate) trajectories (cheaper than the forward pass; no
+    graph of the recursion is recorded). Gradients through ``K``, ``k``, ``P`` or ``p`` are
+    also supported there (by back-propagating through a recomputed recursion); higher-order
+    gradients are not (use ``backward="autograd"``). With ``backward="autograd"``, or without
+    ``x0``, autograd differentiates the recursion itself. The cost is differentiated by
+    autograd through the rollout.
+
+    Time axis and broadcasting: a matrix argument (``A``, ``B``, ``Q``, ``R``, ``S``) is either
+    *time-varying* with shape ``(..., T, a, b)`` or *time-invariant* with exactly two
+    dimensions ``(a, b)``; a vector argument (``r``, ``c``, ``q``, ``s``, ``u_lower``,
+    ``u_upper``) is ``(..., T, d)`` or exactly ``(d,)``. A batched time-invariant argument
+    therefore needs an explicit time axis of size ``T`` (e.g.
+    ``R[..., None, :, :].expand(..., T, m, m)``, a view that copies nothing: the solver works on
+    expanded arguments without materialising them). The horizon ``T`` is read from the
+    time-varying arguments (they must agree) or from ``horizon``. All leading batch dimensions
+    (``Q_T``, ``r_T``, ``q_T`` and ``x0`` included) broadcast against each other; the recursion
+    runs on the batch shape of the arguments other than ``x0``. Only the symmetric parts of
+    ``Q``, ``R`` and ``Q_T`` are used.
+
+    Args:
+        A: State transition matrices ``(..., T, n, n)`` or ``(n, n)``.
+        B: Control matrices ``(..., T, n, m)`` or ``(n, m)``.
+        Q: State cost weights ``(..., T, n, n)`` or ``(n, n)``.
+        R: Control cost weights ``(..., T, m, m)`` or ``(m, m)``; must be positive definite.
+        r: Reference states ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
+        c: Dynamics offsets ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
+        Q_T: Terminal state cost weight ``(..., n, n)``; zeros (no terminal cost) when ``None``.
+        r_T: Terminal reference state ``(..., n)``; zeros when ``None``.
+        x0: Initial states ``(..., n)``; when given, the optimal trajectory is rolled out.
+        horizon: The horizon ``T``; needed only when no argument carries a time axis, and
+            checked against the arguments when it is given.
+        backward: ``"analytic"`` (KKT backward pass for the rollout, see above) or
+            ``"autograd"`` (back-propagate through the recursion; supports higher-order
+            gradients).
+        S: Cross weights ``(..., T, m, n)`` or ``(m, n)`` of ``u_tᵀ S_t x_t``; the stage cost
+            matrix ``[[Q, Sᵀ], [S, R]]`` should be positive semidefinite.
+        s: Linear control costs ``(..., T, m)`` or ``(m,)``.
+        q: Linear state costs ``(..., T, n)`` or ``(n,)``.
+        q_T: Terminal linear state cost ``(..., n)``.
+        u_lower: Lower control bounds ``(..., T, m)`` or ``(m,)`` (``-inf`` allowed).
+        u_upper: Upper control bounds ``(..., T, m)`` or ``(m,)`` (``+inf`` allowed).
+        u_init: Warm start of the bounded iteration ``(..., T, m)``.
+        max_iter: Maximum number of DDP iterations with bounds (``>= 1``).
+        tol: Tolerance of the bounded iteration on the control change (max-norm, relative to
+            ``1 + max |u|``); ``sqrt(eps)`` of the dtype if ``None``.
+
+    Returns:
+        An :class:`LQRSolution` with gains ``K (B..., T, m, n)``, feedforward ``k (B..., T, m)``,
+        cost-to-go ``P (B..., T+1, n, n)``, ``p (B..., T+1, n)`` and, when ``x0`` is given, the
+        rollout ``x (B..., T+1, n)``, ``u (B..., T, m)`` and the optimal ``cost (B...)``;
+        ``B...`` is the broadcast batch shape. ``K``, ``k``, ``P``, ``p`` may be views of
+        time-major storage (expanded over batch dimensions that only ``x0`` has), so they are
+        not contiguous.
+
+    Raises:
+        TypeError: If an argument is not a floating tensor of ``A``'s dtype and device.
+        ValueError: If a shape is wrong, the horizons or batch shapes disagree, ``R`` is not
+            positive definite, ``R + Bᵀ P B`` loses positive definiteness during the
+            recursion (an indefinite cost), ``backward`` is unknown, bounds are given without
+            ``x0`` or with ``u_lower > u_upper``, or ``max_iter < 1``.
+
+    Warns:
+        RuntimeWarning: If the bounded iteration did not converge within ``max_iter``.
+    """
+    if not (isinstance(A, torch.Tensor) and A.ndim >= 2 and isinstance(B, torch.Tensor)) or (
+        B.ndim < 2
+    ):  # let the Riccati solve raise its error
+        return _solve_affine(A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon)
+    n, m = A.shape[-1], B.shape[-1]
+    if S is not None:
+        _check_tensor("S", S, A)
+        _check_event("S", S, (m, n), f"(..., T, {m}, {n}) or ({m}, {n})")
+    _vector_arg("s", s, A, m)
+    for name, value in (("u_lower", u_lower), ("u_upper", u_upper)):
+        _vector_arg(name, value, A, m)
+    if u_init is not None:
+        _check_tensor("u_init", u_init, A)
+        _check_event("u_init", u_init, (m,), f"(..., T, {m})")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    bounded = u_lower is not None or u_upper is not None
+    if bounded:
+        if x0 is None:
+            raise ValueError("control bounds need x0 (the constrained problem has no closed form)")
+        return _solve_bounded(
+            A, B, Q, R, r, c, Q_T, r_T, x0, horizon, backward, S, s, q, q_T,
+            u_lower, u_upper, u_init, max_iter, tol,
+        )  # fmt: skip
+    if S is None and s is None:
+        sol = _solve_affine(
+            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward=backward, q=q, q_T=q_T,
+        )  # fmt: skip
+    else:  # eliminate the cross terms: u = ũ - L x - l with L = R⁻¹ S, l = R⁻¹ s
+        _check_tensor("R", R, A)
+        Rs = _sym(R)
+        L = torch.linalg.solve(Rs, S) if S is not None else None  # (..., T|, m, n)
+        l_ = torch.linalg.solve(Rs, s.unsqueeze(-1)).squeeze(-1) if s is not None else None
+        A2, c2, Q2 = A, c, Q
+        q2 = q
+        if r is not None:  # the tracking term becomes linear: Q stays for the quadratic part
+            qr = -_mv(_sym(Q), r)
+            q2 = qr if q2 is None else q2 + qr
+        if L is not None:
+            A2 = A - B @ L
+            Q2 = Q - _sym(S.transpose(-1, -2) @ L)  # type: ignore[union-attr]
+        if l_ is not None:
+            shift = -_mv(B, l_)
+            c2 = shift if c is None else c + shift
+            if S is not None:
+                lin = -_mv(S.transpose(-1, -2), l_)
+                q2 = lin if q2 is None else q2 + lin
+        sol = _solve_affine(
+            A2, B, Q2, R, c=c2, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward=backward, q=q2, q_T=q_T,
+        )  # fmt: skip
+        T = sol.k.shape[-2]
+        K, k = sol.K, sol.k
+        if L is not None:
+            K = K - (L if L.ndim > 2 else L.expand(T, m, n))
+        if l_ is not None:
+            k = k - (l_ if l_.ndim > 1 else l_.expand(T, m))
+        u = sol.u
+        if u is not None and sol.x is not None:
+            if L is not None:
+                u = u - _mv(L, sol.x[..., :-1, :])
+            if l_ is not None:
+                u = u - l_
+        sol = LQRSolution(K, k, sol.P, sol.p, sol.x, u)
+    if sol.x is None or sol.u is None:
+        return sol
+    cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
+    return sol._replace(cost=cost.expand(sol.x.shape[:-2]))
+
+
+def _time_major(
+    t: torch.Tensor, batch: tuple[int, ...], T: int, event: tuple[int, ...]
+) -> torch.Tensor:
+    """An argument as a contiguous time-major ``(T, b, *event)`` tensor (``b`` the batch size)."""
+    if t.ndim == len(event):  # time-invariant
+        t = t.expand(T, *event)
+    t = t.expand(*batch, T, *event).reshape(math.prod(batch), T, *event)
+    return t.transpose(0, 1).contiguous()
+
+
+class BoxDDPBackward(NamedTuple):
+    """Result of :func:`box_ddp_backward`.
+
+    Attributes:
+        K: Feedback gains ``(T, b, m, n)`` (zero rows on the clamped coordinates).
+        k: Feedforward changes ``(T, b, m)`` of the nominal controls (the box-QP solutions).
+        free: Free coordinates of every step's box QP ``(T, b, m)`` (bool).
+        expected: Predicted change of the objective for the full step ``(b,)``.
+    """
+
+    K: torch.Tensor
+    k: torch.Tensor
+    free: torch.Tensor
+    expected: torch.Tensor
+
+
+def box_ddp_backward(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    c: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    S: torch.Tensor,
+    q: torch.Tensor,
+    s: torch.Tensor,
+    Q_T: torch.Tensor,
+    q_T: torch.Tensor,
+    x_nom: torch.Tensor,
+    u_nom: torch.Tensor,
+    lower: torch.Tensor | None,
+    upper: torch.Tensor | None,
+) -> BoxDDPBackward:
+    """One backward pass of control-limited DDP on an affine-quadratic model (no autograd).
+
+    All arguments are time-major and materialised: ``A (T, b, n, n)``, ``B (T, b, n, m)``,
+    ``c (T, b, n)``, ``Q (T, b, n, n)``, ``R (T, b, m, m)``, ``S (T, b, m, n)``, ``q (T, b, n)``,
+    ``s (T, b, m)``, ``Q_T (b, n, n)``, ``q_T (b, n)``, the nominal trajectory
+    ``x_nom (T+1, b, n)``, ``u_nom (T, b, m)`` and the bounds ``(T, b, m)`` (or ``None``). With
+    the cost-to-go ``V_{t+1}(x) = ½ xᵀ P x + pᵀ x`` the Q-function has ``H = R + Bᵀ P B``,
+    ``G = S + Bᵀ P A`` and, at the nominal point, the gradient
+    ``g = H ū + G x̄ + Bᵀ (P c + p) + s``; the step ``k = argmin ½ kᵀ H k + gᵀ k`` subject to
+    the bounds on ``ū + k`` is a box QP (:func:`box_qp`), and ``K = -H_ff⁻¹ G_f`` on its free
+    coordinates. Without bounds ``k = -H⁻¹ g``, ``K = -H⁻¹ G`` (the Riccati step).
+
+    Returns:
+        A :class:`BoxDDPBackward`.
+
+    Raises:
+        ValueError: If some ``H`` is not positive definite.
+    """
+    tol = torch.finfo(A.dtype).eps ** 0.5
+    T = A.shape[0]
+    P, p = _sym(Q_T), q_T
+    Ks, ks, frees = [], [], []
+    expected = q_T.new_zeros(q_T.shape[0])
+    for t in reversed(range(T)):
+        At, Bt = A[t], B[t]
+        PB = P @ Bt  # (b, n, m)
+        H = _sym(R[t] + Bt.mT @ PB)
+        G = S[t] + PB.mT @ At
+        h = _mv(P, c[t]) + p  # (b, n)
+        g = _mv(H, u_nom[t]) + _mv(G, x_nom[t]) + _mv(Bt.mT, h) + s[t]
+        if lower is None or upper is None:
+            chol, info = torch.linalg.cholesky_ex(H)
+            if bool((info > 0).any()):
+                raise ValueError("R + Bᵀ P B is not positive definite in the DDP backward pass")
+            rhs = torch.cat([G, g.unsqueeze(-1)], dim=-1)
+            sol = -torch.cholesky_solve(rhs, chol)
+            K, k = sol[..., :-1], sol[..., -1]
+            free = torch.ones_like(k, dtype=torch.bool)
+        else:
+            k, at_lo, at_hi, _, _ = _box_qp(
+                H, g, lower[t] - u_nom[t], upper[t] - u_nom[t], torch.zeros_like(g), 50, tol
+            )
+            free = ~(at_lo | at_hi)
+            K = -torch.linalg.solve(_masked_hessian(H, free), G * free.unsqueeze(-1))
+        # V_t(x) = Q(x, u(x)) with u(x) = K x + k', k' = ū + k - K x̄ (absolute coordinates)
+        kk = u_nom[t] + k - _mv(K, x_nom[t])
+        KtH = K.mT @ H
+        P = _sym(Q[t] + At.mT @ P @ At + KtH @ K + K.mT @ G + G.mT @ K)
+        p = q[t] + _mv(At.mT, h) + _mv(KtH, kk) + _mv(G.mT, kk) + _mv(K.mT, _mv(Bt.mT, h) + s[t])
+        expected = expected + (g * k).sum(-1) + 0.5 * (k * _mv(H, k)).sum(-1)
+        Ks.append(K)
+        ks.append(k)
+        frees.append(free)
+    return BoxDDPBackward(
+        torch.stack(Ks[::-1]), torch.stack(ks[::-1]), torch.stack(frees[::-1]), expected
+    )
+
+
+def _solve_bounded(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    c: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    x0: torch.Tensor,
+    horizon: int | None,
+    backward: Backward,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+    u_lower: torch.Tensor | None,
+    u_upper: torch.Tensor | None,
+    u_init: torch.Tensor | None,
+    max_iter: int,
+    tol: float | None,
+) -> LQRSolution:
+    """:func:`solve_lqr` with box bounds: control-limited DDP, then the active-set LQR."""
+    # validate and get the shapes from an unconstrained solve without rollout
+    probe = _solve_affine(
+        A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon, backward="autograd",
+        q=q, q_T=q_T,
+    )  # fmt: skip
+    assert probe.x is not None
+    T, m, n = probe.K.shape[-3], probe.K.shape[-2], probe.K.shape[-1]
+    batch = tuple(probe.x.shape[:-2])
+    dt, dev = A.dtype, A.device
+    inf = torch.tensor(float("inf"), dtype=dt, device=dev)
+    lo_arg = -inf.expand(m) if u_lower is None else u_lower
+    hi_arg = inf.expand(m) if u_upper is None else u_upper
+    if bool((lo_arg > hi_arg).any()):
+        raise ValueError("u_lower must not exceed u_upper")
+    if tol is None:
+        tol = torch.finfo(dt).eps ** 0.5
+    zeros_n, zeros_m = A.new_zeros(n), A.new_zeros(m)
+
+    def tm(t: torch.Tensor | None, event: tuple[int, ...], default: torch.Tensor) -> torch.Tensor:
+        return _time_major(default if t is None else t, batch, T, event)
+
+    with torch.no_grad():
+        Qs = _sym(Q.detach())
+        At, Bt = tm(A.detach(), (n, n), A), tm(B.detach(), (n, m), B)
+        ct = tm(None if c is None else c.detach(), (n,), zeros_n)
+        Qt = tm(Qs, (n, n), Qs)
+        Rt = tm(_sym(R.detach()), (m, m), R)
+        St = tm(None if S is None else S.detach(), (m, n), A.new_zeros(m, n))
+        st = tm(None if s is None else s.detach(), (m,), zeros_m)
+        qt = tm(None if q is None else q.detach(), (n,), zeros_n)
+        if r is not None:
+            qt = qt - _mv(Qt, tm(r.detach(), (n,), zeros_n))
+        b = math.prod(batch)
+        QTt = (A.new_zeros(n, n) if Q_T is None else _sym(Q_T.detach())).expand(*batch, n, n)
+        QTt = QTt.reshape(b, n, n)
+        qTt = (zeros_n if q_T is None else q_T.detach()).expand(*batch, n).reshape(b, n)
+        if r_T is not None:
+            qTt = qTt - _mv(QTt, r_T.detach().expand(*batch, n).reshape(b, n))
+        lo, hi = tm(lo_arg.detach(), (m,), zeros_m), tm(hi_arg.detach(), (m,), zeros_m)
+        x_start = x0.detach().expand(*batch, n).reshape(b, n)
+
+        def rollout(
+            u_nom: torch.Tensor,
+            K: torch.Tensor | None,
+            x_nom: torch.Tensor | None,
+            k: torch.Tensor | None,
+            alpha: float,
+        ) -> tuple[torch.Tensor, torch.Tensor]:
+            xs, us = [x_start], []
+            x = x_start
+            for t in range(T):
+                u = u_nom[t]
+                if K is not None and x_nom is not None and k is not None:
+                    u = u + alpha * k[t] + _mv(K[t], x - x_nom[t])
+                u = torch.maximum(torch.minimum(u, hi[t]), lo[t])
+                x = _mv(At[t], x) + _mv(Bt[t], u) + ct[t]
+                xs.append(x)
+                us.append(u)
+            return torch.stack(xs), torch.stack(us)
+
+        def objective(xs: torch.Tensor, us: torch.Tensor) -> torch.Tensor:
+            xx = xs[:-1]
+            val = 0.5 * (xx * _mv(Qt, xx)).sum(-1) + 0.5 * (us * _mv(Rt, us)).sum(-1)
+            val = val + (us * _mv(St, xx)).sum(-1) + (st * us).sum(-1) + (qt * xx).sum(-1)
+            xT = xs[-1]
+            return val.sum(0) + 0.5 * (xT * _mv(QTt, xT)).sum(-1) + (qTt * xT).sum(-1)
+
+        u_nom = tm(None if u_init is None else u_init.detach(), (m,), zeros_m)
+        u_nom = torch.maximum(torch.minimum(u_nom, hi), lo)
+        x_nom, u_nom = rollout(u_nom, None, None, None, 1.0)
+        value = objective(x_nom, u_nom)
+        converged = torch.zeros(b, dtype=torch.bool, device=dev)
+        for _ in range(max_iter):
+            bw = box_ddp_backward(At, Bt, ct, Qt, Rt, St, qt, st, QTt, qTt, x_nom, u_nom, lo, hi)
+            accepted = torch.zeros(b, dtype=torch.bool, device=dev)
+            new_x, new_u, new_value = x_nom, u_nom, value
+            alpha = 1.0
+            for _ in range(10):  # backtracking on the objective, per batch element
+                xs, us = rollout(u_nom, bw.K, x_nom, bw.k, alpha)
+                val = objective(xs, us)
+                ok = (val <= value + 1e-12 * value.abs()) & ~accepted
+                new_x = torch.where(ok[None, :, None], xs, new_x)
+                new_u = torch.where(ok[None, :, None], us, new_u)
+                new_value = torch.where(ok, val, new_value)
+                accepted |= ok
+                if bool(accepted.all()):
+                    break
+                alpha *= 0.5
+            change = (new_u - u_nom).abs().amax(dim=(0, 2))
+            scale = 1.0 + u_nom.abs().amax(dim=(0, 2))
+            x_nom, u_nom, value = new_x, new_u, new_value
+            converged = change <= tol * scale
+            if bool(converged.all()):
+                break
+        # the active set at the solution: clamped by the optimality conditions of the last QPs
+        bw = box_ddp_backward(At, Bt, ct, Qt, Rt, St, qt, st, QTt, qTt, x_nom, u_nom, lo, hi)
+        at_lower = (u_nom <= lo) & ~bw.free
+        at_upper = (u_nom >= hi) & ~bw.free
+    if not bool(converged.all()):
+        warnings.warn(
+            f"the bounded LQR did not converge in {max_iter} iterations "
+            f"({int((~converged).sum())} of {b} problems)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    # the equality-constrained LQR with the active set held at the bounds (differentiable)
+    active = (at_lower | at_upper).transpose(0, 1).reshape(*batch, T, m)  # (B..., T, m)
+    freef = (~active).to(dt)
+    lo_f, hi_f = lo_arg.expand(*batch, T, m), hi_arg.expand(*batch, T, m)
+    at_hi = at_upper.transpose(0, 1).reshape(*batch, T, m)
+    bound = torch.where(active, torch.where(at_hi, hi_f, lo_f), torch.zeros_like(freef))
+    ff = freef.unsqueeze(-1) * freef.unsqueeze(-2)  # (B..., T, m, m)
+    eye = torch.eye(m, dtype=dt, device=dev)
+    R_b = _sym(R) * ff + eye * (1.0 - freef).unsqueeze(-1)
+    B_b = B * freef.unsqueeze(-2)
+    off_c = _mv(B, bound)  # (B..., T, n)
+    c_b = off_c if c is None else c + off_c
+    s_b = _mv(_sym(R), bound) if s is None else s + _mv(_sym(R), bound)
+    s_b = s_b * freef
+    q_b = q
+    S_b = None
+    if S is not None:
+        S_b = S * freef.unsqueeze(-1)
+        lin = _mv(S.transpose(-1, -2), bound)
+        q_b = lin if q_b is None else q_b + lin
+    sol = solve_lqr(
+        A, B_b, Q, R_b, r=r, c=c_b, Q_T=Q_T, r_T=r_T, x0=x0, horizon=T, backward=backward,
+        S=S_b, s=s_b, q=q_b, q_T=q_T,
+    )  # fmt: skip
+    assert sol.x is not None and sol.u is not None
+    u = sol.u * freef + bound
+    cost = _stage_cost(sol.x, u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
+    return LQRSolution(
+        sol.K * freef.unsqueeze(-1), sol.k * freef + bound, sol.P, sol.p, sol.x, u, cost
+    )
 
 
 class FiniteHorizonLQR(nn.Module):

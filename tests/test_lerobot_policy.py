@@ -173,6 +173,23 @@ def test_loaded_policy_follows_config_overrides(policy, tmp_path):
         assert torch.equal(loaded.state_dict()[name], policy.state_dict()[name])
 
 
+def test_lqr_controller_override_reaches_the_goal(policy, tmp_path):
+    policy.save_pretrained(tmp_path / "ckpt")
+    overrides = ["--controller=lqr", "--control_bound=3.0"]
+    cfg = PreTrainedConfig.from_pretrained(tmp_path / "ckpt", cli_overrides=overrides)
+    loaded = LeRobotEIOCPolicy.from_pretrained(tmp_path / "ckpt", config=cfg)
+    assert loaded.model.controller == "lqr" and loaded.model.lqr is not None
+    loaded.reset()
+    x = torch.tensor([[0.01, -0.02], [0.0, 0.03]])
+    for _ in range(loaded.config.horizon + 5):
+        u = loaded.select_action({"observation.state": x})
+        assert u.shape == (2, 2) and float(u.abs().max()) <= 3.0 + 1e-6
+        x = x + loaded.config.dt * u
+    assert float((x - torch.tensor([1.0, 0.0])).norm(dim=-1).max()) < 0.1
+    with pytest.raises(ValueError, match="phase_feature"):
+        _config(controller="lqr", phase_feature=False)
+
+
 # ---------------------------------------------------------------------- training loss
 def test_forward_is_the_eq7_nll_of_the_pairs(policy, dataset_root):
     batch = _batch(dataset_root)

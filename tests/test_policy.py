@@ -287,3 +287,106 @@ def test_bad_inputs():
         policy.select_action(torch.zeros(2, DIM, dtype=torch.long))
     with pytest.raises(ValueError, match="batch_size"):
         policy.reset(batch_size=0)
+
+
+# ---------------------------------------------------------------------- the "lqr" controller
+def _phase_parts(seed: int, *, k: int = 8, n_modes: int = 2, horizon: int = 10):
+    from torch_eioc.dynamics import LinearDynamics
+    from torch_eioc.features import phase_augmented_dynamics
+
+    gen = torch.Generator().manual_seed(seed)
+    comps = random_components(k, 3, gen, n_modes=n_modes, n_members=2, spread=1.0, dtype=F64)
+    with torch.no_grad():  # spread the components over the phase axis
+        comps.mean[:, -1] = torch.linspace(0.0, 1.0, k, dtype=F64)[torch.randperm(k, generator=gen)]
+    A = torch.eye(2, dtype=F64) + 0.05 * torch.randn(2, 2, generator=gen, dtype=F64)
+    base = LinearDynamics(A, 0.1 * torch.eye(2, dtype=F64), random_spd(1, 2, gen)[0])
+    return CostToGoEnsemble(comps), phase_augmented_dynamics(base, horizon), gen
+
+
+def _phase_obs(gen: torch.Generator, steps: int, n_env: int, horizon: int = 10) -> torch.Tensor:
+    x = torch.randn(steps, n_env, 2, generator=gen, dtype=F64).cumsum(0) * 0.1
+    phase = (torch.arange(steps, dtype=F64) / horizon).clamp(max=1.0)
+    return torch.cat([x, phase[:, None, None].expand(steps, n_env, 1)], -1)
+
+
+def test_lqr_controller_is_the_remaining_horizon_lqr():
+    from torch_eioc.control import phase_lqr_costs
+    from torch_eioc.lqr import solve_lqr
+
+    ens, dyn, gen = _phase_parts(20)
+    policy = EIOCPolicy(ens, dyn, controller="lqr", lqr_horizon=10)
+    obs = _phase_obs(gen, 4, 3)
+    policy.reset()
+    for t in range(4):
+        u = policy.forward(obs[t])
+        modes = policy.belief.argmax(-1)
+        for i in range(3):  # an independent solve of env i's remaining-horizon problem
+            steps = 10 - t
+            phases = torch.linspace(t / 10, 1.0, steps + 1, dtype=F64)
+            costs = phase_lqr_costs(ens, phases, mode=int(modes[i]))
+            A = dyn.f_module.base.A  # type: ignore[union-attr]
+            ref = solve_lqr(A, dyn.B[:2], costs.Q, dyn.R, r=costs.r, Q_T=costs.Q_T,
+                            r_T=costs.r_T, x0=obs[t, i, :2])  # fmt: skip
+            assert ref.u is not None
+            torch.testing.assert_close(u[i], ref.u[0], rtol=0, atol=1e-10)
+
+
+def test_lqr_controller_solves_only_when_the_mode_changes(monkeypatch):
+    from torch_eioc.control import PhaseLQRController
+
+    ens, dyn, gen = _phase_parts(21)
+    policy = EIOCPolicy(ens, dyn, controller="lqr", lqr_horizon=10)
+    obs = _phase_obs(gen, 12, 5)
+    exact = _rollout(policy, obs, grad=True).detach()  # re-solved at every step
+    calls: list[int] = []
+    plan = PhaseLQRController.plan
+
+    def counted(self, x, mode):
+        calls.append(x.shape[0])
+        return plan(self, x, mode)
+
+    monkeypatch.setattr(PhaseLQRController, "plan", counted)
+    policy.reset()
+    modes, cached = [], []
+    with torch.no_grad():
+        for t in range(12):
+            cached.append(policy.select_action(obs[t]))
+            modes.append(policy.belief.argmax(-1))
+    # the kept feedback law equals the re-solved remaining-horizon LQR (linear, unbounded)
+    torch.testing.assert_close(torch.stack(cached), exact, rtol=0, atol=1e-9)
+    changes = sum(int((modes[t] != modes[t - 1]).sum()) for t in range(1, 12))
+    used_up = 5 * 2  # the plans end at phase 1 (steps 10 and 11 re-plan one step each)
+    assert sum(calls) == 5 + changes + used_up
+    with torch.no_grad():
+        ens.components.mean.add_(0.01)  # a parameter change re-solves every state
+        before = len(calls)
+        policy.select_action(obs[-1])
+    assert len(calls) == before + 1 and calls[-1] == 5
+
+
+def test_lqr_controller_gradcheck_and_bounds():
+    ens, dyn, gen = _phase_parts(22, k=4)
+    obs = _phase_obs(gen, 3, 2)
+    comps = ens.components
+    names = ("mean", "raw_scale_tril", "weight_logits")
+    params = tuple(getattr(comps, n).detach().clone().requires_grad_(True) for n in names)
+    policy = EIOCPolicy(ens, dyn, controller="lqr", lqr_horizon=10)
+
+    def fn(mean, raw, logits):
+        values = {
+            f"ensemble.components.{n}": v for n, v in zip(names, (mean, raw, logits), strict=True)
+        }
+        policy.reset()
+        out = [torch.func.functional_call(policy, values, (o,)) for o in obs]
+        return torch.stack(out)
+
+    assert torch.autograd.gradcheck(fn, params, atol=1e-6, rtol=1e-4)
+    bound = torch.full((2,), 0.2, dtype=F64)
+    bounded = EIOCPolicy(ens, dyn, controller="lqr", lqr_horizon=10, u_lower=-bound, u_upper=bound)
+    far = obs.clone()
+    far[..., :2] += 30.0
+    actions = _rollout(bounded, far)
+    assert float(actions.abs().max()) <= 0.2 + 1e-12
+    assert float(actions.abs().max()) > 0.2 - 1e-9  # the bounds are active
+    with pytest.raises(ValueError, match="lqr_horizon"):
+        EIOCPolicy(ens, dyn, controller="lqr")

@@ -16,13 +16,14 @@ from torch import nn
 
 from torch_eioc._validation import check_tensor
 from torch_eioc.belief import ModeBeliefFilter
+from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.solver import MixtureSolver, check_solver_options
 from torch_eioc.dynamics import PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = ["EIOCPolicy"]
 
-_CONTROLLERS = ("belief", "mixture", "fixed")
+_CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
 
 
 class EIOCPolicy(nn.Module):
@@ -39,7 +40,14 @@ class EIOCPolicy(nn.Module):
       ``½ uᵀ R u + Σ_s b_s J_s(f(x) + B u)``;
     * ``"mixture"``: the soft-min controller of eq. (11),
       :func:`~torch_eioc.control.soft_min_control` (the belief is still tracked);
-    * ``"fixed"``: eq. (6) for the fixed ``mode``, ignoring the belief.
+    * ``"fixed"``: eq. (6) for the fixed ``mode``, ignoring the belief;
+    * ``"lqr"``: the LQR layer (footnote 1) for the believed mode,
+      :class:`~torch_eioc.control.PhaseLQRController`: for an ensemble over ``[x, φ]`` (phase
+      last) the mode's phase-conditioned quadratics over the remaining ``lqr_horizon`` steps feed
+      a receding-horizon :func:`~torch_eioc.lqr.solve_lqr` (with ``u_lower`` / ``u_upper``), and
+      the first control is applied; :meth:`select_action` re-solves only when the believed mode
+      or a parameter changes (in between it applies the solution's time-varying feedback law),
+      :meth:`forward` re-solves at every step (differentiable).
 
     :meth:`select_action` runs under ``torch.no_grad()`` (acting); :meth:`forward` computes the
     same action with autograd (fine-tuning by an action loss): the action is differentiable in
@@ -85,13 +93,19 @@ class EIOCPolicy(nn.Module):
             lowest objective among the candidates wins): fewer Newton iterations in a fast
             control loop, where consecutive states are close. Off by default, so that every
             action is exactly :func:`~torch_eioc.control.lq_control`'s.
+        lqr_horizon: The task's number of transitions from phase 0 to 1 (required for
+            ``controller="lqr"``).
+        u_lower: Lower control bounds ``(Du,)`` of the ``"lqr"`` controller.
+        u_upper: Upper control bounds ``(Du,)`` of the ``"lqr"`` controller.
 
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter`` or ``feature_map`` has the
             wrong type.
         ValueError: If ``controller`` is unknown, ``mode`` is missing for ``"fixed"`` or out of
             range, the filter's ``n_modes`` differs from the ensemble's, the dynamics'
-            state dimension differs from the ensemble's, or a solver option is out of range.
+            state dimension differs from the ensemble's, a solver option is out of range, or
+            ``lqr_horizon`` is missing for ``"lqr"`` (see also
+            :class:`~torch_eioc.control.PhaseLQRController`).
     """
 
     log_belief: torch.Tensor
@@ -110,6 +124,9 @@ class EIOCPolicy(nn.Module):
         tol: float | None = None,
         n_starts: int = 4,
         warm_start: bool = False,
+        lqr_horizon: int | None = None,
+        u_lower: torch.Tensor | None = None,
+        u_upper: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -164,6 +181,13 @@ class EIOCPolicy(nn.Module):
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
         self.solver = MixtureSolver(ensemble, dynamics)
+        self.lqr: PhaseLQRController | None = None
+        if controller == "lqr":
+            if lqr_horizon is None:
+                raise ValueError("lqr_horizon must be given (a positive int) for controller='lqr'")
+            self.lqr = PhaseLQRController(
+                ensemble, dynamics, horizon=lqr_horizon, u_lower=u_lower, u_upper=u_upper
+            )
         self.warm_start = bool(warm_start)
         self._last_u: torch.Tensor | None = None
         self.register_buffer("log_belief", belief_filter.initial_log_belief(), persistent=False)
@@ -197,6 +221,8 @@ class EIOCPolicy(nn.Module):
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
         self._last_u = None
+        if self.lqr is not None:
+            self.lqr.reset()
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
         self.log_belief = prior.to(self.log_belief.device)
 
@@ -262,6 +288,10 @@ class EIOCPolicy(nn.Module):
         self._batch_shape = batch
         if self.controller == "mixture":
             return solver.soft_min(x)
+        if self.lqr is not None:
+            flat = x.reshape(-1, x.shape[-1])
+            modes = log_belief.reshape(-1, self.n_modes).argmax(-1)
+            return self.lqr(flat, modes).reshape(*batch, self.dynamics.control_dim)
         v0 = self._last_u if self.warm_start else None
         mode: int | torch.Tensor | None = self.mode
         belief = None

@@ -15,7 +15,9 @@ One solver, four controllers, from the cheapest to the most deliberate:
   eq. (3), ``argmin_x' ½‖x' - f(x)‖²_{Σ0⁻¹} + J(x')``, and the control that reaches it.
 * :class:`FiniteHorizonLQR` / :func:`solve_lqr` — the Riccati recursion of footnote 1 (defined in
   :mod:`torch_eioc.lqr`, re-exported here), fed by :func:`quadratic_at_phase` /
-  :func:`phase_lqr_costs` (:mod:`~torch_eioc.control.phase`) for ensembles over ``[x, φ]``.
+  :func:`phase_lqr_costs` (:mod:`~torch_eioc.control.phase`) for ensembles over ``[x, φ]``,
+  and :class:`PhaseLQRController` (:mod:`~torch_eioc.control.phase_lqr`), the receding-horizon
+  LQR on the believed mode's phase-conditioned quadratics (the policy's ``"lqr"`` controller).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from torch_eioc.control.phase import (
     phase_lqr_costs,
     quadratic_at_phase,
 )
+from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.soft_min import soft_min_control
 from torch_eioc.control.solver import MixtureSolver, ObjectiveValue, OneStepSolution
 from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
@@ -39,6 +42,7 @@ __all__ = [
     "NextStateTarget",
     "ObjectiveValue",
     "OneStepSolution",
+    "PhaseLQRController",
     "PhaseLQRCosts",
     "PhaseQuadratic",
     "lq_control",

@@ -21,7 +21,7 @@ from torch_eioc.learn import EIOCConfig
 
 __all__ = ["LeRobotEIOCConfig"]
 
-_CONTROLLERS = ("belief", "mixture", "fixed")
+_CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
 _TRANSITIONS = ("uniform", "identity", "sticky")
 _DYNAMICS = ("integrator",)
 
@@ -81,8 +81,12 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         control_cost: ``R = control_cost · I``.
         noise_scale: ``σ²`` of the passive noise ``Σ0 = σ² B R⁻¹ Bᵀ + noise_floor · I``.
         noise_floor: Ridge of ``Σ0``.
-        controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11) or
-            ``"fixed"`` (eq. 6 for ``mode``).
+        controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11),
+            ``"fixed"`` (eq. 6 for ``mode``) or ``"lqr"`` (the receding-horizon LQR layer on the
+            believed mode's phase-conditioned quadratics over the remaining ``horizon``; needs
+            ``phase_feature``).
+        control_bound: Bound ``b`` of the ``"lqr"`` controller's controls, ``|u_i| <= b``
+            (``None``: unbounded).
         mode: Mode of the ``"fixed"`` controller.
         belief_weighted: Belief-weighted objective in the ``"belief"`` controller.
         belief_transition: Mode transition of the filter (eq. 13): ``"uniform"``,
@@ -132,6 +136,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
 
     # Controller and mode filter.
     controller: str = "belief"
+    control_bound: float | None = None
     mode: int | None = None
     belief_weighted: bool = False
     belief_transition: str = "sticky"
@@ -171,6 +176,10 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             raise ValueError(
                 f"controller must be one of {list(_CONTROLLERS)}, got {self.controller!r}"
             )
+        if self.controller == "lqr" and not self.phase_feature:
+            raise ValueError("controller='lqr' needs phase_feature=True (phase-conditioned costs)")
+        if self.control_bound is not None and not self.control_bound > 0:
+            raise ValueError(f"control_bound must be positive or None, got {self.control_bound}")
         if self.controller == "fixed" and (self.mode is None or self.mode < 0):
             raise ValueError(
                 f"mode must be a non-negative int for controller='fixed', got {self.mode}"

@@ -142,6 +142,11 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             prior=prior,
             learnable=False,
         )
+        bound = None
+        if cfg.control_bound is not None:
+            bound = torch.full(
+                (cfg.action_dim,), cfg.control_bound, dtype=ref.dtype, device=ref.device
+            )
         self.model = EIOCPolicy(
             ensemble,
             self._dynamics(ref.dtype, ref.device),
@@ -149,6 +154,9 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             controller=cfg.controller,
             mode=cfg.mode,
             belief_weighted=cfg.belief_weighted,
+            lqr_horizon=cfg.horizon if cfg.controller == "lqr" else None,
+            u_lower=None if bound is None else -bound,
+            u_upper=bound,
         )
         self._step = 0
 

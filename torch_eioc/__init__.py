@@ -39,7 +39,13 @@ from torch_eioc.dynamics import (
     transition_moments,
 )
 from torch_eioc.ensemble import CostToGoEnsemble
-from torch_eioc.features import append_phase, phase_augmented_dynamics
+from torch_eioc.features import (
+    ArmTaskFeatures,
+    PhaseEstimator,
+    TaskToJointAction,
+    append_phase,
+    phase_augmented_dynamics,
+)
 from torch_eioc.ilqr import ILQRSolution, RecedingHorizonMPC, ilqr
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
 from torch_eioc.lqr import BoxQPSolution, FiniteHorizonLQR, LQRSolution, box_qp, solve_lqr
@@ -49,6 +55,7 @@ from torch_eioc.policy import EIOCPolicy
 __version__ = "0.1.0"
 
 __all__ = [
+    "ArmTaskFeatures",
     "BoxQPSolution",
     "CostToGoEnsemble",
     "Demonstrations",
@@ -66,11 +73,13 @@ __all__ = [
     "NextStateTarget",
     "OneStepSolution",
     "PassiveDynamics",
+    "PhaseEstimator",
     "PhaseLQRCosts",
     "PhaseQuadratic",
     "QuadraticCostToGo",
     "RandomSubspaceForest",
     "RecedingHorizonMPC",
+    "TaskToJointAction",
     "__version__",
     "adjusted_rand_index",
     "align_to_phase",

@@ -11,6 +11,13 @@ Rows:
 - fit time against the number of state pairs (10^3 ... 10^6) and its log-log slope;
 - the LQR layer against mpc.pytorch's LQR (batch 256, T = 100, n = 4, m = 2, float64),
   forward and forward + backward, with the max abs difference of the controls;
+- the LQR layer against PyPose's LQR (optional: ``pip install --no-deps pypose``) on the same
+  problem;
+- the box-constrained LQR (batch 64, T = 50, |u| <= 0.5) against mpc.pytorch's MPC on the same
+  linear problem, with the agreement of the controls;
+- a receding-horizon iLQR swing-up of 8 pendulums (T = 20, |u| <= 2, 60 steps) against
+  mpc.pytorch's MPC (both warm-started with the shifted previous solution), with the agreement
+  of the closed-loop trajectories;
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
   (median and p99; cold, and warm-started on drifting observations) and 1,024 environments,
   each also in dispatch floors (the best timing of a 4-element add, measured in the same run).
@@ -235,6 +242,7 @@ def bench_lqr(cfg: BenchmarkConfig) -> list[Row]:
         (f"LQR forward (batch {batch}, T={horizon}, n={n}, m={m})", _fmt(t_f), "", ""),
         ("LQR forward+backward", _fmt(t_b), "", ""),
     ]
+    rows += _pypose_rows(A, B, Q, R, x0, batch, horizon, ours, t_f, t_b, cfg)
     try:
         from mpc import mpc as mpc_mod
     except ImportError:
@@ -288,6 +296,187 @@ def bench_lqr(cfg: BenchmarkConfig) -> list[Row]:
         )
     )
     rows.append(("max |u_ours - u_mpc|", f"{diff:.1e}", "", "target 1e-6"))
+    return rows
+
+
+def _pypose_rows(  # type: ignore[no-untyped-def]
+    A, B, Q, R, x0, batch: int, horizon: int, ours, t_f: float, t_b: float, cfg: BenchmarkConfig
+) -> list[Row]:
+    """PyPose's LQR (``pip install --no-deps pypose``; optional) on the problem of bench_lqr."""
+    try:
+        import pypose as pp
+    except ImportError:
+        return [("PyPose LQR", "not installed", "", "peer")]
+    n, m = B.shape
+    dt = A.dtype
+    big = horizon + 1  # T + 1 stages on [x; u], the last control free (tiny weight)
+    C = torch.zeros(batch, big, n + m, n + m, dtype=dt)
+    C[..., :n, :n] = Q
+    C[:, :-1, n:, n:] = R
+    C[:, -1, n:, n:] = 1e-12 * torch.eye(m, dtype=dt)
+    p = torch.zeros(batch, big, n + m, dtype=dt)
+    eye, zeros = torch.eye(n, dtype=dt), torch.zeros(n, m, dtype=dt)
+
+    def peer(backward: bool) -> torch.Tensor:
+        xi = x0.clone().requires_grad_(backward)
+        ci = C.clone().requires_grad_(backward)
+        system = pp.module.LTI(
+            A.expand(batch, n, n), B.expand(batch, n, m), eye.expand(batch, n, n),
+            zeros.expand(batch, n, m), torch.zeros(batch, n, dtype=dt),
+            torch.zeros(batch, n, dtype=dt),
+        )  # fmt: skip
+        _, u_pp, _ = pp.module.LQR(system, ci, p, big)(xi, 1)
+        if backward:
+            u_pp[:, :-1].square().sum().backward()
+        return u_pp[:, :-1].detach()
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tp_f, _ = _median_time(lambda: peer(False), max(1, cfg.repeats // 2))
+        tp_b, _ = _median_time(lambda: peer(True), max(1, cfg.repeats // 2))
+        diff = (peer(False) - ours(False)).abs().max().item()
+    return [
+        ("LQR forward vs PyPose", _fmt(t_f), f"{tp_f / t_f:.1f}x vs PyPose", "target 3x"),
+        ("LQR forward+backward vs PyPose", _fmt(t_b), f"{tp_b / t_b:.1f}x vs PyPose", "target 3x"),
+        ("PyPose LQR forward / forward+backward", f"{_fmt(tp_f)} / {_fmt(tp_b)}", "1.0x", "peer"),
+        ("max |u_ours - u_pypose|", f"{diff:.1e}", "", "target 1e-6"),
+    ]
+
+
+def bench_lqr_box(cfg: BenchmarkConfig) -> list[Row]:
+    """Box-constrained LQR (control-limited DDP) vs mpc.pytorch on the same problem, float64."""
+    batch, horizon, n, m = (8, 10, 4, 2) if cfg.quick else (64, 50, 4, 2)
+    gen = torch.Generator().manual_seed(4)
+    dt = torch.float64
+    W = torch.randn(n, n, generator=gen, dtype=dt)
+    A = 0.98 * torch.linalg.matrix_exp(0.1 * (W - W.T))  # a damped rotation
+    B = 0.3 * torch.randn(n, m, generator=gen, dtype=dt)
+    Q, R = torch.eye(n, dtype=dt), 0.1 * torch.eye(m, dtype=dt)
+    x0 = 2.0 * torch.randn(batch, n, generator=gen, dtype=dt)
+    bound = 0.5
+    lo, hi = torch.full((m,), -bound, dtype=dt), torch.full((m,), bound, dtype=dt)
+
+    def ours() -> torch.Tensor:
+        sol = solve_lqr(A, B, Q, R, Q_T=Q, x0=x0, horizon=horizon, u_lower=lo, u_upper=hi)
+        assert sol.u is not None
+        return sol.u
+
+    t_ours, _ = _median_time(ours, max(1, cfg.repeats // 2))
+    u_ours = ours()
+    active = float((u_ours.abs() >= bound - 1e-9).double().mean())
+    name = f"box LQR forward (batch {batch}, T={horizon}, |u| <= {bound}, {active:.0%} active)"
+    rows: list[Row] = [(name, _fmt(t_ours), "", "")]
+    try:
+        from mpc import mpc as mpc_mod
+    except ImportError:
+        rows.append(("mpc.pytorch box LQR", "not installed", "", "peer"))
+        return rows
+    big = horizon + 1
+    C = torch.zeros(big, batch, n + m, n + m, dtype=dt)
+    C[:, :, :n, :n] = Q
+    C[:, :, n:, n:] = R
+    c = torch.zeros(big, batch, n + m, dtype=dt)
+    F = torch.cat([A, B], 1).expand(horizon, batch, n, n + m)
+
+    def peer() -> torch.Tensor:
+        ctrl = mpc_mod.MPC(
+            n, m, big, u_lower=-bound, u_upper=bound, lqr_iter=50, eps=1e-10, verbose=-1,
+            exit_unconverged=False, detach_unconverged=False, backprop=False, n_batch=batch,
+        )  # fmt: skip
+        _, u_mpc, _ = ctrl(x0, mpc_mod.QuadCost(C, c), mpc_mod.LinDx(F))
+        return u_mpc[:-1].transpose(0, 1)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t_peer, _ = _median_time(peer, max(1, cfg.repeats // 2))
+        diff = (peer() - u_ours).abs().max().item()
+    rows[0] = (name, _fmt(t_ours), f"{t_peer / t_ours:.1f}x vs mpc.pytorch", "")
+    rows.append(("mpc.pytorch box LQR (50 LQR iterations)", _fmt(t_peer), "1.0x", "peer"))
+    rows.append(("box LQR: max |u_ours - u_mpc|", f"{diff:.1e}", "", "target 1e-6"))
+    return rows
+
+
+class _PendulumDynamics(torch.nn.Module):
+    """mpc.pytorch's ``PendulumDx`` (simple), state (cos θ, sin θ, θ̇), torque clamped to ±2."""
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        g, mass, length, step = 10.0, 1.0, 1.0, 0.05
+        u = u.clamp(-2.0, 2.0)[:, 0]
+        cos_th, sin_th, dth = x.unbind(1)
+        th = torch.atan2(sin_th, cos_th)
+        new_dth = dth + step * (3.0 * g / (2.0 * length) * sin_th + 3.0 * u / (mass * length**2))
+        new_th = th + new_dth * step
+        return torch.stack([new_th.cos(), new_th.sin(), new_dth], dim=1)
+
+
+def bench_mpc_pendulum(cfg: BenchmarkConfig) -> list[Row]:
+    """ILQR swing-up of the pendulum (receding horizon, |u| <= 2) vs mpc.pytorch's MPC."""
+    from torch_eioc.ilqr import RecedingHorizonMPC
+
+    dt = torch.float64
+    batch, horizon, steps = (2, 10, 5) if cfg.quick else (8, 20, 60)
+    th = torch.linspace(2.8, 3.4, batch, dtype=dt)
+    x0 = torch.stack([th.cos(), th.sin(), torch.zeros_like(th)], -1)
+    Q = torch.diag(torch.tensor([1.0, 1.0, 0.1], dtype=dt))
+    goal = torch.tensor([1.0, 0.0, 0.0], dtype=dt)
+    R = 1e-3 * torch.eye(1, dtype=dt)
+    lo, hi = torch.tensor([-2.0], dtype=dt), torch.tensor([2.0], dtype=dt)
+    f = _PendulumDynamics()
+    iters, tol = 30, 1e-6
+
+    def ours() -> torch.Tensor:
+        ctrl = RecedingHorizonMPC(
+            f, Q, R, horizon=horizon, max_iter=iters, tol=tol, r=goal, Q_T=Q, r_T=goal,
+            u_lower=lo, u_upper=hi,
+        )  # fmt: skip
+        x, xs = x0, [x0]
+        with torch.no_grad():
+            for _ in range(steps):
+                x = f(x, ctrl(x))
+                xs.append(x)
+        return torch.stack(xs)
+
+    t_ours, _ = _median_time(ours, 1, warmup=0)
+    x_ours = ours()
+    up = float(x_ours[-1, :, 0].mean())
+    name = f"iLQR MPC pendulum swing-up ({batch} pendulums, T={horizon}, {steps} steps)"
+    rows: list[Row] = [(name, _fmt(t_ours), "", f"final mean cos θ {up:.3f}")]
+    try:
+        from mpc import mpc as mpc_mod
+    except ImportError:
+        rows.append(("mpc.pytorch MPC pendulum", "not installed", "", "peer"))
+        return rows
+    big = horizon + 1
+    C = torch.zeros(big, batch, 4, 4, dtype=dt)
+    C[:, :, :3, :3] = Q
+    C[:, :, 3, 3] = 1e-3
+    c = torch.zeros(big, batch, 4, dtype=dt)
+    c[:, :, :3] = -(Q @ goal)
+
+    def peer() -> torch.Tensor:
+        x, xs, u_init = x0, [x0], None
+        for _ in range(steps):
+            ctrl = mpc_mod.MPC(
+                3, 1, big, u_init=u_init, u_lower=-2.0, u_upper=2.0, lqr_iter=iters, eps=tol,
+                verbose=-1, exit_unconverged=False, detach_unconverged=False, backprop=False,
+                n_batch=batch, grad_method=mpc_mod.GradMethods.AUTO_DIFF,
+                linesearch_decay=0.5, max_linesearch_iter=12,
+            )  # fmt: skip
+            _, u_mpc, _ = ctrl(x, mpc_mod.QuadCost(C, c), f)
+            u_init = torch.cat([u_mpc[1:], u_mpc[-1:]])
+            with torch.no_grad():
+                x = f(x, u_mpc[0])
+            xs.append(x)
+        return torch.stack(xs)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t_peer, _ = _median_time(peer, 1, warmup=0)
+        x_peer = peer()
+    diff = (x_peer - x_ours).abs().max().item()
+    rows[0] = (name, _fmt(t_ours), f"{t_peer / t_ours:.1f}x vs mpc.pytorch", rows[0][3])
+    rows.append(("mpc.pytorch MPC pendulum swing-up", _fmt(t_peer), "1.0x", "peer"))
+    rows.append(("pendulum: max |x_ours - x_mpc| over the closed loop", f"{diff:.1e}", "", ""))
     return rows
 
 
@@ -484,7 +673,8 @@ def main(cfg: BenchmarkConfig) -> list[Row]:
     """
     torch.set_num_threads(cfg.threads)
     rows: list[Row] = []
-    for bench in (bench_fit, bench_scaling, bench_lqr, bench_policy, bench_arm):
+    benches = (bench_fit, bench_scaling, bench_lqr, bench_lqr_box, bench_mpc_pendulum)
+    for bench in (*benches, bench_policy, bench_arm):
         rows.extend(bench(cfg))
     return rows
 

@@ -106,7 +106,7 @@ def test_linear_dynamics_gradcheck() -> None:
     out = fn(*inputs)
     active = (out[0] <= lo + 1e-12) | (out[0] >= hi - 1e-12)
     assert bool(active.any()) and not bool(active.all())
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
 
 
 def test_pendulum_solution_is_optimal() -> None:

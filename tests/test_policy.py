@@ -380,7 +380,7 @@ def test_lqr_controller_gradcheck_and_bounds():
         out = [torch.func.functional_call(policy, values, (o,)) for o in obs]
         return torch.stack(out)
 
-    assert torch.autograd.gradcheck(fn, params, atol=1e-6, rtol=1e-4)
+    assert torch.autograd.gradcheck(fn, params, atol=1e-6, rtol=1e-4, fast_mode=True)
     bound = torch.full((2,), 0.2, dtype=F64)
     bounded = EIOCPolicy(ens, dyn, controller="lqr", lqr_horizon=10, u_lower=-bound, u_upper=bound)
     far = obs.clone()

@@ -772,32 +772,35 @@ def _box_qp(
     else:
         x = x_init
     x = torch.maximum(torch.minimum(x, hi), lo)
-    # ε-active sets (Bertsekas): coordinates this close to a bound count as on it
-    eps = tol * (
+    floor = tol * (
         1.0
         + torch.where(torch.isfinite(lo), lo.abs(), 0.0).maximum(
             torch.where(torch.isfinite(hi), hi.abs(), 0.0)
         )
     )
+    lipschitz = Hd.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True)  # trace >= λ_max
     converged = torch.zeros(batch, dtype=torch.bool, device=x.device)
     iterations = 0
+    eps = floor
     for it in range(1, max_iter + 1):
         iterations = it
         grad = _mv(Hd, x) + gd
+        pg = x - torch.maximum(torch.minimum(x - grad, hi), lo)  # projected gradient step
+        pg_norm = pg.abs().amax(-1, keepdim=True)
+        converged = pg_norm.squeeze(-1) <= tol * scale
+        # Bertsekas' ε-active set, ε = min(ε0, ‖x - P(x - ∇)‖): near a bound and pointing out
+        eps = torch.maximum(floor, torch.minimum(pg_norm, 1e-3 * (hi - lo).clamp(max=1.0)))
         at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
-        x = torch.where(at_lo, lo, torch.where(at_hi, hi, x))  # snap onto the bounds
-        free = ~(at_lo | at_hi)
-        pg = x - torch.maximum(torch.minimum(x - grad, hi), lo)
-        converged = pg.abs().amax(-1) <= tol * scale
         if bool(converged.all()):
             break
+        free = ~(at_lo | at_hi)
         step = torch.linalg.solve(_masked_hessian(Hd, free), (grad * free).unsqueeze(-1))
-        d = -step.squeeze(-1)  # zero on the clamped coordinates
+        d = -step.squeeze(-1)  # zero on the ε-active coordinates
         value = 0.5 * (x * _mv(Hd, x)).sum(-1) + (gd * x).sum(-1)
         alpha = torch.ones(batch, dtype=x.dtype, device=x.device)
         done = converged.clone()
         new_x = x
-        for _ in range(20):  # Armijo along the projection arc
+        for _ in range(10):  # Armijo along the projection arc
             cand = torch.maximum(torch.minimum(x + alpha.unsqueeze(-1) * d, hi), lo)
             cand_value = 0.5 * (cand * _mv(Hd, cand)).sum(-1) + (gd * cand).sum(-1)
             ok = cand_value <= value + 1e-4 * (grad * (cand - x)).sum(-1)
@@ -806,6 +809,9 @@ def _box_qp(
             if bool(done.all()):
                 break
             alpha = torch.where(done, alpha, 0.5 * alpha)
+        if not bool(done.all()):  # fall back to a projected-gradient step (always descends)
+            cand = torch.maximum(torch.minimum(x - grad / lipschitz, hi), lo)
+            new_x = torch.where(done.unsqueeze(-1), new_x, cand)
         x = new_x
     grad = _mv(Hd, x) + gd
     at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
@@ -1232,6 +1238,56 @@ def box_ddp_backward(
     )
 
 
+def _masked_lqr(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    c: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    x0: torch.Tensor,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+    active: torch.Tensor,
+    fixed: torch.Tensor,
+    backward: Backward,
+) -> LQRSolution:
+    """The LQR with the controls ``active`` ``(B..., T, m)`` held at ``fixed`` (zeros elsewhere).
+
+    ``u = F v + w`` with ``F`` the free mask and ``w = fixed`` on the active coordinates: the
+    fixed controls enter as offsets (``c + B w``, ``s + R w``, ``q + Sᵀ w``), ``B``, ``S`` lose the
+    active columns / rows and ``R`` becomes the identity there, so ``v`` is zero on them. Returns
+    the solution in ``u`` (gains with zero rows on the active coordinates).
+    """
+    T, m = active.shape[-2], active.shape[-1]
+    freef = (~active).to(A.dtype)
+    w = fixed * (1.0 - freef)
+    eye = torch.eye(m, dtype=A.dtype, device=A.device)
+    Rs = _sym(R)
+    R_b = Rs * (freef.unsqueeze(-1) * freef.unsqueeze(-2)) + eye * (1.0 - freef).unsqueeze(-1)
+    B_b = B * freef.unsqueeze(-2)
+    off_c = _mv(B, w)  # (B..., T, n)
+    c_b = off_c if c is None else c + off_c
+    s_b = (_mv(Rs, w) if s is None else s + _mv(Rs, w)) * freef
+    q_b, S_b = q, None
+    if S is not None:
+        S_b = S * freef.unsqueeze(-1)
+        lin = _mv(S.transpose(-1, -2), w)
+        q_b = lin if q_b is None else q_b + lin
+    sol = solve_lqr(
+        A, B_b, Q, R_b, r=r, c=c_b, Q_T=Q_T, r_T=r_T, x0=x0, horizon=T, backward=backward,
+        S=S_b, s=s_b, q=q_b, q_T=q_T,
+    )  # fmt: skip
+    assert sol.x is not None and sol.u is not None
+    return LQRSolution(
+        sol.K * freef.unsqueeze(-1), sol.k * freef + w, sol.P, sol.p, sol.x, sol.u * freef + w
+    )
+
+
 def _solve_bounded(
     A: torch.Tensor,
     B: torch.Tensor,
@@ -1254,142 +1310,124 @@ def _solve_bounded(
     max_iter: int,
     tol: float | None,
 ) -> LQRSolution:
-    """:func:`solve_lqr` with box bounds: control-limited DDP, then the active-set LQR."""
-    # validate and get the shapes from an unconstrained solve without rollout
-    probe = _solve_affine(
-        A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon, backward="autograd",
-        q=q, q_T=q_T,
-    )  # fmt: skip
-    assert probe.x is not None
-    T, m, n = probe.K.shape[-3], probe.K.shape[-2], probe.K.shape[-1]
-    batch = tuple(probe.x.shape[:-2])
+    """:func:`solve_lqr` with box bounds: projected Newton over the control trajectory.
+
+    The objective is a convex quadratic of the controls ``u`` (``B..., T, m``). Every iteration
+    (Bertsekas' projected Newton) computes the gradient by back-propagating through the
+    rollout, fixes the ε-active controls (within ``ε = min(ε0, ‖u - P(u - ∇)‖)`` of a bound,
+    the gradient pointing out), takes the exact Newton step on the others — the equality-
+    constrained LQR, one Riccati solve — and backtracks along the projection arc (Armijo). It
+    stops when the projected gradient ``u - P(u - ∇)`` is below ``tol (1 + max |∇|)``; the
+    solution is then the LQR with the final active set held at the bounds (differentiable).
+    """
+    with torch.no_grad():  # validation and the unconstrained solution (the default start)
+        probe = solve_lqr(
+            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward="autograd", S=S, s=s, q=q, q_T=q_T,
+        )  # fmt: skip
+    assert probe.x is not None and probe.u is not None
+    T, m = probe.u.shape[-2], probe.u.shape[-1]
+    batch = tuple(probe.u.shape[:-2])
     dt, dev = A.dtype, A.device
     inf = torch.tensor(float("inf"), dtype=dt, device=dev)
     lo_arg = -inf.expand(m) if u_lower is None else u_lower
     hi_arg = inf.expand(m) if u_upper is None else u_upper
-    if bool((lo_arg > hi_arg).any()):
+    lo = lo_arg.detach().expand(*batch, T, m)
+    hi = hi_arg.detach().expand(*batch, T, m)
+    if bool((lo > hi).any()):
         raise ValueError("u_lower must not exceed u_upper")
     if tol is None:
         tol = torch.finfo(dt).eps ** 0.5
-    zeros_n, zeros_m = A.new_zeros(n), A.new_zeros(m)
+    args = [t.detach() if isinstance(t, torch.Tensor) else t for t in (A, B, Q, R, r, c, Q_T,
+            r_T, x0, S, s, q, q_T)]  # fmt: skip
+    dA, dB, dQ, dR, dr, dc, dQT, drT, dx0, dS, ds, dq, dqT = args
+    Qs, Rs, QTs = _sym(dQ), _sym(dR), None if dQT is None else _sym(dQT)
 
-    def tm(t: torch.Tensor | None, event: tuple[int, ...], default: torch.Tensor) -> torch.Tensor:
-        return _time_major(default if t is None else t, batch, T, event)
+    def rollout(u: torch.Tensor) -> torch.Tensor:
+        x = dx0.expand(*batch, dx0.shape[-1])
+        xs = [x]
+        for t in range(T):
+            At = dA[..., t, :, :] if dA.ndim > 2 else dA
+            Bt = dB[..., t, :, :] if dB.ndim > 2 else dB
+            x = _mv(At, x) + _mv(Bt, u[..., t, :])
+            if dc is not None:
+                x = x + (dc[..., t, :] if dc.ndim > 1 else dc)
+            xs.append(x)
+        return torch.stack(xs, dim=-2)
+
+    def objective(u: torch.Tensor) -> torch.Tensor:
+        return _stage_cost(rollout(u), u, Qs, Rs, dr, dS, ds, dq, QTs, drT, dqT)
+
+    def value_and_grad(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            ug = u.detach().requires_grad_(True)
+            val = objective(ug)
+            (grad,) = torch.autograd.grad(val.sum(), ug)
+        return val.detach(), grad
 
     with torch.no_grad():
-        Qs = _sym(Q.detach())
-        At, Bt = tm(A.detach(), (n, n), A), tm(B.detach(), (n, m), B)
-        ct = tm(None if c is None else c.detach(), (n,), zeros_n)
-        Qt = tm(Qs, (n, n), Qs)
-        Rt = tm(_sym(R.detach()), (m, m), R)
-        St = tm(None if S is None else S.detach(), (m, n), A.new_zeros(m, n))
-        st = tm(None if s is None else s.detach(), (m,), zeros_m)
-        qt = tm(None if q is None else q.detach(), (n,), zeros_n)
-        if r is not None:
-            qt = qt - _mv(Qt, tm(r.detach(), (n,), zeros_n))
-        b = math.prod(batch)
-        QTt = (A.new_zeros(n, n) if Q_T is None else _sym(Q_T.detach())).expand(*batch, n, n)
-        QTt = QTt.reshape(b, n, n)
-        qTt = (zeros_n if q_T is None else q_T.detach()).expand(*batch, n).reshape(b, n)
-        if r_T is not None:
-            qTt = qTt - _mv(QTt, r_T.detach().expand(*batch, n).reshape(b, n))
-        lo, hi = tm(lo_arg.detach(), (m,), zeros_m), tm(hi_arg.detach(), (m,), zeros_m)
-        x_start = x0.detach().expand(*batch, n).reshape(b, n)
-
-        def rollout(
-            u_nom: torch.Tensor,
-            K: torch.Tensor | None,
-            x_nom: torch.Tensor | None,
-            k: torch.Tensor | None,
-            alpha: float,
-        ) -> tuple[torch.Tensor, torch.Tensor]:
-            xs, us = [x_start], []
-            x = x_start
-            for t in range(T):
-                u = u_nom[t]
-                if K is not None and x_nom is not None and k is not None:
-                    u = u + alpha * k[t] + _mv(K[t], x - x_nom[t])
-                u = torch.maximum(torch.minimum(u, hi[t]), lo[t])
-                x = _mv(At[t], x) + _mv(Bt[t], u) + ct[t]
-                xs.append(x)
-                us.append(u)
-            return torch.stack(xs), torch.stack(us)
-
-        def objective(xs: torch.Tensor, us: torch.Tensor) -> torch.Tensor:
-            xx = xs[:-1]
-            val = 0.5 * (xx * _mv(Qt, xx)).sum(-1) + 0.5 * (us * _mv(Rt, us)).sum(-1)
-            val = val + (us * _mv(St, xx)).sum(-1) + (st * us).sum(-1) + (qt * xx).sum(-1)
-            xT = xs[-1]
-            return val.sum(0) + 0.5 * (xT * _mv(QTt, xT)).sum(-1) + (qTt * xT).sum(-1)
-
-        u_nom = tm(None if u_init is None else u_init.detach(), (m,), zeros_m)
-        u_nom = torch.maximum(torch.minimum(u_nom, hi), lo)
-        x_nom, u_nom = rollout(u_nom, None, None, None, 1.0)
-        value = objective(x_nom, u_nom)
-        converged = torch.zeros(b, dtype=torch.bool, device=dev)
+        start = probe.u if u_init is None else u_init.detach().expand(*batch, T, m)
+        u = torch.maximum(torch.minimum(start, hi), lo)
+        floor = tol * (1.0 + torch.where(torch.isfinite(lo), lo.abs(), 0.0).maximum(
+            torch.where(torch.isfinite(hi), hi.abs(), 0.0)))  # fmt: skip
+        width = (hi - lo).clamp(max=1.0)
+        converged = torch.zeros(batch, dtype=torch.bool, device=dev)
+        red = (-2, -1)
         for _ in range(max_iter):
-            bw = box_ddp_backward(At, Bt, ct, Qt, Rt, St, qt, st, QTt, qTt, x_nom, u_nom, lo, hi)
-            accepted = torch.zeros(b, dtype=torch.bool, device=dev)
-            new_x, new_u, new_value = x_nom, u_nom, value
-            alpha = 1.0
-            for _ in range(10):  # backtracking on the objective, per batch element
-                xs, us = rollout(u_nom, bw.K, x_nom, bw.k, alpha)
-                val = objective(xs, us)
-                ok = (val <= value + 1e-12 * value.abs()) & ~accepted
-                new_x = torch.where(ok[None, :, None], xs, new_x)
-                new_u = torch.where(ok[None, :, None], us, new_u)
-                new_value = torch.where(ok, val, new_value)
-                accepted |= ok
-                if bool(accepted.all()):
-                    break
-                alpha *= 0.5
-            change = (new_u - u_nom).abs().amax(dim=(0, 2))
-            scale = 1.0 + u_nom.abs().amax(dim=(0, 2))
-            x_nom, u_nom, value = new_x, new_u, new_value
-            converged = change <= tol * scale
+            value, grad = value_and_grad(u)
+            pg = u - torch.maximum(torch.minimum(u - grad, hi), lo)
+            pg_norm = pg.abs().amax(red, keepdim=True)
+            converged = pg_norm.squeeze(-1).squeeze(-1) <= tol * (1.0 + grad.abs().amax(red))
             if bool(converged.all()):
                 break
-        # the active set at the solution: clamped by the optimality conditions of the last QPs
-        bw = box_ddp_backward(At, Bt, ct, Qt, Rt, St, qt, st, QTt, qTt, x_nom, u_nom, lo, hi)
-        at_lower = (u_nom <= lo) & ~bw.free
-        at_upper = (u_nom >= hi) & ~bw.free
+            eps = torch.maximum(floor, torch.minimum(pg_norm, 1e-2 * width))
+            at_lo, at_hi = _clamped_set(u, grad, lo, hi, eps)
+            # the ε-active controls go onto their bounds, the others take the Newton step
+            target = torch.where(at_lo, lo, torch.where(at_hi, hi, u))
+            fixed = at_lo | at_hi
+            for _ in range(2):  # fix the controls the Newton step drives past a bound, once
+                newton = _masked_lqr(
+                    dA, dB, dQ, dR, dr, dc, dQT, drT, dx0, dS, ds, dq, dqT, fixed, target,
+                    "autograd",
+                ).u  # fmt: skip
+                assert newton is not None
+                past = ~fixed & ((newton < lo) | (newton > hi))
+                if not bool(past.any()):
+                    break
+                fixed = fixed | past
+                target = torch.where(past, newton.clamp(min=lo, max=hi), target)
+            d = newton - u
+            alpha = torch.ones(batch, dtype=dt, device=dev)
+            done = converged.clone()
+            new_u = u
+            for _ in range(20):  # Armijo along the projection arc
+                a = alpha[(...,) + (None,) * 2]
+                cand = torch.maximum(torch.minimum(u + a * d, hi), lo)
+                ok = objective(cand) <= value + 1e-4 * (grad * (cand - u)).sum(red)
+                new_u = torch.where((ok & ~done)[(...,) + (None,) * 2], cand, new_u)
+                done = done | ok
+                if bool(done.all()):
+                    break
+                alpha = torch.where(done, alpha, 0.5 * alpha)
+            u = new_u
+        value, grad = value_and_grad(u)
+        pg_norm = (u - torch.maximum(torch.minimum(u - grad, hi), lo)).abs().amax(red, keepdim=True)
+        eps = torch.maximum(floor, torch.minimum(pg_norm, 1e-2 * width))
+        at_lo, at_hi = _clamped_set(u, grad, lo, hi, eps)
     if not bool(converged.all()):
         warnings.warn(
             f"the bounded LQR did not converge in {max_iter} iterations "
-            f"({int((~converged).sum())} of {b} problems)",
+            f"({int((~converged).sum())} of {max(1, math.prod(batch))} problems)",
             RuntimeWarning,
             stacklevel=3,
         )
     # the equality-constrained LQR with the active set held at the bounds (differentiable)
-    active = (at_lower | at_upper).transpose(0, 1).reshape(*batch, T, m)  # (B..., T, m)
-    freef = (~active).to(dt)
-    lo_f, hi_f = lo_arg.expand(*batch, T, m), hi_arg.expand(*batch, T, m)
-    at_hi = at_upper.transpose(0, 1).reshape(*batch, T, m)
-    bound = torch.where(active, torch.where(at_hi, hi_f, lo_f), torch.zeros_like(freef))
-    ff = freef.unsqueeze(-1) * freef.unsqueeze(-2)  # (B..., T, m, m)
-    eye = torch.eye(m, dtype=dt, device=dev)
-    R_b = _sym(R) * ff + eye * (1.0 - freef).unsqueeze(-1)
-    B_b = B * freef.unsqueeze(-2)
-    off_c = _mv(B, bound)  # (B..., T, n)
-    c_b = off_c if c is None else c + off_c
-    s_b = _mv(_sym(R), bound) if s is None else s + _mv(_sym(R), bound)
-    s_b = s_b * freef
-    q_b = q
-    S_b = None
-    if S is not None:
-        S_b = S * freef.unsqueeze(-1)
-        lin = _mv(S.transpose(-1, -2), bound)
-        q_b = lin if q_b is None else q_b + lin
-    sol = solve_lqr(
-        A, B_b, Q, R_b, r=r, c=c_b, Q_T=Q_T, r_T=r_T, x0=x0, horizon=T, backward=backward,
-        S=S_b, s=s_b, q=q_b, q_T=q_T,
-    )  # fmt: skip
+    bound = torch.where(at_hi, hi_arg.expand(*batch, T, m), lo_arg.expand(*batch, T, m))
+    bound = torch.where(at_lo | at_hi, bound, torch.zeros_like(u))
+    sol = _masked_lqr(A, B, Q, R, r, c, Q_T, r_T, x0, S, s, q, q_T, at_lo | at_hi, bound, backward)
     assert sol.x is not None and sol.u is not None
-    u = sol.u * freef + bound
-    cost = _stage_cost(sol.x, u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
-    return LQRSolution(
-        sol.K * freef.unsqueeze(-1), sol.k * freef + bound, sol.P, sol.p, sol.x, u, cost
-    )
+    cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
+    return sol._replace(cost=cost)
 
 
 class FiniteHorizonLQR(nn.Module):

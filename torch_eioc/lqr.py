@@ -1338,9 +1338,12 @@ def _solve_bounded(
         raise ValueError("u_lower must not exceed u_upper")
     if tol is None:
         tol = torch.finfo(dt).eps ** 0.5
-    args = [t.detach() if isinstance(t, torch.Tensor) else t for t in (A, B, Q, R, r, c, Q_T,
-            r_T, x0, S, s, q, q_T)]  # fmt: skip
-    dA, dB, dQ, dR, dr, dc, dQT, drT, dx0, dS, ds, dq, dqT = args
+
+    def det(t: torch.Tensor | None) -> torch.Tensor | None:
+        return None if t is None else t.detach()
+
+    dA, dB, dQ, dR, dx0 = A.detach(), B.detach(), Q.detach(), R.detach(), x0.detach()
+    dr, dc, dQT, drT, dS, ds, dq, dqT = (det(t) for t in (r, c, Q_T, r_T, S, s, q, q_T))
     Qs, Rs, QTs = _sym(dQ), _sym(dR), None if dQT is None else _sym(dQT)
 
     def rollout(u: torch.Tensor) -> torch.Tensor:
@@ -1396,6 +1399,7 @@ def _solve_bounded(
                     break
                 fixed = fixed | past
                 target = torch.where(past, newton.clamp(min=lo, max=hi), target)
+            assert newton is not None
             d = newton - u
             alpha = torch.ones(batch, dtype=dt, device=dev)
             done = converged.clone()
@@ -1472,6 +1476,13 @@ class FiniteHorizonLQR(nn.Module):
         Q_T: torch.Tensor | None = None,
         r_T: torch.Tensor | None = None,
         x0: torch.Tensor | None = None,
+        S: torch.Tensor | None = None,
+        s: torch.Tensor | None = None,
+        q: torch.Tensor | None = None,
+        q_T: torch.Tensor | None = None,
+        u_lower: torch.Tensor | None = None,
+        u_upper: torch.Tensor | None = None,
+        u_init: torch.Tensor | None = None,
     ) -> LQRSolution:
         """Solve the LQR problem; see :func:`solve_lqr` for the conventions.
 
@@ -1485,6 +1496,13 @@ class FiniteHorizonLQR(nn.Module):
             Q_T: Terminal state cost weight ``(..., n, n)``; zeros when ``None``.
             r_T: Terminal reference state ``(..., n)``; zeros when ``None``.
             x0: Initial states ``(..., n)``; when given, the optimal trajectory is rolled out.
+            S: Cross weights ``(..., T, m, n)`` or ``(m, n)``.
+            s: Linear control costs ``(..., T, m)`` or ``(m,)``.
+            q: Linear state costs ``(..., T, n)`` or ``(n,)``.
+            q_T: Terminal linear state cost ``(..., n)``.
+            u_lower: Lower control bounds ``(..., T, m)`` or ``(m,)``.
+            u_upper: Upper control bounds ``(..., T, m)`` or ``(m,)``.
+            u_init: Warm start of the bounded iteration ``(..., T, m)``.
 
         Returns:
             The :class:`LQRSolution` (gains ``(B..., T, m, n)``, feedforward ``(B..., T, m)``,
@@ -1506,4 +1524,11 @@ class FiniteHorizonLQR(nn.Module):
             x0=x0,
             horizon=self.horizon,
             backward=self.backward,
+            S=S,
+            s=s,
+            q=q,
+            q_T=q_T,
+            u_lower=u_lower,
+            u_upper=u_upper,
+            u_init=u_init,
         )

@@ -19,8 +19,8 @@ Rows:
   mpc.pytorch's MPC (both warm-started with the shifted previous solution), with the agreement
   of the closed-loop trajectories;
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
-  (median and p99; cold, and warm-started on drifting observations) and 1,024 environments,
-  each also in dispatch floors (the best timing of a 4-element add, measured in the same run).
+  (median and p99) and 1,024 environments, each also in dispatch floors (the best timing of a
+  4-element add, measured in the same run) with the thread count.
 - the kinematic arm (iiwa7, float32): FK, FK + Jacobian and one DLS step for 1 and 1,024 arms,
   in dispatch floors (the median time of one trivial torch op, ``a + b`` on one element, in
   the same run) and against pytorch-kinematics' own ``forward_kinematics`` /
@@ -502,7 +502,7 @@ def dispatch_floor(repeats: int = 7, calls: int = 1000) -> float:
     return best
 
 
-def _mail_size_policy(warm_start: bool = False):  # type: ignore[no-untyped-def]
+def _mail_size_policy():  # type: ignore[no-untyped-def]
     """The benchmark's mail-delivery-size policy: S=3, K=240, D=18, Du=7, float32."""
     from torch_eioc import CostToGoEnsemble, LinearDynamics, QuadraticCostToGo
     from torch_eioc.policy import EIOCPolicy
@@ -515,7 +515,7 @@ def _mail_size_policy(warm_start: bool = False):  # type: ignore[no-untyped-def]
         torch.randn(k, d, generator=gen), cov, mode_index=torch.arange(k) % s
     )
     dyn = LinearDynamics(torch.eye(d), 0.01 * torch.randn(d, du, generator=gen), torch.eye(du))
-    policy = EIOCPolicy(CostToGoEnsemble(comps), dyn, controller="belief", warm_start=warm_start)
+    policy = EIOCPolicy(CostToGoEnsemble(comps), dyn, controller="belief")
     return policy, gen
 
 
@@ -524,9 +524,7 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
 
     Every latency is also given in dispatch floors (:func:`dispatch_floor`, measured in the
     same run), which makes numbers from busy and quiet machines comparable. Rows: one
-    environment with a fixed observation (the iteration starts cold at every call), one
-    environment in a 1 kHz-like loop (observations drifting by ``1e-3`` per call) with
-    ``warm_start=True``, and 1,024 environments.
+    environment and 1,024 environments (a fixed observation per environment).
     """
     rows: list[Row] = []
     threads = torch.get_num_threads()
@@ -534,22 +532,13 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     rows.append(
         (f"dispatch floor (4-element add), {threads} thread(s)", f"{floor * 1e6:.2f} us", "", "")
     )
-    cases = [("1 env, cold start", 1, False), ("1 env, drifting obs, warm start", 1, True)]
-    cases.append(("1024 envs", 1024, False))
     with torch.no_grad():
-        for name, batch, warm in cases:
-            policy, gen = _mail_size_policy(warm)
+        for name, batch in (("1 env", 1), ("1024 envs", 1024)):
+            policy, gen = _mail_size_policy()
             policy.reset(batch_size=batch)
-            obs0 = torch.randn(batch, 18, generator=gen)
-            drift = 1e-3 * torch.randn(batch, 18, generator=gen) if warm else None
+            obs = torch.randn(batch, 18, generator=gen)
             n_calls = (200 if batch == 1 else 5) if cfg.quick else (2000 if batch == 1 else 50)
-            observations = [
-                obs0 if drift is None else obs0 + (i % 200) * drift for i in range(n_calls + 10)
-            ]
-            it = iter(observations)
-            median, times = _median_time(
-                lambda p=policy, o=it: p.select_action(next(o)), n_calls, 10
-            )
+            median, times = _median_time(lambda p=policy, o=obs: p.select_action(o), n_calls, 10)
             p99 = sorted(times)[int(0.99 * (len(times) - 1))]
             target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
             rows.append(

@@ -679,3 +679,22 @@ def test_linear_dynamics_and_quadratic_cost_agree_with_lqr_one_step():
     )
     assert sol.u is not None
     torch.testing.assert_close(u.detach(), sol.u[0], rtol=0, atol=1e-10)
+
+
+def test_warm_start_is_one_more_candidate():
+    ens, dyn, x, mode = _fast_problem(40, n=6)
+    solver = MixtureSolver(ens, dyn)
+    kw = {"mode": mode, "max_iter": 50, "tol": 1e-10}
+    with torch.no_grad():
+        cold = solver.solve(x, **kw)
+        # at the solution, a warm start converges in one step to the same controls
+        warm = solver.solve(x, v0=cold.v, **kw)
+        assert warm.iterations == 1 and bool(warm.converged.all())
+        torch.testing.assert_close(warm.u, cold.u, rtol=0, atol=1e-12)
+        # a bad warm start (a far point with a high objective) is ignored
+        far = solver.solve(x, v0=cold.v + 50.0, **kw)
+        torch.testing.assert_close(far.u, cold.u, rtol=0, atol=1e-12)
+        single = solver.solve(x[:1], mode=mode[:1], v0=cold.v[:1], max_iter=50, tol=1e-10)
+        assert single.iterations == 1
+    with pytest.raises(ValueError, match="v0"):
+        solver.solve(x, v0=cold.v[:, :1], **kw)

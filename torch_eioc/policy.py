@@ -95,10 +95,6 @@ class EIOCPolicy(nn.Module):
         tol: Its relative step tolerance (``> 0``); ``sqrt(eps)`` of the dtype if ``None``.
         n_starts: Its number of single-component starting points (``>= 0``); ``1`` skips
             comparing them (faster, occasionally a worse local minimum).
-        warm_start: Also try the previous action of the episode as a starting point (the
-            lowest objective among the candidates wins): fewer Newton iterations in a fast
-            control loop, where consecutive states are close. Off by default, so that every
-            action is exactly :func:`~torch_eioc.control.lq_control`'s.
         lqr_horizon: The task's number of transitions from phase 0 to 1 (required for
             ``controller="lqr"``).
         u_lower: Lower control bounds ``(Du,)`` of the ``"lqr"`` controller.
@@ -130,7 +126,6 @@ class EIOCPolicy(nn.Module):
         max_iter: int = 20,
         tol: float | None = None,
         n_starts: int = 4,
-        warm_start: bool = False,
         lqr_horizon: int | None = None,
         u_lower: torch.Tensor | None = None,
         u_upper: torch.Tensor | None = None,
@@ -200,8 +195,6 @@ class EIOCPolicy(nn.Module):
             self.lqr = PhaseLQRController(
                 ensemble, dynamics, horizon=lqr_horizon, u_lower=u_lower, u_upper=u_upper
             )
-        self.warm_start = bool(warm_start)
-        self._last_u: torch.Tensor | None = None
         self.register_buffer("log_belief", belief_filter.initial_log_belief(), persistent=False)
 
     # ------------------------------------------------------------------ episode state
@@ -232,7 +225,6 @@ class EIOCPolicy(nn.Module):
             raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
-        self._last_u = None
         if self.lqr is not None:
             self.lqr.reset()
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
@@ -328,7 +320,6 @@ class EIOCPolicy(nn.Module):
             modes = log_belief.reshape(-1, self.n_modes).argmax(-1)
             u = self.lqr(flat, modes).reshape(*batch, self.dynamics.control_dim)
             return self._to_action(obs, x, u)
-        v0 = self._last_u if self.warm_start else None
         mode: int | torch.Tensor | None = self.mode
         belief = None
         if self.controller == "belief":
@@ -344,9 +335,7 @@ class EIOCPolicy(nn.Module):
             max_iter=self.max_iter,
             tol=self.tol,
             n_starts=self.n_starts,
-            v0=v0,
         ).u
-        self._last_u = u.detach()
         return self._to_action(obs, x, u)
 
     def _to_action(self, obs: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

@@ -171,22 +171,22 @@ class _Group(NamedTuple):
     n_groups: int
     idx: torch.Tensor  # (G Kp,) long
     lw: torch.Tensor  # (G Kp,)
-    mp_t: torch.Tensor  # (n, G Kp n): v @ mp_t = M'_k v laid out (G Kp, n)
+    mp_t: torch.Tensor  # (n, n G Kp): v @ mp_t = M'_k v laid out (n, G Kp)
     mp_flat: torch.Tensor  # (G Kp, n²)
     m_sym: torch.Tensor  # (T, G Kp): pᵀ M'_k p = (p_i p_j)_{i <= j} @ m_sym
     h_inv: torch.Tensor  # (G Kp, n, n), (M'_k)⁻¹
-    mp_stack: torch.Tensor  # (G Kp n, n): the M'_k stacked, mp_stack @ v = M'_k v
+    mp_stack: torch.Tensor  # (n G Kp, n): mp_stack @ v = M'_k v laid out (n, G Kp)
     tri: tuple[torch.Tensor, torch.Tensor]  # (T,) each: pairs i <= j of the n decisions
     w_f: torch.Tensor | None  # (F, 2 G Kp + 1): [lw - q | lw - score | +inf] (with the bias)
     bias_f: torch.Tensor | None  # (2 G Kp + 1,)
-    w_av: torch.Tensor | None  # (D+1, (2 G Kp + 1) n): [a | v_k | 0]
+    w_av: torch.Tensor | None  # (D+1, (2 G Kp + 1) n): [a (n, G Kp) | v_k (G Kp, n) | 0]
 
 
 class _Terms(NamedTuple):
     """Per-state data of a problem: ``N`` states of one layout."""
 
     z0: torch.Tensor  # (N, G Kp): lw - q, the logits at v = 0
-    a: torch.Tensor  # (N, G Kp n)
+    a: torch.Tensor  # (N, n G Kp): a_k laid out (n, G Kp)
     beta: torch.Tensor | None  # (N, G); None for one group
     neg_score: torch.Tensor  # (N, G Kp + 1): -(single-component bound); +inf for v = 0 (last)
     optima: torch.Tensor  # (N, (G Kp + 1) n): v_k = -(M'_k)⁻¹ a_k, then v = 0
@@ -197,7 +197,7 @@ class _Eval(NamedTuple):
     grad: torch.Tensor  # (N, n)
     hess: torch.Tensor  # (N, n, n)
     hess_pd: torch.Tensor  # (N, n, n), Σ ρ M' (the mean-shift matrix)
-    h: torch.Tensor  # (N, G Kp, n)
+    h: torch.Tensor  # (N, n, G Kp)
     z: torch.Tensor  # (N, G Kp)
     r: torch.Tensor  # (N, G Kp), within-group responsibilities
 
@@ -304,17 +304,23 @@ def _lse(z: torch.Tensor) -> torch.Tensor:
 
 # ---------------------------------------------------------------------- the iteration
 def _evaluate(g: _Group, t: _Terms, v: torch.Tensor) -> _Eval:
-    """Objective, gradient, Hessian and its positive-definite part at ``v`` ``(N, n)``."""
+    """Objective, gradient, Hessian and its positive-definite part at ``v`` ``(N, n)``.
+
+    The per-component gradients are laid out ``h (N, n, K)``, so that the products with ``v``
+    are row-vector times matrix (fast batched kernels).
+    """
     n_batch, n = v.shape
     k = g.lw.shape[0]
-    h = torch.addmm(t.a, v, g.mp_t).view(n_batch, k, n)  # a_k + M'_k v
-    a3 = t.a.view(n_batch, k, n)
+    h = torch.addmm(t.a, v, g.mp_t).view(n_batch, n, k)  # a_k + M'_k v
+    v3 = v.unsqueeze(1)  # (N, 1, n)
     # z_k = lw_k - q_k - a_kᵀ v - ½ vᵀ M'_k v = z0_k - ½ (h_k + a_k)ᵀ v
-    z = torch.baddbmm(t.z0.unsqueeze(-1), h + a3, v.unsqueeze(-1), alpha=-0.5).view(n_batch, k)
+    z = torch.baddbmm(t.z0.unsqueeze(1), v3, h + t.a.view(n_batch, n, k), alpha=-0.5)
+    z = z.view(n_batch, k)
     if t.beta is None:
         r, value = _softmax_lse(z)
         rho = r
-        grad = torch.bmm(r.unsqueeze(1), h).view(n_batch, n)  # Σ r h
+        hr = h * r.unsqueeze(1)  # (N, n, K)
+        grad = hr.sum(-1)  # Σ r h
         outer = None
     else:
         n_groups = t.beta.shape[-1]
@@ -322,11 +328,12 @@ def _evaluate(g: _Group, t: _Terms, v: torch.Tensor) -> _Eval:
         r = r3.reshape(n_batch, k)
         value = (t.beta * neg_lse).sum(-1)
         rho = (r3 * t.beta.unsqueeze(-1)).reshape(n_batch, k)
-        hbar = torch.matmul(r3.unsqueeze(-2), h.view(n_batch, n_groups, -1, n)).squeeze(-2)
-        grad = torch.bmm(t.beta.unsqueeze(1), hbar).view(n_batch, n)
-        outer = (hbar * t.beta.unsqueeze(-1)).mT @ hbar  # Σ_g β_g h̄_g h̄_gᵀ
+        hr = h * rho.unsqueeze(1)
+        hbar = (h.view(n_batch, n, n_groups, -1) * r3.unsqueeze(1)).sum(-1)  # (N, n, G)
+        grad = hr.sum(-1)
+        outer = (hbar * t.beta.unsqueeze(1)) @ hbar.mT  # Σ_g β_g h̄_g h̄_gᵀ
     hess_pd = torch.mm(rho, g.mp_flat).view(n_batch, n, n)  # Σ ρ M'
-    hess = torch.baddbmm(hess_pd, (h * rho.unsqueeze(-1)).mT, h, alpha=-1.0)
+    hess = torch.baddbmm(hess_pd, hr, h.mT, alpha=-1.0)
     if outer is None:
         hess = hess.baddbmm_(grad.unsqueeze(-1), grad.unsqueeze(-2))  # + h̄ h̄ᵀ
     else:
@@ -338,10 +345,12 @@ def _gradient(g: _Group, t: _Terms, v: torch.Tensor) -> torch.Tensor:
     """``∇F(v)`` ``(N, n)`` for one group (no Hessian; differentiable)."""
     n_batch, n = v.shape
     k = g.lw.shape[0]
-    h = torch.addmm(t.a, v, g.mp_t).view(n_batch, k, n)
-    z = torch.baddbmm(t.z0.unsqueeze(-1), h + t.a.view(n_batch, k, n), v.unsqueeze(-1), alpha=-0.5)
-    r = torch.softmax(z.view(n_batch, k), dim=-1)
-    return torch.bmm(r.unsqueeze(1), h).view(n_batch, n)
+    h = torch.addmm(t.a, v, g.mp_t).view(n_batch, n, k)
+    z = torch.baddbmm(
+        t.z0.unsqueeze(1), v.unsqueeze(1), h + t.a.view(n_batch, n, k), alpha=-0.5
+    )  # (N, 1, K)
+    r = torch.softmax(z, dim=-1)
+    return (h * r).sum(-1)
 
 
 def _line_z(g: _Group, ev: _Eval, dirs: torch.Tensor, alphas: torch.Tensor) -> torch.Tensor:
@@ -350,7 +359,7 @@ def _line_z(g: _Group, ev: _Eval, dirs: torch.Tensor, alphas: torch.Tensor) -> t
     Exact for the quadratic components: ``J'_k(v + α d) = J'_k + α h_kᵀ d + ½ α² dᵀ M'_k d``.
     """
     n_batch, n_dir, _ = dirs.shape
-    s1 = torch.bmm(dirs, ev.h.mT)  # (N, C, K), h_kᵀ d
+    s1 = torch.bmm(dirs, ev.h)  # (N, C, K), h_kᵀ d
     s2 = (_pairs(dirs, g.tri).view(n_batch * n_dir, -1) @ g.m_sym).view(s1.shape)
     al = alphas.view(1, -1, 1)
     return ev.z.unsqueeze(1) - al * s1 - 0.5 * al.square() * s2
@@ -505,7 +514,7 @@ def _start(
         rows = ev.value.view(n_batch, n_cand).argmin(1)
         rows = rows + torch.arange(0, n_batch * n_cand, n_cand, device=rows.device)
         return cand.view(-1, n)[rows], _restrict_eval(ev, rows)
-    lin = torch.bmm(cand, t.a.view(n_batch, k, n).mT)  # (N, C, K), a_kᵀ v
+    lin = torch.bmm(cand, t.a.view(n_batch, n, k))  # (N, C, K), a_kᵀ v
     quad = (_pairs(cand, g.tri).view(n_batch * n_cand, -1) @ g.m_sym).view(lin.shape)
     z = t.z0.unsqueeze(1) - lin - 0.5 * quad
     best = _values_of(z, t.beta).argmin(1)  # (N,)
@@ -587,17 +596,18 @@ def _evaluate_one(
 ) -> _Eval:
     """:func:`_evaluate` of one state and one group on unbatched tensors (fewest operations).
 
-    ``z0`` ``(K,)``, ``a`` ``(K n,)`` and its view ``a2`` ``(K, n)``, ``v`` ``(n,)``; the
+    ``z0`` ``(K,)``, ``a`` ``(n K,)`` and its view ``a2`` ``(n, K)``, ``v`` ``(n,)``; the
     result has the shapes of :class:`_Eval` without the batch dimension.
     """
-    k, n = a2.shape
-    h = torch.addmv(a, g.mp_stack, v).view(k, n)  # a_k + M'_k v
-    z = torch.addmv(z0, h + a2, v, alpha=-0.5)  # z0 - ½ (h_k + a_k)ᵀ v
+    n, k = a2.shape
+    h = torch.addmv(a, g.mp_stack, v).view(n, k)  # a_k + M'_k v
+    z = torch.addmv(z0, (h + a2).T, v, alpha=-0.5)  # z0 - ½ (h_k + a_k)ᵀ v
     r = torch.softmax(z, 0)
     value = r.amax().log_().sub_(z.amax())  # -LSE(z)
-    grad = r @ h
+    hr = h * r
+    grad = hr.sum(-1)
     hess_pd = (r @ g.mp_flat).view(n, n)
-    hess = torch.addmm(hess_pd, h.T * r, h, alpha=-1.0).addr_(grad, grad)
+    hess = torch.addmm(hess_pd, hr, h.T, alpha=-1.0).addr_(grad, grad)
     return _Eval(value, grad, hess, hess_pd, h, z, r)
 
 
@@ -624,7 +634,7 @@ def _minimise_one(
     """
     k1, n = t.neg_score.shape[1], g.mp_t.shape[0]
     z0, a = t.z0[0], t.a[0]
-    a2 = a.view(k1 - 1, n)
+    a2 = a.view(n, k1 - 1)
     optima = t.optima[0].view(k1, n)  # the last row is v = 0
     if n_starts == 0:
         cand = optima[-1:]
@@ -638,7 +648,7 @@ def _minimise_one(
     if cand.shape[0] == 1:
         v = cand[0]
     else:  # the objective at every candidate, from the exact quadratic costs
-        z = torch.addmm(z0, cand, a2.T, alpha=-1.0)  # z0 - a_kᵀ v
+        z = torch.addmm(z0, cand, a2, alpha=-1.0)  # z0 - a_kᵀ v
         z = torch.addmm(z, _pairs(cand, g.tri), g.m_sym, alpha=-0.5)  # - ½ vᵀ M'_k v
         i = int(torch.softmax(z, -1).amax(-1).log_().sub_(z.amax(-1)).argmin())
         v = cand[i]
@@ -841,11 +851,11 @@ class MixtureSolver:
             n_groups,
             idx,
             lw,
-            mp.permute(2, 0, 1).reshape(n, kk * n),
+            mp.permute(2, 1, 0).reshape(n, n * kk),
             mp.reshape(kk, n * n),
             m_sym.T.contiguous(),
             _spd_inverse(mp),
-            mp.reshape(kk * n, n),
+            mp.permute(1, 0, 2).reshape(n * kk, n),
             (rows, cols),
             None,
             None,
@@ -914,7 +924,7 @@ class MixtureSolver:
         w_f = torch.cat([-wq.T, -ws.T, wq.new_zeros(wq.shape[1], 1)], dim=-1)  # (F, 2 G Kp + 1)
         bias_f = torch.cat([g.lw, g.lw, g.lw.new_full((1,), float("inf"))])
         n = p.P.shape[0]
-        w_a = (g1 * real[:, None, None]).permute(2, 0, 1).reshape(dim + 1, kk * n)
+        w_a = (g1 * real[:, None, None]).permute(2, 1, 0).reshape(dim + 1, n * kk)
         w_v = (-hg * real[:, None, None]).permute(2, 0, 1).reshape(dim + 1, kk * n)
         return w_f, bias_f, torch.cat([w_a, w_v, w_v.new_zeros(dim + 1, n)], dim=-1)
 
@@ -1012,7 +1022,7 @@ class MixtureSolver:
         kk = idx.shape[0]
         neg_score = F.pad(neg_score, (0, 1), value=float("inf"))  # v = 0 is always tried
         optima = F.pad(optima.reshape(n_batch, -1), (0, n))
-        return _Terms(z0, a.reshape(n_batch, kk * n), beta, neg_score, optima)
+        return _Terms(z0, a.transpose(1, 2).reshape(n_batch, n * kk), beta, neg_score, optima)
 
     def _fast_terms(
         self, g: _Group, x1: torch.Tensor, phi: torch.Tensor, beta: torch.Tensor | None

@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import torch
 
+from torch_eioc._validation import check_int
 from torch_eioc.lqr import box_ddp_backward, solve_lqr
 
 __all__ = ["ILQRSolution", "RecedingHorizonMPC", "ilqr", "linearize"]
@@ -190,10 +191,8 @@ def ilqr(
         raise TypeError(f"dynamics must be callable, got {type(dynamics).__name__}")
     if not isinstance(x0, torch.Tensor) or not x0.is_floating_point() or x0.ndim < 1:
         raise TypeError("x0 must be a floating-point torch.Tensor of shape (..., n)")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    check_int("horizon", horizon, 1)
+    check_int("max_iter", max_iter, 1)
     n = x0.shape[-1]
     if not isinstance(R, torch.Tensor) or R.ndim < 2 or R.shape[-1] != R.shape[-2]:
         raise ValueError("R must be a tensor of shape (..., T, m, m) or (m, m)")

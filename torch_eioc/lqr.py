@@ -31,6 +31,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from torch_eioc._validation import check_choice, check_int, float_data
+
 __all__ = [
     "BoxDDPBackward",
     "BoxQPSolution",
@@ -95,6 +97,31 @@ def _check_tensor(name: str, value: object, ref: torch.Tensor) -> torch.Tensor:
             f"got ({value.dtype}, {value.device})"
         )
     return value
+
+
+def _common_dtype(args: dict[str, torch.Tensor | None]) -> list[torch.Tensor | None]:
+    """The package's dtype rule for :func:`solve_lqr`: one floating dtype for all arguments.
+
+    Every given argument must be a real, finite tensor on ``A``'s device; all are converted to
+    the promoted floating dtype of the floating ones (integer-only inputs: the default dtype).
+    """
+    dtype: torch.dtype | None = None
+    device: torch.device | None = None
+    for name, value in args.items():
+        if value is None:
+            continue
+        float_data(name, value, finite=False)  # type and complex checks
+        if device is None:
+            device = value.device
+        elif value.device != device:
+            raise ValueError(f"{name} must be on A's device {device}, got {value.device}")
+        if value.is_floating_point():
+            dtype = value.dtype if dtype is None else torch.promote_types(dtype, value.dtype)
+    dtype = torch.get_default_dtype() if dtype is None else dtype
+    out: list[torch.Tensor | None] = []
+    for name, value in args.items():
+        out.append(None if value is None else float_data(name, value, dtype)[0])
+    return out
 
 
 def _check_event(name: str, value: torch.Tensor, event: tuple[int, ...], expected: str) -> None:
@@ -562,8 +589,13 @@ def _solve_affine(
     here). Returns the solution without its cost.
     """
     # ---- validation -------------------------------------------------------------------------
-    if backward not in _BACKWARDS:
-        raise ValueError(f"backward must be one of {_BACKWARDS}, got {backward!r}")
+    check_choice("backward", backward, _BACKWARDS)
+    given = _common_dtype(
+        {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
+        | {"q": q, "q_T": q_T}
+    )
+    A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
+    r, c, Q_T, r_T, x0, q, q_T = given[4:]
     if not isinstance(A, torch.Tensor):
         raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
     if not A.is_floating_point():
@@ -604,9 +636,7 @@ def _solve_affine(
     timed["q"] = (q_, 1)
     horizons = {name: t.shape[-e - 1] for name, (t, e) in timed.items() if t.ndim > e}
     if horizon is not None:
-        if horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon}")
-        horizons["horizon"] = horizon
+        horizons["horizon"] = check_int("horizon", horizon, 1)
     if not horizons:
         raise ValueError(
             "cannot infer the horizon T: no argument has a time axis; pass horizon=T or give "
@@ -871,8 +901,7 @@ def box_qp(
         if value is not None:
             _check_tensor(name, value, H)
             _check_event(name, value, (m,), f"(..., {m})")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    check_int("max_iter", max_iter, 1)
     batch = torch.broadcast_shapes(  # type: ignore[no-untyped-call]
         H.shape[:-2], g.shape[:-1], lower.shape[:-1], upper.shape[:-1]
     )
@@ -931,6 +960,16 @@ def _stage_cost(
     if q_T is not None:
         total = total + (q_T * xT).sum(-1)
     return total
+
+
+def _bound(name: str, value: object, A: torch.Tensor) -> torch.Tensor:
+    """A control bound in ``A``'s dtype and on its device: real, infinite allowed, no NaN."""
+    bound = float_data(name, value, A.dtype, finite=False)[0]
+    if bound.device != A.device:
+        raise ValueError(f"{name} must be on A's device {A.device}, got {bound.device}")
+    if bool(torch.isnan(bound).any()):
+        raise ValueError(f"{name} must not hold NaN (infinite bounds are allowed)")
+    return bound
 
 
 def _vector_arg(name: str, value: torch.Tensor | None, A: torch.Tensor, size: int) -> None:
@@ -1057,21 +1096,35 @@ def solve_lqr(
         time-major storage (expanded over batch dimensions that only ``x0`` has), so they are
         not contiguous.
 
+    Dtypes: every argument is converted to the promoted floating dtype of the floating ones
+    (``float32`` with ``float64`` gives ``float64``; integer arguments are promoted), which is
+    the dtype of the solution.
+
     Raises:
-        TypeError: If an argument is not a floating tensor of ``A``'s dtype and device.
-        ValueError: If a shape is wrong, the horizons or batch shapes disagree, ``R`` is not
-            positive definite, ``R + Bᵀ P B`` loses positive definiteness during the
-            recursion (an indefinite cost), ``backward`` is unknown, bounds are given without
-            ``x0`` or with ``u_lower > u_upper``, or ``max_iter < 1``.
+        TypeError: If an argument is not a real tensor.
+        ValueError: If an argument is not finite (bounds may be infinite, not NaN) or not on
+            ``A``'s device (the message names it), a shape is wrong, the horizons or batch
+            shapes disagree, ``R`` is not positive definite, ``R + Bᵀ P B`` loses positive
+            definiteness during the recursion (an indefinite cost), ``backward`` is unknown,
+            bounds are given without ``x0`` or with ``u_lower > u_upper``, or ``max_iter < 1``.
 
     Warns:
         RuntimeWarning: If the bounded iteration did not converge within ``max_iter``.
     """
-    if not (isinstance(A, torch.Tensor) and A.ndim >= 2 and isinstance(B, torch.Tensor)) or (
-        B.ndim < 2
-    ):  # let the Riccati solve raise its error
+    check_choice("backward", backward, _BACKWARDS)
+    given = _common_dtype(  # the dtype rule over every (finite) tensor argument
+        {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
+        | {"S": S, "s": s, "q": q, "q_T": q_T, "u_init": u_init}
+    )
+    A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
+    r, c, Q_T, r_T, x0, S, s, q, q_T, u_init = given[4:]
+    if A.ndim < 2 or B.ndim < 2:  # let the Riccati solve raise its error
         return _solve_affine(A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon)
     n, m = A.shape[-1], B.shape[-1]
+    if u_lower is not None:  # bounds may be infinite, not NaN
+        u_lower = _bound("u_lower", u_lower, A)
+    if u_upper is not None:
+        u_upper = _bound("u_upper", u_upper, A)
     if S is not None:
         _check_tensor("S", S, A)
         _check_event("S", S, (m, n), f"(..., T, {m}, {n}) or ({m}, {n})")
@@ -1081,8 +1134,7 @@ def solve_lqr(
     if u_init is not None:
         _check_tensor("u_init", u_init, A)
         _check_event("u_init", u_init, (m,), f"(..., T, {m})")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    check_int("max_iter", max_iter, 1)
     bounded = u_lower is not None or u_upper is not None
     if bounded:
         if x0 is None:
@@ -1457,10 +1509,9 @@ class FiniteHorizonLQR(nn.Module):
                 is unknown.
         """
         super().__init__()
-        if horizon is not None and horizon < 1:
-            raise ValueError(f"horizon must be a positive integer or None, got {horizon}")
-        if backward not in _BACKWARDS:
-            raise ValueError(f"backward must be one of {_BACKWARDS}, got {backward!r}")
+        if horizon is not None:
+            check_int("horizon", horizon, 1)
+        check_choice("backward", backward, _BACKWARDS)
         self.horizon = horizon
         self.backward: Backward = backward
 

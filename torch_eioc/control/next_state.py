@@ -6,6 +6,7 @@ from typing import NamedTuple
 
 import torch
 
+from torch_eioc._validation import check_choice
 from torch_eioc.control.solver import (
     METHODS,
     MixtureSolver,
@@ -96,14 +97,15 @@ def next_state_target(
         differentiable (implicit gradient).
 
     Raises:
-        TypeError: If an argument has the wrong type, or ``x`` lacks the ensemble's dtype
-            and device.
-        ValueError: On wrong shapes, a mode out of range, an unknown method, a covariance
-            that is not positive definite, ``max_iter < 1``, ``tol <= 0`` or ``n_starts < 0``.
+        TypeError: If an argument has the wrong type, or the dynamics' dtype is not the
+            cost's.
+        ValueError: On wrong shapes, non-finite states, a mode out of range, an unknown
+            method, a covariance that is not positive definite, ``max_iter < 1``, ``tol <= 0``
+            or ``n_starts < 0``.
     """
     solver = MixtureSolver(cost, dynamics, decision="next_state", covariance=covariance)
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    x, out = solver.check_state(x)
+    check_choice("method", method, METHODS)
     check_solver_options(max_iter, tol, n_starts, solver.components.mean.dtype)
     comps = solver.components
     if mode is not None and (
@@ -126,10 +128,15 @@ def next_state_target(
             grad_norm=True,
         )
         assert sol.grad_norm is not None
-        return NextStateTarget(sol.x_next, sol.u, sol.converged, sol.iterations, sol.grad_norm)
+        return NextStateTarget(
+            sol.x_next.to(out), sol.u.to(out), sol.converged, sol.iterations, sol.grad_norm.to(out)
+        )
     # one component, eq. (7): y = f + Σ (Σ + S)⁻¹ (μ - f)
-    x = solver.check_state(x)
-    sigma = dynamics.noise_cov if covariance is None else 0.5 * (covariance + covariance.T)
+    sigma = (
+        dynamics.noise_cov
+        if solver.covariance is None
+        else 0.5 * (solver.covariance + solver.covariance.T)
+    )
     chol = comps.scale_tril()[members[0]]
     mean = comps.mean[members[0]]
     f = dynamics.passive(x)  # (..., D)
@@ -139,10 +146,11 @@ def next_state_target(
     with torch.no_grad():
         grad = solver.objective(x, v.detach(), mode=mode).grad
     batch = x.shape[:-1]
+    x_next = solver.check_result(f + v, x).to(out)
     return NextStateTarget(
-        f + v,
-        v @ least_squares_gain(dynamics.B, dynamics.R).T,
+        x_next,
+        (v @ least_squares_gain(dynamics.B, dynamics.R).T).to(out),
         torch.ones(batch, dtype=torch.bool, device=x.device),
         0,
-        torch.linalg.vector_norm(grad.detach(), dim=-1),
+        torch.linalg.vector_norm(grad.detach(), dim=-1).to(out),
     )

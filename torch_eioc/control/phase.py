@@ -7,7 +7,6 @@ from typing import NamedTuple
 
 import torch
 
-from torch_eioc._validation import check_tensor
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.ensemble import CostToGoEnsemble
 
@@ -105,10 +104,14 @@ def quadratic_at_phase(
 
     Raises:
         TypeError: If an argument has the wrong type.
-        ValueError: If ``D < 2`` or ``mode`` is out of range.
+        ValueError: If ``D < 2``, ``mode`` is out of range, or a phase is outside ``[0, 1]``.
     """
+    from torch_eioc.features import check_phase
+
     comps = _components(ensemble)
-    check_tensor("phase", phase)
+    out = phase.dtype if isinstance(phase, torch.Tensor) and phase.is_floating_point() else None
+    phase = check_phase("phase", phase, comps.mean.dtype)
+    out = comps.mean.dtype if out is None else out
     if comps.dim < 2:
         raise ValueError(f"the ensemble must have D >= 2 features ([x, φ]), got D={comps.dim}")
     sel_mean, sel_chol, sel_log_w = _select(comps, mode)
@@ -122,9 +125,9 @@ def quadratic_at_phase(
     mean = mu_x + (s_xp / s_pp.unsqueeze(-1)) * offset.unsqueeze(-1)  # (..., K, D-1)
     log_marg = -0.5 * (offset.square() / s_pp + s_pp.log() + _LOG_2PI)  # (..., K)
     return PhaseQuadratic(
-        mean,
-        precision.expand(*phase.shape, *precision.shape),
-        sel_log_w + log_marg,
+        mean.to(out),
+        precision.expand(*phase.shape, *precision.shape).to(out),
+        (sel_log_w + log_marg).to(out),
     )
 
 
@@ -175,7 +178,9 @@ def phase_lqr_costs(
         ValueError: If ``phases`` has fewer than two entries on its last axis, or see
             :func:`quadratic_at_phase`.
     """
-    check_tensor("phases", phases)
+    from torch_eioc.features import check_phase
+
+    check_phase("phases", phases)
     if phases.dim() < 1 or phases.shape[-1] < 2:
         raise ValueError(
             f"phases must have shape (..., T+1) with T >= 1, got {tuple(phases.shape)}"

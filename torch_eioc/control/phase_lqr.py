@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import torch
 
+from torch_eioc._validation import check_int
 from torch_eioc.control.phase import phase_lqr_costs
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import PassiveDynamics
@@ -95,8 +96,7 @@ class PhaseLQRController:
                 f"the cost must be over [x, φ] (D >= 2) with dynamics of the same dimension, got "
                 f"D={comps.dim} and dynamics.state_dim={dynamics.state_dim}"
             )
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        check_int("horizon", horizon, 1)
         du = dynamics.control_dim
         for name, bound in (("u_lower", u_lower), ("u_upper", u_upper)):
             if bound is not None and (not isinstance(bound, torch.Tensor) or bound.shape != (du,)):
@@ -161,7 +161,7 @@ class PhaseLQRController:
         steps = torch.round((1.0 - phase.detach().clamp(0.0, 1.0)) * H).long().clamp_min(1)
         T = int(steps.max())
         t = torch.arange(T + 1, device=x.device, dtype=x.dtype)
-        phases = (phase.unsqueeze(-1) + t / H).clamp(max=1.0)  # (N, T+1)
+        phases = (phase.unsqueeze(-1) + t / H).clamp(0.0, 1.0)  # (N, T+1)
         Q = x.new_zeros(n_batch, T, n, n)
         r = x.new_zeros(n_batch, T, n)
         Q_T, r_T = x.new_zeros(n_batch, n, n), x.new_zeros(n_batch, n)

@@ -74,9 +74,14 @@ import torch
 from torch.nn import functional as F
 
 from torch_eioc._validation import (
+    all_finite,
+    check_bool,
+    check_choice,
     check_finite,
+    check_float,
+    check_int,
     check_last_dim,
-    check_tensor,
+    float_data,
     segment_logsumexp,
 )
 from torch_eioc.cost import QuadraticCostToGo
@@ -705,9 +710,13 @@ class MixtureSolver:
             ``dynamics.noise_cov`` if ``None``. Not allowed for ``"control"``.
         expanded: Use the expanded quadratics where accurate (the fast path); ``False`` always
             uses the exact per-component terms.
+        validate_args: Check that the states are finite and the results too (a ``ValueError``
+            naming ``x``); ``False`` skips these checks, for a caller that makes them itself
+            (as :class:`~torch_eioc.policy.EIOCPolicy`).
 
     Raises:
-        TypeError: If ``cost``, ``dynamics`` or ``covariance`` has the wrong type.
+        TypeError: If ``cost``, ``dynamics`` or ``covariance`` has the wrong type, or the
+            dynamics' dtype is not the cost's.
         ValueError: If the dimensions disagree, ``decision`` is unknown, ``covariance`` is
             given for ``"control"``, has the wrong shape or is not positive definite.
     """
@@ -720,6 +729,7 @@ class MixtureSolver:
         decision: str = "control",
         covariance: torch.Tensor | None = None,
         expanded: bool = True,
+        validate_args: bool = True,
     ) -> None:
         if isinstance(cost, CostToGoEnsemble):
             comps = cost.components
@@ -736,12 +746,18 @@ class MixtureSolver:
                 f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension "
                 f"({comps.dim})"
             )
-        if decision not in DECISIONS:
-            raise ValueError(f"decision must be one of {DECISIONS}, got {decision!r}")
+        if dynamics.dtype != comps.mean.dtype:
+            raise TypeError(
+                f"dynamics must have the ensemble's dtype {comps.mean.dtype}, got "
+                f"{dynamics.dtype}; convert one of them with .to(dtype)"
+            )
+        check_choice("decision", decision, DECISIONS)
+        check_bool("expanded", expanded)
+        check_bool("validate_args", validate_args)
         if covariance is not None:
             if decision != "next_state":
                 raise ValueError("covariance is only used with decision='next_state'")
-            check_tensor("covariance", covariance)
+            covariance = float_data("covariance", covariance, comps.mean.dtype, finite=False)[0]
             dim = comps.dim
             if covariance.shape != (dim, dim):
                 raise ValueError(
@@ -756,6 +772,7 @@ class MixtureSolver:
         self.decision = decision
         self.covariance = covariance
         self.expanded = bool(expanded)
+        self.validate_args = bool(validate_args)
         self._compiled: _Compiled | None = None
 
     # ------------------------------------------------------------------ structure
@@ -1053,10 +1070,11 @@ class MixtureSolver:
             Costs ``(..., S)``, differentiable under autograd.
 
         Raises:
-            TypeError: If ``x`` is not a tensor with the cost's dtype and device.
-            ValueError: If ``x`` does not have shape ``(..., D)``.
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
+                cost's device.
         """
-        x = self.check_state(x)
+        x, out_dtype = self.check_state(x)
         batch = x.shape[:-1]
         flat = x if x.dim() == 2 else x.reshape(-1, self.dim)
         if not (torch.is_grad_enabled() and self._needs_grad(flat)):
@@ -1067,14 +1085,14 @@ class MixtureSolver:
                 logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
                 logits = logits.view(-1, e.n_modes, logits.shape[-1] // e.n_modes)
                 out = _softmax_lse(logits)[1]  # -LSE within each mode, (N, S)
-                if out.dtype != x.dtype:
-                    out = out.to(x.dtype)
+                if out.dtype != out_dtype:
+                    out = out.to(out_dtype)
                 return out if len(batch) == 1 else out.reshape(*batch, self.n_modes)
         comps = self.components
         log_w, mode_index, n_modes = comps.log_weights(), comps.mode_index, comps.n_modes
         log_w_mode = log_w - segment_logsumexp(log_w, mode_index, n_modes)[mode_index]
         out = -segment_logsumexp(log_w_mode - comps(flat), mode_index, n_modes)
-        return out.reshape(*batch, n_modes)
+        return out.reshape(*batch, n_modes).to(out_dtype)
 
     def solve(
         self,
@@ -1120,27 +1138,26 @@ class MixtureSolver:
             ``expansion`` dtype used.
 
         Raises:
-            TypeError: If ``x`` is not a tensor with the cost's dtype and device.
+            TypeError: If ``x`` is not a real tensor or an argument has the wrong type.
             ValueError: On a wrong shape, a mode outside ``[0, S)``, both ``mode`` and
                 ``belief``, ``belief_weighted`` without ``belief``, a belief with negative or
                 non-finite entries, an unknown method, or ``max_iter < 1``, ``tol <= 0`` or
                 ``n_starts < 0``.
         """
-        x = self.check_state(x)
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        x, out_dtype = self.check_state(x)
+        check_choice("method", method, METHODS)
+        check_bool("grad_norm", grad_norm)
         max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, x.dtype)
         batch = tuple(x.shape[:-1])
         n_batch = math.prod(batch)
         choice, beta = self._resolve_choice(batch, x, mode, belief, belief_weighted)
         if v0 is not None:
-            check_tensor("v0", v0)
-            if v0.shape != (*batch, self.decision_dim) or v0.dtype != x.dtype:
+            v0 = float_data("v0", v0, x.dtype)[0]
+            if v0.shape != (*batch, self.decision_dim):
                 raise ValueError(
-                    f"v0 must have shape (..., n) = {(*batch, self.decision_dim)} and dtype "
-                    f"{x.dtype}, got {tuple(v0.shape)} and {v0.dtype}"
+                    f"v0 must have shape (..., n) = {(*batch, self.decision_dim)}, "
+                    f"got {tuple(v0.shape)}"
                 )
-            check_finite("v0", v0)
             v0 = v0.detach().reshape(n_batch, self.decision_dim)
         f = self.dynamics.passive(x)
         if f.dim() != 2:
@@ -1164,6 +1181,12 @@ class MixtureSolver:
         else:
             u = v @ p.gain.T  # (N, Du)
             x_next = f + v
+        u = self.check_result(u, x)
+        if self.decision == "next_state":
+            x_next = self.check_result(x_next, x)
+        if u.dtype != out_dtype:
+            u, x_next, v = u.to(out_dtype), x_next.to(out_dtype), v.to(out_dtype)
+            gnorm = None if gnorm is None else gnorm.to(out_dtype)
         if len(batch) != 1:  # (N, ...) is the batch shape already for one batch dimension
             u, x_next = u.reshape(*batch, -1), x_next.reshape(*batch, self.dim)
             v, converged = v.reshape(*batch, n), converged.reshape(batch)
@@ -1197,18 +1220,15 @@ class MixtureSolver:
             ``hess (..., n, n)``.
 
         Raises:
-            TypeError: If ``x`` or ``v`` is not a tensor with the cost's dtype and device.
+            TypeError: If ``x`` or ``v`` is not a real tensor.
             ValueError: On wrong shapes or a bad mode / belief (see :meth:`solve`).
         """
-        x = self.check_state(x)
+        x, out_dtype = self.check_state(x)
         batch = tuple(x.shape[:-1])
         n = self.decision_dim
-        check_tensor("v", v)
-        if v.shape != (*batch, n) or v.dtype != x.dtype:
-            raise ValueError(
-                f"v must have shape (..., n) = {(*batch, n)} and dtype {x.dtype}, got "
-                f"{tuple(v.shape)} and {v.dtype}"
-            )
+        v = float_data("v", v, x.dtype)[0]
+        if v.shape != (*batch, n):
+            raise ValueError(f"v must have shape (..., n) = {(*batch, n)}, got {tuple(v.shape)}")
         choice, beta = self._resolve_choice(batch, x, mode, belief, belief_weighted)
         n_batch = math.prod(batch)
         f = self.dynamics.passive(x).reshape(n_batch, self.dim)
@@ -1230,9 +1250,9 @@ class MixtureSolver:
             else:
                 g, t = self._problem(c, layout, wd, feats, f, rows, b)
             ev = _evaluate(g, t, vf[rows].to(wd))
-            values.append(ev.value.to(x.dtype))
-            grads.append(ev.grad.to(x.dtype))
-            hessians.append(ev.hess.to(x.dtype))
+            values.append(ev.value.to(out_dtype))
+            grads.append(ev.grad.to(out_dtype))
+            hessians.append(ev.hess.to(out_dtype))
             all_rows.append(rows)
         order = torch.cat(all_rows).argsort()
         return ObjectiveValue(
@@ -1255,15 +1275,14 @@ class MixtureSolver:
             Controls ``(..., Du)``, differentiable in ``x`` and the parameters.
 
         Raises:
-            TypeError: If ``x`` is not a tensor with the cost's dtype and device.
+            TypeError: If ``x`` is not a real tensor or an argument has the wrong type.
             ValueError: If ``x`` has the wrong shape, ``iterations`` is negative or the solver's
                 decision is not ``"control"``.
         """
         if self.decision != "control":
             raise ValueError("soft_min needs decision='control'")
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-            raise ValueError(f"iterations must be a non-negative integer, got {iterations!r}")
-        x = self.check_state(x)
+        x, out_dtype = self.check_state(x)
+        check_int("iterations", iterations, 0)
         batch = tuple(x.shape[:-1])
         n_batch = math.prod(batch)
         f = self.dynamics.passive(x).reshape(n_batch, self.dim)
@@ -1289,32 +1308,56 @@ class MixtureSolver:
         for _ in range(iterations + 1):
             grad = _gradient(g, terms, u)
             u = u - torch.cholesky_solve(grad.unsqueeze(-1), chol).squeeze(-1)
-        return u.to(x.dtype).reshape(*batch, self.dynamics.control_dim)
+        return self.check_result(u, x).to(out_dtype).reshape(*batch, self.dynamics.control_dim)
 
     # ------------------------------------------------------------------ internals
-    def check_state(self, x: object) -> torch.Tensor:
-        """Validate states for this solver.
+    def check_state(self, x: object) -> tuple[torch.Tensor, torch.dtype]:
+        """Validate states for this solver (the package's dtype rule).
 
         Args:
-            x: States ``(..., D)`` with the cost's dtype and device.
+            x: States ``(..., D)`` on the cost's device: real, finite (when the solver validates
+                its arguments), of any floating or integer dtype.
 
         Returns:
-            ``x``.
+            ``x`` in the cost's dtype and the dtype of the results (``x``'s floating dtype, or
+            the cost's for an integer ``x``).
 
         Raises:
-            TypeError: If ``x`` is not a tensor with the cost's dtype and device.
-            ValueError: If ``x`` does not have shape ``(..., D)``.
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` does not have shape ``(..., D)``, is not on the cost's device
+                or (validating) is not finite.
         """
-        check_tensor("x", x)
-        assert isinstance(x, torch.Tensor)
-        check_last_dim("x", x, self.dim)
         ref = self.components.mean
-        if x.dtype != ref.dtype or x.device != ref.device:
-            raise TypeError(
-                f"x must have the dtype and device of the ensemble ({ref.dtype}, {ref.device}), "
-                f"got ({x.dtype}, {x.device})"
-            )
-        return x
+        if isinstance(x, torch.Tensor) and x.device != ref.device:
+            raise ValueError(f"x must be on the ensemble's device {ref.device}, got {x.device}")
+        value, out = float_data("x", x, ref.dtype, finite=self.validate_args)
+        check_last_dim("x", value, self.dim)
+        return value, out
+
+    def check_result(self, value: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """A result computed from finite states ``x``: itself if finite (or not validating).
+
+        Args:
+            value: Results ``(..., d)``.
+            x: The states ``(..., D)`` they were computed from.
+
+        Returns:
+            ``value``.
+
+        Raises:
+            ValueError: If ``value`` is not finite (``x`` too far from the model for the dtype);
+                the message names ``x``.
+        """
+        if not self.validate_args or all_finite(value):
+            return value
+        bad = (~torch.isfinite(value)).reshape(-1, value.shape[-1]).any(-1).nonzero()
+        first = int(bad[0])
+        scale = float(x.reshape(-1, x.shape[-1])[first].abs().max())
+        raise ValueError(
+            f"x is too far from the model for {x.dtype}: the solver did not reach a finite "
+            f"result (first at point {first} of the flattened batch, |x| = {scale:.3g}); pass "
+            "x in float64 or rescale the states"
+        )
 
     def _needs_grad(self, f: torch.Tensor) -> bool:
         return f.requires_grad or any(t.requires_grad for t in self._tensors())
@@ -1329,13 +1372,14 @@ class MixtureSolver:
     ) -> tuple[int | torch.Tensor | None, torch.Tensor | None]:
         """Validate the mode / belief arguments; returns the mode and the weights ``β (N, S)``."""
         n_modes = self.n_modes
+        check_bool("belief_weighted", belief_weighted)
         if mode is not None and belief is not None:
             raise ValueError("pass at most one of mode and belief, got both")
         if belief_weighted and belief is None:
             raise ValueError("belief_weighted=True needs belief (..., S), got belief=None")
         n_batch = math.prod(batch)
         if belief is not None:
-            check_tensor("belief", belief)
+            belief = float_data("belief", belief, ref.dtype, finite=False)[0]
             if belief.shape != (*batch, n_modes):
                 raise ValueError(
                     f"belief must have shape (..., S) = {(*batch, n_modes)}, "
@@ -1349,7 +1393,9 @@ class MixtureSolver:
             beta = belief.reshape(n_batch, n_modes).to(ref)
             return None, beta / beta.sum(-1, keepdim=True)
         if isinstance(mode, torch.Tensor):
-            if mode.dtype not in (torch.int32, torch.int64) or mode.shape != batch:
+            if mode.is_floating_point() or mode.is_complex() or mode.dtype == torch.bool:
+                raise TypeError(f"mode must be an int or an integer tensor, got dtype {mode.dtype}")
+            if mode.shape != batch:
                 raise ValueError(
                     f"mode must be an int or an integer tensor of shape {tuple(batch)}, got "
                     f"{mode.dtype} tensor of shape {tuple(mode.shape)}"
@@ -1525,14 +1571,12 @@ def check_solver_options(
         ``(max_iter, tol, n_starts)``.
 
     Raises:
+        TypeError: If an option has the wrong type.
         ValueError: If an option is out of range.
     """
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    check_int("max_iter", max_iter, 1)
     if tol is None:
         tol = torch.finfo(dtype).eps ** 0.5
-    if not tol > 0:
-        raise ValueError(f"tol must be positive, got {tol}")
-    if isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 0:
-        raise ValueError(f"n_starts must be a non-negative integer, got {n_starts!r}")
+    tol = check_float("tol", tol, low=0, low_open=True)
+    check_int("n_starts", n_starts, 0)
     return max_iter, float(tol), n_starts

@@ -35,18 +35,21 @@ Life cycle under LeRobot:
 
 from __future__ import annotations
 
+import os
 import warnings
+from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
 import torch
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import nn
 
+from torch_eioc._validation import float_data, load_state_dict_safely
 from torch_eioc.belief import ModeBeliefFilter
-from torch_eioc.cost import QuadraticCostToGo
+from torch_eioc.cost import QuadraticCostToGo, _check_index
 from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, transition_log_likelihood
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import phase_augmented_dynamics
@@ -58,6 +61,7 @@ from torch_eioc.tuning import warn_if_small_gain
 __all__ = ["LeRobotEIOCPolicy"]
 
 _PREFIX = "model.ensemble.components."
+_PATHS = "arm_phase_paths"
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _NORM_KEYS = ("state_scale", "state_offset", "action_scale", "action_offset")
 #: Config fields the fit sets (broadcast from rank 0 in a distributed run).
@@ -126,12 +130,15 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         self.fit_report: FitReport | None = None
         self.dynamics_residuals: dict[str, float] | None = None
         self._step = 0
-        dtype = _DTYPES[config.fit_dtype]
+        dtype = torch.get_default_dtype() if config.fit_dtype is None else _DTYPES[config.fit_dtype]
         for name, dim in zip(
             _NORM_KEYS, (config.state_dim,) * 2 + (config.action_dim,) * 2, strict=True
         ):
             init = torch.ones if name.endswith("scale") else torch.zeros
             self.register_buffer(name, init(dim, dtype=dtype))
+        if config.arm_task and config.phase_feature and config.phase == "progress":
+            # Mean task path of every mode (M, T+1, k), set by the fit; sized on loading.
+            self.register_buffer(_PATHS, torch.zeros(0, dtype=dtype))
         if dataset_meta is not None and config.pretrained_path is None:
             self.fit(dataset_meta, dataset_stats=dataset_stats)
 
@@ -147,6 +154,15 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             raise ValueError(
                 "config.dt is unknown: fit the policy on a dataset (which sets dt = 1 / fps) or "
                 "set --policy.dt"
+            )
+        if cfg.arm_task:  # task-space integrator y' = y + dt·u (physical units)
+            eye = torch.eye(cfg.feature_dim, dtype=dtype, device=device)
+            return LinearDynamics(
+                eye,
+                cfg.dt * eye,
+                cfg.control_cost * eye,
+                sigma2=cfg.noise_scale,
+                floor=cfg.noise_floor,
             )
         eye = torch.eye(cfg.state_dim, dtype=dtype, device=device)
         gain = torch.diag(1.0 / self.state_scale.to(dtype=dtype, device=device))
@@ -247,10 +263,11 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         """Wrap ``ensemble`` with the configured dynamics, mode filter and controller."""
         cfg = self.config
         ref = ensemble.components.mean
-        expected = cfg.state_dim + int(cfg.phase_feature)
+        expected = cfg.feature_dim + int(cfg.phase_feature)
         if ensemble.dim != expected:
             raise ValueError(
-                f"the ensemble must have dimension {expected} (state_dim "
+                f"the ensemble must have dimension {expected} "
+                f"({'task_dims' if cfg.arm_task else 'state_dim'} "
                 f"{'+ phase ' if cfg.phase_feature else ''}), got {ensemble.dim}"
             )
         n_modes = ensemble.n_modes
@@ -266,14 +283,28 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             prior=prior,
             learnable=False,
         )
+        dynamics = self._dynamics(ref.dtype, ref.device)
         bound = None
-        if cfg.control_bound is not None:
+        if cfg.control_bound is not None:  # on the controls of the dynamics (task space)
             bound = torch.full(
-                (cfg.action_dim,), cfg.control_bound, dtype=ref.dtype, device=ref.device
+                (dynamics.control_dim,), cfg.control_bound, dtype=ref.dtype, device=ref.device
+            )
+        feature_map: nn.Module | None = None
+        action_map: nn.Module | None = None
+        if cfg.arm_task:
+            from torch_eioc.integrations.lerobot.arm_eioc import build_arm_task
+
+            paths = getattr(self, _PATHS, None)
+            feature_map, action_map = build_arm_task(
+                cfg,
+                env_dim=cfg.env_state_dim,
+                dtype=ref.dtype,
+                device=ref.device,
+                phase_paths=paths,
             )
         self.model = EIOCPolicy(
             ensemble,
-            self._dynamics(ref.dtype, ref.device),
+            dynamics,
             belief_filter=belief,
             controller=cfg.controller,
             mode=cfg.mode,
@@ -281,6 +312,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             lqr_horizon=cfg.horizon if cfg.controller == "lqr" else None,
             u_lower=None if bound is None else -bound,
             u_upper=bound,
+            feature_map=feature_map,
+            action_map=action_map,
         )
         self._step = 0
 
@@ -360,7 +393,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         from torch_eioc.data.lerobot import load_demonstrations
 
         cfg = self.config
-        dtype = _DTYPES[cfg.fit_dtype]
+        dtype = None if cfg.fit_dtype is None else _DTYPES[cfg.fit_dtype]
         demos = load_demonstrations(
             dataset_meta.repo_id,
             root=dataset_meta.root,
@@ -369,11 +402,14 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             episodes=cfg.fit_episodes,
             horizon=cfg.horizon,
             dtype=dtype,
+            frame_keys=(OBS_ENV_STATE,) if cfg.arm_task and cfg.env_state_dim > 0 else (),
         )
         if cfg.dt is None:
             cfg.dt = 1.0 / float(dataset_meta.fps)
         cfg.dataset_fps = float(dataset_meta.fps)
         cfg.horizon = demos.horizon
+        if cfg.arm_task:
+            return self._fit_arm(demos, dataset_meta)
         self.set_normalisation(
             dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
         )
@@ -382,13 +418,55 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             demos, states=self._normalise_state(demos.states), actions=None, action_names=None
         )
         ensemble, report = EnsembleIOC(cfg.eioc_config()).fit(
-            normalised, self._base_dynamics(dtype, None)
+            normalised, self._base_dynamics(normalised.states.dtype, None)
         )
         self._set_ensemble(ensemble)
         assert self.model is not None
         warn_if_small_gain(self.model.ensemble, self.model.dynamics)
         self.fit_report = report
         self._store_modes(normalised.states, report.mode_membership, dataset_meta)
+        return report
+
+    def _fit_arm(self, demos: Any, dataset_meta: Any) -> FitReport:
+        """Algorithm 2 in task space (``feature_map="arm_task"``): FK of the joints, + phase.
+
+        The task features of every recorded frame (tool tip in the task frame, relative to the
+        goal with ``goal_indices``) form the demonstrations; the ensemble is fitted under the
+        task-space integrator. With ``phase="progress"`` the mean feature path of every mode
+        becomes the reference of the phase estimator.
+        """
+        from torch_eioc.integrations.lerobot.arm_eioc import build_arm_task
+
+        cfg = self.config
+        joints = demos.states  # (N, T+1, n)
+        extras = [demos.extras[OBS_ENV_STATE]] if cfg.env_state_dim > 0 else []
+        obs = torch.cat([joints, *[e.to(joints) for e in extras]], dim=-1)
+        feature_map, _ = build_arm_task(  # the FK + shift part only
+            cfg, env_dim=cfg.env_state_dim, dtype=joints.dtype, device=None, phase_feature=False
+        )
+        with torch.no_grad():
+            task = feature_map.features(obs)  # (N, T+1, k)
+        task_demos = replace(
+            demos,
+            states=task,
+            actions=None,
+            action_names=None,
+            state_names=None,
+            extras={},
+        )
+        ensemble, report = EnsembleIOC(cfg.eioc_config()).fit(
+            task_demos, self._base_dynamics(joints.dtype, None)
+        )
+        if hasattr(self, _PATHS):
+            member = report.mode_membership.to(task.device, task.dtype)  # (N, S)
+            counts = member.sum(0).clamp_min(1.0)  # (S,)
+            paths = torch.einsum("ns,ntk->stk", member, task) / counts[:, None, None]
+            setattr(self, _PATHS, paths)
+        self._set_ensemble(ensemble)
+        assert self.model is not None
+        warn_if_small_gain(self.model.ensemble, self.model.dynamics)
+        self.fit_report = report
+        self._store_modes(task, report.mode_membership, dataset_meta)
         return report
 
     def _check_dynamics(self, states: torch.Tensor, actions: torch.Tensor | None) -> None:
@@ -454,6 +532,11 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         (``--policy.controller=mixture``, ``--policy.belief_transition=identity``, ...) take
         effect on a loaded policy.
 
+        The new model is built and loaded on the side (validated: finite means and factors,
+        positive-definite covariances, index ranges, the configured state dimension) and
+        replaces the current one only when everything succeeded, so a bad checkpoint never
+        leaves a half-loaded policy.
+
         Args:
             state_dict: A state dict saved from a :class:`LeRobotEIOCPolicy`.
             strict: Passed to ``nn.Module.load_state_dict``.
@@ -463,42 +546,89 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             ``nn.Module.load_state_dict``'s named tuple of missing and unexpected keys.
 
         Raises:
-            KeyError: If the state dict has no ``model.ensemble.components.mean``.
+            TypeError: If ``state_dict`` is not a mapping of tensors.
+            ValueError: If a key is missing or an entry is invalid (the message names the key).
         """
+        if not isinstance(state_dict, Mapping):
+            raise TypeError(
+                f"state_dict must be a mapping of names to tensors, got {type(state_dict).__name__}"
+            )
+        for name in ("mean", "mode_index", "member_index"):
+            if not isinstance(state_dict.get(_PREFIX + name), torch.Tensor):
+                raise ValueError(
+                    f"state_dict has no tensor {_PREFIX + name!r}; it is not an eioc policy "
+                    f"checkpoint (keys: {sorted(state_dict)[:8]})"
+                )
+        mean = state_dict[_PREFIX + "mean"]  # (K, D)
         key = _PREFIX + "mean"
-        if key not in state_dict:
-            raise KeyError(f"state_dict has no {key!r}; it is not an eioc policy checkpoint")
         missing = [name for name in _NORM_KEYS if name not in state_dict]
-        if missing:
-            state_dict = {**state_dict, **{name: getattr(self, name) for name in missing}}
-            for name in missing:
-                getattr(self, name).fill_(1.0 if name.endswith("scale") else 0.0)
-        mean = state_dict[key]  # (K, D)
+        if missing:  # a checkpoint saved before the normalisation: the identity
+            state_dict = {
+                **state_dict,
+                **{
+                    name: (torch.ones_like if name.endswith("scale") else torch.zeros_like)(
+                        getattr(self, name)
+                    )
+                    for name in missing
+                },
+            }
+        if hasattr(self, _PATHS) and _PATHS in state_dict:
+            setattr(self, _PATHS, torch.zeros_like(state_dict[_PATHS]))
+        if not mean.is_floating_point() or mean.dim() != 2 or mean.shape[0] < 1:
+            raise ValueError(
+                f"state_dict[{key!r}] must be a floating (K, D) tensor with K >= 1, got "
+                f"{mean.dtype} of shape {tuple(mean.shape)}"
+            )
+        expected = self.config.state_dim + int(self.config.phase_feature)
+        if not self.config.arm_task and mean.shape[1] != expected:
+            raise ValueError(
+                f"state_dict[{key!r}] has dimension {mean.shape[1]}, but the config's "
+                f"{OBS_STATE!r} of shape {self.config.input_features[OBS_STATE].shape} "
+                f"{'with the phase feature ' if self.config.phase_feature else ''}needs {expected}"
+            )
+        n_comp = mean.shape[0]
         modes = state_dict[_PREFIX + "mode_index"]
         members = state_dict[_PREFIX + "member_index"]
-        current = None if self.model is None else self.model.ensemble.components
-        if (
-            current is None
-            or current.mean.shape != mean.shape
-            or current.mean.dtype != mean.dtype
-            or not torch.equal(current.mode_index.cpu(), modes.cpu())
-            or not torch.equal(current.member_index.cpu(), members.cpu())
-        ):
-            floor = self.config.scale_floor
-            eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
-            components = QuadraticCostToGo(  # placeholder values, overwritten below
-                torch.zeros_like(mean),
-                ((1.0 + 2.0 * floor) * eye).expand(mean.shape[0], -1, -1),
-                mode_index=modes.to(mean.device),
-                member_index=members.to(mean.device),
-                scale_floor=floor,
-            )
-            self._set_ensemble(CostToGoEnsemble(components))
-        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        # Only the ensemble is learned; dynamics and filter follow the (possibly overridden)
-        # config, e.g. `lerobot-eval --policy.path=... --policy.belief_transition=identity`.
-        assert self.model is not None
-        self._set_ensemble(self.model.ensemble)
+        _check_index(f"state_dict[{_PREFIX + 'mode_index'!r}]", modes, n_comp)
+        _check_index(f"state_dict[{_PREFIX + 'member_index'!r}]", members, n_comp)
+        previous, previous_step = self.model, self._step
+        current = None if previous is None else previous.ensemble.components
+        try:
+            if (
+                current is None
+                or current.mean.shape != mean.shape
+                or current.mean.dtype != mean.dtype
+                or not torch.equal(current.mode_index.cpu(), modes.cpu())
+                or not torch.equal(current.member_index.cpu(), members.cpu())
+            ):
+                floor = self.config.scale_floor
+                eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
+                components = QuadraticCostToGo(  # placeholder values, overwritten below
+                    torch.zeros_like(mean),
+                    ((1.0 + 2.0 * floor) * eye).expand(n_comp, -1, -1),
+                    mode_index=modes.to(mean.device),
+                    member_index=members.to(mean.device),
+                    scale_floor=floor,
+                )
+                self._set_ensemble(CostToGoEnsemble(components))
+            if self.config.arm_task:
+                # The arm maps' buffers (kinematics, frame) are rebuilt from the config; the
+                # feature and action maps share them, so safetensors keeps one name of each.
+                own = self.state_dict()
+                prefixes = ("model.feature_map_module.", "model.action_map.")
+                state_dict = {
+                    **{k: v for k, v in own.items() if k.startswith(prefixes)},
+                    **state_dict,
+                }
+            result = load_state_dict_safely(self, state_dict, strict=strict, assign=assign)
+            # Only the ensemble is learned; dynamics and filter follow the (possibly
+            # overridden) config, e.g. `lerobot-eval --policy.path=...
+            # --policy.belief_transition=identity`.
+            assert self.model is not None
+            self._set_ensemble(self.model.ensemble)
+        except BaseException:
+            self.model, self._step = previous, previous_step
+            raise
         return result
 
     @classmethod
@@ -519,8 +649,19 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         from lerobot.utils.device_utils import resolve_safetensors_device
         from safetensors.torch import load_file
 
-        state = load_file(model_file, device=resolve_safetensors_device(map_location))
-        model.load_state_dict(state, strict=True)
+        if not os.path.isfile(model_file):
+            raise FileNotFoundError(f"{model_file}: no such checkpoint file")
+        try:
+            state = load_file(model_file, device=resolve_safetensors_device(map_location))
+        except Exception as err:  # SafetensorError, OSError: a truncated or corrupted file
+            raise ValueError(
+                f"{model_file}: cannot read the checkpoint ({type(err).__name__}: {err}); the "
+                "file is truncated or not a safetensors file"
+            ) from err
+        try:
+            model.load_state_dict(state, strict=True)
+        except (TypeError, ValueError) as err:
+            raise type(err)(f"{model_file}: {err}") from err
         return model
 
     # ------------------------------------------------------------------ LeRobot API
@@ -551,11 +692,26 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         phase = phase.expand(x.shape[:-1]).unsqueeze(-1)  # (B, 1)
         return torch.cat([x, phase], dim=-1)
 
-    @staticmethod
-    def _state(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def _state(self, batch: dict[str, torch.Tensor], event_dims: int = 1) -> torch.Tensor:
+        """``observation.state``, checked against the configured state shape (before the phase).
+
+        Raises:
+            TypeError: If ``batch`` is not a dict or the state is not a real tensor.
+            ValueError: If the key is missing, the state's last dimension is not the configured
+                ``D`` or it holds NaN or infinity.
+        """
+        if not isinstance(batch, Mapping):
+            raise TypeError(f"batch must be a dict of tensors, got {type(batch).__name__}")
         if OBS_STATE not in batch:
-            raise KeyError(f"batch must hold {OBS_STATE!r}, got keys {sorted(batch)}")
-        return batch[OBS_STATE]
+            raise ValueError(f"batch must hold {OBS_STATE!r}, got keys {sorted(batch)}")
+        state, _ = float_data(f"batch[{OBS_STATE!r}]", batch[OBS_STATE])
+        dim = self.config.state_dim
+        if state.dim() < event_dims or state.shape[-1] != dim:
+            raise ValueError(
+                f"batch[{OBS_STATE!r}] must have shape (..., {dim}) (the configured "
+                f"{OBS_STATE!r}), got {tuple(state.shape)}"
+            )
+        return state
 
     def _frame_index(self, batch: dict[str, torch.Tensor], size: int) -> torch.Tensor:
         """Frame index ``(B,)`` of every sample: ``frame_index`` or ``round(timestamp · fps)``."""
@@ -581,6 +737,66 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         self._step += 1
         return self._action(x_n.to(w), w), w
 
+    def _arm_obs(
+        self,
+        batch: dict[str, torch.Tensor],
+        joints: torch.Tensor,
+        step: torch.Tensor | float,
+        *,
+        known_phase: bool = False,
+    ) -> torch.Tensor:
+        """``[q, env_state, (φ)]`` ``(..., n + E (+ 1))`` for the arm feature map.
+
+        ``φ = min(step / horizon, 1)`` is appended with the clock phase, or with
+        ``known_phase`` (training frames; the feature map then uses it instead of its
+        progress estimator).
+        """
+        model = self._require_model()
+        cfg = self.config
+        ref = model.ensemble.components.mean
+        parts = [joints.to(dtype=ref.dtype, device=ref.device)]
+        if cfg.env_state_dim > 0:
+            if OBS_ENV_STATE not in batch:
+                raise KeyError(
+                    f"batch must hold {OBS_ENV_STATE!r} with feature_map='arm_task', got keys "
+                    f"{sorted(batch)}"
+                )
+            env = batch[OBS_ENV_STATE].to(dtype=ref.dtype, device=ref.device)
+            parts.append(env.reshape(*joints.shape[:-1], env.shape[-1]))
+        if cfg.phase_feature and (cfg.phase == "clock" or known_phase):
+            assert cfg.horizon is not None
+            phase = torch.as_tensor(step, dtype=ref.dtype, device=ref.device) / cfg.horizon
+            parts.append(phase.clamp(max=1.0).expand(joints.shape[:-1]).unsqueeze(-1))
+        return torch.cat(parts, dim=-1)
+
+    def _arm_step(self, batch: dict[str, torch.Tensor], joints: torch.Tensor) -> torch.Tensor:
+        """One closed-loop step on the arm: FK features, filter, control, IK; joint targets."""
+        model = self._require_model()
+        obs = self._arm_obs(batch, joints, float(min(self._step, self.config.horizon or 0)))
+        action = model.select_action(obs)  # (B, n) joint targets
+        self._step += 1
+        return action
+
+    def _train_features(
+        self,
+        batch: dict[str, torch.Tensor],
+        state: torch.Tensor,
+        index: int,
+        frame: torch.Tensor,
+    ) -> torch.Tensor:
+        """Features of the frames ``state[:, index]`` (phase ``frame / horizon``)."""
+        if not self.config.arm_task:
+            return self._features(state[:, index], frame)
+        model = self._require_model()
+        feature_map = model.feature_map_module
+        assert feature_map is not None
+        env = batch.get(OBS_ENV_STATE)
+        sub = {} if env is None else {OBS_ENV_STATE: env[:, index] if env.dim() == 3 else env}
+        if env is not None and env.dim() == 3 and index >= env.shape[1]:
+            raise ValueError(f"{OBS_ENV_STATE!r} must hold the pairs, got {tuple(env.shape)}")
+        obs = self._arm_obs(sub, state[:, index], frame, known_phase=True)
+        return feature_map(obs)  # type: ignore[no-any-return]
+
     @torch.no_grad()
     def select_action(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:
         """One step of the mode filter (eq. 13) and the controller (eq. 6 or 11).
@@ -593,19 +809,45 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             **kwargs: Ignored (LeRobot's optional ``noise``).
 
         Returns:
-            Actions ``(B, Du)`` (normalised, for the post-processor) in the dtype of the
-            observation.
+            Actions ``(B, Du)`` (normalised, for the post-processor) in the floating dtype of
+            the observation (the package's dtype rule; an integer observation gives the
+            policy's dtype).
 
         Raises:
             RuntimeError: If the policy has no ensemble yet.
+            TypeError: If the observation is not a real tensor.
+            ValueError: If ``observation.state`` is missing, not ``(B, D)`` / ``(D,)`` with the
+                configured ``D``, or holds NaN or infinity (the message names it). The mode
+                belief and the phase counter are then left unchanged.
         """
-        state = self._state(batch)
         self._require_model()
+        state = self._acting_state(batch)
         single = state.dim() == 1
         obs = state.unsqueeze(0) if single else state  # (B, D)
+        if self.config.arm_task:
+            action = self._arm_step(batch, obs)
+            action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
+            return action[0] if single else action
         action, _ = self._step_action(obs)
-        action = action.to(dtype=state.dtype if state.is_floating_point() else action.dtype)
+        action = action.to(dtype=self._result_dtype(batch, action))
         return action[0] if single else action
+
+    def _acting_state(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The validated state ``(B, D)`` or ``(D,)`` of :meth:`select_action`."""
+        state = self._state(batch)
+        if state.dim() > 2:
+            raise ValueError(
+                f"batch[{OBS_STATE!r}] must have shape (B, {self.config.state_dim}) or "
+                f"({self.config.state_dim},), got {tuple(state.shape)}"
+            )
+        return state
+
+    @staticmethod
+    def _result_dtype(batch: dict[str, torch.Tensor], action: torch.Tensor) -> torch.dtype:
+        """The observation's floating dtype, else the action's (the package's dtype rule)."""
+        raw = batch[OBS_STATE]
+        floating = isinstance(raw, torch.Tensor) and raw.is_floating_point()
+        return raw.dtype if floating else action.dtype
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, torch.Tensor], **kwargs: Any) -> torch.Tensor:
@@ -629,11 +871,28 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
 
         Raises:
             RuntimeError: If the policy has no ensemble yet.
+            TypeError: See :meth:`select_action`.
+            ValueError: See :meth:`select_action`.
         """
-        state = self._state(batch)
         model = self._require_model()
+        state = self._acting_state(batch)
         single = state.dim() == 1
         x_n = state.unsqueeze(0) if single else state  # (B, D)
+        if self.config.arm_task:  # chunk_size is 1: the next action, episode state restored
+            saved, step = model.episode_state(), self._step
+            estimator = getattr(model.feature_map_module, "estimator", None)
+            progress = None if estimator is None else (estimator.progress, estimator._started)
+            try:
+                action = self._arm_step(batch, x_n)
+            finally:
+                model.set_episode_state(saved)
+                self._step = step
+                if estimator is not None and progress is not None:
+                    estimator.progress, estimator._started = progress
+            chunk = action.unsqueeze(-2).to(
+                dtype=state.dtype if state.is_floating_point() else action.dtype
+            )
+            return chunk[0] if single else chunk
         saved, step = model.episode_state(), self._step
         actions: list[torch.Tensor] = []
         try:
@@ -645,7 +904,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             model.set_episode_state(saved)
             self._step = step
         chunk = torch.stack(actions, dim=-2)  # (B, chunk, Du)
-        chunk = chunk.to(dtype=state.dtype if state.is_floating_point() else chunk.dtype)
+        chunk = chunk.to(dtype=self._result_dtype(batch, chunk))
         return chunk[0] if single else chunk
 
     def forward(
@@ -697,8 +956,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 if pad is None
                 else (~pad[:, 1].bool()).to(dtype=ref.dtype, device=ref.device)
             )  # (B,)
-            x = self._features(state[:, 0], frame_t)
-            x_next = self._features(state[:, 1], frame_t + 1)
+            x = self._train_features(batch, state, 0, frame_t)
+            x_next = self._train_features(batch, state, 1, frame_t + 1)
             ll = transition_log_likelihood(model.ensemble, model.dynamics, x, x_next)  # (B,)
             nll = -torch.where(valid > 0, ll, torch.zeros_like(ll))
             mean_nll = nll.sum() / valid.sum().clamp_min(1.0)
@@ -712,7 +971,16 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             target = batch[ACTION].to(dtype=ref.dtype, device=ref.device)  # (B, Du)
             model.reset(batch_size=x_now.shape[0])
             x_now = x_now.to(dtype=ref.dtype, device=ref.device)
-            predicted = self._action(x_now, model(self._features(x_now, frame_t)))  # (B, Du)
+            if cfg.arm_task:  # joint targets through FK, control and IK (differentiable)
+                env_now = {
+                    key: value[:, 0] if value.dim() == 3 else value
+                    for key, value in batch.items()
+                    if key == OBS_ENV_STATE
+                }
+                # the frames' known phases t / horizon (also with phase="progress")
+                predicted = model(self._arm_obs(env_now, x_now, frame_t, known_phase=True))
+            else:
+                predicted = self._action(x_now, model(self._features(x_now, frame_t)))  # (B, Du)
             model.reset()
             err = (predicted - target).pow(2).mean(-1)  # (B,)
             info["action_mse"] = float(err.detach().mean())

@@ -24,6 +24,7 @@ every step of the recursion.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, Literal, NamedTuple, cast
 
 import torch
@@ -32,7 +33,15 @@ from torch.autograd.function import once_differentiable
 
 from torch_eioc._validation import check_choice, check_int, float_data
 
-__all__ = ["FiniteHorizonLQR", "LQRSolution", "solve_lqr"]
+__all__ = [
+    "BoxDDPBackward",
+    "BoxQPSolution",
+    "FiniteHorizonLQR",
+    "LQRSolution",
+    "box_ddp_backward",
+    "box_qp",
+    "solve_lqr",
+]
 
 Backward = Literal["analytic", "autograd"]
 _BACKWARDS = ("analytic", "autograd")
@@ -53,6 +62,8 @@ class LQRSolution(NamedTuple):
         p: Cost-to-go linear terms ``(B..., T+1, n)``; ``V_t(x) = ½ xᵀ P_t x + p_tᵀ x + const``.
         x: Optimal state rollout ``(B..., T+1, n)`` from ``x0``, or ``None`` without ``x0``.
         u: Optimal controls ``(B..., T, m)`` along the rollout, or ``None`` without ``x0``.
+        cost: The optimal value of the objective ``(B...)`` (with all constants), or ``None``
+            without ``x0``.
     """
 
     K: torch.Tensor
@@ -61,6 +72,7 @@ class LQRSolution(NamedTuple):
     p: torch.Tensor
     x: torch.Tensor | None
     u: torch.Tensor | None
+    cost: torch.Tensor | None = None
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -554,7 +566,7 @@ def _kkt_backward(
     return grads
 
 
-def solve_lqr(
+def _solve_affine(
     A: torch.Tensor,
     B: torch.Tensor,
     Q: torch.Tensor,
@@ -567,91 +579,23 @@ def solve_lqr(
     x0: torch.Tensor | None = None,
     horizon: int | None = None,
     backward: Backward = "analytic",
+    q: torch.Tensor | None = None,
+    q_T: torch.Tensor | None = None,
 ) -> LQRSolution:
-    """Solve a finite-horizon, time-varying affine LQR problem by the Riccati recursion.
+    """The Riccati solve of :func:`solve_lqr` without cross terms or bounds.
 
-    Implements the Riccati recursion of footnote 1 for the LQR model of eq. (5) and the optimal
-    controller of eq. (6), generalised to time-varying affine dynamics
-    ``x_{t+1} = A_t x_t + B_t u_t + c_t``, stage costs
-    ``½ (x_t - r_t)ᵀ Q_t (x_t - r_t) + ½ u_tᵀ R_t u_t`` for ``t = 0..T-1`` and the terminal cost
-    ``½ (x_T - r_T)ᵀ Q_T (x_T - r_T)``. Going backwards from ``P_T = Q_T``, ``p_T = -Q_T r_T``,
-
-    .. code-block:: text
-
-        H_t = R_t + B_tᵀ P_{t+1} B_t                     (solved, never inverted)
-        K_t = -H_t⁻¹ B_tᵀ P_{t+1} A_t
-        k_t = -H_t⁻¹ B_tᵀ (P_{t+1} c_t + p_{t+1})
-        P_t = Q_t + A_tᵀ P_{t+1} A_t + (B_tᵀ P_{t+1} A_t)ᵀ K_t
-        p_t = -Q_t r_t + A_tᵀ (P_{t+1} c_t + p_{t+1}) + (B_tᵀ P_{t+1} A_t)ᵀ k_t
-
-    (all four computed together from one stacked product per step), then rolling out
-    ``u_t = K_t x_t + k_t``, ``x_{t+1} = A_t x_t + B_t u_t + c_t`` from ``x0``. With
-    ``c = r = 0`` and constant matrices, ``K_0`` tends to the infinite-horizon (discrete
-    algebraic Riccati) gain as ``T`` grows. The loop is over time only; batches are tensor
-    operations, and dynamics shared by the batch cost one matrix product per step.
-
-    Gradients: with ``backward="analytic"`` (the default) and ``x0`` given, gradients of the
-    rollout ``x``, ``u`` with respect to every input come from the KKT backward pass of Amos et
-    al. (2018): one more LQR with the same gains, solved on the incoming gradients, and outer
-    products of the primal and dual trajectories (cheaper than the forward pass; no graph of
-    the recursion is recorded).
-    Gradients through ``K``, ``k``, ``P`` or ``p`` are also supported there (by
-    back-propagating through a recomputed recursion); higher-order gradients are not (use
-    ``backward="autograd"``). With ``backward="autograd"``, or without ``x0``, autograd
-    differentiates the recursion itself.
-
-    Time axis and broadcasting: a matrix argument (``A``, ``B``, ``Q``, ``R``) is either
-    *time-varying* with shape ``(..., T, a, b)`` or *time-invariant* with exactly two
-    dimensions ``(a, b)``; a vector argument (``r``, ``c``) is ``(..., T, n)`` or exactly
-    ``(n,)``. A batched time-invariant argument therefore needs an explicit time axis of size
-    ``T`` (e.g. ``R[..., None, :, :].expand(..., T, m, m)``, a view that copies nothing: the
-    solver works on expanded arguments without materialising them). The horizon ``T`` is read
-    from the time-varying arguments (they must agree) or from ``horizon``. All leading batch
-    dimensions (``Q_T``, ``r_T`` and ``x0`` included) broadcast against each other; the
-    recursion runs on the batch shape of the arguments other than ``x0``. Only the symmetric
-    parts of ``Q``, ``R`` and ``Q_T`` are used.
-
-    Args:
-        A: State transition matrices ``(..., T, n, n)`` or ``(n, n)``.
-        B: Control matrices ``(..., T, n, m)`` or ``(n, m)``.
-        Q: State cost weights ``(..., T, n, n)`` or ``(n, n)`` (PSD in a well-posed problem).
-        R: Control cost weights ``(..., T, m, m)`` or ``(m, m)``; must be positive definite.
-        r: Reference states ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
-        c: Dynamics offsets ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
-        Q_T: Terminal state cost weight ``(..., n, n)``; zeros (no terminal cost) when ``None``.
-        r_T: Terminal reference state ``(..., n)``; zeros when ``None``.
-        x0: Initial states ``(..., n)``; when given, the optimal trajectory is rolled out.
-        horizon: The horizon ``T``; needed only when no argument carries a time axis, and
-            checked against the arguments when it is given.
-        backward: ``"analytic"`` (KKT backward pass for the rollout, see above) or
-            ``"autograd"`` (back-propagate through the recursion; supports higher-order
-            gradients).
-
-    Returns:
-        An :class:`LQRSolution` with gains ``K (B..., T, m, n)``, feedforward ``k (B..., T, m)``,
-        cost-to-go ``P (B..., T+1, n, n)``, ``p (B..., T+1, n)`` and, when ``x0`` is given, the
-        rollout ``x (B..., T+1, n)``, ``u (B..., T, m)``; ``B...`` is the broadcast batch shape.
-        ``K``, ``k``, ``P``, ``p`` are views of time-major storage (expanded over batch
-        dimensions that only ``x0`` has), so they are not contiguous.
-
-    Dtypes: every argument is converted to the promoted floating dtype of the floating ones
-    (``float32`` with ``float64`` gives ``float64``; integer arguments are promoted), which is
-    the dtype of the solution.
-
-    Raises:
-        TypeError: If an argument is not a real tensor.
-        ValueError: If an argument is not finite or not on ``A``'s device (the message names
-            it), a shape is wrong, the horizons or batch shapes disagree, ``R`` is not
-            positive definite, ``R + Bᵀ P B`` loses positive definiteness during the
-            recursion (an indefinite ``Q`` or ``Q_T``), or ``backward`` is unknown.
+    ``q`` ``(..., T, n)`` / ``(n,)`` and ``q_T`` ``(..., n)`` are linear state costs added to
+    ``-Q r`` and ``-Q_T r_T``; the other arguments are those of :func:`solve_lqr` (validated
+    here). Returns the solution without its cost.
     """
     # ---- validation -------------------------------------------------------------------------
     check_choice("backward", backward, _BACKWARDS)
     given = _common_dtype(
         {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
+        | {"q": q, "q_T": q_T}
     )
     A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
-    r, c, Q_T, r_T, x0 = given[4:]
+    r, c, Q_T, r_T, x0, q, q_T = given[4:]
     if not isinstance(A, torch.Tensor):
         raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
     if not A.is_floating_point():
@@ -683,8 +627,13 @@ def solve_lqr(
     if x0 is not None:
         _check_tensor("x0", x0, A)
         _check_event("x0", x0, (n,), f"(..., {n})")
+    q_ = zeros_n if q is None else _check_tensor("q", q, A)
+    _check_event("q", q_, (n,), f"(..., T, {n}) or ({n},)")
+    qT = zeros_n if q_T is None else _check_tensor("q_T", q_T, A)
+    _check_event("q_T", qT, (n,), f"(..., {n})")
 
     timed = {"A": (A, 2), "B": (B, 2), "Q": (Q, 2), "R": (R, 2), "r": (r_, 1), "c": (c_, 1)}
+    timed["q"] = (q_, 1)
     horizons = {name: t.shape[-e - 1] for name, (t, e) in timed.items() if t.ndim > e}
     if horizon is not None:
         horizons["horizon"] = check_int("horizon", horizon, 1)
@@ -705,6 +654,7 @@ def solve_lqr(
     }
     batch_of["Q_T"] = tuple(QT.shape[:-2])
     batch_of["r_T"] = tuple(rT.shape[:-1])
+    batch_of["q_T"] = tuple(qT.shape[:-1])
     if x0 is not None:
         batch_of["x0"] = tuple(x0.shape[:-1])
     batch = _broadcast_batch(batch_of)
@@ -719,8 +669,8 @@ def solve_lqr(
     if bool((torch.linalg.cholesky_ex(Rs.detach()).info > 0).any()):
         raise ValueError("R must be positive definite (its Cholesky factorisation failed)")
     At, Bt, Qc = timeline(A, 2), timeline(B, 2), timeline(Q, 2)
-    rt, ct = timeline(r_, 1), timeline(c_, 1)
-    QTs, rTc = _sym(_compact(QT, 2)), _compact(rT, 1)
+    rt, ct, qt = timeline(r_, 1), timeline(c_, 1), timeline(q_, 1)
+    QTs, rTc, qTc = _sym(_compact(QT, 2)), _compact(rT, 1), _compact(qT, 1)
     pbatch = _broadcast_batch(
         {
             "A": At.shape[:-3],
@@ -731,6 +681,8 @@ def solve_lqr(
             "c": ct.shape[:-2],
             "Q_T": QTs.shape[:-2],
             "r_T": rTc.shape[:-1],
+            "q": qt.shape[:-2],
+            "q_T": qTc.shape[:-1],
         }
     )
     bmap = _BatchMap(batch, pbatch)
@@ -755,13 +707,17 @@ def solve_lqr(
     F = torch.cat(  # [[B A c], [0 0 1]], time-major and contiguous, (T|1, bp|1, n+1, m+n+1)
         [torch.cat([Bb, Ab, cb], dim=-1), e_row.expand(*Bb.shape[:-2], 1, m + n + 1)], dim=-2
     )
-    PT = torch.cat(lead(QTs, -_mv(QTs, rTc).unsqueeze(-1), event=2), dim=-1)  # (..., n, n+1)
+    pT = -_mv(QTs, rTc) if q_T is None else qTc - _mv(QTs, rTc)
+    PT = torch.cat(lead(QTs, pT.unsqueeze(-1), event=2), dim=-1)  # (..., n, n+1)
     PT = PT.expand(*bmap.pbatch, n, n + 1).reshape(bmap.bp, n, n + 1)
     Rf, Qf = flat(Rs, 2).contiguous(), flat(Qc, 2).contiguous()
     qf: torch.Tensor | None = None
     if r is not None:  # q = -½ (Q + Qᵀ) r, without materialising the symmetric part of a batched Q
         rf = flat(rt, 1)
         qf = (-0.5 * (_mmv(Qf, rf) + _mmv(Qf.transpose(-1, -2), rf))).contiguous()
+    if q is not None:
+        qq = flat(qt, 1)
+        qf = qq.contiguous() if qf is None else (qf + qq).contiguous()
 
     # ---- solve ------------------------------------------------------------------------------
     x_all: torch.Tensor | None = None
@@ -789,6 +745,745 @@ def solve_lqr(
     if x_all is None or u_all is None:
         return LQRSolution(K, k, P, p, None, None)
     return LQRSolution(K, k, P, p, x_all.reshape(*batch, T + 1, n), u_all.reshape(*batch, T, m))
+
+
+class BoxQPSolution(NamedTuple):
+    """Result of :func:`box_qp`.
+
+    Attributes:
+        x: Minimisers ``(..., m)``.
+        free: Whether each coordinate is free (not held at a bound by the optimality
+            conditions) ``(..., m)`` (bool).
+        iterations: Projected-Newton iterations performed.
+        converged: Whether every problem met the tolerance ``(...)`` (bool).
+    """
+
+    x: torch.Tensor
+    free: torch.Tensor
+    iterations: int
+    converged: torch.Tensor
+
+
+def _masked_hessian(H: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """``H`` on the free coordinates, identity on the clamped ones ``(..., m, m)``."""
+    both = free.unsqueeze(-1) & free.unsqueeze(-2)
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+    return torch.where(both, H, eye)
+
+
+def _clamped_set(
+    x: torch.Tensor, grad: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, eps: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ε-active set: within ``eps`` of a bound with the gradient pointing outwards.
+
+    Returns the masks of the coordinates held at the lower and at the upper bound.
+    """
+    return (x - lower <= eps) & (grad > 0), (upper - x <= eps) & (grad < 0)
+
+
+def _box_qp(
+    Hd: torch.Tensor,
+    gd: torch.Tensor,
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+    x_init: torch.Tensor | None,
+    max_iter: int,
+    tol: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor]:
+    """The projected-Newton iteration of :func:`box_qp` (validated, broadcast, no autograd).
+
+    Returns ``x``, the masks of the coordinates at the lower and upper bounds, the iterations
+    and whether each problem converged.
+    """
+    batch = gd.shape[:-1]
+    scale = 1.0 + gd.abs().amax(-1)  # (...)
+    if x_init is None:
+        x = -torch.linalg.solve(Hd, gd.unsqueeze(-1)).squeeze(-1)
+    else:
+        x = x_init
+    x = torch.maximum(torch.minimum(x, hi), lo)
+    floor = tol * (
+        1.0
+        + torch.where(torch.isfinite(lo), lo.abs(), 0.0).maximum(
+            torch.where(torch.isfinite(hi), hi.abs(), 0.0)
+        )
+    )
+    lipschitz = Hd.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True)  # trace >= λ_max
+    converged = torch.zeros(batch, dtype=torch.bool, device=x.device)
+    iterations = 0
+    eps = floor
+    for it in range(1, max_iter + 1):
+        iterations = it
+        grad = _mv(Hd, x) + gd
+        pg = x - torch.maximum(torch.minimum(x - grad, hi), lo)  # projected gradient step
+        pg_norm = pg.abs().amax(-1, keepdim=True)
+        converged = pg_norm.squeeze(-1) <= tol * scale
+        # Bertsekas' ε-active set, ε = min(ε0, ‖x - P(x - ∇)‖): near a bound and pointing out
+        eps = torch.maximum(floor, torch.minimum(pg_norm, 1e-3 * (hi - lo).clamp(max=1.0)))
+        at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
+        if bool(converged.all()):
+            break
+        free = ~(at_lo | at_hi)
+        step = torch.linalg.solve(_masked_hessian(Hd, free), (grad * free).unsqueeze(-1))
+        d = -step.squeeze(-1)  # zero on the ε-active coordinates
+        value = 0.5 * (x * _mv(Hd, x)).sum(-1) + (gd * x).sum(-1)
+        alpha = torch.ones(batch, dtype=x.dtype, device=x.device)
+        done = converged.clone()
+        new_x = x
+        for _ in range(10):  # Armijo along the projection arc
+            cand = torch.maximum(torch.minimum(x + alpha.unsqueeze(-1) * d, hi), lo)
+            cand_value = 0.5 * (cand * _mv(Hd, cand)).sum(-1) + (gd * cand).sum(-1)
+            ok = cand_value <= value + 1e-4 * (grad * (cand - x)).sum(-1)
+            new_x = torch.where((ok & ~done).unsqueeze(-1), cand, new_x)
+            done = done | ok
+            if bool(done.all()):
+                break
+            alpha = torch.where(done, alpha, 0.5 * alpha)
+        if not bool(done.all()):  # fall back to a projected-gradient step (always descends)
+            cand = torch.maximum(torch.minimum(x - grad / lipschitz, hi), lo)
+            new_x = torch.where(done.unsqueeze(-1), new_x, cand)
+        x = new_x
+    grad = _mv(Hd, x) + gd
+    at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
+    x = torch.where(at_lo, lo, torch.where(at_hi, hi, x))
+    return x, at_lo, at_hi, iterations, converged
+
+
+def box_qp(
+    H: torch.Tensor,
+    g: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    *,
+    x_init: torch.Tensor | None = None,
+    max_iter: int = 50,
+    tol: float | None = None,
+) -> BoxQPSolution:
+    """Box-constrained QP ``min ½ xᵀ H x + gᵀ x  s.t.  lower <= x <= upper`` (projected Newton).
+
+    Bertsekas' projected Newton method (as in mpc.pytorch's ``pnqp``), batched: at every
+    iteration the coordinates held at a bound (``x = lower`` with ``∂ > 0`` or ``x = upper`` with
+    ``∂ < 0``) are fixed, a Newton step is taken on the free ones, and the step is projected onto
+    the box with an Armijo backtracking along the projection arc. It stops when the projected
+    gradient ``x - clamp(x - ∇, lower, upper)`` is below ``tol`` (max-norm). Bounds may be
+    infinite.
+
+    Gradients (implicit, with the final active set fixed): the free coordinates are
+    ``-H_ff⁻¹ (g_f + H_fc x_c)``, the clamped ones the bounds, so ``x`` is differentiable in
+    ``H``, ``g`` and the bounds (exact where the active set is strictly complementary).
+
+    Args:
+        H: Symmetric positive-definite matrices ``(..., m, m)``.
+        g: Linear terms ``(..., m)``.
+        lower: Lower bounds ``(..., m)`` (broadcasting; ``-inf`` allowed).
+        upper: Upper bounds ``(..., m)`` (``>= lower``; ``+inf`` allowed).
+        x_init: Starting points ``(..., m)`` (clamped into the box); the unconstrained
+            minimisers if ``None``.
+        max_iter: Maximum number of iterations (``>= 1``).
+        tol: Tolerance on the projected gradient; ``sqrt(eps)`` of the dtype (scaled by
+            ``1 + max |g|``) if ``None``.
+
+    Returns:
+        A :class:`BoxQPSolution` with ``x (..., m)``, ``free (..., m)``, ``iterations`` and
+        ``converged (...)``.
+
+    Raises:
+        TypeError: If an argument is not a floating tensor of ``H``'s dtype and device.
+        ValueError: If the shapes disagree, ``lower > upper`` somewhere, ``H`` is not
+            positive definite or ``max_iter < 1``.
+    """
+    if not isinstance(H, torch.Tensor) or not H.is_floating_point():
+        raise TypeError(f"H must be a floating-point torch.Tensor, got {type(H).__name__}")
+    if H.ndim < 2 or H.shape[-1] != H.shape[-2]:
+        raise ValueError(f"H must have shape (..., m, m), got {tuple(H.shape)}")
+    m = H.shape[-1]
+    for name, value in (("g", g), ("lower", lower), ("upper", upper), ("x_init", x_init)):
+        if value is not None:
+            _check_tensor(name, value, H)
+            _check_event(name, value, (m,), f"(..., {m})")
+    check_int("max_iter", max_iter, 1)
+    batch = torch.broadcast_shapes(  # type: ignore[no-untyped-call]
+        H.shape[:-2], g.shape[:-1], lower.shape[:-1], upper.shape[:-1]
+    )
+    H = _sym(H).expand(*batch, m, m)
+    g, lower, upper = (t.expand(*batch, m) for t in (g, lower, upper))
+    if bool((lower > upper).any()):
+        raise ValueError("lower must not exceed upper")
+    if bool((torch.linalg.cholesky_ex(H.detach()).info > 0).any()):
+        raise ValueError("H must be positive definite")
+    if tol is None:
+        tol = torch.finfo(H.dtype).eps ** 0.5
+    with torch.no_grad():
+        x, at_lo, at_hi, iterations, converged = _box_qp(
+            H.detach(), g.detach(), lower.detach(), upper.detach(),
+            None if x_init is None else x_init.detach().expand(*batch, m), max_iter, tol,
+        )  # fmt: skip
+        free = ~(at_lo | at_hi)
+    if not torch.is_grad_enabled() or not any(t.requires_grad for t in (H, g, lower, upper)):
+        return BoxQPSolution(x, free, iterations, converged)
+    # implicit gradient with the active set fixed: x_f = -H_ff⁻¹ (g_f + H_fc x_c)
+    at_bound = torch.where(at_lo, lower, upper)
+    fixed = torch.where(free, torch.zeros_like(at_bound), at_bound)  # x_c, zeros elsewhere
+    rhs = (g + _mv(H, fixed)) * free
+    x_free = -torch.linalg.solve(_masked_hessian(H, free), rhs.unsqueeze(-1)).squeeze(-1)
+    return BoxQPSolution(torch.where(free, x_free, fixed), free, iterations, converged)
+
+
+def _stage_cost(
+    x: torch.Tensor,
+    u: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+) -> torch.Tensor:
+    """The objective of :func:`solve_lqr` ``(B...)`` at ``x (B..., T+1, n)``, ``u (B..., T, m)``."""
+    xs, xT = x[..., :-1, :], x[..., -1, :]
+    dx = xs if r is None else xs - r
+    cost = 0.5 * (dx.unsqueeze(-2) @ Q @ dx.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    cost = cost + 0.5 * (u.unsqueeze(-2) @ R @ u.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    if S is not None:
+        cost = cost + (u.unsqueeze(-2) @ S @ xs.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    if s is not None:
+        cost = cost + (s * u).sum(-1)
+    if q is not None:
+        cost = cost + (q * xs).sum(-1)
+    total = cost.sum(-1)
+    if Q_T is not None:
+        dT = xT if r_T is None else xT - r_T
+        total = total + 0.5 * (dT.unsqueeze(-2) @ Q_T @ dT.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+    if q_T is not None:
+        total = total + (q_T * xT).sum(-1)
+    return total
+
+
+def _bound(name: str, value: object, A: torch.Tensor) -> torch.Tensor:
+    """A control bound in ``A``'s dtype and on its device: real, infinite allowed, no NaN."""
+    bound = float_data(name, value, A.dtype, finite=False)[0]
+    if bound.device != A.device:
+        raise ValueError(f"{name} must be on A's device {A.device}, got {bound.device}")
+    if bool(torch.isnan(bound).any()):
+        raise ValueError(f"{name} must not hold NaN (infinite bounds are allowed)")
+    return bound
+
+
+def _vector_arg(name: str, value: torch.Tensor | None, A: torch.Tensor, size: int) -> None:
+    if value is not None:
+        _check_tensor(name, value, A)
+        _check_event(name, value, (size,), f"(..., T, {size}) or ({size},)")
+
+
+def solve_lqr(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    *,
+    r: torch.Tensor | None = None,
+    c: torch.Tensor | None = None,
+    Q_T: torch.Tensor | None = None,
+    r_T: torch.Tensor | None = None,
+    x0: torch.Tensor | None = None,
+    horizon: int | None = None,
+    backward: Backward = "analytic",
+    S: torch.Tensor | None = None,
+    s: torch.Tensor | None = None,
+    q: torch.Tensor | None = None,
+    q_T: torch.Tensor | None = None,
+    u_lower: torch.Tensor | None = None,
+    u_upper: torch.Tensor | None = None,
+    u_init: torch.Tensor | None = None,
+    max_iter: int = 50,
+    tol: float | None = None,
+) -> LQRSolution:
+    """Solve a finite-horizon, time-varying affine LQR problem by the Riccati recursion.
+
+    Implements the Riccati recursion of footnote 1 for the LQR model of eq. (5) and the optimal
+    controller of eq. (6), generalised to time-varying affine dynamics
+    ``x_{t+1} = A_t x_t + B_t u_t + c_t``, stage costs
+
+    .. code-block:: text
+
+        ½ (x_t - r_t)ᵀ Q_t (x_t - r_t) + ½ u_tᵀ R_t u_t + u_tᵀ S_t x_t + s_tᵀ u_t + q_tᵀ x_t
+
+    for ``t = 0..T-1``, the terminal cost ``½ (x_T - r_T)ᵀ Q_T (x_T - r_T) + q_Tᵀ x_T`` and,
+    optionally, box bounds ``u_lower <= u_t <= u_upper``. Without bounds, going backwards from
+    ``P_T = Q_T``, ``p_T = q_T - Q_T r_T``,
+
+    .. code-block:: text
+
+        H_t = R_t + B_tᵀ P_{t+1} B_t                     (solved, never inverted)
+        K_t = -H_t⁻¹ (B_tᵀ P_{t+1} A_t + S_t)
+        k_t = -H_t⁻¹ (B_tᵀ (P_{t+1} c_t + p_{t+1}) + s_t)
+        P_t = Q_t + A_tᵀ P_{t+1} A_t + (B_tᵀ P_{t+1} A_t + S_t)ᵀ K_t
+        p_t = q_t - Q_t r_t + A_tᵀ (P_{t+1} c_t + p_{t+1}) + (B_tᵀ P_{t+1} A_t + S_t)ᵀ k_t
+
+    (computed with the cross terms eliminated, ``u = ũ - R⁻¹ (S x + s)``, from one stacked
+    product per step), then rolling out ``u_t = K_t x_t + k_t`` from ``x0``. With ``c = r = 0``
+    and constant matrices, ``K_0`` tends to the infinite-horizon (discrete algebraic Riccati)
+    gain as ``T`` grows. The loop is over time only; batches are tensor operations.
+
+    Bounds (needs ``x0``): the problem is a convex QP, solved by control-limited DDP (Tassa et
+    al. 2014, as mpc.pytorch): each iteration runs the backward recursion with the box QP of
+    every step solved by projected Newton (:func:`box_qp`; the gains are restricted to the free
+    coordinates) and a forward rollout with clamped controls and a backtracking line search on
+    the objective, starting from ``u_init`` (a warm start, clamped; zeros if ``None``), until the
+    controls change by less than ``tol``. The solution is then re-solved as the equality-
+    constrained LQR with the final active set held at the bounds, which gives it exactly (to
+    rounding) and differentiably: gradients follow the KKT conditions with the active set fixed
+    (as mpc.pytorch), the clamped controls being the bounds. ``K`` has zero rows on the clamped
+    coordinates, and ``P``, ``p`` are the cost-to-go of that LQR.
+
+    Gradients: with ``backward="analytic"`` (the default) and ``x0`` given, gradients of the
+    rollout ``x``, ``u`` with respect to every input come from the KKT backward pass of Amos et
+    al. (2018): one more LQR with the same gains, solved on the incoming gradients, and outer
+    products of the primal and dual (costate) trajectories (cheaper than the forward pass; no
+    graph of the recursion is recorded). Gradients through ``K``, ``k``, ``P`` or ``p`` are
+    also supported there (by back-propagating through a recomputed recursion); higher-order
+    gradients are not (use ``backward="autograd"``). With ``backward="autograd"``, or without
+    ``x0``, autograd differentiates the recursion itself. The cost is differentiated by
+    autograd through the rollout.
+
+    Time axis and broadcasting: a matrix argument (``A``, ``B``, ``Q``, ``R``, ``S``) is either
+    *time-varying* with shape ``(..., T, a, b)`` or *time-invariant* with exactly two
+    dimensions ``(a, b)``; a vector argument (``r``, ``c``, ``q``, ``s``, ``u_lower``,
+    ``u_upper``) is ``(..., T, d)`` or exactly ``(d,)``. A batched time-invariant argument
+    therefore needs an explicit time axis of size ``T`` (e.g.
+    ``R[..., None, :, :].expand(..., T, m, m)``, a view that copies nothing: the solver works on
+    expanded arguments without materialising them). The horizon ``T`` is read from the
+    time-varying arguments (they must agree) or from ``horizon``. All leading batch dimensions
+    (``Q_T``, ``r_T``, ``q_T`` and ``x0`` included) broadcast against each other; the recursion
+    runs on the batch shape of the arguments other than ``x0``. Only the symmetric parts of
+    ``Q``, ``R`` and ``Q_T`` are used.
+
+    Args:
+        A: State transition matrices ``(..., T, n, n)`` or ``(n, n)``.
+        B: Control matrices ``(..., T, n, m)`` or ``(n, m)``.
+        Q: State cost weights ``(..., T, n, n)`` or ``(n, n)``.
+        R: Control cost weights ``(..., T, m, m)`` or ``(m, m)``; must be positive definite.
+        r: Reference states ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
+        c: Dynamics offsets ``(..., T, n)`` or ``(n,)``; zeros when ``None``.
+        Q_T: Terminal state cost weight ``(..., n, n)``; zeros (no terminal cost) when ``None``.
+        r_T: Terminal reference state ``(..., n)``; zeros when ``None``.
+        x0: Initial states ``(..., n)``; when given, the optimal trajectory is rolled out.
+        horizon: The horizon ``T``; needed only when no argument carries a time axis, and
+            checked against the arguments when it is given.
+        backward: ``"analytic"`` (KKT backward pass for the rollout, see above) or
+            ``"autograd"`` (back-propagate through the recursion; supports higher-order
+            gradients).
+        S: Cross weights ``(..., T, m, n)`` or ``(m, n)`` of ``u_tᵀ S_t x_t``; the stage cost
+            matrix ``[[Q, Sᵀ], [S, R]]`` should be positive semidefinite.
+        s: Linear control costs ``(..., T, m)`` or ``(m,)``.
+        q: Linear state costs ``(..., T, n)`` or ``(n,)``.
+        q_T: Terminal linear state cost ``(..., n)``.
+        u_lower: Lower control bounds ``(..., T, m)`` or ``(m,)`` (``-inf`` allowed).
+        u_upper: Upper control bounds ``(..., T, m)`` or ``(m,)`` (``+inf`` allowed).
+        u_init: Warm start of the bounded iteration ``(..., T, m)``.
+        max_iter: Maximum number of DDP iterations with bounds (``>= 1``).
+        tol: Tolerance of the bounded iteration on the control change (max-norm, relative to
+            ``1 + max |u|``); ``sqrt(eps)`` of the dtype if ``None``.
+
+    Returns:
+        An :class:`LQRSolution` with gains ``K (B..., T, m, n)``, feedforward ``k (B..., T, m)``,
+        cost-to-go ``P (B..., T+1, n, n)``, ``p (B..., T+1, n)`` and, when ``x0`` is given, the
+        rollout ``x (B..., T+1, n)``, ``u (B..., T, m)`` and the optimal ``cost (B...)``;
+        ``B...`` is the broadcast batch shape. ``K``, ``k``, ``P``, ``p`` may be views of
+        time-major storage (expanded over batch dimensions that only ``x0`` has), so they are
+        not contiguous.
+
+    Dtypes: every argument is converted to the promoted floating dtype of the floating ones
+    (``float32`` with ``float64`` gives ``float64``; integer arguments are promoted), which is
+    the dtype of the solution.
+
+    Raises:
+        TypeError: If an argument is not a real tensor.
+        ValueError: If an argument is not finite (bounds may be infinite, not NaN) or not on
+            ``A``'s device (the message names it), a shape is wrong, the horizons or batch
+            shapes disagree, ``R`` is not positive definite, ``R + Bᵀ P B`` loses positive
+            definiteness during the recursion (an indefinite cost), ``backward`` is unknown,
+            bounds are given without ``x0`` or with ``u_lower > u_upper``, or ``max_iter < 1``.
+
+    Warns:
+        RuntimeWarning: If the bounded iteration did not converge within ``max_iter``.
+    """
+    check_choice("backward", backward, _BACKWARDS)
+    given = _common_dtype(  # the dtype rule over every (finite) tensor argument
+        {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
+        | {"S": S, "s": s, "q": q, "q_T": q_T, "u_init": u_init}
+    )
+    A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
+    r, c, Q_T, r_T, x0, S, s, q, q_T, u_init = given[4:]
+    if A.ndim < 2 or B.ndim < 2:  # let the Riccati solve raise its error
+        return _solve_affine(A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon)
+    n, m = A.shape[-1], B.shape[-1]
+    if u_lower is not None:  # bounds may be infinite, not NaN
+        u_lower = _bound("u_lower", u_lower, A)
+    if u_upper is not None:
+        u_upper = _bound("u_upper", u_upper, A)
+    if S is not None:
+        _check_tensor("S", S, A)
+        _check_event("S", S, (m, n), f"(..., T, {m}, {n}) or ({m}, {n})")
+    _vector_arg("s", s, A, m)
+    for name, value in (("u_lower", u_lower), ("u_upper", u_upper)):
+        _vector_arg(name, value, A, m)
+    if u_init is not None:
+        _check_tensor("u_init", u_init, A)
+        _check_event("u_init", u_init, (m,), f"(..., T, {m})")
+    check_int("max_iter", max_iter, 1)
+    bounded = u_lower is not None or u_upper is not None
+    if bounded:
+        if x0 is None:
+            raise ValueError("control bounds need x0 (the constrained problem has no closed form)")
+        return _solve_bounded(
+            A, B, Q, R, r, c, Q_T, r_T, x0, horizon, backward, S, s, q, q_T,
+            u_lower, u_upper, u_init, max_iter, tol,
+        )  # fmt: skip
+    if S is None and s is None:
+        sol = _solve_affine(
+            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward=backward, q=q, q_T=q_T,
+        )  # fmt: skip
+    else:  # eliminate the cross terms: u = ũ - L x - l with L = R⁻¹ S, l = R⁻¹ s
+        _check_tensor("R", R, A)
+        Rs = _sym(R)
+        L = torch.linalg.solve(Rs, S) if S is not None else None  # (..., T|, m, n)
+        l_ = torch.linalg.solve(Rs, s.unsqueeze(-1)).squeeze(-1) if s is not None else None
+        A2, c2, Q2 = A, c, Q
+        q2 = q
+        if r is not None:  # the tracking term becomes linear: Q stays for the quadratic part
+            qr = -_mv(_sym(Q), r)
+            q2 = qr if q2 is None else q2 + qr
+        if L is not None:
+            A2 = A - B @ L
+            Q2 = Q - _sym(S.transpose(-1, -2) @ L)  # type: ignore[union-attr]
+        if l_ is not None:
+            shift = -_mv(B, l_)
+            c2 = shift if c is None else c + shift
+            if S is not None:
+                lin = -_mv(S.transpose(-1, -2), l_)
+                q2 = lin if q2 is None else q2 + lin
+        sol = _solve_affine(
+            A2, B, Q2, R, c=c2, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward=backward, q=q2, q_T=q_T,
+        )  # fmt: skip
+        T = sol.k.shape[-2]
+        K, k = sol.K, sol.k
+        if L is not None:
+            K = K - (L if L.ndim > 2 else L.expand(T, m, n))
+        if l_ is not None:
+            k = k - (l_ if l_.ndim > 1 else l_.expand(T, m))
+        u = sol.u
+        if u is not None and sol.x is not None:
+            if L is not None:
+                u = u - _mv(L, sol.x[..., :-1, :])
+            if l_ is not None:
+                u = u - l_
+        sol = LQRSolution(K, k, sol.P, sol.p, sol.x, u)
+    if sol.x is None or sol.u is None:
+        return sol
+    cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
+    return sol._replace(cost=cost.expand(sol.x.shape[:-2]))
+
+
+def _time_major(
+    t: torch.Tensor, batch: tuple[int, ...], T: int, event: tuple[int, ...]
+) -> torch.Tensor:
+    """An argument as a contiguous time-major ``(T, b, *event)`` tensor (``b`` the batch size)."""
+    if t.ndim == len(event):  # time-invariant
+        t = t.expand(T, *event)
+    t = t.expand(*batch, T, *event).reshape(math.prod(batch), T, *event)
+    return t.transpose(0, 1).contiguous()
+
+
+class BoxDDPBackward(NamedTuple):
+    """Result of :func:`box_ddp_backward`.
+
+    Attributes:
+        K: Feedback gains ``(T, b, m, n)`` (zero rows on the clamped coordinates).
+        k: Feedforward changes ``(T, b, m)`` of the nominal controls (the box-QP solutions).
+        free: Free coordinates of every step's box QP ``(T, b, m)`` (bool).
+        expected: Predicted change of the objective for the full step ``(b,)``.
+    """
+
+    K: torch.Tensor
+    k: torch.Tensor
+    free: torch.Tensor
+    expected: torch.Tensor
+
+
+def box_ddp_backward(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    c: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    S: torch.Tensor,
+    q: torch.Tensor,
+    s: torch.Tensor,
+    Q_T: torch.Tensor,
+    q_T: torch.Tensor,
+    x_nom: torch.Tensor,
+    u_nom: torch.Tensor,
+    lower: torch.Tensor | None,
+    upper: torch.Tensor | None,
+) -> BoxDDPBackward:
+    """One backward pass of control-limited DDP on an affine-quadratic model (no autograd).
+
+    All arguments are time-major and materialised: ``A (T, b, n, n)``, ``B (T, b, n, m)``,
+    ``c (T, b, n)``, ``Q (T, b, n, n)``, ``R (T, b, m, m)``, ``S (T, b, m, n)``, ``q (T, b, n)``,
+    ``s (T, b, m)``, ``Q_T (b, n, n)``, ``q_T (b, n)``, the nominal trajectory
+    ``x_nom (T+1, b, n)``, ``u_nom (T, b, m)`` and the bounds ``(T, b, m)`` (or ``None``). With
+    the cost-to-go ``V_{t+1}(x) = ½ xᵀ P x + pᵀ x`` the Q-function has ``H = R + Bᵀ P B``,
+    ``G = S + Bᵀ P A`` and, at the nominal point, the gradient
+    ``g = H ū + G x̄ + Bᵀ (P c + p) + s``; the step ``k = argmin ½ kᵀ H k + gᵀ k`` subject to
+    the bounds on ``ū + k`` is a box QP (:func:`box_qp`), and ``K = -H_ff⁻¹ G_f`` on its free
+    coordinates. Without bounds ``k = -H⁻¹ g``, ``K = -H⁻¹ G`` (the Riccati step).
+
+    Returns:
+        A :class:`BoxDDPBackward`.
+
+    Raises:
+        ValueError: If some ``H`` is not positive definite.
+    """
+    tol = torch.finfo(A.dtype).eps ** 0.5
+    T = A.shape[0]
+    P, p = _sym(Q_T), q_T
+    Ks, ks, frees = [], [], []
+    expected = q_T.new_zeros(q_T.shape[0])
+    for t in reversed(range(T)):
+        At, Bt = A[t], B[t]
+        PB = P @ Bt  # (b, n, m)
+        H = _sym(R[t] + Bt.mT @ PB)
+        G = S[t] + PB.mT @ At
+        h = _mv(P, c[t]) + p  # (b, n)
+        g = _mv(H, u_nom[t]) + _mv(G, x_nom[t]) + _mv(Bt.mT, h) + s[t]
+        if lower is None or upper is None:
+            chol, info = torch.linalg.cholesky_ex(H)
+            if bool((info > 0).any()):
+                raise ValueError("R + Bᵀ P B is not positive definite in the DDP backward pass")
+            rhs = torch.cat([G, g.unsqueeze(-1)], dim=-1)
+            sol = -torch.cholesky_solve(rhs, chol)
+            K, k = sol[..., :-1], sol[..., -1]
+            free = torch.ones_like(k, dtype=torch.bool)
+        else:
+            k, at_lo, at_hi, _, _ = _box_qp(
+                H, g, lower[t] - u_nom[t], upper[t] - u_nom[t], torch.zeros_like(g), 50, tol
+            )
+            free = ~(at_lo | at_hi)
+            K = -torch.linalg.solve(_masked_hessian(H, free), G * free.unsqueeze(-1))
+        # V_t(x) = Q(x, u(x)) with u(x) = K x + k', k' = ū + k - K x̄ (absolute coordinates)
+        kk = u_nom[t] + k - _mv(K, x_nom[t])
+        KtH = K.mT @ H
+        P = _sym(Q[t] + At.mT @ P @ At + KtH @ K + K.mT @ G + G.mT @ K)
+        p = q[t] + _mv(At.mT, h) + _mv(KtH, kk) + _mv(G.mT, kk) + _mv(K.mT, _mv(Bt.mT, h) + s[t])
+        expected = expected + (g * k).sum(-1) + 0.5 * (k * _mv(H, k)).sum(-1)
+        Ks.append(K)
+        ks.append(k)
+        frees.append(free)
+    return BoxDDPBackward(
+        torch.stack(Ks[::-1]), torch.stack(ks[::-1]), torch.stack(frees[::-1]), expected
+    )
+
+
+def _masked_lqr(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    c: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    x0: torch.Tensor,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+    active: torch.Tensor,
+    fixed: torch.Tensor,
+    backward: Backward,
+) -> LQRSolution:
+    """The LQR with the controls ``active`` ``(B..., T, m)`` held at ``fixed`` (zeros elsewhere).
+
+    ``u = F v + w`` with ``F`` the free mask and ``w = fixed`` on the active coordinates: the
+    fixed controls enter as offsets (``c + B w``, ``s + R w``, ``q + Sᵀ w``), ``B``, ``S`` lose the
+    active columns / rows and ``R`` becomes the identity there, so ``v`` is zero on them. Returns
+    the solution in ``u`` (gains with zero rows on the active coordinates).
+    """
+    T, m = active.shape[-2], active.shape[-1]
+    freef = (~active).to(A.dtype)
+    w = fixed * (1.0 - freef)
+    eye = torch.eye(m, dtype=A.dtype, device=A.device)
+    Rs = _sym(R)
+    R_b = Rs * (freef.unsqueeze(-1) * freef.unsqueeze(-2)) + eye * (1.0 - freef).unsqueeze(-1)
+    B_b = B * freef.unsqueeze(-2)
+    off_c = _mv(B, w)  # (B..., T, n)
+    c_b = off_c if c is None else c + off_c
+    s_b = (_mv(Rs, w) if s is None else s + _mv(Rs, w)) * freef
+    q_b, S_b = q, None
+    if S is not None:
+        S_b = S * freef.unsqueeze(-1)
+        lin = _mv(S.transpose(-1, -2), w)
+        q_b = lin if q_b is None else q_b + lin
+    sol = solve_lqr(
+        A, B_b, Q, R_b, r=r, c=c_b, Q_T=Q_T, r_T=r_T, x0=x0, horizon=T, backward=backward,
+        S=S_b, s=s_b, q=q_b, q_T=q_T,
+    )  # fmt: skip
+    assert sol.x is not None and sol.u is not None
+    return LQRSolution(
+        sol.K * freef.unsqueeze(-1), sol.k * freef + w, sol.P, sol.p, sol.x, sol.u * freef + w
+    )
+
+
+def _solve_bounded(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    c: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    x0: torch.Tensor,
+    horizon: int | None,
+    backward: Backward,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+    u_lower: torch.Tensor | None,
+    u_upper: torch.Tensor | None,
+    u_init: torch.Tensor | None,
+    max_iter: int,
+    tol: float | None,
+) -> LQRSolution:
+    """:func:`solve_lqr` with box bounds: projected Newton over the control trajectory.
+
+    The objective is a convex quadratic of the controls ``u`` (``B..., T, m``). Every iteration
+    (Bertsekas' projected Newton) computes the gradient by back-propagating through the
+    rollout, fixes the ε-active controls (within ``ε = min(ε0, ‖u - P(u - ∇)‖)`` of a bound,
+    the gradient pointing out), takes the exact Newton step on the others — the equality-
+    constrained LQR, one Riccati solve — and backtracks along the projection arc (Armijo). It
+    stops when the projected gradient ``u - P(u - ∇)`` is below ``tol (1 + max |∇|)``; the
+    solution is then the LQR with the final active set held at the bounds (differentiable).
+    """
+    with torch.no_grad():  # validation and the unconstrained solution (the default start)
+        probe = solve_lqr(
+            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward="autograd", S=S, s=s, q=q, q_T=q_T,
+        )  # fmt: skip
+    assert probe.x is not None and probe.u is not None
+    T, m = probe.u.shape[-2], probe.u.shape[-1]
+    batch = tuple(probe.u.shape[:-2])
+    dt, dev = A.dtype, A.device
+    inf = torch.tensor(float("inf"), dtype=dt, device=dev)
+    lo_arg = -inf.expand(m) if u_lower is None else u_lower
+    hi_arg = inf.expand(m) if u_upper is None else u_upper
+    lo = lo_arg.detach().expand(*batch, T, m)
+    hi = hi_arg.detach().expand(*batch, T, m)
+    if bool((lo > hi).any()):
+        raise ValueError("u_lower must not exceed u_upper")
+    if tol is None:
+        tol = torch.finfo(dt).eps ** 0.5
+
+    def det(t: torch.Tensor | None) -> torch.Tensor | None:
+        return None if t is None else t.detach()
+
+    dA, dB, dQ, dR, dx0 = A.detach(), B.detach(), Q.detach(), R.detach(), x0.detach()
+    dr, dc, dQT, drT, dS, ds, dq, dqT = (det(t) for t in (r, c, Q_T, r_T, S, s, q, q_T))
+    Qs, Rs, QTs = _sym(dQ), _sym(dR), None if dQT is None else _sym(dQT)
+
+    def rollout(u: torch.Tensor) -> torch.Tensor:
+        x = dx0.expand(*batch, dx0.shape[-1])
+        xs = [x]
+        for t in range(T):
+            At = dA[..., t, :, :] if dA.ndim > 2 else dA
+            Bt = dB[..., t, :, :] if dB.ndim > 2 else dB
+            x = _mv(At, x) + _mv(Bt, u[..., t, :])
+            if dc is not None:
+                x = x + (dc[..., t, :] if dc.ndim > 1 else dc)
+            xs.append(x)
+        return torch.stack(xs, dim=-2)
+
+    def objective(u: torch.Tensor) -> torch.Tensor:
+        return _stage_cost(rollout(u), u, Qs, Rs, dr, dS, ds, dq, QTs, drT, dqT)
+
+    def value_and_grad(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            ug = u.detach().requires_grad_(True)
+            val = objective(ug)
+            (grad,) = torch.autograd.grad(val.sum(), ug)
+        return val.detach(), grad
+
+    with torch.no_grad():
+        start = probe.u if u_init is None else u_init.detach().expand(*batch, T, m)
+        u = torch.maximum(torch.minimum(start, hi), lo)
+        floor = tol * (1.0 + torch.where(torch.isfinite(lo), lo.abs(), 0.0).maximum(
+            torch.where(torch.isfinite(hi), hi.abs(), 0.0)))  # fmt: skip
+        width = (hi - lo).clamp(max=1.0)
+        converged = torch.zeros(batch, dtype=torch.bool, device=dev)
+        red = (-2, -1)
+        for _ in range(max_iter):
+            value, grad = value_and_grad(u)
+            pg = u - torch.maximum(torch.minimum(u - grad, hi), lo)
+            pg_norm = pg.abs().amax(red, keepdim=True)
+            converged = pg_norm.squeeze(-1).squeeze(-1) <= tol * (1.0 + grad.abs().amax(red))
+            if bool(converged.all()):
+                break
+            eps = torch.maximum(floor, torch.minimum(pg_norm, 1e-2 * width))
+            at_lo, at_hi = _clamped_set(u, grad, lo, hi, eps)
+            # the ε-active controls go onto their bounds, the others take the Newton step
+            target = torch.where(at_lo, lo, torch.where(at_hi, hi, u))
+            fixed = at_lo | at_hi
+            for _ in range(2):  # fix the controls the Newton step drives past a bound, once
+                newton = _masked_lqr(
+                    dA, dB, dQ, dR, dr, dc, dQT, drT, dx0, dS, ds, dq, dqT, fixed, target,
+                    "autograd",
+                ).u  # fmt: skip
+                assert newton is not None
+                past = ~fixed & ((newton < lo) | (newton > hi))
+                if not bool(past.any()):
+                    break
+                fixed = fixed | past
+                target = torch.where(past, newton.clamp(min=lo, max=hi), target)
+            assert newton is not None
+            d = newton - u
+            alpha = torch.ones(batch, dtype=dt, device=dev)
+            done = converged.clone()
+            new_u = u
+            for _ in range(20):  # Armijo along the projection arc
+                a = alpha[(...,) + (None,) * 2]
+                cand = torch.maximum(torch.minimum(u + a * d, hi), lo)
+                ok = objective(cand) <= value + 1e-4 * (grad * (cand - u)).sum(red)
+                new_u = torch.where((ok & ~done)[(...,) + (None,) * 2], cand, new_u)
+                done = done | ok
+                if bool(done.all()):
+                    break
+                alpha = torch.where(done, alpha, 0.5 * alpha)
+            u = new_u
+        value, grad = value_and_grad(u)
+        pg_norm = (u - torch.maximum(torch.minimum(u - grad, hi), lo)).abs().amax(red, keepdim=True)
+        eps = torch.maximum(floor, torch.minimum(pg_norm, 1e-2 * width))
+        at_lo, at_hi = _clamped_set(u, grad, lo, hi, eps)
+    if not bool(converged.all()):
+        warnings.warn(
+            f"the bounded LQR did not converge in {max_iter} iterations "
+            f"({int((~converged).sum())} of {max(1, math.prod(batch))} problems)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    # the equality-constrained LQR with the active set held at the bounds (differentiable)
+    bound = torch.where(at_hi, hi_arg.expand(*batch, T, m), lo_arg.expand(*batch, T, m))
+    bound = torch.where(at_lo | at_hi, bound, torch.zeros_like(u))
+    sol = _masked_lqr(A, B, Q, R, r, c, Q_T, r_T, x0, S, s, q, q_T, at_lo | at_hi, bound, backward)
+    assert sol.x is not None and sol.u is not None
+    cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
+    return sol._replace(cost=cost)
 
 
 class FiniteHorizonLQR(nn.Module):
@@ -832,6 +1527,13 @@ class FiniteHorizonLQR(nn.Module):
         Q_T: torch.Tensor | None = None,
         r_T: torch.Tensor | None = None,
         x0: torch.Tensor | None = None,
+        S: torch.Tensor | None = None,
+        s: torch.Tensor | None = None,
+        q: torch.Tensor | None = None,
+        q_T: torch.Tensor | None = None,
+        u_lower: torch.Tensor | None = None,
+        u_upper: torch.Tensor | None = None,
+        u_init: torch.Tensor | None = None,
     ) -> LQRSolution:
         """Solve the LQR problem; see :func:`solve_lqr` for the conventions.
 
@@ -845,6 +1547,13 @@ class FiniteHorizonLQR(nn.Module):
             Q_T: Terminal state cost weight ``(..., n, n)``; zeros when ``None``.
             r_T: Terminal reference state ``(..., n)``; zeros when ``None``.
             x0: Initial states ``(..., n)``; when given, the optimal trajectory is rolled out.
+            S: Cross weights ``(..., T, m, n)`` or ``(m, n)``.
+            s: Linear control costs ``(..., T, m)`` or ``(m,)``.
+            q: Linear state costs ``(..., T, n)`` or ``(n,)``.
+            q_T: Terminal linear state cost ``(..., n)``.
+            u_lower: Lower control bounds ``(..., T, m)`` or ``(m,)``.
+            u_upper: Upper control bounds ``(..., T, m)`` or ``(m,)``.
+            u_init: Warm start of the bounded iteration ``(..., T, m)``.
 
         Returns:
             The :class:`LQRSolution` (gains ``(B..., T, m, n)``, feedforward ``(B..., T, m)``,
@@ -866,4 +1575,11 @@ class FiniteHorizonLQR(nn.Module):
             x0=x0,
             horizon=self.horizon,
             backward=self.backward,
+            S=S,
+            s=s,
+            q=q,
+            q_T=q_T,
+            u_lower=u_lower,
+            u_upper=u_upper,
+            u_init=u_init,
         )

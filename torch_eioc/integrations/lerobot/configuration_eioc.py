@@ -22,7 +22,7 @@ from torch_eioc.learn import _CONFIG_SPECS, EIOCConfig
 
 __all__ = ["LeRobotEIOCConfig"]
 
-_CONTROLLERS = ("belief", "mixture", "fixed")
+_CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
 _TRANSITIONS = ("uniform", "identity", "sticky")
 _DYNAMICS = ("integrator", "position")
 _FEATURE_MAPS = ("state", "arm_task")
@@ -109,8 +109,12 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             ``"integrator"``, ``(u - x) / dt`` for ``"position"``).
         noise_scale: ``σ²`` of the passive noise ``Σ0 = σ² B R⁻¹ Bᵀ + noise_floor · I``.
         noise_floor: Ridge of ``Σ0``.
-        controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11) or
-            ``"fixed"`` (eq. 6 for ``mode``).
+        controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11),
+            ``"fixed"`` (eq. 6 for ``mode``) or ``"lqr"`` (the receding-horizon LQR layer on the
+            believed mode's phase-conditioned quadratics over the remaining ``horizon``; needs
+            ``phase_feature``).
+        control_bound: Bound ``b`` of the ``"lqr"`` controller's controls, ``|u_i| <= b``
+            (``None``: unbounded).
         mode: Mode of the ``"fixed"`` controller.
         belief_weighted: Belief-weighted objective in the ``"belief"`` controller.
         belief_transition: Mode transition of the filter (eq. 13): ``"uniform"``,
@@ -191,6 +195,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
 
     # Controller and mode filter.
     controller: str = "belief"
+    control_bound: float | None = None
     mode: int | None = None
     belief_weighted: bool = False
     belief_transition: str = "sticky"
@@ -263,6 +268,8 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             for i, episode in enumerate(self.fit_episodes):
                 Spec("int", low=0).check(f"fit_episodes[{i}]", episode)
         self.eioc_config()  # cross-field checks of the Algorithm 2 fields
+        if self.controller == "lqr" and not self.phase_feature:
+            raise ValueError("controller='lqr' needs phase_feature=True (phase-conditioned costs)")
         if self.controller == "fixed" and self.mode is None:
             raise ValueError(
                 f"mode must be a non-negative int for controller='fixed', got {self.mode}"
@@ -492,6 +499,7 @@ _SPECS: dict[str, Spec] = {
     "noise_scale": Spec("float", low=0, low_open=True),
     "noise_floor": Spec("float", low=0, low_open=True),
     "controller": Spec("choice", choices=_CONTROLLERS),
+    "control_bound": Spec("float", low=0, low_open=True, optional=True),
     "mode": Spec("int", low=0, optional=True),
     "belief_weighted": Spec("bool"),
     "belief_transition": Spec("choice", choices=_TRANSITIONS),

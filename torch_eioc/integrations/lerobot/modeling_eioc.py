@@ -283,6 +283,12 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             prior=prior,
             learnable=False,
         )
+        dynamics = self._dynamics(ref.dtype, ref.device)
+        bound = None
+        if cfg.control_bound is not None:  # on the controls of the dynamics (task space)
+            bound = torch.full(
+                (dynamics.control_dim,), cfg.control_bound, dtype=ref.dtype, device=ref.device
+            )
         feature_map: nn.Module | None = None
         action_map: nn.Module | None = None
         if cfg.arm_task:
@@ -298,11 +304,14 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             )
         self.model = EIOCPolicy(
             ensemble,
-            self._dynamics(ref.dtype, ref.device),
+            dynamics,
             belief_filter=belief,
             controller=cfg.controller,
             mode=cfg.mode,
             belief_weighted=cfg.belief_weighted,
+            lqr_horizon=cfg.horizon if cfg.controller == "lqr" else None,
+            u_lower=None if bound is None else -bound,
+            u_upper=bound,
             feature_map=feature_map,
             action_map=action_map,
         )

@@ -151,7 +151,7 @@ def test_env_replays_a_recording_exactly(recording) -> None:
         obs, info = env.reset(seed=i, options=options)
         np.testing.assert_array_equal(obs["environment_state"], recording.env_state[i, 0].numpy())
         for t in range(recording.actions.shape[1]):
-            obs, reward, terminated, truncated, info = env.step(recording.actions[i, t].numpy())
+            obs, reward, terminated, _, info = env.step(recording.actions[i, t].numpy())
             np.testing.assert_allclose(obs["agent_pos"], recording.joints[i, t + 1].numpy())
             np.testing.assert_allclose(
                 obs["environment_state"], recording.env_state[i, t + 1].numpy()

@@ -1,4 +1,4 @@
-"""Task-parameterised frame features (eq. 15): features, dynamics, TP inference, block-diagonal fits."""
+"""Task-parameterised frame features (eq. 15): features, dynamics, TP inference, block fits."""
 
 from __future__ import annotations
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
@@ -41,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from torch_eioc._validation import check_tensor
+from torch_eioc._validation import check_bool, check_choice, check_float, check_int, check_tensor
 from torch_eioc.data.demonstrations import Demonstrations, align_to_phase
 
 if TYPE_CHECKING:
@@ -182,6 +183,11 @@ def _check_finite_episode(key: str, episode: int, values: npt.NDArray[Any]) -> N
         )
 
 
+def _check_dtype(dtype: object) -> None:
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"dtype must be a floating torch.dtype or None, got {dtype!r}")
+
+
 def _to_torch(values: npt.NDArray[Any], dtype: torch.dtype | None) -> torch.Tensor:
     tensor = torch.from_numpy(np.ascontiguousarray(values))
     if dtype is not None:
@@ -249,8 +255,18 @@ def load_demonstrations(
             action (the message names the episode and frame), ragged episodes with
             ``phase_align=False``, or ``horizon < 1``.
     """
-    if horizon is not None and horizon < 1:
-        raise ValueError(f"horizon must be a positive int or None, got {horizon}")
+    if horizon is not None:
+        check_int("horizon", horizon, 1)
+    check_bool("phase_align", phase_align)
+    _check_dtype(dtype)
+    for name, key in (("state_key", state_key), ("action_key", action_key)):
+        if key is not None and not isinstance(key, str):
+            raise TypeError(f"{name} must be a str, got {type(key).__name__}")
+    if episodes is not None:
+        if isinstance(episodes, str | torch.Tensor) or not isinstance(episodes, Sequence):
+            raise TypeError(f"episodes must be a sequence of ints, got {type(episodes).__name__}")
+        for i, episode in enumerate(episodes):
+            check_int(f"episodes[{i}]", episode, 0)
     if isinstance(extra_keys, str):
         raise TypeError(f"extra_keys must be a sequence of keys, got the string {extra_keys!r}")
     if isinstance(frame_keys, str):
@@ -421,6 +437,7 @@ def save_demonstrations(
     dtype: torch.dtype | None = None,
     frame_features: Mapping[str, torch.Tensor] | None = None,
     frame_names: Mapping[str, Sequence[str]] | None = None,
+    overwrite: bool = False,
 ) -> LeRobotDataset:
     """Write demonstrations as a local, state-only LeRobot v3.0 dataset (no videos).
 
@@ -431,11 +448,16 @@ def save_demonstrations(
     demonstrations are written as aligned (``T + 1`` frames each); their original lengths are
     not stored.
 
+    LeRobot's ACT and Diffusion policies refuse a dataset whose only observation is
+    ``observation.state``; pass ``frame_features={"observation.environment_state": ...}``
+    (for the point mass, :func:`torch_eioc.sim.point_mass.point_mass_environment_state` of
+    ``demos.states``, what its environment emits) to store both keys.
+
     Args:
         demos: ``N`` demonstrations with states ``(N, T+1, D)`` and optional actions
             ``(N, T, Du)``.
         repo_id: Dataset identifier stored in the metadata (e.g. ``"local/point_mass"``).
-        root: New local folder of the dataset; must not exist yet.
+        root: Local folder of the dataset; must not exist yet unless ``overwrite``.
         fps: Frames per second (LeRobot stores an integer); default ``demos.fps``.
         robot_type: Robot type stored in the metadata.
         task: Task description of every episode, or one per episode (``N`` strings).
@@ -449,13 +471,16 @@ def save_demonstrations(
             (e.g. ``{"observation.environment_state": ...}``), stored in their own dtype;
             read back with ``load_demonstrations(..., frame_keys=...)``.
         frame_names: Optional names of the ``d`` entries of a frame feature, by feature name.
+        overwrite: Replace an existing dataset at ``root`` (a folder holding
+            ``meta/info.json``, or an empty folder); other existing folders are never deleted.
 
     Returns:
         The written dataset, opened read-only from ``root``.
 
     Raises:
         TypeError: If ``demos`` is not a :class:`Demonstrations`.
-        FileExistsError: If ``root`` already exists.
+        FileExistsError: If ``root`` already exists and ``overwrite`` is ``False``, or it is
+            a non-empty folder that is not a LeRobot dataset (never deleted).
         ValueError: If no integer ``fps`` is known, ``task`` has the wrong length,
             ``last_action`` is unknown, a frame feature does not have shape ``(N, T+1, d)``
             (or its names are not ``d``), or a feature name is reserved by LeRobot, contains
@@ -463,11 +488,28 @@ def save_demonstrations(
     """
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be Demonstrations, got {type(demos).__name__}")
-    if last_action not in _LAST_ACTIONS:
-        raise ValueError(f"last_action must be one of {list(_LAST_ACTIONS)}, got {last_action!r}")
+    check_choice("last_action", last_action, _LAST_ACTIONS)
+    check_bool("extras_as_features", extras_as_features)
+    _check_dtype(dtype)
+    if not isinstance(repo_id, str):
+        raise TypeError(f"repo_id must be a str, got {type(repo_id).__name__}")
+    if not isinstance(root, str | os.PathLike):
+        raise TypeError(f"root must be a path (str or os.PathLike), got {type(root).__name__}")
+    if fps is not None:
+        check_float("fps", fps, low=0, low_open=True)
     path = Path(root)
-    if path.exists():
-        raise FileExistsError(f"root={str(path)!r} already exists; choose a new folder")
+    if path.exists() and not overwrite:
+        raise FileExistsError(
+            f"root={str(path)!r} already exists; pass overwrite=True to replace the dataset "
+            "there, or choose a new folder"
+        )
+    if path.exists() and not (
+        (path / "meta" / "info.json").is_file() or (path.is_dir() and not any(path.iterdir()))
+    ):
+        raise FileExistsError(
+            f"root={str(path)!r} exists and is not a LeRobot dataset (no meta/info.json) nor an "
+            "empty folder; overwrite=True only replaces datasets, so choose a new folder"
+        )
     rate = demos.fps if fps is None else fps
     if rate is None:
         raise ValueError("fps must be given when demos.fps is None (LeRobot stores the fps)")
@@ -545,6 +587,8 @@ def save_demonstrations(
 
     from lerobot.datasets import LeRobotDataset
 
+    if path.exists():  # overwrite=True, checked above to be a dataset or an empty folder
+        shutil.rmtree(path)
     with _quiet_datasets():
         dataset = LeRobotDataset.create(
             repo_id,

@@ -15,15 +15,25 @@ from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from torch_eioc.learn import EIOCConfig
+from torch_eioc._validation import Spec, validate_fields
+from torch_eioc.learn import _CONFIG_SPECS, EIOCConfig
 
 __all__ = ["LeRobotEIOCConfig"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed")
 _TRANSITIONS = ("uniform", "identity", "sticky")
-_DYNAMICS = ("integrator",)
+_DYNAMICS = ("integrator", "position")
+_FEATURE_MAPS = ("state", "arm_task")
+_PHASES = ("clock", "progress")
+_NORMALISATIONS = (
+    NormalizationMode.IDENTITY,
+    NormalizationMode.MEAN_STD,
+    NormalizationMode.MIN_MAX,
+    NormalizationMode.QUANTILES,
+    NormalizationMode.QUANTILE10,
+)
 
 
 def _identity_mapping() -> dict[str, Any]:
@@ -41,14 +51,29 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     """Configuration of :class:`~torch_eioc.integrations.lerobot.LeRobotEIOCPolicy`.
 
     The policy reads ``observation.state`` (``D``) and writes ``action`` (``Du``); other inputs
-    (cameras, environment state) are ignored. States and actions must stay in physical units
-    (``IDENTITY`` normalisation), because the cost-to-go ensemble, the passive dynamics and
-    the controller all live in the state space the demonstrations were recorded in.
+    (cameras, environment state) are ignored.
+
+    Normalisation. LeRobot's pre- and post-processors (:mod:`.processor_eioc`) normalise
+    ``observation.state`` and ``action`` with the dataset statistics according to
+    ``normalization_mapping`` (``IDENTITY`` by default: physical units). With any other mode
+    (``MEAN_STD``, ``MIN_MAX``, ``QUANTILES``, ``QUANTILE10``), the ensemble is fitted on, and
+    acts in, the normalised states ``x_n = (x - b_x) / a_x``; the policy keeps the per-dimension
+    affine maps of states and actions (``a``, ``b``, measured on the processors themselves) in
+    its state dict, and expresses the dynamics in those coordinates
+    (``B = dt · diag(1 / a_x)``), so the model is the same and only the units of the cost-to-go
+    change (``reg`` and the noise floor then act on normalised units).
+
+    Dynamics. ``"integrator"``: the action is a velocity, ``x' = x + dt·u``. ``"position"``:
+    the action is the next target position, ``x' = u`` (position-controlled robots); it is
+    modelled as the integrator of the velocity ``w = (u - x) / dt`` (so ``control_cost`` has the
+    same meaning in both) and the policy emits ``u = x + dt·w``. The initial fit compares the
+    recorded actions with both models and warns when the configured one does not explain them.
 
     Attributes:
         n_obs_steps: Observation steps per call; must be 1 (the mode filter keeps the history).
         normalization_mapping: LeRobot normalisation per feature type; ``STATE`` and
-            ``ACTION`` must be ``IDENTITY``.
+            ``ACTION`` may be ``IDENTITY``, ``MEAN_STD``, ``MIN_MAX``, ``QUANTILES`` or
+            ``QUANTILE10``.
         n_modes: Number of modes of Algorithm 2 (``None``: every trajectory-tree leaf).
         trajectory_trees: Trajectory-level trees ``M_ζ``.
         trajectory_candidates: Candidate tests per trajectory-level node.
@@ -67,18 +92,21 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         phase_noise: Passive noise variance of the phase.
         scale_floor: Floor of the covariance Cholesky diagonals.
         fit_seed: Seed of every random choice of the initial fit.
-        fit_dtype: ``"float32"`` or ``"float64"``: dtype of the fit and of the policy.
+        fit_dtype: ``"float32"`` (LeRobot's), ``"float64"`` or ``None`` (the dataset's stored
+            floating dtype): dtype of the fit and of the policy.
         fit_episodes: Episodes of the training dataset used by the initial fit (all if
             ``None``).
         horizon: Number of transitions ``T`` the demonstrations are phase-aligned to (and the
             phase denominator); ``None`` before the fit, which sets it to the longest episode's.
-        dynamics: Passive dynamics; ``"integrator"`` is ``x' = x + dt·u`` (``Du == D``).
+        dynamics: Passive dynamics: ``"integrator"`` (``x' = x + dt·u``) or ``"position"``
+            (``x' = u``); both need ``Du == D``.
         dt: Control period of the dynamics; ``None`` before the fit, which sets it to
             ``1 / fps`` of the dataset.
         dataset_fps: Frame rate of the training dataset, set by the fit; the fine-tuning loss
             recovers frame indices (hence phases) as ``round(timestamp · dataset_fps)``
             (``1 / dt`` if unset).
-        control_cost: ``R = control_cost · I``.
+        control_cost: ``R = control_cost · I`` on the velocity (the action of
+            ``"integrator"``, ``(u - x) / dt`` for ``"position"``).
         noise_scale: ``σ²`` of the passive noise ``Σ0 = σ² B R⁻¹ Bᵀ + noise_floor · I``.
         noise_floor: Ridge of ``Σ0``.
         controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11) or
@@ -88,6 +116,14 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         belief_transition: Mode transition of the filter (eq. 13): ``"uniform"``,
             ``"identity"`` or ``"sticky"``.
         stickiness: Diagonal of the ``"sticky"`` transition.
+        chunk_size: Actions returned by :meth:`LeRobotEIOCPolicy.predict_action_chunk` (a
+            look-ahead in the model that leaves the policy's episode state unchanged).
+        mode_names: Optional names of the modes, in the fitted mode order (set them after
+            looking at :attr:`mode_representatives`, e.g. ``--policy.mode_names='[left,right]'``
+            at evaluation); stored in ``config.json``.
+        mode_representatives: Set by the fit: for every mode, the dataset episode index of its
+            most typical demonstration (the member closest to the mode's mean trajectory).
+        mode_sizes: Set by the fit: the number of fitted episodes of every mode.
         nll_weight: Weight of the exact negative transition log-likelihood (eq. 7) in the
             training loss; uses ``(x_t, x_{t+1})`` pairs (``observation_delta_indices = [0, 1]``).
         action_weight: Weight of the mean squared error between the policy's action at
@@ -95,6 +131,29 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         optimizer_lr: Adam learning rate of ``lerobot-train`` (larger rates, e.g. ``1e-2``,
             over-shoot on the point mass and hurt control).
         optimizer_grad_clip_norm: Gradient clipping norm of ``lerobot-train``.
+        feature_map: ``"state"`` (the ensemble acts on ``observation.state``) or
+            ``"arm_task"`` (an arm dataset: ``observation.state`` = joints, ``action`` = joint
+            targets; the ensemble acts on the tool tip in a task frame by FK, plus the phase,
+            and its task-space control is mapped to joint targets by DLS IK; see
+            :mod:`.arm_eioc`). With ``"arm_task"`` the task-space model is the integrator
+            ``y' = y + dt·u`` (``dynamics`` is not used), ``normalization_mapping`` must be
+            ``IDENTITY`` and ``chunk_size`` 1.
+        arm: ``"iiwa7"`` or ``"panda"`` (``"arm_task"``).
+        tool_offset: Tool-tip position in the flange frame (m).
+        task_origin: Task-frame origin ``[x, y, z]`` in the base frame (``None``: the base).
+        task_rotation: Task axes as the columns of an orthonormal ``3 × 3`` (``None``: identity).
+        task_dims: Task-frame coordinates the ensemble sees (increasing, within ``0, 1, 2``).
+        goal_indices: Entries of ``observation.environment_state`` holding a per-episode goal
+            in the base frame (e.g. ``[3, 4, 5]`` on ``eioc_arm_reach``); the features are then
+            relative to it. ``None``: fixed task frame.
+        phase: Phase feature at run time: ``"clock"`` (``min(t / horizon, 1)``, ``t`` the steps
+            since :meth:`reset`) or ``"progress"`` (nearest point on the mean demonstration of
+            every mode, monotone; follows a delayed or pushed task). The fit uses the aligned
+            phase ``t / T`` of the demonstrations in both cases.
+        ik_iters: DLS IK steps per action.
+        ik_damping: DLS damping (m).
+        ik_posture_gain: Null-space posture gain of the IK.
+        ik_max_step: Largest joint change per action (rad) or ``None``.
     """
 
     n_obs_steps: int = 1
@@ -118,7 +177,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     phase_noise: float = 1e-6
     scale_floor: float = 1e-6
     fit_seed: int = 0
-    fit_dtype: str = "float32"
+    fit_dtype: str | None = "float32"
     fit_episodes: list[int] | None = None
     horizon: int | None = None
 
@@ -136,6 +195,12 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     belief_weighted: bool = False
     belief_transition: str = "sticky"
     stickiness: float = 0.9
+    chunk_size: int = 1
+
+    # Mode bookkeeping (filled by the fit, saved in config.json).
+    mode_names: list[str] | None = None
+    mode_representatives: list[int] | None = None
+    mode_sizes: list[int] | None = None
 
     # Fine-tuning loss and optimiser.
     nll_weight: float = 1.0
@@ -143,50 +208,77 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     optimizer_lr: float = 1e-3
     optimizer_grad_clip_norm: float = 10.0
 
+    # Arm datasets (feature_map="arm_task"; torch_eioc.integrations.lerobot.arm_eioc).
+    feature_map: str = "state"
+    arm: str = "iiwa7"
+    tool_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    task_origin: list[float] | None = None
+    task_rotation: list[list[float]] | None = None
+    task_dims: list[int] = field(default_factory=lambda: [0, 1, 2])
+    goal_indices: list[int] | None = None
+    phase: str = "clock"
+    ik_iters: int = 1
+    ik_damping: float = 0.05
+    ik_posture_gain: float = 0.1
+    ik_max_step: float | None = None
+
     def __post_init__(self) -> None:
-        """Validate every field; the message names the bad one."""
+        """Validate every field against :data:`_SPECS`; the message names the bad one.
+
+        Raises:
+            TypeError: On a field of the wrong type (``--policy.state_trees=2.5`` from Python,
+                ``phase_feature="false"``, ...).
+            ValueError: On a field out of range or an inconsistent combination.
+        """
         super().__post_init__()
+        validate_fields(self, _SPECS, every_field=False)
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps must be 1 for the eioc policy, got {self.n_obs_steps}")
+        if not isinstance(self.normalization_mapping, dict):
+            raise TypeError(
+                "normalization_mapping must be a dict of feature type to NormalizationMode, got "
+                f"{type(self.normalization_mapping).__name__}"
+            )
         for kind in ("STATE", "ACTION"):
             mode = self.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
-            if NormalizationMode(mode) is not NormalizationMode.IDENTITY:
+            try:
+                parsed = NormalizationMode(mode)
+            except ValueError as err:
                 raise ValueError(
-                    f"normalization_mapping[{kind!r}] must be IDENTITY (the cost-to-go and the "
-                    f"dynamics live in physical units), got {mode}"
+                    f"normalization_mapping[{kind!r}] is not a valid NormalizationMode: {mode!r}"
+                ) from err
+            if parsed not in _NORMALISATIONS:
+                raise ValueError(
+                    f"normalization_mapping[{kind!r}] must be one of "
+                    f"{[m.value for m in _NORMALISATIONS]}, got {mode}"
                 )
-        self.eioc_config()  # validates the Algorithm 2 fields
-        if self.dynamics not in _DYNAMICS:
-            raise ValueError(f"dynamics must be one of {list(_DYNAMICS)}, got {self.dynamics!r}")
-        for name in ("dt", "dataset_fps"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"{name} must be positive or None, got {value}")
-        if self.horizon is not None and self.horizon < 1:
-            raise ValueError(f"horizon must be a positive int or None, got {self.horizon}")
-        for name in ("control_cost", "noise_scale", "noise_floor", "optimizer_lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.controller not in _CONTROLLERS:
-            raise ValueError(
-                f"controller must be one of {list(_CONTROLLERS)}, got {self.controller!r}"
-            )
-        if self.controller == "fixed" and (self.mode is None or self.mode < 0):
+        if self.fit_episodes is not None:
+            if isinstance(self.fit_episodes, str) or not isinstance(
+                self.fit_episodes, list | tuple
+            ):
+                raise TypeError(
+                    f"fit_episodes must be a list of episode indices or None, got "
+                    f"{type(self.fit_episodes).__name__}"
+                )
+            for i, episode in enumerate(self.fit_episodes):
+                Spec("int", low=0).check(f"fit_episodes[{i}]", episode)
+        self.eioc_config()  # cross-field checks of the Algorithm 2 fields
+        if self.controller == "fixed" and self.mode is None:
             raise ValueError(
                 f"mode must be a non-negative int for controller='fixed', got {self.mode}"
             )
-        if self.belief_transition not in _TRANSITIONS:
-            raise ValueError(
-                f"belief_transition must be one of {list(_TRANSITIONS)}, "
-                f"got {self.belief_transition!r}"
-            )
-        if not 0.0 <= self.stickiness <= 1.0:
-            raise ValueError(f"stickiness must lie in [0, 1], got {self.stickiness}")
-        if (
-            self.nll_weight < 0
-            or self.action_weight < 0
-            or self.nll_weight + self.action_weight == 0
-        ):
+        for name in ("mode_names", "mode_representatives", "mode_sizes"):
+            values = getattr(self, name)
+            if values is None:
+                continue
+            if isinstance(values, str) or not isinstance(values, list | tuple):
+                raise TypeError(f"{name} must be a list or None, got {type(values).__name__}")
+            row = Spec("str") if name == "mode_names" else Spec("int", low=0)
+            for i, value in enumerate(values):
+                row.check(f"{name}[{i}]", value)
+        if self.mode_names is not None and len(set(self.mode_names)) != len(self.mode_names):
+            raise ValueError(f"mode_names must not repeat a name, got {self.mode_names}")
+        if self.nll_weight + self.action_weight == 0:
             raise ValueError(
                 "nll_weight and action_weight must be non-negative and not both zero, got "
                 f"{self.nll_weight} and {self.action_weight}"
@@ -196,6 +288,79 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 "optimizer_grad_clip_norm must be non-negative, got "
                 f"{self.optimizer_grad_clip_norm}"
             )
+        self._validate_arm_fields()
+
+    def _validate_arm_fields(self) -> None:
+        """Validate the ``feature_map="arm_task"`` fields."""
+        if self.feature_map not in _FEATURE_MAPS:
+            raise ValueError(
+                f"feature_map must be one of {list(_FEATURE_MAPS)}, got {self.feature_map!r}"
+            )
+        if self.phase not in _PHASES:
+            raise ValueError(f"phase must be one of {list(_PHASES)}, got {self.phase!r}")
+        if len(self.tool_offset) != 3:
+            raise ValueError(f"tool_offset must hold 3 floats, got {self.tool_offset}")
+        if self.task_origin is not None and len(self.task_origin) != 3:
+            raise ValueError(f"task_origin must hold 3 floats or be None, got {self.task_origin}")
+        if self.task_rotation is not None and (
+            len(self.task_rotation) != 3 or any(len(row) != 3 for row in self.task_rotation)
+        ):
+            raise ValueError(f"task_rotation must be 3 x 3 or None, got {self.task_rotation}")
+        dims = list(self.task_dims)
+        if not dims or any(d not in (0, 1, 2) for d in dims) or dims != sorted(set(dims)):
+            raise ValueError(
+                f"task_dims must be increasing distinct entries of [0, 1, 2], got {dims}"
+            )
+        if self.goal_indices is not None and (
+            len(self.goal_indices) != 3 or any(i < 0 for i in self.goal_indices)
+        ):
+            raise ValueError(
+                f"goal_indices must be 3 non-negative indices or None, got {self.goal_indices}"
+            )
+        if isinstance(self.ik_iters, bool) or self.ik_iters < 1:
+            raise ValueError(f"ik_iters must be a positive int, got {self.ik_iters}")
+        if not self.ik_damping > 0:
+            raise ValueError(f"ik_damping must be positive, got {self.ik_damping}")
+        if not self.ik_posture_gain >= 0:
+            raise ValueError(f"ik_posture_gain must be non-negative, got {self.ik_posture_gain}")
+        if self.ik_max_step is not None and not self.ik_max_step > 0:
+            raise ValueError(f"ik_max_step must be positive or None, got {self.ik_max_step}")
+        if self.feature_map != "arm_task":
+            return
+        from torch_eioc.sim.arm import ARM_ASSETS
+
+        if self.arm not in ARM_ASSETS:
+            raise ValueError(f"arm must be one of {sorted(ARM_ASSETS)}, got {self.arm!r}")
+        if self.chunk_size != 1:
+            raise ValueError(
+                f"chunk_size must be 1 with feature_map='arm_task', got {self.chunk_size}"
+            )
+        for kind in ("STATE", "ACTION", "ENV"):
+            mode = NormalizationMode(
+                self.normalization_mapping.get(kind, NormalizationMode.IDENTITY)
+            )
+            if mode is not NormalizationMode.IDENTITY:
+                raise ValueError(
+                    f"normalization_mapping[{kind!r}] must be IDENTITY with "
+                    f"feature_map='arm_task' (joints and tool positions in physical units), "
+                    f"got {mode.value}"
+                )
+
+    @property
+    def arm_task(self) -> bool:
+        """Whether the policy acts through the arm maps (``feature_map == "arm_task"``)."""
+        return self.feature_map == "arm_task"
+
+    @property
+    def env_state_dim(self) -> int:
+        """Size of ``observation.environment_state`` in ``input_features`` (``0`` if absent)."""
+        feature = (self.input_features or {}).get(OBS_ENV_STATE)
+        return 0 if feature is None else int(feature.shape[0])
+
+    @property
+    def feature_dim(self) -> int:
+        """Dimension of the ensemble's space (without the phase)."""
+        return len(self.task_dims) if self.arm_task else self.state_dim
 
     def eioc_config(self) -> EIOCConfig:
         """The :class:`~torch_eioc.learn.EIOCConfig` of the initial fit (Algorithm 2).
@@ -256,8 +421,8 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         """Check that the inputs hold ``observation.state`` and the outputs ``action``.
 
         Raises:
-            ValueError: If a feature is missing, not a vector, or (``"integrator"``) the action
-                and state dimensions differ.
+            ValueError: If a feature is missing, not a vector, or the action and state
+                dimensions differ.
         """
         state = (self.input_features or {}).get(OBS_STATE)
         action = (self.output_features or {}).get(ACTION)
@@ -272,9 +437,29 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 f"{OBS_STATE!r} and {ACTION!r} must be vectors, got shapes {tuple(state.shape)} "
                 f"and {tuple(action.shape)}"
             )
-        if self.dynamics == "integrator" and tuple(action.shape) != tuple(state.shape):
+        if self.arm_task and self.goal_indices is not None:
+            env = (self.input_features or {}).get(OBS_ENV_STATE)
+            size = None if env is None else tuple(env.shape)
+            if size is None or len(size) != 1 or max(self.goal_indices) >= size[0]:
+                raise ValueError(
+                    f"goal_indices={self.goal_indices} need the input feature {OBS_ENV_STATE!r} "
+                    f"as a vector holding them, got shape {size}"
+                )
+        if self.arm_task:
+            from torch_eioc.sim.arm import ARM_ASSETS
+
+            n = len(ARM_ASSETS[self.arm].q_home)
+            if tuple(state.shape) != (n,) or tuple(action.shape) != (n,):
+                raise ValueError(
+                    f"feature_map='arm_task' on arm={self.arm!r} needs {OBS_STATE!r} and "
+                    f"{ACTION!r} of shape ({n},) (joints, joint targets), got "
+                    f"{tuple(state.shape)} and {tuple(action.shape)}"
+                )
+            return
+        if tuple(action.shape) != tuple(state.shape):
+            law = "x' = x + dt·u" if self.dynamics == "integrator" else "x' = u"
             raise ValueError(
-                f"dynamics='integrator' (x' = x + dt·u) needs {ACTION!r} of the state's shape "
+                f"dynamics={self.dynamics!r} ({law}) needs {ACTION!r} of the state's shape "
                 f"{tuple(state.shape)}, got {tuple(action.shape)}"
             )
 
@@ -289,3 +474,31 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         """Action dimension ``Du`` (from ``output_features``)."""
         self.validate_features()
         return int(self.output_features[ACTION].shape[0])
+
+
+#: Validation table of :class:`LeRobotEIOCConfig`'s own fields: the Algorithm 2 rows come from
+#: ``EIOCConfig``'s table (shared names), plus the renamed and the policy's fields. LeRobot's
+#: own fields (``device``, ``push_to_hub``, ...) are validated by LeRobot.
+_SPECS: dict[str, Spec] = {
+    **{k: v for k, v in _CONFIG_SPECS.items() if k not in ("seed", "dtype", "device", "progress")},
+    "n_obs_steps": Spec("int", low=1, high=1),
+    "fit_seed": _CONFIG_SPECS["seed"],
+    "fit_dtype": _CONFIG_SPECS["dtype"],
+    "horizon": Spec("int", low=1, optional=True),
+    "dynamics": Spec("choice", choices=_DYNAMICS),
+    "dt": Spec("float", low=0, low_open=True, optional=True),
+    "dataset_fps": Spec("float", low=0, low_open=True, optional=True),
+    "control_cost": Spec("float", low=0, low_open=True),
+    "noise_scale": Spec("float", low=0, low_open=True),
+    "noise_floor": Spec("float", low=0, low_open=True),
+    "controller": Spec("choice", choices=_CONTROLLERS),
+    "mode": Spec("int", low=0, optional=True),
+    "belief_weighted": Spec("bool"),
+    "belief_transition": Spec("choice", choices=_TRANSITIONS),
+    "stickiness": Spec("float", low=0, high=1),
+    "chunk_size": Spec("int", low=1),
+    "nll_weight": Spec("float", low=0),
+    "action_weight": Spec("float", low=0),
+    "optimizer_lr": Spec("float", low=0, low_open=True),
+    "optimizer_grad_clip_norm": Spec("float", low=0),
+}

@@ -39,10 +39,15 @@ from torch_eioc.dynamics import (
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import (
     ArmTaskFeatures,
+    FrameToJointAction,
     PhaseEstimator,
+    TaskFrameFeatures,
     TaskToJointAction,
     append_phase,
+    frame_coordinates,
+    frame_dynamics,
     phase_augmented_dynamics,
+    task_parameterised_ensemble,
 )
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
 from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
@@ -61,6 +66,7 @@ __all__ = [
     "FinetuneReport",
     "FiniteHorizonLQR",
     "FitReport",
+    "FrameToJointAction",
     "LQRSolution",
     "LinearDynamics",
     "ModeBeliefFilter",
@@ -71,11 +77,14 @@ __all__ = [
     "PhaseQuadratic",
     "QuadraticCostToGo",
     "RandomSubspaceForest",
+    "TaskFrameFeatures",
     "TaskToJointAction",
     "__version__",
     "adjusted_rand_index",
     "align_to_phase",
     "append_phase",
+    "frame_coordinates",
+    "frame_dynamics",
     "kmeans",
     "load_demonstrations",
     "log_partition",
@@ -90,6 +99,7 @@ __all__ = [
     "soft_min_control",
     "solve_lqr",
     "spectral_clustering",
+    "task_parameterised_ensemble",
     "transition_log_likelihood",
     "transition_moments",
     "weighted_moments",

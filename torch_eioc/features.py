@@ -954,9 +954,11 @@ def task_parameterised_ensemble(
     with torch.no_grad():
         cov = comps.covariance().to(torch.float64)  # (K, D, D)
         frame_cov = cov[:, :d, :d]
-        off = frame_cov.clone()
-        for j in range(n_frames):
-            off[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] = 0.0
+        # (K, F, 3, F, 3) -> the F diagonal 3 x 3 blocks (K, F, 3, 3)
+        grid = frame_cov.reshape(-1, n_frames, 3, n_frames, 3)
+        diag = torch.diagonal(grid, dim1=1, dim2=3).permute(0, 3, 1, 2)  # (K, F, 3, 3)
+        eye_f = torch.eye(n_frames, dtype=torch.bool, device=cov.device)
+        off = grid.masked_fill(eye_f[None, :, None, :, None], 0.0)
         scale = frame_cov.abs().amax().clamp_min(1e-300)
         leak = torch.cat([off.flatten(1), cov[:, :d, d:].flatten(1)], 1).abs()
         if bool((leak > 1e-9 * scale).any()):
@@ -964,23 +966,19 @@ def task_parameterised_ensemble(
                 "ensemble must have block-diagonal covariances with 3 x 3 frame blocks first "
                 "(fit with EIOCConfig(blocks=(3,) * n_frames + ...))"
             )
-        blocks = torch.stack(
-            [torch.linalg.inv(frame_cov[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3])
-             for j in range(n_frames)], 1
-        )  # (K, F, 3, 3) frame precisions  # fmt: skip
-        total = blocks.sum(1)  # (K, 3, 3)
-        gains = torch.linalg.solve(total.unsqueeze(1), blocks)  # (K, F, 3, 3)
-        w = torch.cat(list(gains.unbind(1)), dim=-1)  # (K, 3, 3F)
+        blocks = torch.cholesky_inverse(torch.linalg.cholesky(diag))  # (K, F, 3, 3) Λ_j
+        total = blocks.sum(1)  # (K, 3, 3) Λ̄
+        gains = torch.linalg.solve(total.unsqueeze(1), blocks)  # (K, F, 3, 3) Λ̄⁻¹ Λ_j
+        w = gains.permute(0, 2, 1, 3).reshape(-1, 3, d)  # (K, 3, 3F)
         wwt = w @ w.transpose(-1, -2)  # (K, 3, 3)
+        pinv = torch.linalg.solve(wwt, w).transpose(-1, -2)  # (K, 3F, 3) W⁺ = Wᵀ (W Wᵀ)⁻¹
         eye = torch.eye(d, dtype=torch.float64, device=cov.device)
-        null = eye - w.transpose(-1, -2) @ torch.linalg.solve(wwt, w)  # (K, 3F, 3F)
+        null = eye - pinv @ w  # (K, 3F, 3F) Π
         eps = null_precision * torch.linalg.det(wwt).pow(-1.0 / (d - 3))  # (K,)
-        # P⁻¹ = W⁺ Λ̄⁻¹ W⁺ᵀ + Π / ε with W⁺ = Wᵀ (W Wᵀ)⁻¹ (P's two parts act on
-        # complementary subspaces)
-        pinv = w.transpose(-1, -2) @ torch.linalg.inv(wwt)  # (K, 3F, 3)
+        # P⁻¹ = W⁺ Λ̄⁻¹ W⁺ᵀ + Π / ε (P's two parts act on complementary subspaces)
         new_cov = cov.clone()
         new_cov[:, :d, :d] = (
-            pinv @ torch.linalg.inv(total) @ pinv.transpose(-1, -2) + null / eps[:, None, None]
+            pinv @ torch.linalg.solve(total, pinv.transpose(-1, -2)) + null / eps[:, None, None]
         )
         result = QuadraticCostToGo.from_moments(
             comps.mean.detach().to(torch.float64),

@@ -139,6 +139,10 @@ class EIOCConfig:
             and precision is block-diagonal over them through the tree fits, EM, the exact
             M-step and fine-tuning (e.g. ``(3,) * F + (1,)`` for the task-parameterised
             features of eq. 15 with a phase). ``None``: full covariances.
+        split_dims: State dimensions (of the phase-augmented state) the state-level trees may
+            test; the local models still fit all dimensions. E.g. ``(D,)``, the phase alone,
+            partitions every mode into phase intervals that pool all its demonstrations (the
+            time-varying parameters of eq. 15). ``None``: every dimension.
         seed: Seed of every random choice.
         device: Device of the fit (``None``: the demonstrations' device).
         dtype: ``"float32"``, ``"float64"`` or ``None`` (the demonstrations' floating dtype:

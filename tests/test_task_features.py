@@ -242,8 +242,11 @@ def test_precision_stays_block_diagonal_through_fit_em_and_finetuning(estimator)
 
 
 def test_learner_options_validate() -> None:
-    with pytest.raises(ValueError, match="blocks"):
+    with pytest.raises(ValueError, match=r"blocks\[1\]"):
         EIOCConfig(blocks=(3, 0))
+    with pytest.raises(TypeError, match="split_dims"):
+        EIOCConfig(split_dims=4)  # type: ignore[arg-type]
+    assert EIOCConfig(blocks=[3, 1]).blocks == (3, 1)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="shrinkage"):
         EIOCConfig(shrinkage=-0.1)
     gen = torch.Generator().manual_seed(0)

@@ -256,8 +256,9 @@ class Spec:
     """Type and range of one configuration field (a row of a config's validation table).
 
     Attributes:
-        kind: ``"int"``, ``"float"``, ``"bool"``, ``"str"`` (any string) or ``"choice"``.
-        low: Lower bound of an ``int`` or ``float`` field.
+        kind: ``"int"``, ``"float"``, ``"bool"``, ``"str"`` (any string), ``"choice"`` or
+            ``"ints"`` (a non-empty tuple of ints, each within ``low`` / ``high``).
+        low: Lower bound of an ``int`` or ``float`` field (of every entry of ``ints``).
         high: Upper bound of an ``int`` or ``float`` field.
         low_open: Exclude ``low`` (``float`` fields; e.g. "positive").
         high_open: Exclude ``high`` (``float`` fields).
@@ -265,7 +266,7 @@ class Spec:
         optional: ``None`` is allowed too.
     """
 
-    kind: Literal["int", "float", "bool", "str", "choice"]
+    kind: Literal["int", "float", "bool", "str", "choice", "ints"]
     low: float | None = None
     high: float | None = None
     low_open: bool = False
@@ -312,6 +313,13 @@ class Spec:
         elif self.kind == "str":
             if not isinstance(value, str):
                 raise TypeError(f"{name} must be a str{suffix}, got {_type_name(value)}")
+        elif self.kind == "ints":
+            if not isinstance(value, tuple | list) or not value:
+                raise TypeError(
+                    f"{name} must be a non-empty tuple of ints{suffix}, got {_type_name(value)}"
+                )
+            for i, item in enumerate(value):
+                Spec("int", low=self.low, high=self.high).check(f"{name}[{i}]", item)
         else:
             check_choice(name, value, self.choices)
 

@@ -58,7 +58,7 @@ import copy
 import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import torch
 
@@ -185,23 +185,10 @@ class EIOCConfig:
                 ``phase_feature="false"``).
             ValueError: On a field out of range.
         """
-        validate_fields(self, _CONFIG_SPECS, every_field=False)
-        unchecked = {f.name for f in fields(self)} - set(_CONFIG_SPECS) - set(_INT_TUPLES)
-        if unchecked:
-            raise RuntimeError(f"EIOCConfig fields without a validation row: {sorted(unchecked)}")
-        for name, low in _INT_TUPLES.items():
-            value = getattr(self, name)
-            if value is None:
-                continue
-            if (
-                not isinstance(value, tuple | list)
-                or not value
-                or any(isinstance(v, bool) or not isinstance(v, int) or v < low for v in value)
-            ):
-                raise ValueError(
-                    f"{name} must be a non-empty tuple of ints >= {low} or None, got {value!r}"
-                )
-            object.__setattr__(self, name, tuple(value))
+        validate_fields(self, _CONFIG_SPECS)
+        for name in ("blocks", "split_dims"):  # stored as tuples (hashable, frozen)
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         if self.device is not None:
             try:
                 torch.device(self.device)
@@ -213,9 +200,6 @@ class EIOCConfig:
         """The ``torch.dtype`` named by :attr:`dtype` (``None``: the demonstrations')."""
         return None if self.dtype is None else _DTYPES[self.dtype]
 
-
-#: Tuple-of-int fields of :class:`EIOCConfig` and their smallest entry.
-_INT_TUPLES: dict[str, int] = {"blocks": 1, "split_dims": 0}
 
 #: Validation table of :class:`EIOCConfig`: one row per field (type, range, choices).
 _CONFIG_SPECS: dict[str, Spec] = {
@@ -239,6 +223,8 @@ _CONFIG_SPECS: dict[str, Spec] = {
     "phase_noise": Spec("float", low=0, low_open=True),
     "scale_floor": Spec("float", low=0, low_open=True),
     "shrinkage": Spec("float", low=0, high=1),
+    "blocks": Spec("ints", low=1, optional=True),
+    "split_dims": Spec("ints", low=0, optional=True),
     "seed": Spec("int", low=0),
     "device": Spec("str", optional=True),
     "dtype": Spec("choice", choices=tuple(_DTYPES), optional=True),

@@ -123,6 +123,9 @@ class MailRecipeConfig:
         reg: Covariance ridge.
         shrinkage: Shrinkage of the per-frame covariance blocks towards isotropy.
         control_weight: Scale of the control cost ``R``.
+        normalised_costs: Score with the task-parameterised product densities (``True``)
+            or with the paper's unnormalised quadratic cost-to-go of eq. (15) (``False``, see
+            :func:`~torch_eioc.features.task_parameterised_ensemble`).
         max_speed: Largest tool speed (m/s) of a command.
         ik_iters: DLS iterations per command.
         transition: The belief transition ``T`` (EIOC).
@@ -141,6 +144,8 @@ class MailRecipeConfig:
         diffusion_steps: Training steps of Diffusion.
         peer_batch: Training batch size of the peers.
         peer_eval_batch: ``--eval.batch_size`` of ``lerobot-eval``.
+        contiguous_seeds: Trial seeds as one contiguous range (what ``lerobot-eval`` runs);
+            ``None``: only with peers (else exactly the first seeds of every cell).
         seed: Seed of the data, the fits and the trials.
         threads: ``torch.set_num_threads`` for the run (``None``: leave as is).
     """
@@ -166,6 +171,7 @@ class MailRecipeConfig:
     reg: float = 1e-5
     shrinkage: float = 1.0
     control_weight: float = 1.0
+    normalised_costs: bool = False
     max_speed: float = 0.6
     ik_iters: int = 4
     transition: tuple[tuple[float, ...], ...] = PAPER_T
@@ -184,6 +190,7 @@ class MailRecipeConfig:
     diffusion_steps: int = 1000
     peer_batch: int = 32
     peer_eval_batch: int = 10
+    contiguous_seeds: bool | None = None
     seed: int = 0
     threads: int | None = 1
 
@@ -490,7 +497,8 @@ def _fit(
         from torch_eioc.features import phase_augmented_dynamics
 
         augmented = phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=1e-6)
-    return task_parameterised_ensemble(ensemble, N_FRAMES), ensemble, augmented
+    tp = task_parameterised_ensemble(ensemble, N_FRAMES, normalised=cfg.normalised_costs)
+    return tp, ensemble, augmented
 
 
 def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> list[_Method]:
@@ -571,9 +579,10 @@ def _trial_seeds(
 ) -> tuple[list[int], list[tuple[int, int]]]:
     """Trial seeds with at least ``per_cell`` trials in every cell, and each seed's cell.
 
-    With LeRobot peers the seeds are contiguous from ``start`` (``lerobot-eval`` runs
-    ``start, start + 1, ...``), a multiple of the eval batch; without, exactly the first
-    ``per_cell`` seeds of every cell. A cell is ``(robot mode, human mode)`` (``-1``: no human).
+    With LeRobot peers (or ``contiguous_seeds``) the seeds are contiguous from ``start``
+    (``lerobot-eval`` runs ``start, start + 1, ...``), a multiple of the eval batch; without,
+    exactly the first ``per_cell`` seeds of every cell. A cell is ``(robot mode, human mode)``
+    (``-1``: no human).
     """
     env = MailDeliveryEnv(**_env_kwargs(cfg, table))
     cells: list[tuple[int, int]] = []
@@ -591,7 +600,8 @@ def _trial_seeds(
         counts = {c: cells.count(c) for c in set(cells)}
         if len(counts) == need and min(counts.values()) >= per_cell:
             break
-    if not cfg.peers:
+    contiguous = bool(cfg.peers) if cfg.contiguous_seeds is None else cfg.contiguous_seeds
+    if not contiguous:
         taken: dict[tuple[int, int], int] = {}
         keep = []
         for i, cell in enumerate(cells):

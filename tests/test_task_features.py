@@ -257,3 +257,37 @@ def test_learner_options_validate() -> None:
     learner = EnsembleIOC(EIOCConfig(n_modes=2, min_leaf=8))
     with pytest.raises(ValueError, match="mode_labels"):
         learner.fit(demos, mode_labels=torch.zeros(8, dtype=torch.long))
+
+
+def test_unnormalised_task_parameterised_costs_are_the_papers_quadratics() -> None:
+    gen = torch.Generator().manual_seed(4)
+    comps = _random_blocks(4, 3, gen)
+    tp = task_parameterised_ensemble(
+        CostToGoEnsemble(comps), 3, null_precision=1e-7, normalised=False
+    )
+    origins = torch.tensor([[0.2, -0.1, 0.0], [-0.3, 0.2, 0.1], [0.1, 0.4, -0.2]], dtype=F64)
+    p = 0.4 * torch.randn(6, 3, generator=gen, dtype=F64)
+    phase = torch.rand(6, 1, generator=gen, dtype=F64)
+    x = torch.cat([frame_coordinates(p, origins), phase], -1)
+    got = tp.component_costs(x).detach()  # (6, K)
+    # oracle: ½ Σ_j ‖p - o_j - μ_j‖²_{Λ_j} minus its minimum over p (closed form by a
+    # least-squares solve in p), plus the phase quadratic; no normaliser
+    cov = comps.covariance().detach()
+    mean = comps.mean.detach()
+    want = torch.empty_like(got)
+    for k in range(4):
+        lam = [torch.linalg.inv(cov[k, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]) for j in range(3)]
+        centre = [origins[j] + mean[k, 3 * j : 3 * j + 3] for j in range(3)]
+        chol = [torch.linalg.cholesky(m) for m in lam]  # Λ = C Cᵀ: ‖v‖²_Λ = ‖Cᵀ v‖²
+        a = torch.cat([c.T for c in chol])  # (9, 3)
+        b = torch.cat([c.T @ o for c, o in zip(chol, centre, strict=True)])  # (9,)
+        best = torch.linalg.lstsq(a, b).solution
+        floor = 0.5 * float(((a @ best - b) ** 2).sum())
+        quad = sum(
+            0.5 * (((c.T @ (p - o).T).T) ** 2).sum(-1) for c, o in zip(chol, centre, strict=True)
+        )
+        want[:, k] = quad - floor + 0.5 * (phase[:, 0] - mean[k, 9]) ** 2 / cov[k, 9, 9]
+    offset = got - want
+    torch.testing.assert_close(
+        offset, torch.full_like(offset, float(offset.mean())), atol=1e-6, rtol=0
+    )

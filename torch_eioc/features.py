@@ -18,6 +18,7 @@ into :class:`~torch_eioc.policy.EIOCPolicy` as ``feature_map`` / ``action_map``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -898,7 +899,11 @@ class FrameToJointAction(nn.Module):
 
 
 def task_parameterised_ensemble(
-    ensemble: CostToGoEnsemble, n_frames: int, *, null_precision: float = 1e-3
+    ensemble: CostToGoEnsemble,
+    n_frames: int,
+    *,
+    null_precision: float = 1e-3,
+    normalised: bool = True,
 ) -> CostToGoEnsemble:
     """Task-parameterised inference: every component as a product of its frame Gaussians.
 
@@ -923,6 +928,15 @@ def task_parameterised_ensemble(
     and the LQ controls of the ensemble are those of the product model. The weights, modes and
     members are kept; the other features ``z`` keep their blocks.
 
+    With ``normalised=False`` the components are the paper's unnormalised quadratic
+    cost-to-go functions of eq. (15) instead, ``½ ‖p - m_k‖²_{Λ̄_k} + ½ ‖z - μ_z‖²_{Λ_z}``, up
+    to one constant shared by all components: ``ε_k`` is chosen per component so that every
+    component has the same determinant (the smallest ``ε_k`` is ``null_precision``), so the
+    log-normalisers ``½ log det(2π P_k⁻¹)`` cancel. Mode costs are then the paper's
+    ``-log Σ_k w_k e^{-J_k}`` (weights within the mode): a tighter model is not rewarded with
+    a lower cost where two modes predict the same motion, which would bias the belief filter
+    (eq. 13) during shared segments.
+
     Args:
         ensemble: An ensemble on ``3F + k`` features whose precisions are block-diagonal with
             ``3 × 3`` frame blocks first (e.g. fitted with ``EIOCConfig(blocks=(3,) * F +
@@ -930,6 +944,7 @@ def task_parameterised_ensemble(
         n_frames: Number of frames ``F >= 2``.
         null_precision: Precision (positive, small) given to the feature directions that no
             tool position reaches.
+        normalised: Product densities (``True``) or the unnormalised quadratics (``False``).
 
     Returns:
         The product-of-Gaussians ensemble on the same features (float64 internally, cast back).
@@ -974,7 +989,18 @@ def task_parameterised_ensemble(
         pinv = torch.linalg.solve(wwt, w).transpose(-1, -2)  # (K, 3F, 3) W⁺ = Wᵀ (W Wᵀ)⁻¹
         eye = torch.eye(d, dtype=torch.float64, device=cov.device)
         null = eye - pinv @ w  # (K, 3F, 3F) Π
-        eps = null_precision * torch.linalg.det(wwt).pow(-1.0 / (d - 3))  # (K,)
+        log_det_wwt = torch.linalg.slogdet(wwt)[1]  # (K,)
+        if normalised:  # det P_k = det Λ̄_k · null_precision^(3F-3)
+            log_eps = math.log(null_precision) - log_det_wwt / (d - 3)  # (K,)
+        else:  # det P_k · det Λ_z,k equal for all k, the smallest ε_k = null_precision
+            rest = (  # log det Λ_z of the other features
+                -torch.linalg.slogdet(cov[:, d:, d:])[1]
+                if dim > d
+                else torch.zeros_like(log_det_wwt)
+            )
+            log_pdet = torch.linalg.slogdet(total)[1] + log_det_wwt + rest  # (K,)
+            log_eps = math.log(null_precision) + (log_pdet.max() - log_pdet) / (d - 3)
+        eps = log_eps.exp()
         # P⁻¹ = W⁺ Λ̄⁻¹ W⁺ᵀ + Π / ε (P's two parts act on complementary subspaces)
         new_cov = cov.clone()
         new_cov[:, :d, :d] = (

@@ -41,10 +41,15 @@ from torch_eioc.dynamics import (
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import (
     ArmTaskFeatures,
+    FrameToJointAction,
     PhaseEstimator,
+    TaskFrameFeatures,
     TaskToJointAction,
     append_phase,
+    frame_coordinates,
+    frame_dynamics,
     phase_augmented_dynamics,
+    task_parameterised_ensemble,
 )
 from torch_eioc.ilqr import ILQRSolution, RecedingHorizonMPC, ilqr
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
@@ -65,6 +70,7 @@ __all__ = [
     "FinetuneReport",
     "FiniteHorizonLQR",
     "FitReport",
+    "FrameToJointAction",
     "ILQRSolution",
     "LQRSolution",
     "LinearDynamics",
@@ -79,12 +85,15 @@ __all__ = [
     "QuadraticCostToGo",
     "RandomSubspaceForest",
     "RecedingHorizonMPC",
+    "TaskFrameFeatures",
     "TaskToJointAction",
     "__version__",
     "adjusted_rand_index",
     "align_to_phase",
     "append_phase",
     "box_qp",
+    "frame_coordinates",
+    "frame_dynamics",
     "ilqr",
     "kmeans",
     "load_demonstrations",
@@ -100,6 +109,7 @@ __all__ = [
     "soft_min_control",
     "solve_lqr",
     "spectral_clustering",
+    "task_parameterised_ensemble",
     "transition_log_likelihood",
     "transition_moments",
     "weighted_moments",

@@ -257,8 +257,8 @@ class Spec:
 
     Attributes:
         kind: ``"int"``, ``"float"``, ``"bool"``, ``"str"`` (any string), ``"choice"`` or
-            ``"ints"`` (a non-empty tuple of ints, each at least ``low``).
-        low: Lower bound of an ``int`` or ``float`` field.
+            ``"ints"`` (a non-empty tuple of ints, each within ``low`` / ``high``).
+        low: Lower bound of an ``int`` or ``float`` field (of every entry of ``ints``).
         high: Upper bound of an ``int`` or ``float`` field.
         low_open: Exclude ``low`` (``float`` fields; e.g. "positive").
         high_open: Exclude ``high`` (``float`` fields).
@@ -314,12 +314,12 @@ class Spec:
             if not isinstance(value, str):
                 raise TypeError(f"{name} must be a str{suffix}, got {_type_name(value)}")
         elif self.kind == "ints":
-            if not isinstance(value, list | tuple) or not value:
+            if not isinstance(value, tuple | list) or not value:
                 raise TypeError(
                     f"{name} must be a non-empty tuple of ints{suffix}, got {_type_name(value)}"
                 )
             for i, item in enumerate(value):
-                Spec("int", low=self.low).check(f"{name}[{i}]", item)
+                Spec("int", low=self.low, high=self.high).check(f"{name}[{i}]", item)
         else:
             check_choice(name, value, self.choices)
 

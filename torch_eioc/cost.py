@@ -458,8 +458,7 @@ class QuadraticCostToGo(ValidatedModule):
                 f"{tuple(cov.shape)}"
             )
         reg = check_float("reg", reg, low=0)
-        if not 0.0 <= shrinkage <= 1.0:
-            raise ValueError(f"shrinkage must lie in [0, 1], got {shrinkage}")
+        shrinkage = check_float("shrinkage", shrinkage, low=0, high=1)
         check_finite("cov", cov)
         dim = mean.shape[-1]
         mask = _block_mask(dim, blocks, mean.device)

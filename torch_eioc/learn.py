@@ -139,6 +139,10 @@ class EIOCConfig:
             and precision is block-diagonal over them through the tree fits, EM, the exact
             M-step and fine-tuning (e.g. ``(3,) * F + (1,)`` for the task-parameterised
             features of eq. 15 with a phase). ``None``: full covariances.
+        split_dims: State dimensions (of the phase-augmented state) the state-level trees may
+            test; the local models still fit all dimensions. E.g. ``(D,)``, the phase alone,
+            partitions every mode into phase intervals that pool all its demonstrations (the
+            time-varying parameters of eq. 15). ``None``: every dimension.
         seed: Seed of every random choice.
         device: Device of the fit (``None``: the demonstrations' device).
         dtype: ``"float32"``, ``"float64"`` or ``None`` (the demonstrations' floating dtype:
@@ -182,28 +186,14 @@ class EIOCConfig:
             ValueError: On a field out of range.
         """
         validate_fields(self, _CONFIG_SPECS)
+        for name in ("blocks", "split_dims"):  # stored as tuples (hashable, frozen)
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         if self.device is not None:
             try:
                 torch.device(self.device)
             except RuntimeError as err:
                 raise ValueError(f"device must name a torch device, got {self.device!r}") from err
-        if self.blocks is not None:
-            if not self.blocks or any(
-                isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in self.blocks
-            ):
-                raise ValueError(
-                    f"blocks must be a tuple of positive ints or None, got {self.blocks}"
-                )
-            object.__setattr__(self, "blocks", tuple(self.blocks))
-        if self.split_dims is not None:
-            if not self.split_dims or any(
-                isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in self.split_dims
-            ):
-                raise ValueError(
-                    f"split_dims must be a tuple of non-negative ints or None, got "
-                    f"{self.split_dims}"
-                )
-            object.__setattr__(self, "split_dims", tuple(self.split_dims))
 
     @property
     def torch_dtype(self) -> torch.dtype | None:
@@ -229,12 +219,12 @@ _CONFIG_SPECS: dict[str, Spec] = {
     "estimator": Spec("choice", choices=ESTIMATORS, optional=True),
     "passive_ess": Spec("float", low=0, high=1),
     "exact_steps": Spec("int", low=0),
-    "shrinkage": Spec("float", low=0, high=1),
-    "blocks": Spec("ints", low=1, optional=True),
-    "split_dims": Spec("ints", low=0, optional=True),
     "phase_feature": Spec("bool"),
     "phase_noise": Spec("float", low=0, low_open=True),
     "scale_floor": Spec("float", low=0, low_open=True),
+    "shrinkage": Spec("float", low=0, high=1),
+    "blocks": Spec("ints", low=1, optional=True),
+    "split_dims": Spec("ints", low=0, optional=True),
     "seed": Spec("int", low=0),
     "device": Spec("str", optional=True),
     "dtype": Spec("choice", choices=tuple(_DTYPES), optional=True),

@@ -9,9 +9,8 @@ Importing this package imports LeRobot and registers, with LeRobot's config regi
   processors`` in ``processor_*``);
 * the environment types ``"eioc_point_mass"`` (:class:`EIOCPointMassEnvConfig`) and
   ``"eioc_arm_reach"`` (:class:`EIOCArmReachEnvConfig`, on the arm tasks' base
-  :class:`EIOCArmEnvConfig`), in ``env_eioc``, and ``"eioc_handwriting"``
-  (:class:`EIOCHandwritingEnvConfig`, ``env_handwriting``).
-  :class:`EIOCArmEnvConfig`), in ``env_eioc``, and ``"eioc_mail_delivery"``
+  :class:`EIOCArmEnvConfig`), in ``env_eioc``, ``"eioc_handwriting"``
+  (:class:`EIOCHandwritingEnvConfig`, ``env_handwriting``) and ``"eioc_mail_delivery"``
   (:class:`EIOCMailDeliveryEnvConfig`, ``env_mail_delivery``).
 
 LeRobot's command-line tools find them through the plugin distribution ``lerobot_policy_eioc``

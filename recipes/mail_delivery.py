@@ -86,7 +86,7 @@ from torch_eioc.sim.arm import KinematicArm
 from torch_eioc.sim.mail_delivery_env import MailDeliveryEnv
 from torch_eioc.sim.metrics import SuccessRate, success_rate
 
-__all__ = ["MailRecipeConfig", "MailReport", "main", "quick_config", "render_table"]
+__all__ = ["MailRecipeConfig", "MailReport", "main", "quick_config", "render_table", "train_peer"]
 
 F64 = torch.float64
 ENV_STATE = "observation.environment_state"
@@ -146,6 +146,9 @@ class MailRecipeConfig:
         peer_eval_batch: ``--eval.batch_size`` of ``lerobot-eval``.
         contiguous_seeds: Trial seeds as one contiguous range (what ``lerobot-eval`` runs);
             ``None``: only with peers (else exactly the first seeds of every cell).
+        reuse_peers: Use a peer checkpoint already trained with the same settings under
+            ``out_dir/work/peers`` (e.g. by ``--train-peer`` in another process; waits while
+            one is training) instead of training again.
         seed: Seed of the data, the fits and the trials.
         threads: ``torch.set_num_threads`` for the run (``None``: leave as is).
     """
@@ -191,6 +194,7 @@ class MailRecipeConfig:
     peer_batch: int = 32
     peer_eval_batch: int = 10
     contiguous_seeds: bool | None = None
+    reuse_peers: bool = False
     seed: int = 0
     threads: int | None = 1
 
@@ -342,21 +346,45 @@ def _demonstrator(cfg: MailRecipeConfig) -> md.DemonstratorConfig:
 def _dataset(
     cfg: MailRecipeConfig, arm: KinematicArm, per_mode: int, seed: int, out: Path, name: str
 ) -> _Data:
-    """Record ``3 * per_mode`` demonstrations, write them, and read them back from disk."""
+    """Record ``3 * per_mode`` demonstrations, write them, and read them back from disk.
+
+    A dataset already at the root that holds exactly these recordings (same modes, joints
+    equal to float32 storage precision) is kept, so that a peer training on it in another
+    process (``--train-peer``) is not disturbed.
+    """
     gen = torch.Generator().manual_seed(seed)
     n = md.N_MODES * per_mode
     layouts = md.sample_layouts(n, generator=gen)
     modes = torch.arange(n) % md.N_MODES
     rec = md.record_demonstrations(arm, layouts, modes, config=_demonstrator(cfg), generator=gen)
-    root = out / "datasets" / name
-    if root.exists():
-        shutil.rmtree(root)
-    root.parent.mkdir(parents=True, exist_ok=True)
+    root = out / "work" / "datasets" / name
     repo_id = f"local/{name}"
-    md.save_mail_dataset(rec, root, repo_id=repo_id, robot_type=cfg.arm)
-    back = load_demonstrations(
-        repo_id, root=root, frame_keys=(ENV_STATE,), extra_keys=("mode",), dtype=F64
-    )
+
+    def read() -> Demonstrations:
+        return load_demonstrations(
+            repo_id, root=root, frame_keys=(ENV_STATE,), extra_keys=("mode",), dtype=F64
+        )
+
+    back = None
+    if (root / "meta" / "info.json").exists():
+        try:
+            back = read()
+        except (OSError, ValueError, KeyError, RuntimeError):
+            back = None
+        same = (
+            back is not None
+            and back.states.shape == rec.joints.shape
+            and bool((back.extras["mode"].long() == rec.modes).all())
+            and bool(torch.allclose(back.states, rec.joints, atol=1e-5, rtol=0.0))
+        )
+        if not same:
+            back = None
+    if back is None:
+        if root.exists():
+            shutil.rmtree(root)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        md.save_mail_dataset(rec, root, repo_id=repo_id, robot_type=cfg.arm)
+        back = read()
     env_state = back.extras[ENV_STATE]  # (N, T+1, 25)
     back_layouts = env_state[:, 0, 3:21].reshape(n, N_FRAMES, 3)
     tool = arm.fk(back.states)
@@ -788,12 +816,40 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
     ]
 
 
-def _train_peer(cfg: MailRecipeConfig, peer: str, data: _Data, out: Path) -> Path:
-    run = out / "peers" / f"{peer}_{data.name}"
+def _train_peer(cfg: MailRecipeConfig, peer: str, data: _Data, out: Path) -> tuple[Path, float]:
+    """Train a peer with ``lerobot-train``; its checkpoint and the training time (s).
+
+    With ``cfg.reuse_peers``, a checkpoint trained with the same arguments is reused (after
+    waiting for a training in progress, marked by ``RUNNING``) and its recorded time returned.
+    """
+    run = out / "work" / "peers" / f"{peer}_{data.name}"
+    checkpoint = run / "checkpoints" / "last" / "pretrained_model"
+    info_path = run.parent / f"{peer}_{data.name}_train.json"
+    marker = run.parent / f"{peer}_{data.name}.RUNNING"
+    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    settings = {"args": _peer_args(cfg, peer), "batch": cfg.peer_batch, "seed": cfg.seed}
+    if cfg.reuse_peers:
+        while marker.exists():
+            time.sleep(30)
+        if info_path.exists() and checkpoint.exists():
+            info = json.loads(info_path.read_text())
+            if info.get("settings") == settings:
+                return checkpoint, float(info["seconds"])
     if run.exists():
         shutil.rmtree(run)
     run.parent.mkdir(parents=True, exist_ok=True)
-    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    marker.write_text(str(os.getpid()))
+    t0 = time.perf_counter()
+    try:
+        _train_cli(cfg, peer, data, run, steps)
+    finally:
+        marker.unlink(missing_ok=True)
+    seconds = time.perf_counter() - t0
+    info_path.write_text(json.dumps({"settings": settings, "steps": steps, "seconds": seconds}))
+    return checkpoint, seconds
+
+
+def _train_cli(cfg: MailRecipeConfig, peer: str, data: _Data, run: Path, steps: int) -> None:
     _run_cli(
         [
             _cli("lerobot-train"),
@@ -812,14 +868,13 @@ def _train_peer(cfg: MailRecipeConfig, peer: str, data: _Data, out: Path) -> Pat
         ],
         run.parent / f"{peer}_{data.name}_train.log",
     )
-    return run / "checkpoints" / "last" / "pretrained_model"
 
 
 def _eval_peer(
     cfg: MailRecipeConfig, checkpoint: Path, table: int, seeds: list[int], out: Path, tag: str
 ) -> torch.Tensor:
     """``lerobot-eval`` on the table's env over the seeds; per-trial success ``(B,)``."""
-    run = out / "peers" / f"eval_{tag}_table{table}"
+    run = out / "work" / "peers" / f"eval_{tag}_table{table}"
     if run.exists():
         shutil.rmtree(run)
     kw = _env_kwargs(cfg, table)
@@ -869,9 +924,7 @@ def _peer_rows(
     trials3: tuple[list[int], torch.Tensor, torch.Tensor],
 ) -> None:
     """Train a peer on a dataset and add its Table 2 (and, on the main dataset, 3) rows."""
-    t0 = time.perf_counter()
-    checkpoint = _train_peer(cfg, peer, data, out)
-    trained = time.perf_counter() - t0
+    checkpoint, trained = _train_peer(cfg, peer, data, out)
     label = "ACT" if peer == "act" else "Diffusion"
     name = f"LeRobot {label} ({data.joints.shape[0]} demonstrations)"
     steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
@@ -1283,7 +1336,38 @@ def _plots(
     return files
 
 
-def _parse(argv: Sequence[str] | None = None) -> MailRecipeConfig:
+def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, float]:
+    """Only record the dataset (main or larger) and train one LeRobot peer on it.
+
+    Meant to run in its own process before (or beside) :func:`main` with
+    ``reuse_peers=True``, which then evaluates the checkpoint instead of training again.
+
+    Args:
+        cfg: Settings (the same as the main run's).
+        peer: ``"act"`` or ``"diffusion"``.
+        large: Train on the larger dataset (``large_per_mode`` per mode).
+
+    Returns:
+        The checkpoint and the training time (s).
+
+    Raises:
+        ValueError: If ``peer`` is unknown or ``large`` is set without a larger dataset.
+    """
+    if peer not in _PEERS:
+        raise ValueError(f"peer must be one of {_PEERS}, got {peer!r}")
+    if large and cfg.large_per_mode < 1:
+        raise ValueError(f"large needs large_per_mode >= 1, got {cfg.large_per_mode}")
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    per_mode = cfg.large_per_mode if large else cfg.n_per_mode
+    data = _dataset(
+        cfg, _arm(cfg), per_mode, cfg.seed + int(large), out, f"mail_{md.N_MODES * per_mode}"
+    )
+    return _train_peer(replace(cfg, reuse_peers=False), peer, data, out)
+
+
+def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | None]:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n", 1)[0])
     parser.add_argument("--quick", action="store_true", help="CI-sized run (no peers)")
     parser.add_argument("--out-dir", default=None, help="output directory")
@@ -1294,6 +1378,18 @@ def _parse(argv: Sequence[str] | None = None) -> MailRecipeConfig:
     parser.add_argument("--table3-trials", type=int, default=None)
     parser.add_argument("--act-steps", type=int, default=None)
     parser.add_argument("--diffusion-steps", type=int, default=None)
+    parser.add_argument(
+        "--reuse-peers", action="store_true", help="use peer checkpoints trained with --train-peer"
+    )
+    parser.add_argument(
+        "--contiguous-seeds", action="store_true", help="the seeds lerobot-eval runs (no peers)"
+    )
+    parser.add_argument(
+        "--train-peer",
+        default=None,
+        metavar="PEER[:large]",
+        help="only train a peer (act or diffusion) on the main (or :large) dataset, then exit",
+    )
     args = parser.parse_args(argv)
     cfg = quick_config() if args.quick else MailRecipeConfig()
     changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
@@ -1305,9 +1401,18 @@ def _parse(argv: Sequence[str] | None = None) -> MailRecipeConfig:
         value = getattr(args, key)
         if value is not None:
             changes[key] = value
-    return replace(cfg, **changes)
+    if args.reuse_peers:
+        changes["reuse_peers"] = True
+    if args.contiguous_seeds:
+        changes["contiguous_seeds"] = True
+    return replace(cfg, **changes), args.train_peer
 
 
 if __name__ == "__main__":
-    result = main(_parse())
-    print(render_table(result))
+    config, only_peer = _parse()
+    if only_peer is not None:
+        name, _, which = only_peer.partition(":")
+        ckpt, secs = train_peer(config, name, which == "large")
+        print(f"{name} trained in {secs:.0f} s: {ckpt}")
+    else:
+        print(render_table(main(config)))

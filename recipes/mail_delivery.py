@@ -86,7 +86,17 @@ from torch_eioc.sim.arm import KinematicArm
 from torch_eioc.sim.mail_delivery_env import MailDeliveryEnv
 from torch_eioc.sim.metrics import SuccessRate, success_rate
 
-__all__ = ["MailRecipeConfig", "MailReport", "main", "quick_config", "render_table", "train_peer"]
+__all__ = [
+    "MailRecipeConfig",
+    "MailReport",
+    "add_peers",
+    "load_report",
+    "main",
+    "quick_config",
+    "render_table",
+    "rerun_clustering",
+    "train_peer",
+]
 
 F64 = torch.float64
 ENV_STATE = "observation.environment_state"
@@ -183,7 +193,7 @@ class MailRecipeConfig:
     own_clustering_row: bool = True
     cluster_trees: int = 1000
     cluster_trees_large: int = 300
-    cluster_candidates: int = 20
+    cluster_candidates: int = 100
     cluster_min_leaf: int = 4
     cluster_depth: int = 3
     cluster_stride: int = 4
@@ -873,10 +883,13 @@ def _train_cli(cfg: MailRecipeConfig, peer: str, data: _Data, run: Path, steps: 
 def _eval_peer(
     cfg: MailRecipeConfig, checkpoint: Path, table: int, seeds: list[int], out: Path, tag: str
 ) -> torch.Tensor:
-    """``lerobot-eval`` on the table's env over the seeds; per-trial success ``(B,)``."""
+    """``lerobot-eval`` on the table's env over the seeds; per-trial success ``(B,)``.
+
+    With ``cfg.reuse_peers``, the successes of an earlier evaluation with exactly the same
+    arguments (recorded beside its log) are reused.
+    """
     run = out / "work" / "peers" / f"eval_{tag}_table{table}"
-    if run.exists():
-        shutil.rmtree(run)
+    record = run.parent / f"eval_{tag}_table{table}.json"
     kw = _env_kwargs(cfg, table)
     flags = [
         "--env.type=eioc_mail_delivery",
@@ -894,23 +907,28 @@ def _eval_peer(
         flags.append(f"--env.move_magnitude=[{lo},{hi}]")
     else:
         flags.append("--env.random_human=true")
-    _run_cli(
-        [
-            _cli("lerobot-eval"),
-            f"--policy.path={checkpoint}",
-            "--policy.device=cpu",
-            *flags,
-            f"--eval.n_episodes={len(seeds)}",
-            f"--eval.batch_size={min(cfg.peer_eval_batch, len(seeds))}",
-            "--eval.use_async_envs=false",
-            f"--seed={seeds[0]}",
-            f"--output_dir={run}",
-        ],
-        run.parent / f"eval_{tag}_table{table}.log",
-    )
+    args = [
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        *flags,
+        f"--eval.n_episodes={len(seeds)}",
+        f"--eval.batch_size={min(cfg.peer_eval_batch, len(seeds))}",
+        "--eval.use_async_envs=false",
+        f"--seed={seeds[0]}",
+        f"--output_dir={run}",
+    ]
+    if cfg.reuse_peers and record.exists():
+        saved = json.loads(record.read_text())
+        if saved.get("args") == args:
+            return torch.tensor([bool(v) for v in saved["successes"]])
+    if run.exists():
+        shutil.rmtree(run)
+    run.parent.mkdir(parents=True, exist_ok=True)
+    _run_cli([_cli("lerobot-eval"), *args], run.parent / f"eval_{tag}_table{table}.log")
     info = json.loads((run / "eval_info.json").read_text())
-    successes = info["per_task"][0]["metrics"]["successes"]
-    return torch.tensor([bool(s) for s in successes])
+    successes = [bool(v) for v in info["per_task"][0]["metrics"]["successes"]]
+    record.write_text(json.dumps({"args": args, "successes": successes}))
+    return torch.tensor(successes)
 
 
 def _peer_rows(
@@ -1088,6 +1106,15 @@ def _rate(rate: SuccessRate) -> str:
     )
 
 
+#: The paper's Table 2 (successes of 5 per mode) and Table 3 (``[human][robot]``, of 5).
+_PAPER_TABLE2 = (("baseline", (1, 0, 0)), ("proposed", (5, 5, 4)))
+_PAPER_TABLE3 = ((5, 5, 5), (5, 5, 4), (4, 5, 4))
+
+
+def _counts_rate(successes: int, trials: int) -> SuccessRate:
+    return success_rate(torch.arange(trials) < successes)
+
+
 def render_table(report: MailReport) -> str:
     """The report as markdown (clustering, Table 2, Table 3).
 
@@ -1122,6 +1149,12 @@ def render_table(report: MailReport) -> str:
     for r in report.table2:
         cells = " | ".join(_rate(c) for c in r.cells)
         lines.append(f"| {r.name} | {cells} | {_rate(r.overall)} | {r.via} |")
+    for name, counts in _PAPER_TABLE2:
+        rates = [_counts_rate(k, 5) for k in counts]
+        cells = " | ".join(_rate(c) for c in rates)
+        total = _counts_rate(sum(counts), 5 * len(counts))
+        lines.append(f"| paper: {name} (Baxter, 5 layouts per mode) | {cells} | {_rate(total)} | "
+                     "paper's Table 2 |")  # fmt: skip
     f0, f1 = cfg.push_fraction
     lines += [
         "",
@@ -1129,12 +1162,18 @@ def render_table(report: MailReport) -> str:
         "human's mailbox after the via area (R = robot's mode, H = human's; success = the "
         "human's route if compatible, else the robot's). Paper: 42/45.",
         "",
-        "| method | " + " | ".join(f"R{r} H{h}" for r in range(3) for h in range(3)) + " | all |",
-        "| --- " * 11 + "|",
+        "| robot, human | " + " | ".join(r.name for r in report.table3) + " | paper (proposed) |",
+        "| --- " * (len(report.table3) + 2) + "|",
     ]
-    for r in report.table3:
-        cells = " | ".join(f"{100 * c.rate:.0f}% ({c.successes}/{c.trials})" for c in r.cells)
-        lines.append(f"| {r.name} | {cells} | {_rate(r.overall)} |")
+    for r in range(md.N_MODES):
+        for h in range(md.N_MODES):
+            kind = "follow" if md.compatible_modes(r, h) and r != h else (
+                "keep" if r == h else "reject")  # fmt: skip
+            cells = " | ".join(_rate(row.cells[3 * r + h]) for row in report.table3)
+            paper = _rate(_counts_rate(_PAPER_TABLE3[h][r], 5))
+            lines.append(f"| R{r} H{h} ({kind}) | {cells} | {paper} |")
+    overall = " | ".join(_rate(row.overall) for row in report.table3)
+    lines.append(f"| all | {overall} | {_rate(_counts_rate(42, 45))} |")
     notes = [f"- {r.name}: {r.notes}" for r in report.table2 if r.notes]
     notes += [f"- {note}" for note in report.notes]
     if notes:
@@ -1188,21 +1227,13 @@ def _draw_layout(ax: Any, layout: np.ndarray, *, legend: bool = False) -> None:
         )
 
 
-def _plots(
-    cfg: MailRecipeConfig,
-    data: _Data,
-    labels: tuple[torch.Tensor, torch.Tensor],
-    methods: list[_Method],
-    logs: dict[str, dict[int, _Rollout]],
-    out: Path,
-) -> list[str]:
+def _plot_clustering(data: _Data, labels: tuple[torch.Tensor, torch.Tensor], out: Path) -> str:
+    """Fig. 18: the demonstrations in the mailbox-0 frame (x-y), coloured by the clusterings."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files: list[str] = []
-    # Fig. 18: demonstrations in the mailbox-0 frame (x-y), coloured by the clusterings
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
     rel = data.features[..., 9:11].numpy()  # the tool in the mailbox-0 frame, x-y
     forest_labels, km_labels = labels
@@ -1218,7 +1249,23 @@ def _plots(
         ax.set_aspect("equal")
     axes[0].set_ylabel("y in the mailbox-0 frame (m)")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig18_clustering.png"))
+    return _save(fig, out / "fig18_clustering.png")
+
+
+def _plots(
+    cfg: MailRecipeConfig,
+    data: _Data,
+    labels: tuple[torch.Tensor, torch.Tensor],
+    methods: list[_Method],
+    logs: dict[str, dict[int, _Rollout]],
+    out: Path,
+) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = [_plot_clustering(data, labels, out)]
 
     eioc, base = methods[0].name, methods[1].name
 
@@ -1336,6 +1383,123 @@ def _plots(
     return files
 
 
+def load_report(path: str | Path) -> MailReport:
+    """A :class:`MailReport` read back from a ``metrics.json`` that :func:`main` wrote.
+
+    Args:
+        path: The ``metrics.json``.
+
+    Returns:
+        The report (``files`` empty).
+    """
+    raw = json.loads(Path(path).read_text())
+
+    def tuples(value: Any) -> Any:
+        return tuple(tuples(v) for v in value) if isinstance(value, list) else value
+
+    cfg = MailRecipeConfig(**{k: tuples(v) for k, v in raw["config"].items()})
+
+    def row(r: dict[str, Any]) -> TableRow:
+        cells = [SuccessRate(**c) for c in r["cells"]]
+        return TableRow(**{**r, "cells": cells, "overall": SuccessRate(**r["overall"])})
+
+    return MailReport(
+        cfg,
+        clustering=[ClusterRow(**c) for c in raw["clustering"]],
+        table2=[row(r) for r in raw["table2"]],
+        table3=[row(r) for r in raw["table3"]],
+        notes=list(raw["notes"]),
+        timings=dict(raw["timings"]),
+    )
+
+
+def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
+    """Redo only the clustering rows (and Fig. 18) of the report in ``cfg.out_dir``.
+
+    The datasets are recorded again (kept on disk if unchanged) and clustered with ``cfg``'s
+    clustering settings; the tables are kept and ``config`` records the new settings.
+
+    Args:
+        cfg: Settings (the clustering fields are the ones that matter).
+
+    Returns:
+        The updated report, also written to ``table.md`` and ``metrics.json``.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    report = load_report(out / "metrics.json")
+    old = report.config
+    changed = {k: getattr(cfg, k) for k in asdict(cfg) if k.startswith(("cluster", "kmeans"))}
+    report.config = replace(old, **changed)
+    arm = _arm(cfg)
+    t0 = time.perf_counter()
+    report.clustering = []
+    per_modes = [(old.n_per_mode, old.seed)]
+    if old.large_per_mode > 0:
+        per_modes.append((old.large_per_mode, old.seed + 1))
+    for i, (per_mode, seed) in enumerate(per_modes):
+        data = _dataset(old, arm, per_mode, seed, out, f"mail_{md.N_MODES * per_mode}")
+        trees = cfg.cluster_trees if i == 0 else cfg.cluster_trees_large
+        row, forest_labels, km_labels = _clustering(report.config, data, trees)
+        report.clustering.append(row)
+        if i == 0:
+            _plot_clustering(data, (forest_labels, km_labels), out)
+    report.timings["clustering"] = time.perf_counter() - t0
+    report.notes.append(
+        "clustering rows redone by --clustering-only with "
+        + ", ".join(f"{k}={v}" for k, v in changed.items())
+    )
+    _write(report, out)
+    return report
+
+
+def add_peers(cfg: MailRecipeConfig) -> MailReport:
+    """Add (or redo) only the LeRobot peer rows of the report in ``cfg.out_dir``.
+
+    The EIOC and baseline rows are kept; the peers are trained and evaluated as in
+    :func:`main` (on the same seeds), reusing checkpoints and evaluations made with the same
+    arguments when ``cfg.reuse_peers`` is set.
+
+    Args:
+        cfg: Settings (only ``peers``, their fields and ``reuse_peers`` are used; the rest
+            come from the report).
+
+    Returns:
+        The updated report, also written to ``table.md`` and ``metrics.json``.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    report = load_report(out / "metrics.json")
+    peer_fields = ("peers", "act_steps", "diffusion_steps", "peer_batch", "peer_eval_batch")
+    cfg = replace(
+        report.config, reuse_peers=cfg.reuse_peers, **{k: getattr(cfg, k) for k in peer_fields}
+    )
+    report.config = cfg
+    report.table2 = [r for r in report.table2 if r.via != "lerobot-eval"]
+    report.table3 = [r for r in report.table3 if r.via != "lerobot-eval"]
+    report.notes = [n for n in report.notes if not n.startswith(_PEERS)]
+    arm = _arm(cfg)
+    small = _dataset(cfg, arm, cfg.n_per_mode, cfg.seed, out, f"mail_{md.N_MODES * cfg.n_per_mode}")
+    datasets = [small]
+    if cfg.large_per_mode > 0:
+        name = f"mail_{md.N_MODES * cfg.large_per_mode}"
+        datasets.append(_dataset(cfg, arm, cfg.large_per_mode, cfg.seed + 1, out, name))
+    seeds2, cells2 = _trial_seeds(cfg, 2, cfg.seed + 20_000, cfg.table2_layouts)
+    seeds3, cells3 = _trial_seeds(cfg, 3, cfg.seed + 30_000, cfg.table3_trials)
+    trials2 = (seeds2, torch.tensor([c[0] for c in cells2]))
+    trials3 = (seeds3, torch.tensor([c[0] for c in cells3]), torch.tensor([c[1] for c in cells3]))
+    for peer in cfg.peers:
+        for data in datasets:
+            try:
+                _peer_rows(cfg, report, peer, data, small, out, trials2, trials3)
+            except (RuntimeError, FileNotFoundError, KeyError, ValueError) as err:
+                report.notes.append(f"{peer} on {data.name} failed: {err}")
+            _write(report, out)
+    return report
+
+
 def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, float]:
     """Only record the dataset (main or larger) and train one LeRobot peer on it.
 
@@ -1385,6 +1549,16 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         "--contiguous-seeds", action="store_true", help="the seeds lerobot-eval runs (no peers)"
     )
     parser.add_argument(
+        "--peers-only",
+        action="store_true",
+        help="add only the LeRobot peer rows to the report in --out-dir",
+    )
+    parser.add_argument(
+        "--clustering-only",
+        action="store_true",
+        help="redo only the clustering rows of the report in --out-dir",
+    )
+    parser.add_argument(
         "--train-peer",
         default=None,
         metavar="PEER[:large]",
@@ -1405,12 +1579,17 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         changes["reuse_peers"] = True
     if args.contiguous_seeds:
         changes["contiguous_seeds"] = True
-    return replace(cfg, **changes), args.train_peer
+    only = "clustering" if args.clustering_only else "peers" if args.peers_only else None
+    return replace(cfg, **changes), only or args.train_peer
 
 
 if __name__ == "__main__":
     config, only_peer = _parse()
-    if only_peer is not None:
+    if only_peer == "clustering":
+        print(render_table(rerun_clustering(config)))
+    elif only_peer == "peers":
+        print(render_table(add_peers(config)))
+    elif only_peer is not None:
         name, _, which = only_peer.partition(":")
         ckpt, secs = train_peer(config, name, which == "large")
         print(f"{name} trained in {secs:.0f} s: {ckpt}")

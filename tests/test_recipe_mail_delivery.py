@@ -10,7 +10,15 @@ import torch
 pytest.importorskip("pytorch_kinematics")
 pytest.importorskip("lerobot.datasets")
 
-from recipes.mail_delivery import MailRecipeConfig, main, quick_config, transition_per_step
+from recipes.mail_delivery import (
+    MailRecipeConfig,
+    _parse,
+    load_report,
+    main,
+    quick_config,
+    render_table,
+    transition_per_step,
+)
 
 
 def test_quick_recipe_writes_both_tables(tmp_path):
@@ -31,6 +39,10 @@ def test_quick_recipe_writes_both_tables(tmp_path):
     for name in ("fig18_clustering.png", "fig20_21_belief.png", "fig22_23_intervention.png",
                  "fig24_cost.png"):  # fmt: skip
         assert (tmp_path / name).stat().st_size > 1000, name
+    # the datasets live under work/ (ignored by git) and metrics.json reads back to the report
+    assert (tmp_path / "work" / "datasets" / "mail_12" / "meta" / "info.json").is_file()
+    back = load_report(tmp_path / "metrics.json")
+    assert back.config == report.config and render_table(back) == text
 
 
 def test_transition_per_step_is_a_matrix_root():
@@ -52,3 +64,12 @@ def test_config_rejects_bad_fields():
         MailRecipeConfig(transition=((1.0, 0.0, 0.0), (0.0, 0.5, 0.6), (0.0, 0.2, 0.8)))
     with pytest.raises(ValueError, match="episode_steps"):
         MailRecipeConfig(episode_steps=10)
+
+
+def test_cli_flags_reach_the_config():
+    cfg, only = _parse(["--quick", "--reuse-peers", "--contiguous-seeds", "--peers", "act"])
+    assert cfg.reuse_peers and cfg.contiguous_seeds and cfg.peers == ("act",) and only is None
+    cfg, only = _parse(["--train-peer", "diffusion:large", "--diffusion-steps", "7"])
+    assert only == "diffusion:large" and cfg.diffusion_steps == 7 and not cfg.reuse_peers
+    assert _parse(["--clustering-only"])[1] == "clustering"
+    assert _parse(["--peers-only"])[1] == "peers"

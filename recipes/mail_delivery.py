@@ -104,6 +104,8 @@ N_FRAMES = md.N_LANDMARKS
 #: The paper's latent transition (section 6.2.2).
 PAPER_T = ((1.0, 0.0, 0.0), (0.0, 0.8, 0.2), (0.0, 0.2, 0.8))
 _PEERS = ("act", "diffusion")
+#: Trees of the clustering forest fitted at once (the affinity is averaged over the chunks).
+_TREE_CHUNK = 50
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -421,17 +423,23 @@ def _clustering(
     # one entropy group per (phase, frame): the block-diagonal structure of eq. (15)
     groups = (torch.arange(phases)[:, None] * N_FRAMES + torch.arange(dim)[None] // 3).reshape(-1)
     t0 = time.perf_counter()
-    forest = RandomSubspaceForest(
-        n_trees=trees,
-        n_candidates=cfg.cluster_candidates,
-        min_leaf=cfg.cluster_min_leaf,
-        max_depth=cfg.cluster_depth,
-        reg=1e-6,
-        feature_groups=groups,
-        generator=torch.Generator().manual_seed(cfg.seed),
-    ).fit(z)
+    # the trees in chunks (memory), one generator: the affinity is the mean over all trees
+    gen = torch.Generator().manual_seed(cfg.seed)
+    affinity = torch.zeros(n, n, dtype=z.dtype)
+    for start in range(0, trees, _TREE_CHUNK):
+        chunk = min(_TREE_CHUNK, trees - start)
+        forest = RandomSubspaceForest(
+            n_trees=chunk,
+            n_candidates=cfg.cluster_candidates,
+            min_leaf=cfg.cluster_min_leaf,
+            max_depth=cfg.cluster_depth,
+            reg=1e-6,
+            feature_groups=groups,
+            generator=gen,
+        ).fit(z)
+        affinity += forest.affinity(z).to(z.dtype) * (chunk / trees)
     forest_labels = spectral_clustering(
-        forest.affinity(z), md.N_MODES, generator=torch.Generator().manual_seed(cfg.seed)
+        affinity, md.N_MODES, generator=torch.Generator().manual_seed(cfg.seed)
     )
     seconds = time.perf_counter() - t0
     km = kmeans(

@@ -534,8 +534,37 @@ def check_overflow(name: str, values: torch.Tensor, per: int = 1) -> torch.Tenso
 class ValidatedModule(nn.Module):
     """``nn.Module`` whose ``load_state_dict`` is :func:`load_state_dict_safely`.
 
-    Submodules validate their own entries in ``_check_state(state_dict, prefix)``.
+    Subclasses validate their own entries in ``_check_state(state_dict, prefix)`` (also when a
+    parent that is not a ``ValidatedModule`` loads them), may resize data-dependent buffers to
+    the incoming tensors in ``_prepare_load`` and recompute derived state in ``_after_load``.
     """
+
+    def _check_state(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Validate this module's entries of ``state_dict`` (``ValueError`` naming the key)."""
+
+    def _prepare_load(self, state_dict: Mapping[str, object], prefix: str) -> None:
+        """Resize buffers whose shape depends on the fitted data to the incoming tensors."""
+
+    def _after_load(self) -> None:
+        """Recompute the state derived from the loaded parameters and buffers."""
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        if validating():
+            self._check_state(state_dict, prefix)
+        self._prepare_load(state_dict, prefix)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+        self._after_load()
 
     def load_state_dict(
         self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 import torch
 from torch import nn
@@ -26,7 +26,6 @@ from torch_eioc._validation import (
     check_loaded_tensor,
     float_data,
     result_dtype,
-    validating,
 )
 
 __all__ = ["ModeBeliefFilter", "ModeCostModel", "TransitionFitReport"]
@@ -733,19 +732,3 @@ class ModeBeliefFilter(ValidatedModule):
                 f"state_dict[{prefix + 'prior_logits'!r}] must hold log-probabilities (finite or "
                 "-inf, at least one finite)"
             )
-
-    def _load_from_state_dict(
-        self,
-        state_dict: dict[str, Any],
-        prefix: str,
-        local_metadata: dict[str, Any],
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
-        if validating():
-            self._check_state(state_dict, prefix)
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )

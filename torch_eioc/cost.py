@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import torch
 from torch import nn
@@ -38,7 +37,6 @@ from torch_eioc._validation import (
     check_tensor,
     float_data,
     result_dtype,
-    validating,
 )
 
 __all__ = [
@@ -660,22 +658,8 @@ class QuadraticCostToGo(ValidatedModule):
                     "definite covariances"
                 )
 
-    def _load_from_state_dict(
-        self,
-        state_dict: dict[str, Any],
-        prefix: str,
-        local_metadata: dict[str, Any],
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
-        # Validate before copying, then recompute the sizes derived from the index buffers.
-        if validating():
-            self._check_state(state_dict, prefix)
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )
+    def _after_load(self) -> None:
+        # The sizes derived from the index buffers.
         self.n_modes = int(self.mode_index.max()) + 1 if self.n_components else 0
         self.n_members = int(self.member_index.max()) + 1 if self.n_components else 0
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any
 
 import torch
 from torch import nn
@@ -43,7 +42,6 @@ from torch_eioc._validation import (
     float_data,
     result_dtype,
     segment_logsumexp,
-    validating,
 )
 from torch_eioc.cost import QuadraticCostToGo, mahalanobis
 from torch_eioc.ensemble import CostToGoEnsemble
@@ -273,22 +271,8 @@ class PassiveDynamics(ValidatedModule):
             if value is not None and name in ("R", "noise_cov"):
                 _check_pd(f"state_dict[{prefix + name!r}]", value.detach())
 
-    def _load_from_state_dict(
-        self,
-        state_dict: dict[str, Any],
-        prefix: str,
-        local_metadata: dict[str, Any],
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
-        # Validate, load, then recompute the derived buffers (Cholesky factor of Σ0, B R⁻¹ Bᵀ).
-        if validating():
-            self._check_state(state_dict, prefix)
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )
+    def _after_load(self) -> None:
+        # The derived buffers: the Cholesky factor of Σ0 and B R⁻¹ Bᵀ.
         with torch.no_grad():
             chol, info = torch.linalg.cholesky_ex(self.noise_cov)
             r_chol, r_info = torch.linalg.cholesky_ex(self.R)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any, NamedTuple, Self, overload
+from typing import NamedTuple, Self, overload
 
 import torch
 from torch import nn
@@ -39,7 +39,6 @@ from torch_eioc._validation import (
     check_int,
     check_loaded_tensor,
     float_data,
-    validating,
 )
 
 __all__ = [
@@ -1293,20 +1292,9 @@ class RandomSubspaceForest(ValidatedModule):
                     f"[0, n_leaves) of each tree"
                 )
 
-    def _load_from_state_dict(
-        self,
-        state_dict: dict[str, Any],
-        prefix: str,
-        local_metadata: dict[str, Any],
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
+    def _prepare_load(self, state_dict: Mapping[str, object], prefix: str) -> None:
         # Data-dependent buffers (thresholds' dtype, training assignment size, feature groups)
         # are resized to the incoming tensors so a fresh module loads a fitted state exactly.
-        if validating():
-            self._check_state(state_dict, prefix)
         n_trees, v = self.n_trees, self.n_nodes_max
         for name in ("threshold", "train_leaves_", "feature_groups"):
             incoming = state_dict.get(prefix + name)
@@ -1322,6 +1310,3 @@ class RandomSubspaceForest(ValidatedModule):
                 current = self._buffers[name]
                 device = incoming.device if current is None else current.device
                 self._buffers[name] = torch.empty_like(incoming, device=device)
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -73,3 +74,13 @@ def test_cli_flags_reach_the_config():
     assert only == "diffusion:large" and cfg.diffusion_steps == 7 and not cfg.reuse_peers
     assert _parse(["--clustering-only"])[1] == "clustering"
     assert _parse(["--peers-only"])[1] == "peers"
+
+
+def test_mail_notebook_is_saved_with_outputs_and_linked_from_the_readme():
+    root = Path(__file__).resolve().parents[1]
+    cells = json.loads((root / "notebooks" / "03_mail_delivery.ipynb").read_text())["cells"]
+    code = [c for c in cells if c["cell_type"] == "code"]
+    assert code and all(c["outputs"] for c in code)
+    assert not [o for c in code for o in c["outputs"] if o["output_type"] == "error"]
+    readme = (root / "README.md").read_text()
+    assert "(notebooks/03_mail_delivery.ipynb)" in readme and "results/mail_delivery" in readme

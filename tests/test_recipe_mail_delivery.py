@@ -80,7 +80,9 @@ def test_mail_notebook_is_saved_with_outputs_and_linked_from_the_readme():
     root = Path(__file__).resolve().parents[1]
     cells = json.loads((root / "notebooks" / "03_mail_delivery.ipynb").read_text())["cells"]
     code = [c for c in cells if c["cell_type"] == "code"]
-    assert code and all(c["outputs"] for c in code)
-    assert not [o for c in code for o in c["outputs"] if o["output_type"] == "error"]
+    assert code and all(c["execution_count"] is not None for c in code), "saved executed"
+    outputs = [o for c in code for o in c["outputs"]]
+    assert not [o for o in outputs if o["output_type"] == "error"]
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 4  # the recipe figures
     readme = (root / "README.md").read_text()
     assert "(notebooks/03_mail_delivery.ipynb)" in readme and "results/mail_delivery" in readme

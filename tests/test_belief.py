@@ -339,3 +339,113 @@ def test_state_dict_round_trip() -> None:
     costs = torch.randn(4, 3, generator=gen, dtype=DT)
     assert torch.equal(dst.filter(costs), src.filter(costs))
     assert set(src.state_dict()) == {"transition_logits", "prior_logits"}
+
+
+# ---- tempered evidence ------------------------------------------------------------------------
+def _tempered_reference(
+    s: np.ndarray, T: np.ndarray | None, costs: np.ndarray, tau: float
+) -> np.ndarray:
+    """``(1 − β) s + β · normalise((s T) ⊙ exp(−J))``, ``β = 1 − exp(−(max J − min J) / τ)``.
+
+    ``T=None``: no prediction (the correction of the first observation). Probabilities, numpy.
+    """
+    pred = s if T is None else s @ T
+    post = pred * np.exp(-(costs - costs.min(-1, keepdims=True)))
+    post = post / post.sum(-1, keepdims=True)
+    beta = 1.0 - np.exp(-(costs.max(-1, keepdims=True) - costs.min(-1, keepdims=True)) / tau)
+    return (1.0 - beta) * s + beta * post
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("batch", [(), (3, 4)])
+def test_tempered_step_equals_the_hand_computed_formula(
+    dtype: torch.dtype, batch: tuple[int, ...]
+) -> None:
+    gen = torch.Generator().manual_seed(3)
+    S, L, tau = 3, 5, 1.5
+    T = _random_transition(gen, S)
+    s = torch.softmax(torch.randn(*batch, S, generator=gen, dtype=DT), -1)
+    costs = 2.0 * torch.rand(*batch, L, S, generator=gen, dtype=DT)  # spreads around τ
+    filt = ModeBeliefFilter.from_matrix(T.to(dtype), tempering=tau)
+    tol = {"atol": 1e-12, "rtol": 1e-10} if dtype == torch.float64 else {"atol": 2e-6, "rtol": 1e-5}
+    s_np, T_np, c_np = s.numpy(), T.numpy(), costs.numpy()
+    step = filt.step(s.log().to(dtype), costs[..., 0, :].to(dtype))
+    assert step.dtype == dtype and step.shape == (*batch, S)
+    expected = _tempered_reference(s_np, T_np, c_np[..., 0, :], tau)
+    torch.testing.assert_close(step.exp().double(), torch.from_numpy(expected), **tol)
+    corrected = filt.correct(s.log().to(dtype), costs[..., 0, :].to(dtype))
+    expected = _tempered_reference(s_np, None, c_np[..., 0, :], tau)
+    torch.testing.assert_close(corrected.exp().double(), torch.from_numpy(expected), **tol)
+    # the sequence: L steps from s (log_belief0), and from the prior (first one a correction)
+    seq = filt.filter(costs.to(dtype), s.log().to(dtype))
+    prior = np.full(S, 1.0 / S)
+    seq0 = filt.filter(costs.to(dtype))
+    b, b0 = s_np, np.broadcast_to(prior, s_np.shape)
+    for t in range(L):
+        b = _tempered_reference(b, T_np, c_np[..., t, :], tau)
+        b0 = _tempered_reference(b0, None if t == 0 else T_np, c_np[..., t, :], tau)
+        torch.testing.assert_close(seq[..., t, :].exp().double(), torch.from_numpy(b), **tol)
+        torch.testing.assert_close(seq0[..., t, :].exp().double(), torch.from_numpy(b0), **tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_identical_costs_move_the_belief_only_by_the_transition_or_not_at_all(
+    dtype: torch.dtype,
+) -> None:
+    gen = torch.Generator().manual_seed(4)
+    S = 4
+    T = _random_transition(gen, S).to(dtype)
+    log_b = torch.log_softmax(torch.randn(2, 3, S, generator=gen, dtype=dtype), -1)
+    costs = (1e3 * torch.randn(2, 3, 1, generator=gen, dtype=dtype)).expand(2, 3, S)  # J_s equal
+    plain = ModeBeliefFilter.from_matrix(T)
+    tempered = ModeBeliefFilter.from_matrix(T, tempering=0.5)
+    predicted = torch.log(log_b.exp() @ T)  # the transition alone, computed by hand
+    tol = {"atol": 1e-6, "rtol": 1e-6} if dtype == torch.float32 else {}
+    torch.testing.assert_close(plain.step(log_b, costs), predicted, **tol)
+    torch.testing.assert_close(tempered.step(log_b, costs), log_b, **tol)
+    # ... over a whole sequence of coinciding costs as well
+    seq = tempered.filter(costs.unsqueeze(-2).expand(2, 3, 6, S), log_b)
+    torch.testing.assert_close(seq, log_b.unsqueeze(-2).expand(2, 3, 6, S), **tol)
+
+
+def test_tempering_keeps_eq13_where_the_modes_disagree_and_the_likelihood_exact() -> None:
+    gen = torch.Generator().manual_seed(5)
+    S = 3
+    T = _random_transition(gen, S)
+    log_b = torch.log_softmax(torch.randn(5, S, generator=gen, dtype=DT), -1)
+    costs = torch.randn(5, S, generator=gen, dtype=DT)
+    costs[:, 0] = math.inf  # a mode ruled out: Δ = inf, β = 1
+    plain = ModeBeliefFilter.from_matrix(T)
+    tempered = ModeBeliefFilter.from_matrix(T, tempering=3.0)
+    torch.testing.assert_close(tempered.step(log_b, costs), plain.step(log_b, costs))
+    far = torch.rand(4, 7, S, generator=gen, dtype=DT) + 150.0 * torch.randperm(S, generator=gen)
+    # spreads >= 100 τ: 1 − β = exp(−100) (probabilities agree to 1e-40)
+    torch.testing.assert_close(
+        tempered.filter(far).exp(), plain.filter(far).exp(), atol=1e-40, rtol=1e-12
+    )
+    seqs = torch.randn(4, 7, S, generator=gen, dtype=DT)
+    torch.testing.assert_close(
+        tempered.log_marginal_likelihood(seqs), plain.log_marginal_likelihood(seqs)
+    )
+
+
+def test_tempered_step_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(6)
+    S = 3
+    filt = ModeBeliefFilter.sticky(S, 0.8, tempering=0.7).double()
+    log_b = torch.log_softmax(torch.randn(2, S, generator=gen, dtype=DT), -1).requires_grad_()
+    costs = torch.rand(2, S, generator=gen, dtype=DT).requires_grad_()
+    logits = filt.transition_logits.detach().clone().requires_grad_()
+
+    def step(lb: torch.Tensor, c: torch.Tensor, lg: torch.Tensor) -> torch.Tensor:
+        return torch.func.functional_call(filt, {"transition_logits": lg}, (lb, c))
+
+    assert torch.autograd.gradcheck(step, (log_b, costs, logits))
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
+def test_tempering_must_be_positive(bad: float) -> None:
+    with pytest.raises(ValueError, match="tempering"):
+        ModeBeliefFilter(2, tempering=bad)
+    with pytest.raises(TypeError, match="tempering"):
+        ModeBeliefFilter.sticky(2, tempering="1")  # type: ignore[arg-type]

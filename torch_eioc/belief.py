@@ -134,6 +134,35 @@ def _predict(log_belief: torch.Tensor, log_transition: torch.Tensor) -> torch.Te
     return torch.logsumexp(log_belief.unsqueeze(-1) + log_transition, dim=-2)
 
 
+def _log_disagreement(centred: torch.Tensor, tempering: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log β, log(1 − β))`` of the disagreement weight ``β = 1 − exp(−Δ / τ)``, ``(..., 1)``.
+
+    ``Δ = max_s J_s − min_s J_s`` is the spread of the modes' costs at the state (``+inf`` when a
+    mode is ruled out, then ``β = 1``); ``centred`` are the costs minus their minimum, so
+    ``Δ = max centred``. ``log(1 − β) = −Δ / τ`` exactly and ``log β = log(−expm1(−Δ / τ))``
+    (``-inf`` where the modes agree exactly).
+    """
+    spread = centred.amax(dim=-1, keepdim=True)  # (..., 1), >= 0
+    log_keep = -spread / tempering
+    log_weight = torch.log(-torch.expm1(log_keep))
+    return log_weight, log_keep
+
+
+def _temper(
+    log_belief: torch.Tensor, log_updated: torch.Tensor, centred: torch.Tensor, tempering: float
+) -> torch.Tensor:
+    """The tempered update ``(1 − β) s + β s⁺`` in log space, ``(..., S)`` (normalised).
+
+    Args:
+        log_belief: The belief before the update (normalised) ``(..., S)``.
+        log_updated: The eq. (13) update ``s⁺`` (normalised) ``(..., S)``.
+        centred: The centred costs of the observed state ``(..., S)``.
+        tempering: ``τ > 0``.
+    """
+    log_weight, log_keep = _log_disagreement(centred, tempering)
+    return torch.logaddexp(log_keep + log_belief, log_weight + log_updated)
+
+
 def _forward(
     log_pred: torch.Tensor, log_transition: torch.Tensor, costs: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -228,6 +257,21 @@ class ModeBeliefFilter(ValidatedModule):
     instantaneous posterior ``softmax(-J(x_t))`` (the multi-mode behaviour-cloning baseline); the
     identity gives the Bayes posterior of a static mode, ``softmax(log prior - Σ_t J_t)``.
 
+    Tempered evidence (``tempering=τ``, off by default). Where the modes' cost-to-go coincide
+    (every mode converging on one goal, a shared segment) eq. (13) still applies the transition
+    every step: the belief relaxes towards the transition's stationary distribution, and small
+    cost differences (noise) decide the mode. With ``tempering=τ`` (in nats) each update is
+    weighted by how much the modes disagree at the observed state,
+
+        ``s⁺ = (1 − β) s + β · eq13(s)``,  ``β = 1 − exp(−Δ / τ)``,  ``Δ = max_s J_s − min_s J_s``:
+
+    an observation where the modes' costs differ by ``Δ ≫ τ`` is the full eq. (13) update,
+    one where they coincide (``Δ = 0``) leaves the belief unchanged (neither the evidence nor the
+    transition moves it; a mode ruled out, ``J = +inf``, gives ``β = 1``). It applies to
+    :meth:`step`, :meth:`correct` (with the prediction ``s`` itself), :meth:`filter` and the
+    policies built on them; :meth:`log_marginal_likelihood` and :meth:`fit_transition` remain the
+    exact hidden-Markov likelihood of eq. (13).
+
     Args:
         n_modes: The number of modes ``S``.
         transition: ``"uniform"``, ``"identity"``, ``"sticky"`` (diagonal ``stickiness``, the
@@ -236,11 +280,13 @@ class ModeBeliefFilter(ValidatedModule):
         prior: Initial mode probabilities ``(S,)``; uniform when ``None``. Stored as the
             buffer ``prior_logits`` (log-probabilities).
         learnable: Whether ``transition_logits`` is an ``nn.Parameter`` (else a buffer).
+        tempering: ``τ > 0`` of the tempered update (nats of cost spread at which an
+            observation counts ``1 − 1/e ≈ 63%``), or ``None`` for eq. (13) as written.
 
     Raises:
         ValueError: If ``n_modes`` is not positive, ``transition`` is an unknown name or not a
-            row-stochastic ``(S, S)`` matrix, ``stickiness`` is outside ``[0, 1]`` or ``prior``
-            is not a probability vector ``(S,)``.
+            row-stochastic ``(S, S)`` matrix, ``stickiness`` is outside ``[0, 1]``, ``prior``
+            is not a probability vector ``(S,)`` or ``tempering`` is not positive.
         TypeError: If ``transition`` or ``prior`` is not a floating tensor.
     """
 
@@ -255,10 +301,16 @@ class ModeBeliefFilter(ValidatedModule):
         stickiness: float = 0.9,
         prior: torch.Tensor | None = None,
         learnable: bool = True,
+        tempering: float | None = None,
     ) -> None:
         super().__init__()
         self.n_modes = check_int("n_modes", n_modes, 1)
         self.learnable = check_bool("learnable", learnable)
+        self.tempering: float | None = (
+            None
+            if tempering is None
+            else check_float("tempering", tempering, low=0.0, low_open=True)
+        )
         stickiness = check_float("stickiness", stickiness, low=0.0, high=1.0)
         if isinstance(transition, str):
             dtype = prior.dtype if isinstance(prior, torch.Tensor) else torch.get_default_dtype()
@@ -303,7 +355,12 @@ class ModeBeliefFilter(ValidatedModule):
     # ---- constructors --------------------------------------------------------------------------
     @classmethod
     def uniform(
-        cls, n_modes: int, *, prior: torch.Tensor | None = None, learnable: bool = True
+        cls,
+        n_modes: int,
+        *,
+        prior: torch.Tensor | None = None,
+        learnable: bool = True,
+        tempering: float | None = None,
     ) -> ModeBeliefFilter:
         """A filter with the uniform transition ``T_ij = 1/S`` (maximal responsiveness).
 
@@ -311,15 +368,23 @@ class ModeBeliefFilter(ValidatedModule):
             n_modes: The number of modes ``S``.
             prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
             learnable: Whether the transition logits are a parameter.
+            tempering: ``τ`` of the tempered update (see the class docstring) or ``None``.
 
         Returns:
             The filter.
         """
-        return cls(n_modes, transition="uniform", prior=prior, learnable=learnable)
+        return cls(
+            n_modes, transition="uniform", prior=prior, learnable=learnable, tempering=tempering
+        )
 
     @classmethod
     def identity(
-        cls, n_modes: int, *, prior: torch.Tensor | None = None, learnable: bool = True
+        cls,
+        n_modes: int,
+        *,
+        prior: torch.Tensor | None = None,
+        learnable: bool = True,
+        tempering: float | None = None,
     ) -> ModeBeliefFilter:
         """A filter with the identity transition: a static mode (maximal robustness).
 
@@ -330,11 +395,14 @@ class ModeBeliefFilter(ValidatedModule):
             n_modes: The number of modes ``S``.
             prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
             learnable: Whether the transition logits are a parameter.
+            tempering: ``τ`` of the tempered update (see the class docstring) or ``None``.
 
         Returns:
             The filter.
         """
-        return cls(n_modes, transition="identity", prior=prior, learnable=learnable)
+        return cls(
+            n_modes, transition="identity", prior=prior, learnable=learnable, tempering=tempering
+        )
 
     @classmethod
     def sticky(
@@ -344,6 +412,7 @@ class ModeBeliefFilter(ValidatedModule):
         *,
         prior: torch.Tensor | None = None,
         learnable: bool = True,
+        tempering: float | None = None,
     ) -> ModeBeliefFilter:
         """A diagonally dominant transition: ``T_ii = stay``, ``T_ij = (1 - stay)/(S - 1)``.
 
@@ -352,6 +421,7 @@ class ModeBeliefFilter(ValidatedModule):
             stay: The probability of keeping the current mode, in ``[0, 1]``.
             prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
             learnable: Whether the transition logits are a parameter.
+            tempering: ``τ`` of the tempered update (see the class docstring) or ``None``.
 
         Returns:
             The filter.
@@ -359,11 +429,23 @@ class ModeBeliefFilter(ValidatedModule):
         Raises:
             ValueError: If ``stay`` is outside ``[0, 1]``.
         """
-        return cls(n_modes, transition="sticky", stickiness=stay, prior=prior, learnable=learnable)
+        return cls(
+            n_modes,
+            transition="sticky",
+            stickiness=stay,
+            prior=prior,
+            learnable=learnable,
+            tempering=tempering,
+        )
 
     @classmethod
     def from_matrix(
-        cls, transition: torch.Tensor, *, prior: torch.Tensor | None = None, learnable: bool = True
+        cls,
+        transition: torch.Tensor,
+        *,
+        prior: torch.Tensor | None = None,
+        learnable: bool = True,
+        tempering: float | None = None,
     ) -> ModeBeliefFilter:
         """A filter with a given row-stochastic transition matrix.
 
@@ -372,6 +454,7 @@ class ModeBeliefFilter(ValidatedModule):
                 dtype's tiny number.
             prior: Initial mode probabilities ``(S,)``; uniform when ``None``.
             learnable: Whether the transition logits are a parameter.
+            tempering: ``τ`` of the tempered update (see the class docstring) or ``None``.
 
         Returns:
             The filter, in the dtype and on the device of ``transition``.
@@ -382,11 +465,17 @@ class ModeBeliefFilter(ValidatedModule):
             TypeError: If ``transition`` is not a floating tensor.
         """
         _validate_transition(transition)
-        return cls(transition.shape[0], transition=transition, prior=prior, learnable=learnable)
+        return cls(
+            transition.shape[0],
+            transition=transition,
+            prior=prior,
+            learnable=learnable,
+            tempering=tempering,
+        )
 
     def extra_repr(self) -> str:
         """Summary shown by ``repr``."""
-        return f"n_modes={self.n_modes}, learnable={self.learnable}"
+        return f"n_modes={self.n_modes}, learnable={self.learnable}, tempering={self.tempering}"
 
     # ---- model -----------------------------------------------------------------------------
     def log_transition(self) -> torch.Tensor:
@@ -438,6 +527,8 @@ class ModeBeliefFilter(ValidatedModule):
     def correct(self, log_predicted: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """Bayes correction with the cost-to-go evidence: ``log_softmax(log s - J)``.
 
+        With ``tempering``: ``(1 − β) s + β softmax(log s − J)`` (see the class docstring).
+
         Args:
             log_predicted: Predicted log-belief ``(..., S)``.
             mode_costs: Per-mode costs ``J_s(x)`` ``(..., S)``, finite or ``+inf`` (not all).
@@ -458,19 +549,29 @@ class ModeBeliefFilter(ValidatedModule):
         return self.prior_logits.dtype
 
     def _correct(
-        self, log_predicted: torch.Tensor, out: torch.dtype, mode_costs: object
+        self,
+        log_predicted: torch.Tensor,
+        out: torch.dtype,
+        mode_costs: object,
+        log_before: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """Correction of a validated prediction; ``log_before`` is the tempered update's ``s``."""
         centred, _, cost_out = _centred_costs(
             mode_costs, self.n_modes, 1, f"(..., {self.n_modes})", self._dtype
         )
         posterior = torch.log_softmax(log_predicted - centred, dim=-1)
+        if self.tempering is not None:
+            before = log_predicted if log_before is None else log_before
+            before = torch.log_softmax(before, dim=-1)
+            posterior = _temper(before, posterior, centred, self.tempering)
         return posterior.to(result_dtype(out, cost_out))
 
     def step(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """One filter update after observing ``x⁺``.
 
         Implements eq. (13): ``log s⁺_j = logsumexp_i(log s_i + log T_ij) - J_j(x⁺)``,
-        normalised with ``log_softmax``.
+        normalised with ``log_softmax``; with ``tempering`` the tempered update
+        ``(1 − β) s + β s⁺`` of the class docstring.
 
         Args:
             log_belief: Current log-belief ``(..., S)``.
@@ -486,7 +587,7 @@ class ModeBeliefFilter(ValidatedModule):
                 or the costs are NaN, ``-inf`` or all ``+inf`` for some state.
         """
         value, out = _check_log_belief(log_belief, self.n_modes, self._dtype)
-        return self._correct(_predict(value, self.log_transition()), out, mode_costs)
+        return self._correct(_predict(value, self.log_transition()), out, mode_costs, value)
 
     def forward(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`step` (eq. 13).
@@ -504,21 +605,49 @@ class ModeBeliefFilter(ValidatedModule):
         return self.step(log_belief, mode_costs)
 
     def _forward_pass(
-        self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None
+        self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None, tempering: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Validated forward pass: log-beliefs ``(..., L, S)``, log normalisers ``(..., L)``."""
+        """Validated forward pass: log-beliefs ``(..., L, S)``, log normalisers ``(..., L)``.
+
+        With ``tempering`` (and a tempered filter) the beliefs of the tempered recursion; the
+        second output is then meaningless.
+        """
         centred, shift, out = _centred_costs(
             mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})", self._dtype
         )
         log_T = self.log_transition()
+        value0: torch.Tensor | None = None
         if log_belief0 is None:
             log_pred = self.initial_log_belief()
         else:
             value, out0 = _check_log_belief(log_belief0, self.n_modes, self._dtype, "log_belief0")
             out = result_dtype(out, out0)
             log_pred = _predict(value, log_T)
+            value0 = value
+        if tempering and self.tempering is not None:
+            return self._forward_tempered(log_pred, log_T, centred, value0).to(out), shift
         log_alpha, log_c = _forward(log_pred, log_T, centred)
         return log_alpha.to(out), (log_c - shift.squeeze(-1)).to(out)
+
+    def _forward_tempered(
+        self,
+        log_pred: torch.Tensor,
+        log_T: torch.Tensor,
+        centred: torch.Tensor,
+        log_belief0: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The tempered recursion over a sequence: log-beliefs ``(..., L, S)``."""
+        assert self.tempering is not None
+        before = torch.log_softmax(log_pred if log_belief0 is None else log_belief0, dim=-1)
+        beliefs: list[torch.Tensor] = []
+        for t in range(centred.shape[-2]):
+            if t > 0:
+                before = beliefs[-1]
+                log_pred = _predict(before, log_T)
+            costs = centred[..., t, :]
+            updated = torch.log_softmax(log_pred - costs, dim=-1)
+            beliefs.append(_temper(before, updated, costs, self.tempering))
+        return torch.stack(beliefs, dim=-2)
 
     def filter(
         self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None = None
@@ -535,13 +664,14 @@ class ModeBeliefFilter(ValidatedModule):
                 :meth:`fit_transition`.
 
         Returns:
-            Normalised log-beliefs after each observation ``(..., L, S)``.
+            Normalised log-beliefs after each observation ``(..., L, S)`` (of the tempered
+            update when ``tempering`` is set).
 
         Raises:
             ValueError: If a last dimension is not ``S``, ``mode_costs`` has no time axis, or
                 the costs are NaN, ``-inf`` or all ``+inf`` for some state.
         """
-        return self._forward_pass(mode_costs, log_belief0)[0]
+        return self._forward_pass(mode_costs, log_belief0, tempering=True)[0]
 
     def filter_states(
         self,

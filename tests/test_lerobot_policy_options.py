@@ -19,6 +19,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from torch_eioc.data.lerobot import load_demonstrations, save_demonstrations
 from torch_eioc.dynamics import LinearDynamics
+from torch_eioc.features import phase_augmented_dynamics
 from torch_eioc.integrations.lerobot import LeRobotEIOCConfig, LeRobotEIOCPolicy
 from torch_eioc.learn import EnsembleIOC
 from torch_eioc.policy import EIOCPolicy
@@ -99,7 +100,16 @@ def test_normalised_fit_and_actions_against_a_direct_computation(normalised, vel
     # The policy through LeRobot's processors acts in physical units: u = a_u u_n + b_u is the
     # velocity w of the plain EIOCPolicy on the standardised state.
     pre, post = make_pre_post_processors(cfg, dataset_stats=velocity_meta.stats)
-    oracle = EIOCPolicy(direct, report.dynamics, belief_filter=normalised.model.belief_filter)
+    # control_cost="auto": the controller's R = c I with c from the fit, the same Σ0 (σ² = c)
+    c = cfg.control_cost
+    assert isinstance(c, float) and cfg.noise_scale == pytest.approx(c)
+    tuned = phase_augmented_dynamics(
+        LinearDynamics(torch.eye(2), 0.05 * torch.diag(1 / a_x), c * torch.eye(2), sigma2=c),
+        cfg.horizon,
+        phase_noise=cfg.phase_noise,
+    )
+    torch.testing.assert_close(tuned.noise_cov, report.dynamics.noise_cov)
+    oracle = EIOCPolicy(direct, tuned, belief_filter=normalised.model.belief_filter)
     x = torch.tensor([[0.01, 0.02], [0.2, 0.3], [0.3, -0.25]])
     normalised.reset()
     oracle.reset()

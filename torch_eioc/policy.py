@@ -89,7 +89,9 @@ class EIOCPolicy(ValidatedModule):
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.
         dynamics: Passive dynamics over the same ``D`` features, control dimension ``Du``.
         belief_filter: The mode filter (``n_modes == S``); by default a sticky transition
-            (``T_ii = 0.9``, learnable logits) with a uniform prior, in the ensemble's dtype.
+            (``T_ii = 0.9``, learnable logits) with a uniform prior and tempered evidence
+            (``tempering=1.0``: the belief holds where the modes' costs coincide, see
+            :class:`~torch_eioc.belief.ModeBeliefFilter`), in the ensemble's dtype.
         controller: ``"belief"``, ``"mixture"`` or ``"fixed"``.
         mode: The mode of the ``"fixed"`` controller, in ``[0, S)`` (required for it).
         feature_map: Maps observations ``(..., D_obs)`` to features ``(..., D)``; an
@@ -166,7 +168,7 @@ class EIOCPolicy(ValidatedModule):
         ref = ensemble.components.mean
         if belief_filter is None:
             prior = torch.full((n_modes,), 1.0 / n_modes, dtype=ref.dtype, device=ref.device)
-            belief_filter = ModeBeliefFilter.sticky(n_modes, 0.9, prior=prior)
+            belief_filter = ModeBeliefFilter.sticky(n_modes, 0.9, prior=prior, tempering=1.0)
         elif not isinstance(belief_filter, ModeBeliefFilter):
             raise TypeError(
                 f"belief_filter must be a ModeBeliefFilter, got {type(belief_filter).__name__}"

@@ -106,7 +106,15 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             recovers frame indices (hence phases) as ``round(timestamp · dataset_fps)``
             (``1 / dt`` if unset).
         control_cost: ``R = control_cost · I`` on the velocity (the action of
-            ``"integrator"``, ``(u - x) / dt`` for ``"position"``).
+            ``"integrator"``, ``(u - x) / dt`` for ``"position"``), or ``"auto"`` (the
+            default): derived from the demonstrations. The fit then runs with the unit cost
+            ``R = I`` and replaces ``"auto"`` by the ``c`` of
+            :func:`torch_eioc.tuning.control_cost_for_gain` (gain 0.9: with ``R = c · I`` one
+            control step closes 90% of the gap to the cost-to-go minimum of the typical fitted
+            component, the weighted median over components of the mean eigenvalue of
+            ``(c I + Bᵀ Λ_k B)⁻¹ Bᵀ Λ_k B``), and ``noise_scale`` by ``noise_scale · c``, so the
+            passive noise ``Σ0`` of the fit (and of the fine-tuning likelihood) is unchanged;
+            both numbers are saved in ``config.json``.
         noise_scale: ``σ²`` of the passive noise ``Σ0 = σ² B R⁻¹ Bᵀ + noise_floor · I``.
         noise_floor: Ridge of ``Σ0``.
         controller: ``"belief"`` (eq. 6 for the believed mode), ``"mixture"`` (eq. 11),
@@ -120,6 +128,9 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         belief_transition: Mode transition of the filter (eq. 13): ``"uniform"``,
             ``"identity"`` or ``"sticky"``.
         stickiness: Diagonal of the ``"sticky"`` transition.
+        belief_tempering: ``τ`` of the filter's tempered update (nats; the belief holds where
+            the modes' costs coincide, see :class:`~torch_eioc.belief.ModeBeliefFilter`), or
+            ``None`` for eq. (13) as written.
         chunk_size: Actions returned by :meth:`LeRobotEIOCPolicy.predict_action_chunk` (a
             look-ahead in the model that leaves the policy's episode state unchanged).
         mode_names: Optional names of the modes, in the fitted mode order (set them after
@@ -189,7 +200,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     dynamics: str = "integrator"
     dt: float | None = None
     dataset_fps: float | None = None
-    control_cost: float = 1.0
+    control_cost: float | str = "auto"
     noise_scale: float = 1.0
     noise_floor: float = 1e-6
 
@@ -200,6 +211,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     belief_weighted: bool = False
     belief_transition: str = "sticky"
     stickiness: float = 0.9
+    belief_tempering: float | None = 1.0
     chunk_size: int = 1
 
     # Mode bookkeeping (filled by the fit, saved in config.json).
@@ -237,6 +249,13 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         """
         super().__post_init__()
         validate_fields(self, _SPECS, every_field=False)
+        if isinstance(self.control_cost, str):
+            if self.control_cost != "auto":
+                raise ValueError(
+                    f"control_cost must be a positive float or 'auto', got {self.control_cost!r}"
+                )
+        else:
+            Spec("float", low=0, low_open=True).check("control_cost", self.control_cost)
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps must be 1 for the eioc policy, got {self.n_obs_steps}")
         if not isinstance(self.normalization_mapping, dict):
@@ -495,7 +514,6 @@ _SPECS: dict[str, Spec] = {
     "dynamics": Spec("choice", choices=_DYNAMICS),
     "dt": Spec("float", low=0, low_open=True, optional=True),
     "dataset_fps": Spec("float", low=0, low_open=True, optional=True),
-    "control_cost": Spec("float", low=0, low_open=True),
     "noise_scale": Spec("float", low=0, low_open=True),
     "noise_floor": Spec("float", low=0, low_open=True),
     "controller": Spec("choice", choices=_CONTROLLERS),
@@ -504,6 +522,7 @@ _SPECS: dict[str, Spec] = {
     "belief_weighted": Spec("bool"),
     "belief_transition": Spec("choice", choices=_TRANSITIONS),
     "stickiness": Spec("float", low=0, high=1),
+    "belief_tempering": Spec("float", low=0, low_open=True, optional=True),
     "chunk_size": Spec("int", low=1),
     "nll_weight": Spec("float", low=0),
     "action_weight": Spec("float", low=0),

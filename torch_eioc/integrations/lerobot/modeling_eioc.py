@@ -56,7 +56,7 @@ from torch_eioc.features import phase_augmented_dynamics
 from torch_eioc.integrations.lerobot.configuration_eioc import LeRobotEIOCConfig
 from torch_eioc.learn import EnsembleIOC, FitReport
 from torch_eioc.policy import EIOCPolicy
-from torch_eioc.tuning import warn_if_small_gain
+from torch_eioc.tuning import control_cost_for_gain, warn_if_small_gain
 
 __all__ = ["LeRobotEIOCPolicy"]
 
@@ -65,7 +65,17 @@ _PATHS = "arm_phase_paths"
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _NORM_KEYS = ("state_scale", "state_offset", "action_scale", "action_offset")
 #: Config fields the fit sets (broadcast from rank 0 in a distributed run).
-_FITTED_FIELDS = ("dt", "dataset_fps", "horizon", "mode_representatives", "mode_sizes")
+_FITTED_FIELDS = (
+    "dt",
+    "dataset_fps",
+    "horizon",
+    "mode_representatives",
+    "mode_sizes",
+    "control_cost",
+    "noise_scale",
+)
+#: Typical per-step gain of the control cost ``control_cost="auto"`` derives.
+_AUTO_GAIN = 0.9
 #: Relative residual above which the fit warns that the dynamics do not explain the actions.
 _DYNAMICS_WARN = 0.5
 
@@ -155,12 +165,14 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 "config.dt is unknown: fit the policy on a dataset (which sets dt = 1 / fps) or "
                 "set --policy.dt"
             )
+        # control_cost="auto" before the fit resolves it: the unit cost R = I
+        cost = 1.0 if isinstance(cfg.control_cost, str) else float(cfg.control_cost)
         if cfg.arm_task:  # task-space integrator y' = y + dt·u (physical units)
             eye = torch.eye(cfg.feature_dim, dtype=dtype, device=device)
             return LinearDynamics(
                 eye,
                 cfg.dt * eye,
-                cfg.control_cost * eye,
+                cost * eye,
                 sigma2=cfg.noise_scale,
                 floor=cfg.noise_floor,
             )
@@ -169,10 +181,26 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         return LinearDynamics(
             eye,
             cfg.dt * gain,
-            cfg.control_cost * eye,
+            cost * eye,
             sigma2=cfg.noise_scale,
             floor=cfg.noise_floor,
         )
+
+    def _resolve_control_cost(self) -> None:
+        """``control_cost="auto"``: replace it by the cost of gain 0.9 on the fitted ensemble.
+
+        Sets ``control_cost = c`` (:func:`torch_eioc.tuning.control_cost_for_gain` on the model
+        fitted with ``R = I``) and ``noise_scale ← noise_scale · c`` (``Σ0 = σ² B R⁻¹ Bᵀ`` stays
+        that of the fit), then rebuilds the dynamics, filter and controller.
+        """
+        cfg = self.config
+        model = self._require_model()
+        if not isinstance(cfg.control_cost, str):
+            return
+        c = control_cost_for_gain(model.ensemble, model.dynamics, gain=_AUTO_GAIN)
+        cfg.control_cost = c
+        cfg.noise_scale = cfg.noise_scale * c
+        self._set_ensemble(model.ensemble)
 
     # ------------------------------------------------------------------ normalisation
     def set_normalisation(self, dataset_stats: dict[str, dict[str, Any]] | None) -> None:
@@ -282,6 +310,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             stickiness=cfg.stickiness,
             prior=prior,
             learnable=False,
+            tempering=cfg.belief_tempering,
         )
         dynamics = self._dynamics(ref.dtype, ref.device)
         bound = None
@@ -333,12 +362,14 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         ``config.horizon`` transitions or the longest episode), sets ``config.dt = 1 / fps`` if
         unset and ``config.horizon`` to the aligned ``T``, measures the normalisation
         (:meth:`set_normalisation`), and fits the ensemble on the (normalised) states with the
-        exact likelihood of the configured dynamics (warning, through
-        :func:`torch_eioc.tuning.warn_if_small_gain`, when ``control_cost`` makes one control
-        step close less than half of the gap). The recorded actions are compared with
-        both dynamics choices (:attr:`dynamics_residuals`; a ``UserWarning`` when the configured
-        one leaves a relative residual above 0.5). Finally it stores, per mode, the episode
-        index of the member closest to the mode's mean trajectory
+        exact likelihood of the configured dynamics; with ``control_cost="auto"`` it then
+        derives the control cost from the fitted ensemble (see :class:`LeRobotEIOCConfig`),
+        else it warns, through :func:`torch_eioc.tuning.warn_if_small_gain`, when
+        ``control_cost`` makes one control step close less than half of the gap. The
+        recorded actions are compared with both dynamics choices (:attr:`dynamics_residuals`;
+        a ``UserWarning`` when the configured one leaves a relative residual above 0.5).
+        Finally it stores, per mode, the episode index of the member closest to the mode's
+        mean trajectory
         (``config.mode_representatives``) and the mode sizes (``config.mode_sizes``).
 
         Args:
@@ -421,6 +452,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             normalised, self._base_dynamics(normalised.states.dtype, None)
         )
         self._set_ensemble(ensemble)
+        self._resolve_control_cost()
         assert self.model is not None
         warn_if_small_gain(self.model.ensemble, self.model.dynamics)
         self.fit_report = report
@@ -463,6 +495,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             paths = torch.einsum("ns,ntk->stk", member, task) / counts[:, None, None]
             setattr(self, _PATHS, paths)
         self._set_ensemble(ensemble)
+        self._resolve_control_cost()
         assert self.model is not None
         warn_if_small_gain(self.model.ensemble, self.model.dynamics)
         self.fit_report = report

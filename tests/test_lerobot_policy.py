@@ -101,6 +101,9 @@ def test_types_are_registered():
         ({"n_modes": 0}, "n_modes must be at least 1"),
         ({"dynamics": "pendulum"}, "dynamics must be one of"),
         ({"dt": -1.0}, "dt must be positive"),
+        ({"control_cost": "manual"}, "control_cost must be a positive float or 'auto'"),
+        ({"control_cost": -1.0}, "control_cost must be positive"),
+        ({"belief_tempering": 0.0}, "belief_tempering must be positive"),
     ],
 )
 def test_config_rejects_bad_fields(overrides, match):
@@ -131,6 +134,53 @@ def test_init_runs_the_em_fit_on_the_dataset(policy, dataset_root):
         ensemble.components.log_weights(), direct.components.log_weights(), rtol=0, atol=0
     )
     assert policy.fit_report is not None and policy.fit_report.components_per_mode
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+def test_auto_control_cost_is_the_documented_gain_09_cost(policy):
+    """``control_cost="auto"``: the weighted median over the components of the mean eigenvalue
+    of ``(c I + Bᵀ Λ_k B)⁻¹ Bᵀ Λ_k B`` is 0.9, and ``Σ0`` is that of the unit-cost fit."""
+    cfg = policy.config
+    c = cfg.control_cost
+    assert isinstance(c, float) and cfg.noise_scale == pytest.approx(c, rel=1e-12)
+    comps = policy.model.ensemble.components
+    precision = comps.precision().detach().double().numpy()  # (K, 3, 3), over [x, y, φ]
+    B = np.zeros((3, 2))
+    B[:2] = 0.05 * np.eye(2)  # dt·I, no phase row
+    H = np.einsum("di,kde,ej->kij", B, precision, B)  # Bᵀ Λ_k B (K, 2, 2), R = I the unit
+    lam = np.linalg.eigvalsh(H)
+    gains = (lam / (c + lam)).mean(-1)  # eigenvalues of (cI + H)^-1 H, per component
+    weights = comps.log_weights().exp().detach().double().numpy()
+    assert _weighted_median(gains, weights) == pytest.approx(0.9, abs=1e-6)
+    dyn = policy.model.dynamics
+    torch.testing.assert_close(dyn.R, c * torch.eye(2))
+    # Σ0 = σ² B R⁻¹ Bᵀ + floor·I of the unit-cost fit: 0.05² I on (x, y)
+    torch.testing.assert_close(dyn.noise_cov[:2, :2], (0.05**2 + cfg.noise_floor) * torch.eye(2))
+
+
+def test_auto_control_cost_reaches_the_goal_where_the_unit_cost_lags(policy, tmp_path):
+    policy.save_pretrained(tmp_path / "ckpt")
+    unit_cfg = PreTrainedConfig.from_pretrained(
+        tmp_path / "ckpt", cli_overrides=["--control_cost=1.0", "--noise_scale=1.0"]
+    )
+    unit = LeRobotEIOCPolicy.from_pretrained(tmp_path / "ckpt", config=unit_cfg)
+    torch.testing.assert_close(unit.model.dynamics.R, torch.eye(2))
+    x0 = 0.02 * torch.randn(8, 2, generator=torch.Generator().manual_seed(0))
+    final = {}
+    for name, p in (("auto", policy), ("unit", unit)):
+        p.reset()
+        x = x0.clone()
+        for _ in range(p.config.horizon + 1):
+            x = x + p.config.dt * p.select_action({"observation.state": x})
+        final[name] = float((x - torch.tensor([1.0, 0.0])).norm(dim=-1).max())
+    policy.reset()
+    # measured: auto 0.013, R = I 0.074 from the goal after T + 1 steps
+    assert final["auto"] < 0.03 < 0.05 < final["unit"], final
 
 
 def test_empty_policy_needs_weights(meta):

@@ -121,3 +121,30 @@ def test_bad_inputs(point_mass):
         step_gain(object(), _dynamics(task, 1.0))
     with pytest.raises(ValueError, match=r"dynamics.state_dim \(2\) must equal"):
         step_gain(ensemble, LinearDynamics(torch.eye(2), torch.eye(2), torch.eye(2)))
+
+
+def test_tempered_belief_holds_at_the_goal_where_eq13_flips(point_mass):
+    """Noisy rollouts that dwell at the goal (where both modes' costs coincide): with eq. (13)
+    some beliefs flip after half-way, with the tempered update (the policy's default) none."""
+    task, ensemble, dyn = point_mass
+    tuned = _dynamics(task, control_cost_for_gain(ensemble, dyn))
+
+    def flips(belief_filter: ModeBeliefFilter | None) -> tuple[int, float]:
+        policy = EIOCPolicy(ensemble, tuned, belief_filter=belief_filter)
+        policy.reset(batch_size=64)
+        g = torch.Generator().manual_seed(1)
+        pos = 0.02 * torch.randn(64, 2, generator=g)
+        for t in range(task.horizon + 11):
+            obs = torch.cat([pos, torch.full((64, 1), min(t / task.horizon, 1.0))], -1)
+            pos = pos + task.dt * policy.select_action(obs) + 0.01 * torch.randn(64, 2, generator=g)
+            if t == task.horizon // 2:
+                half_way = policy.belief.argmax(-1)
+        belief = policy.belief
+        return int((belief.argmax(-1) != half_way).sum()), float(belief.max(-1).values.min())
+
+    plain, plain_conf = flips(ModeBeliefFilter.sticky(2, 0.9))
+    default = EIOCPolicy(ensemble, tuned).belief_filter
+    assert default.tempering == 1.0
+    tempered, tempered_conf = flips(None)  # the default filter
+    assert plain > 0 and tempered == 0, (plain, tempered)
+    assert tempered_conf > plain_conf

@@ -449,3 +449,20 @@ def test_tempering_must_be_positive(bad: float) -> None:
         ModeBeliefFilter(2, tempering=bad)
     with pytest.raises(TypeError, match="tempering"):
         ModeBeliefFilter.sticky(2, tempering="1")  # type: ignore[arg-type]
+
+
+def test_tempered_gradients_stay_finite_where_the_modes_agree() -> None:
+    """Δ = 0 (β = 0) and zero-probability modes: finite gradients, not NaN."""
+    filt = ModeBeliefFilter.sticky(3, 0.8, tempering=1.0).double()
+    costs = torch.tensor([[0.5, 0.5, 0.5], [0.1, 0.7, 0.3]], dtype=DT, requires_grad=True)
+    log_b = torch.tensor([[0.0, -math.inf, -math.inf], [-0.5, -1.0, -math.inf]], dtype=DT)
+    log_b = log_b.requires_grad_()
+    out = filt.step(log_b, costs)
+    torch.testing.assert_close(out[0].exp(), torch.tensor([1.0, 0.0, 0.0], dtype=DT))
+    out.exp().sum().backward()
+    assert torch.isfinite(costs.grad).all() and torch.isfinite(log_b.grad).all()
+    assert torch.isfinite(filt.transition_logits.grad).all()
+    one = ModeBeliefFilter.sticky(1, tempering=1.0).double()  # a single mode: Δ = 0 always
+    c1 = torch.rand(4, 1, dtype=DT, requires_grad=True)
+    one.filter(c1.unsqueeze(0)).sum().backward()
+    assert torch.isfinite(c1.grad).all()

@@ -144,8 +144,20 @@ def _log_disagreement(centred: torch.Tensor, tempering: float) -> tuple[torch.Te
     """
     spread = centred.amax(dim=-1, keepdim=True)  # (..., 1), >= 0
     log_keep = -spread / tempering
-    log_weight = torch.log(-torch.expm1(log_keep))
+    # β = 0 where the costs coincide (one mode, or equal costs): a constant -inf, whose
+    # gradient is 0 (the double `where` keeps log(0)'s infinite derivative out of backward)
+    agree = spread == 0
+    safe = torch.where(agree, torch.ones_like(log_keep), log_keep)
+    log_weight = torch.where(agree, -math.inf, torch.log(-torch.expm1(safe)))
     return log_weight, log_keep
+
+
+def _logaddexp(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``log(exp a + exp b)``, with a finite (zero) gradient where both are ``-inf``."""
+    both = (a == -math.inf) & (b == -math.inf)
+    zero = torch.zeros_like(a)
+    out = torch.logaddexp(torch.where(both, zero, a), torch.where(both, zero, b))
+    return torch.where(both, a, out)
 
 
 def _temper(
@@ -160,7 +172,7 @@ def _temper(
         tempering: ``τ > 0``.
     """
     log_weight, log_keep = _log_disagreement(centred, tempering)
-    return torch.logaddexp(log_keep + log_belief, log_weight + log_updated)
+    return _logaddexp(log_keep + log_belief, log_weight + log_updated)
 
 
 def _forward(

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from torch_eioc.features import phase_augmented_dynamics
 from torch_eioc.integrations.lerobot import LeRobotEIOCConfig, LeRobotEIOCPolicy
 from torch_eioc.policy import EIOCPolicy
 from torch_eioc.sim.arm_env import ArmReachEnv
+from torch_eioc.tuning import typical_gain
 
 REPO = "local/arm_reach"
 ENV = "observation.environment_state"
@@ -95,8 +97,20 @@ def _config(**overrides) -> LeRobotEIOCConfig:
 
 @pytest.fixture(scope="module")
 def policy(meta) -> LeRobotEIOCPolicy:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pol = make_policy(_config(), ds_meta=meta)
+    # control_cost="auto" (the default): the cost of gain 0.9, so no small-gain warning
+    assert not [w for w in caught if "closes only" in str(w.message)]
+    assert isinstance(pol.config.control_cost, float)
+    assert typical_gain(pol.model.ensemble, pol.model.dynamics) == pytest.approx(0.9, abs=1e-6)
+    return pol
+
+
+def test_explicit_unit_control_cost_warns_of_a_small_gain(meta):
     with pytest.warns(UserWarning, match="one control step closes only"):
-        return make_policy(_config(), ds_meta=meta)
+        pol = make_policy(_config(control_cost=1.0), ds_meta=meta)
+    assert pol.config.control_cost == 1.0 and pol.config.noise_scale == 1.0
 
 
 def _batch(envs: list[ArmReachEnv], obs: list[dict]) -> dict[str, torch.Tensor]:

@@ -1,6 +1,7 @@
 """Speed benchmarks with peers measured in the same run; prints a Markdown table of medians.
 
-Run with ``make benchmark`` (or ``python -m recipes.benchmark [--quick] [--threads N]``).
+Run with ``make benchmark`` (or ``python -m recipes.benchmark [--quick] [--threads N]
+[--only SECTION ...]``, sections as in :data:`SECTIONS`).
 Rows:
 
 - learner fit on the pendulum set of section 6.1 (150 trajectories x 100 steps, σ = 0.02),
@@ -44,6 +45,7 @@ import torch
 from torch_eioc import EIOCConfig, EnsembleIOC, solve_lqr
 
 Row = tuple[str, str, str, str]
+SECTIONS = ("fit", "scaling", "lqr", "lqr_box", "mpc_pendulum", "policy", "arm")
 
 
 @dataclass(frozen=True)
@@ -55,17 +57,22 @@ class BenchmarkConfig:
         threads: ``torch.set_num_threads`` value.
         quick: Smaller problems (for a smoke run).
         scaling_max_exponent: Largest ``log10`` of the number of pairs in the scaling row.
+        only: Run only these sections (names of :data:`SECTIONS`); all if empty.
     """
 
     repeats: int = 5
     threads: int = 2
     quick: bool = False
     scaling_max_exponent: int = 6
+    only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Validate the fields."""
         if self.repeats < 1 or self.threads < 1 or not 3 <= self.scaling_max_exponent <= 7:
             raise ValueError(f"invalid BenchmarkConfig: {self}")
+        unknown = set(self.only) - set(SECTIONS)
+        if unknown:
+            raise ValueError(f"only must list sections of {SECTIONS}, got {sorted(unknown)}")
 
 
 def _median_time(
@@ -661,10 +668,19 @@ def main(cfg: BenchmarkConfig) -> list[Row]:
         Rows of (what, median time, ratio against the peer, target).
     """
     torch.set_num_threads(cfg.threads)
-    rows: list[Row] = []
-    benches = (bench_fit, bench_scaling, bench_lqr, bench_lqr_box, bench_mpc_pendulum)
-    for bench in (*benches, bench_policy, bench_arm):
-        rows.extend(bench(cfg))
+    rows: list[Row] = [("threads (torch.set_num_threads)", str(torch.get_num_threads()), "", "")]
+    benches = {
+        "fit": bench_fit,
+        "scaling": bench_scaling,
+        "lqr": bench_lqr,
+        "lqr_box": bench_lqr_box,
+        "mpc_pendulum": bench_mpc_pendulum,
+        "policy": bench_policy,
+        "arm": bench_arm,
+    }
+    for name in SECTIONS:
+        if not cfg.only or name in cfg.only:
+            rows.extend(benches[name](cfg))
     return rows
 
 
@@ -681,11 +697,15 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--max-exponent", type=int, default=6)
+    parser.add_argument(
+        "--only", nargs="+", default=[], choices=SECTIONS, help="run only these sections"
+    )
     args = parser.parse_args()
     config = BenchmarkConfig(
         repeats=args.repeats,
         threads=args.threads,
         quick=args.quick,
         scaling_max_exponent=4 if args.quick else args.max_exponent,
+        only=tuple(args.only),
     )
     print(to_markdown(main(config)))

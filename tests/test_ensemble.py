@@ -166,7 +166,19 @@ def test_segment_logsumexp_and_fast_logsumexp_match_torch(gen):
     index.copy_(torch.tensor([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2]))  # in place: cache must refresh
     out = segment_logsumexp(v, index, 3)
     torch.testing.assert_close(out[:, 0], torch.logsumexp(v[:, :4], -1))
+    sorted_index = torch.arange(12) // 4  # contiguous groups of one size: the view path
+    w = 30 * torch.randn(5, 12, generator=gen, dtype=torch.float64)
+    w_copy = w.clone()
+    out = segment_logsumexp(w, sorted_index, 3)
+    torch.testing.assert_close(out, torch.logsumexp(w.view(5, 3, 4), -1))
+    assert torch.equal(w, w_copy)  # the caller's tensor is never overwritten
+    out = segment_logsumexp(v, index, 3)  # padded groups (4, 4, 3) gathered and filled in place
+    torch.testing.assert_close(out[:, 2], torch.logsumexp(v[:, 8:], -1))
     x = v[2:].clone().requires_grad_(True)
+    (g_seg,) = torch.autograd.grad(segment_logsumexp(x, index, 3).sum(), x)
+    ref = torch.stack([torch.logsumexp(x[:, index == g], -1) for g in range(3)], -1)
+    (g_seg_ref,) = torch.autograd.grad(ref.sum(), x)
+    torch.testing.assert_close(g_seg, g_seg_ref)
     (g_fast,) = torch.autograd.grad(logsumexp(x, -1).sum(), x)
     (g_ref,) = torch.autograd.grad(torch.logsumexp(x, -1).sum(), x)
     torch.testing.assert_close(g_fast, g_ref)

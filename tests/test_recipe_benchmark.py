@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import pytest
+
 from recipes.benchmark import BenchmarkConfig, main, to_markdown
 
 
@@ -13,3 +15,12 @@ def test_benchmark_quick_runs_every_row():
         assert expected in names, expected
     table = to_markdown(rows)
     assert table.count("\n") == len(rows) + 1
+
+
+def test_benchmark_only_runs_the_selected_sections():
+    rows = main(BenchmarkConfig(quick=True, repeats=1, threads=1, only=("policy",)))
+    names = " ".join(r[0] for r in rows)
+    assert "policy step, 1 env" in names and "dispatch floor" in names
+    assert "fit M=" not in names and "LQR forward" not in names
+    with pytest.raises(ValueError, match="only must list sections"):
+        BenchmarkConfig(only=("nope",))

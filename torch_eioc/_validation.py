@@ -620,19 +620,33 @@ def segment_logsumexp(values: torch.Tensor, index: torch.Tensor, n_groups: int) 
     """
     if n_groups == 1:
         return logsumexp(values, dim=-1).unsqueeze(-1)
-    flat, pad = _padded_layout(index, n_groups)  # (G L,), (G, L)
-    gathered = values.index_select(-1, flat).reshape(*values.shape[:-1], *pad.shape)  # (..., G, L)
-    return logsumexp(gathered.masked_fill(pad, float("-inf")), dim=-1)
+    flat, pad, padded, identity = _padded_layout(index, n_groups)  # (G L,), (G, L)
+    shape = (*values.shape[:-1], *pad.shape)
+    if identity:  # contiguous groups of one size: a view, no copy
+        return logsumexp(values.reshape(shape), dim=-1)
+    gathered = values.index_select(-1, flat).reshape(shape)  # (..., G, L), a fresh tensor
+    if padded:
+        grad = torch.is_grad_enabled() and gathered.requires_grad
+        fill = gathered.masked_fill if grad else gathered.masked_fill_
+        gathered = fill(pad, float("-inf"))
+    return logsumexp(gathered, dim=-1, overwrite=True)
 
 
 # Layouts of recently used groupings. Each entry keeps a reference to its index tensor, so no
 # other tensor can reuse that memory while the entry lives; with the version counter (bumped by
 # in-place writes), shape, stride and device the key identifies the index's contents.
-_LAYOUTS: dict[tuple[object, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+_LAYOUTS: dict[tuple[object, ...], tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool, bool]] = {}
 
 
-def _padded_layout(index: torch.Tensor, n_groups: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Flat gather index ``(G L,)`` and padding mask ``(G, L)`` of a grouping (cached)."""
+def _padded_layout(
+    index: torch.Tensor, n_groups: int
+) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
+    """The gather layout of a grouping (cached).
+
+    Returns:
+        The flat gather index ``(G L,)``, the padding mask ``(G, L)``, whether there is
+        padding, and whether the gather is the identity (sorted groups of one size).
+    """
     key = (
         index.data_ptr(),
         index._version,
@@ -643,17 +657,19 @@ def _padded_layout(index: torch.Tensor, n_groups: int) -> tuple[torch.Tensor, to
     )
     hit = _LAYOUTS.get(key)
     if hit is not None:
-        return hit[1], hit[2]
+        return hit[1], hit[2], hit[3], hit[4]
     padded = _padded_index(index, n_groups)  # (G, L), K marks padding
     pad = padded == index.shape[0]
     flat = torch.where(pad, 0, padded).reshape(-1)
+    any_pad = bool(pad.any())
+    identity = not any_pad and bool((flat == torch.arange(flat.shape[0], device=flat.device)).all())
     if len(_LAYOUTS) >= 32:
         _LAYOUTS.pop(next(iter(_LAYOUTS)))
-    _LAYOUTS[key] = (index, flat, pad)
-    return flat, pad
+    _LAYOUTS[key] = (index, flat, pad, any_pad, identity)
+    return flat, pad, any_pad, identity
 
 
-def logsumexp(values: torch.Tensor, dim: int) -> torch.Tensor:
+def logsumexp(values: torch.Tensor, dim: int, *, overwrite: bool = False) -> torch.Tensor:
     """``torch.logsumexp`` that is 2-3x faster on large CPU tensors, with the same result.
 
     Terms more than 80 (float32) or 700 (float64) below the maximum are clamped there before
@@ -664,6 +680,8 @@ def logsumexp(values: torch.Tensor, dim: int) -> torch.Tensor:
     Args:
         values: Tensor of any shape; ``-inf`` entries are allowed.
         dim: Dimension to reduce.
+        overwrite: Without autograd, use ``values`` itself as the intermediate (a temporary
+            of the caller's: a fresh large allocation costs more than the pass itself).
 
     Returns:
         ``log Σ exp(values)`` over ``dim`` (``-inf`` where every entry is ``-inf``).
@@ -674,6 +692,8 @@ def logsumexp(values: torch.Tensor, dim: int) -> torch.Tensor:
     floor = -80.0 if torch.finfo(values.dtype).bits <= 32 else -700.0
     if torch.is_grad_enabled() and values.requires_grad:
         terms = (values - shift).clamp(min=floor).exp()
+    elif overwrite:
+        terms = values.sub_(shift).clamp_(min=floor).exp_()
     else:
         terms = (values - shift).clamp_(min=floor).exp_()
     total = terms.sum(dim)

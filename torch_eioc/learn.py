@@ -68,6 +68,7 @@ from torch_eioc._validation import (
     check_float,
     check_int,
     check_tensor,
+    logsumexp,
     segment_logsumexp,
     validate_fields,
 )
@@ -338,8 +339,10 @@ class _LogPairWeights:
     def weights(self, tau: torch.Tensor) -> torch.Tensor:
         """Weights ``a`` scaled to a maximum of one per component (layout of the entries)."""
         if self.dense:
-            log_a = self.log_r + tau * self.log_p0  # (P, K)
+            # one (P, K) allocation, updated in place (fresh large tensors cost a pass each)
+            log_a = torch.addcmul(self.log_r, self.log_p0, tau)  # (P, K)
             top = log_a.amax(0)
+            return log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)).exp_()
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
@@ -350,7 +353,8 @@ class _LogPairWeights:
         """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
         a = self.weights(tau)
         if self.dense:
-            first, second = a.sum(0), a.square().sum(0)
+            first = a.sum(0)
+            second = a.square_().sum(0)  # a is a fresh temporary
         else:
             zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
             first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
@@ -435,7 +439,8 @@ def _passive_within(
     log space (``p0`` spans hundreds of nats) and floored at ``1e-30`` of the member's largest.
     """
     if membership.layout == torch.strided:
-        log_mass = torch.logsumexp(membership.clamp_min(0).log() + log_p0[:, None], dim=0)
+        log_a = membership.clamp_min(0).log_().add_(log_p0[:, None])  # one (P, K) temporary
+        log_mass = logsumexp(log_a, dim=0, overwrite=True)
     else:
         coo = membership.coalesce()
         row, col = coo.indices()
@@ -829,8 +834,9 @@ class EnsembleIOC:
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
             logits = within.log() - cost  # (P, K)
             norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
-            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range)
-            log_resp = (logits - norm[:, member_index]).clamp_(min=-80.0)
+            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range);
+            # in place on logits: fresh (P, K) temporaries cost as much as the passes
+            log_resp = logits.sub_(norm.index_select(1, member_index)).clamp_(min=-80.0)
             resp = em.mask(log_resp.exp_(), member_index)
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.

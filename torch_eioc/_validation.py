@@ -120,7 +120,8 @@ def all_finite(value: torch.Tensor) -> bool:
     """Whether every entry of a tensor is finite (one fused min/max pass, one synchronisation).
 
     ``aminmax`` propagates NaN and keeps infinities, and is about 20x faster on the CPU than
-    ``isfinite(value).all()``, which allocates a boolean tensor.
+    ``isfinite(value).all()``, which allocates a boolean tensor; tensors of up to 256 entries
+    use the latter (three dispatches instead of five).
 
     Args:
         value: Tensor of any shape (integer and boolean tensors are always finite).
@@ -130,7 +131,7 @@ def all_finite(value: torch.Tensor) -> bool:
     """
     if value.numel() == 0 or not (value.is_floating_point() or value.is_complex()):
         return True
-    if value.is_complex():
+    if value.is_complex() or value.numel() <= 256:  # small: fewest dispatches
         return bool(torch.isfinite(value).all())
     low, high = torch.aminmax(value.detach())
     return bool(torch.isfinite(torch.stack([low, high])).all())

@@ -309,7 +309,9 @@ class _LogPairWeights:
         self.shape = membership.shape
         self.dense = membership.layout == torch.strided
         if self.dense:
-            self.log_r = membership.clamp_min(0).log()  # (P, K), -inf off the component
+            r = membership.clamp_min(0)  # (P, K)
+            self.ess0 = _ess(r.sum(0), r.square().sum(0))  # ESS at τ = 0 (scale-free)
+            self.log_r = r.log_()  # -inf off the component
             self.log_p0 = log_p0[:, None]  # (P, 1)
         else:
             coo = (
@@ -319,7 +321,11 @@ class _LogPairWeights:
             )
             self.indices = coo.indices()  # (2, E)
             self.col = self.indices[1]  # (E,)
-            self.log_r = coo.values().clamp_min(0).log()  # (E,)
+            r = coo.values().clamp_min(0)  # (E,)
+            zeros = torch.zeros(self.n_comp, dtype=r.dtype, device=r.device)
+            first, second = zeros.index_add(0, self.col, r), zeros.index_add(0, self.col, r * r)
+            self.ess0 = _ess(first, second)
+            self.log_r = r.log()
             self.log_p0 = log_p0[self.indices[0]]  # (E,)
 
     def restrict(self, cols: torch.Tensor) -> _LogPairWeights:
@@ -358,7 +364,12 @@ class _LogPairWeights:
         else:
             zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
             first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
-        return first.square() / second.clamp_min(torch.finfo(a.dtype).tiny)
+        return _ess(first, second)
+
+
+def _ess(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """``(Σ a)² / Σ a²`` from the two sums (``0`` for an empty column)."""
+    return first.square() / second.clamp_min(torch.finfo(first.dtype).tiny)
 
 
 def passive_pair_weights(
@@ -408,7 +419,7 @@ def passive_pair_weights(
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
     pairs = _LogPairWeights(log_p0, membership)
     ones = torch.ones(pairs.n_comp, dtype=log_p0.dtype, device=log_p0.device)
-    target = (min_ess * pairs.ess(torch.zeros_like(ones))).clamp_max(max_ess)  # (K,)
+    target = (min_ess * pairs.ess0).clamp_max(max_ess)  # (K,)
     ess = pairs.ess(ones)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
@@ -731,7 +742,7 @@ class EnsembleIOC:
                 index,
                 torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
                 (x.shape[0], n_comp),
-            )
+            ).coalesce()  # once: every consumer needs it coalesced
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)

@@ -608,7 +608,7 @@ def _evaluate_one(
     h = torch.addmv(a, g.mp_stack, v).view(n, k)  # a_k + M'_k v
     z = torch.addmv(z0, (h + a2).T, v, alpha=-0.5)  # z0 - ½ (h_k + a_k)ᵀ v
     r = torch.softmax(z, 0)
-    value = r.amax().log_().sub_(z.amax())  # -LSE(z)
+    value = torch.logsumexp(z, 0).neg_()  # -LSE(z), two dispatches
     hr = h * r
     grad = hr.sum(-1)
     hess_pd = (r @ g.mp_flat).view(n, n)
@@ -655,7 +655,7 @@ def _minimise_one(
     else:  # the objective at every candidate, from the exact quadratic costs
         z = torch.addmm(z0, cand, a2, alpha=-1.0)  # z0 - a_kᵀ v
         z = torch.addmm(z, _pairs(cand, g.tri), g.m_sym, alpha=-0.5)  # - ½ vᵀ M'_k v
-        i = int(torch.softmax(z, -1).amax(-1).log_().sub_(z.amax(-1)).argmin())
+        i = int(torch.logsumexp(z, -1).argmax())  # the lowest F = -LSE
         v = cand[i]
     ev = _evaluate_one(g, z0, a, a2, v)
     t1 = _Terms(t.z0, t.a, None, t.neg_score, t.optima)
@@ -1084,7 +1084,10 @@ class MixtureSolver:
                 e, _, phi = feats
                 logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
                 logits = logits.view(-1, e.n_modes, logits.shape[-1] // e.n_modes)
-                out = _softmax_lse(logits)[1]  # -LSE within each mode, (N, S)
+                if logits.numel() <= _SMALL:  # -LSE within each mode, (N, S)
+                    out = torch.logsumexp(logits, -1).neg_()
+                else:  # (clamped: no subnormal exponentials)
+                    out = _softmax_lse(logits)[1]
                 if out.dtype != out_dtype:
                     out = out.to(out_dtype)
                 return out if len(batch) == 1 else out.reshape(*batch, self.n_modes)

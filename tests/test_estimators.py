@@ -77,6 +77,28 @@ def test_tempering_meets_the_effective_sample_size():
     assert torch.equal(tau0, torch.ones(2, dtype=F64)) and bool((ess0 < 5).all())
 
 
+def test_tempered_weights_match_their_formula_in_both_layouts():
+    g = torch.Generator().manual_seed(2)
+    log_p0 = -300.0 * torch.rand(120, dtype=F64, generator=g)
+    hard = torch.zeros(120, 4, dtype=F64)
+    hard[torch.arange(120), torch.randint(0, 4, (120,), generator=g)] = 1.0
+    in_0 = hard[:, 0] > 0
+    log_p0[in_0] = -torch.rand(int(in_0.sum()), dtype=F64, generator=g)  # spans 1 nat: no tempering
+    dense_w, dense_ess, dense_tau = passive_pair_weights(log_p0, hard, min_ess=1.0, max_ess=8.0)
+    sparse_w, sparse_ess, sparse_tau = passive_pair_weights(
+        log_p0, hard.to_sparse(), min_ess=1.0, max_ess=8.0
+    )
+    assert bool((dense_tau < 1).any()) and bool((dense_tau == 1).any())  # both kinds present
+    torch.testing.assert_close(sparse_tau, dense_tau, rtol=0, atol=0)
+    torch.testing.assert_close(sparse_w.to_dense(), dense_w, rtol=1e-12, atol=0)
+    torch.testing.assert_close(sparse_ess, dense_ess, rtol=1e-12, atol=0)
+    # a_nk = r_nk p0_n^τ_k / max_n(r_nk p0_n^τ_k), and its ESS, computed directly
+    log_a = hard.log() + dense_tau * log_p0[:, None]
+    ref = (log_a - log_a.amax(0)).exp()
+    torch.testing.assert_close(dense_w, ref, rtol=1e-12, atol=0)
+    torch.testing.assert_close(dense_ess, ref.sum(0) ** 2 / (ref**2).sum(0), rtol=1e-12, atol=0)
+
+
 def test_passive_weights_reject_bad_input():
     with pytest.raises(ValueError, match="log_p0"):
         passive_pair_weights(torch.tensor([0.0, math.nan]), torch.ones(2, 1))

@@ -328,6 +328,12 @@ class _LogPairWeights:
             self.log_r = r.log()
             self.log_p0 = log_p0[self.indices[0]]  # (E,)
 
+    def remap(self, cols: torch.Tensor) -> torch.Tensor:
+        """``(K,)`` new number of every component in ``cols`` (``-1`` for the others)."""
+        remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
+        remap[cols] = torch.arange(cols.numel(), device=cols.device)
+        return remap
+
     def restrict(self, cols: torch.Tensor) -> _LogPairWeights:
         """The same weights over the components ``cols`` (renumbered ``0..len(cols)-1``)."""
         sub = object.__new__(_LogPairWeights)
@@ -335,8 +341,7 @@ class _LogPairWeights:
         if self.dense:
             sub.log_r, sub.log_p0 = self.log_r[:, cols], self.log_p0
         else:
-            remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
-            remap[cols] = torch.arange(cols.numel(), device=cols.device)
+            remap = self.remap(cols)
             keep = remap[self.col] >= 0
             sub.col = remap[self.col[keep]]
             sub.log_r, sub.log_p0 = self.log_r[keep], self.log_p0[keep]
@@ -357,10 +362,12 @@ class _LogPairWeights:
 
     def ess(self, tau: torch.Tensor) -> torch.Tensor:
         """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
-        a = self.weights(tau)
+        return self.ess_of(self.weights(tau))
+
+    def ess_of(self, a: torch.Tensor) -> torch.Tensor:
+        """Effective sample sizes ``(K,)`` of weights ``a`` in the layout of the entries."""
         if self.dense:
-            first = a.sum(0)
-            second = a.square_().sum(0)  # a is a fresh temporary
+            first, second = a.sum(0), a.square().sum(0)
         else:
             zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
             first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
@@ -420,7 +427,8 @@ def passive_pair_weights(
     pairs = _LogPairWeights(log_p0, membership)
     ones = torch.ones(pairs.n_comp, dtype=log_p0.dtype, device=log_p0.device)
     target = (min_ess * pairs.ess0).clamp_max(max_ess)  # (K,)
-    ess = pairs.ess(ones)
+    values = pairs.weights(ones)  # the untempered weights, kept for the result
+    ess = pairs.ess_of(values)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
     if cols.numel() > 0:
@@ -431,8 +439,13 @@ def passive_pair_weights(
             ok = sub.ess(mid) >= sub_target
             lo, hi = torch.where(ok, mid, lo), torch.where(ok, hi, mid)
         tau = ones.index_copy(0, cols, lo)
-        ess = ess.index_copy(0, cols, sub.ess(lo))
-    values = pairs.weights(tau)
+        tempered = sub.weights(lo)  # weights are normalised per component: only these change
+        ess = ess.index_copy(0, cols, sub.ess_of(tempered))
+        if pairs.dense:
+            values[:, cols] = tempered
+        else:
+            keep = pairs.remap(cols)[pairs.col] >= 0
+            values[keep] = tempered
     if pairs.dense:
         return values, ess, tau
     with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]

@@ -21,7 +21,8 @@ Rows:
   of the closed-loop trajectories;
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
   (median and p99) and 1,024 environments, each also in dispatch floors (the best timing of a
-  4-element add, measured in the same run) with the thread count.
+  4-element add, measured in the same run) with the thread count, and the number of torch calls
+  one step dispatches (machine-independent);
 - the kinematic arm (iiwa7, float32): FK, FK + Jacobian and one DLS step for 1 and 1,024 arms,
   in dispatch floors (the median time of one trivial torch op, ``a + b`` on one element, in
   the same run) and against pytorch-kinematics' own ``forward_kinematics`` /
@@ -509,6 +510,40 @@ def dispatch_floor(repeats: int = 7, calls: int = 1000) -> float:
     return best
 
 
+def torch_calls(fn: Callable[[], object], calls: int = 5) -> float:
+    """Mean number of torch functions and tensor methods one call of ``fn`` dispatches.
+
+    Counted with a :class:`torch.overrides.TorchFunctionMode` (after one warm-up call);
+    attribute reads (``.shape``, ``.dtype``, ...) are not counted. Machine-independent, unlike
+    a latency.
+
+    Args:
+        fn: The call to count.
+        calls: Calls averaged over.
+
+    Returns:
+        Dispatches per call.
+    """
+    from torch.overrides import TorchFunctionMode
+
+    attributes = {"__get__", "shape", "dtype", "device", "requires_grad", "grad_fn", "layout"}
+
+    class _Count(TorchFunctionMode):
+        n = 0
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+            if getattr(func, "__name__", "") not in attributes:
+                self.n += 1
+            return func(*args, **(kwargs or {}))
+
+    fn()
+    counter = _Count()
+    with counter:
+        for _ in range(calls):
+            fn()
+    return counter.n / calls
+
+
 def _mail_size_policy():  # type: ignore[no-untyped-def]
     """The benchmark's mail-delivery-size policy: S=3, K=240, D=18, Du=7, float32."""
     from torch_eioc import CostToGoEnsemble, LinearDynamics, QuadraticCostToGo
@@ -548,12 +583,13 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
             median, times = _median_time(lambda p=policy, o=obs: p.select_action(o), n_calls, 10)
             p99 = sorted(times)[int(0.99 * (len(times) - 1))]
             target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
+            n_ops = torch_calls(lambda p=policy, o=obs: p.select_action(o))
             rows.append(
                 (
                     f"policy step, {name}",
                     f"median {_fmt(median)} ({median / floor:.0f} floors), "
                     f"p99 {_fmt(p99)} ({p99 / floor:.0f} floors)",
-                    "",
+                    f"{n_ops:.0f} torch calls per step",
                     target,
                 )
             )

@@ -1,6 +1,7 @@
 """Speed benchmarks with peers measured in the same run; prints a Markdown table of medians.
 
-Run with ``make benchmark`` (or ``python -m recipes.benchmark [--quick] [--threads N]``).
+Run with ``make benchmark`` (or ``python -m recipes.benchmark [--quick] [--threads N]
+[--only SECTION ...]``, sections as in :data:`SECTIONS`).
 Rows:
 
 - learner fit on the pendulum set of section 6.1 (150 trajectories x 100 steps, σ = 0.02),
@@ -20,7 +21,8 @@ Rows:
   of the closed-loop trajectories;
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
   (median and p99) and 1,024 environments, each also in dispatch floors (the best timing of a
-  4-element add, measured in the same run) with the thread count.
+  4-element add, measured in the same run) with the thread count, and the number of torch calls
+  one step dispatches (machine-independent);
 - the kinematic arm (iiwa7, float32): FK, FK + Jacobian and one DLS step for 1 and 1,024 arms,
   in dispatch floors (the median time of one trivial torch op, ``a + b`` on one element, in
   the same run) and against pytorch-kinematics' own ``forward_kinematics`` /
@@ -44,6 +46,7 @@ import torch
 from torch_eioc import EIOCConfig, EnsembleIOC, solve_lqr
 
 Row = tuple[str, str, str, str]
+SECTIONS = ("fit", "scaling", "lqr", "lqr_box", "mpc_pendulum", "policy", "arm")
 
 
 @dataclass(frozen=True)
@@ -55,17 +58,22 @@ class BenchmarkConfig:
         threads: ``torch.set_num_threads`` value.
         quick: Smaller problems (for a smoke run).
         scaling_max_exponent: Largest ``log10`` of the number of pairs in the scaling row.
+        only: Run only these sections (names of :data:`SECTIONS`); all if empty.
     """
 
     repeats: int = 5
     threads: int = 2
     quick: bool = False
     scaling_max_exponent: int = 6
+    only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Validate the fields."""
         if self.repeats < 1 or self.threads < 1 or not 3 <= self.scaling_max_exponent <= 7:
             raise ValueError(f"invalid BenchmarkConfig: {self}")
+        unknown = set(self.only) - set(SECTIONS)
+        if unknown:
+            raise ValueError(f"only must list sections of {SECTIONS}, got {sorted(unknown)}")
 
 
 def _median_time(
@@ -502,6 +510,40 @@ def dispatch_floor(repeats: int = 7, calls: int = 1000) -> float:
     return best
 
 
+def torch_calls(fn: Callable[[], object], calls: int = 5) -> float:
+    """Mean number of torch functions and tensor methods one call of ``fn`` dispatches.
+
+    Counted with a :class:`torch.overrides.TorchFunctionMode` (after one warm-up call);
+    attribute reads (``.shape``, ``.dtype``, ...) are not counted. Machine-independent, unlike
+    a latency.
+
+    Args:
+        fn: The call to count.
+        calls: Calls averaged over.
+
+    Returns:
+        Dispatches per call.
+    """
+    from torch.overrides import TorchFunctionMode
+
+    attributes = {"__get__", "shape", "dtype", "device", "requires_grad", "grad_fn", "layout"}
+
+    class _Count(TorchFunctionMode):
+        n = 0
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+            if getattr(func, "__name__", "") not in attributes:
+                self.n += 1
+            return func(*args, **(kwargs or {}))
+
+    fn()
+    counter = _Count()
+    with counter:
+        for _ in range(calls):
+            fn()
+    return counter.n / calls
+
+
 def _mail_size_policy():  # type: ignore[no-untyped-def]
     """The benchmark's mail-delivery-size policy: S=3, K=240, D=18, Du=7, float32."""
     from torch_eioc import CostToGoEnsemble, LinearDynamics, QuadraticCostToGo
@@ -541,12 +583,13 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
             median, times = _median_time(lambda p=policy, o=obs: p.select_action(o), n_calls, 10)
             p99 = sorted(times)[int(0.99 * (len(times) - 1))]
             target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
+            n_ops = torch_calls(lambda p=policy, o=obs: p.select_action(o))
             rows.append(
                 (
                     f"policy step, {name}",
                     f"median {_fmt(median)} ({median / floor:.0f} floors), "
                     f"p99 {_fmt(p99)} ({p99 / floor:.0f} floors)",
-                    "",
+                    f"{n_ops:.0f} torch calls per step",
                     target,
                 )
             )
@@ -661,10 +704,19 @@ def main(cfg: BenchmarkConfig) -> list[Row]:
         Rows of (what, median time, ratio against the peer, target).
     """
     torch.set_num_threads(cfg.threads)
-    rows: list[Row] = []
-    benches = (bench_fit, bench_scaling, bench_lqr, bench_lqr_box, bench_mpc_pendulum)
-    for bench in (*benches, bench_policy, bench_arm):
-        rows.extend(bench(cfg))
+    rows: list[Row] = [("threads (torch.set_num_threads)", str(torch.get_num_threads()), "", "")]
+    benches = {
+        "fit": bench_fit,
+        "scaling": bench_scaling,
+        "lqr": bench_lqr,
+        "lqr_box": bench_lqr_box,
+        "mpc_pendulum": bench_mpc_pendulum,
+        "policy": bench_policy,
+        "arm": bench_arm,
+    }
+    for name in SECTIONS:
+        if not cfg.only or name in cfg.only:
+            rows.extend(benches[name](cfg))
     return rows
 
 
@@ -681,11 +733,15 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--max-exponent", type=int, default=6)
+    parser.add_argument(
+        "--only", nargs="+", default=[], choices=SECTIONS, help="run only these sections"
+    )
     args = parser.parse_args()
     config = BenchmarkConfig(
         repeats=args.repeats,
         threads=args.threads,
         quick=args.quick,
         scaling_max_exponent=4 if args.quick else args.max_exponent,
+        only=tuple(args.only),
     )
     print(to_markdown(main(config)))

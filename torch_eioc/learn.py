@@ -68,6 +68,7 @@ from torch_eioc._validation import (
     check_float,
     check_int,
     check_tensor,
+    logsumexp,
     segment_logsumexp,
     validate_fields,
 )
@@ -308,7 +309,9 @@ class _LogPairWeights:
         self.shape = membership.shape
         self.dense = membership.layout == torch.strided
         if self.dense:
-            self.log_r = membership.clamp_min(0).log()  # (P, K), -inf off the component
+            r = membership.clamp_min(0)  # (P, K)
+            self.ess0 = _ess(r.sum(0), r.square().sum(0))  # ESS at τ = 0 (scale-free)
+            self.log_r = r.log_()  # -inf off the component
             self.log_p0 = log_p0[:, None]  # (P, 1)
         else:
             coo = (
@@ -318,8 +321,18 @@ class _LogPairWeights:
             )
             self.indices = coo.indices()  # (2, E)
             self.col = self.indices[1]  # (E,)
-            self.log_r = coo.values().clamp_min(0).log()  # (E,)
+            r = coo.values().clamp_min(0)  # (E,)
+            zeros = torch.zeros(self.n_comp, dtype=r.dtype, device=r.device)
+            first, second = zeros.index_add(0, self.col, r), zeros.index_add(0, self.col, r * r)
+            self.ess0 = _ess(first, second)
+            self.log_r = r.log()
             self.log_p0 = log_p0[self.indices[0]]  # (E,)
+
+    def remap(self, cols: torch.Tensor) -> torch.Tensor:
+        """``(K,)`` new number of every component in ``cols`` (``-1`` for the others)."""
+        remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
+        remap[cols] = torch.arange(cols.numel(), device=cols.device)
+        return remap
 
     def restrict(self, cols: torch.Tensor) -> _LogPairWeights:
         """The same weights over the components ``cols`` (renumbered ``0..len(cols)-1``)."""
@@ -328,8 +341,7 @@ class _LogPairWeights:
         if self.dense:
             sub.log_r, sub.log_p0 = self.log_r[:, cols], self.log_p0
         else:
-            remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
-            remap[cols] = torch.arange(cols.numel(), device=cols.device)
+            remap = self.remap(cols)
             keep = remap[self.col] >= 0
             sub.col = remap[self.col[keep]]
             sub.log_r, sub.log_p0 = self.log_r[keep], self.log_p0[keep]
@@ -338,8 +350,10 @@ class _LogPairWeights:
     def weights(self, tau: torch.Tensor) -> torch.Tensor:
         """Weights ``a`` scaled to a maximum of one per component (layout of the entries)."""
         if self.dense:
-            log_a = self.log_r + tau * self.log_p0  # (P, K)
+            # one (P, K) allocation, updated in place (fresh large tensors cost a pass each)
+            log_a = torch.addcmul(self.log_r, self.log_p0, tau)  # (P, K)
             top = log_a.amax(0)
+            return log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)).exp_()
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
@@ -348,13 +362,21 @@ class _LogPairWeights:
 
     def ess(self, tau: torch.Tensor) -> torch.Tensor:
         """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
-        a = self.weights(tau)
+        return self.ess_of(self.weights(tau))
+
+    def ess_of(self, a: torch.Tensor) -> torch.Tensor:
+        """Effective sample sizes ``(K,)`` of weights ``a`` in the layout of the entries."""
         if self.dense:
             first, second = a.sum(0), a.square().sum(0)
         else:
             zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
             first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
-        return first.square() / second.clamp_min(torch.finfo(a.dtype).tiny)
+        return _ess(first, second)
+
+
+def _ess(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """``(Σ a)² / Σ a²`` from the two sums (``0`` for an empty column)."""
+    return first.square() / second.clamp_min(torch.finfo(first.dtype).tiny)
 
 
 def passive_pair_weights(
@@ -404,8 +426,9 @@ def passive_pair_weights(
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
     pairs = _LogPairWeights(log_p0, membership)
     ones = torch.ones(pairs.n_comp, dtype=log_p0.dtype, device=log_p0.device)
-    target = (min_ess * pairs.ess(torch.zeros_like(ones))).clamp_max(max_ess)  # (K,)
-    ess = pairs.ess(ones)
+    target = (min_ess * pairs.ess0).clamp_max(max_ess)  # (K,)
+    values = pairs.weights(ones)  # the untempered weights, kept for the result
+    ess = pairs.ess_of(values)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
     if cols.numel() > 0:
@@ -416,8 +439,13 @@ def passive_pair_weights(
             ok = sub.ess(mid) >= sub_target
             lo, hi = torch.where(ok, mid, lo), torch.where(ok, hi, mid)
         tau = ones.index_copy(0, cols, lo)
-        ess = ess.index_copy(0, cols, sub.ess(lo))
-    values = pairs.weights(tau)
+        tempered = sub.weights(lo)  # weights are normalised per component: only these change
+        ess = ess.index_copy(0, cols, sub.ess_of(tempered))
+        if pairs.dense:
+            values[:, cols] = tempered
+        else:
+            keep = pairs.remap(cols)[pairs.col] >= 0
+            values[keep] = tempered
     if pairs.dense:
         return values, ess, tau
     with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
@@ -435,7 +463,8 @@ def _passive_within(
     log space (``p0`` spans hundreds of nats) and floored at ``1e-30`` of the member's largest.
     """
     if membership.layout == torch.strided:
-        log_mass = torch.logsumexp(membership.clamp_min(0).log() + log_p0[:, None], dim=0)
+        log_a = membership.clamp_min(0).log_().add_(log_p0[:, None])  # one (P, K) temporary
+        log_mass = logsumexp(log_a, dim=0, overwrite=True)
     else:
         coo = membership.coalesce()
         row, col = coo.indices()
@@ -726,7 +755,7 @@ class EnsembleIOC:
                 index,
                 torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
                 (x.shape[0], n_comp),
-            )
+            ).coalesce()  # once: every consumer needs it coalesced
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
@@ -829,8 +858,9 @@ class EnsembleIOC:
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
             logits = within.log() - cost  # (P, K)
             norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
-            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range)
-            log_resp = (logits - norm[:, member_index]).clamp_(min=-80.0)
+            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range);
+            # in place on logits: fresh (P, K) temporaries cost as much as the passes
+            log_resp = logits.sub_(norm.index_select(1, member_index)).clamp_(min=-80.0)
             resp = em.mask(log_resp.exp_(), member_index)
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.

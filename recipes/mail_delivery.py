@@ -192,6 +192,7 @@ class MailRecipeConfig:
     transition: tuple[tuple[float, ...], ...] = PAPER_T
     transition_period: float = 1.0
     per_step_row: bool = True
+    tempered_row: float | None = 1.0
     own_clustering_row: bool = True
     cluster_trees: int = 1000
     cluster_trees_large: int = 300
@@ -479,6 +480,7 @@ class _Method:
     dynamics: Any  # phase-augmented frame dynamics
     transition: torch.Tensor | None  # per-step T, or None for uniform
     notes: str = ""
+    tempering: float | None = None  # the belief filter's tempered evidence (None: eq. 13)
 
 
 def transition_per_step(transition: torch.Tensor, dt: float, period: float) -> torch.Tensor:
@@ -584,6 +586,8 @@ def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> li
                 "the same ensembles; T applied at every control step",
             )
         )
+    if cfg.tempered_row is not None:
+        methods.append(_tempered(cfg, methods[0]))
     if own is not None:
         own_eioc, own_raw, own_dyn = _fit(cfg, data, own, members=cfg.members, gmm=False)
         methods.append(
@@ -597,6 +601,17 @@ def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> li
             )
         )
     return methods
+
+
+def _tempered(cfg: MailRecipeConfig, eioc: _Method) -> _Method:
+    """The proposed policy with the belief filter's tempered evidence (``cfg.tempered_row``)."""
+    tau = cfg.tempered_row
+    return replace(
+        eioc,
+        name=f"EIOC, tempered belief (tau = {tau:g})",
+        notes=f"the same ensembles and T; evidence tempered by the modes' cost spread, tau {tau:g}",
+        tempering=tau,
+    )
 
 
 # ---------------------------------------------------------------------------- trials
@@ -679,7 +694,9 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
     prior = torch.zeros(md.N_MODES, dtype=F64)
     prior[mode] = 1.0
     transition: torch.Tensor | str = "uniform" if method.transition is None else method.transition
-    belief = ModeBeliefFilter(md.N_MODES, transition=transition, prior=prior, learnable=False)
+    belief = ModeBeliefFilter(
+        md.N_MODES, transition=transition, prior=prior, learnable=False, tempering=method.tempering
+    )
     n = arm.n_joints
     features = TaskFrameFeatures(arm, N_FRAMES, frames_at=n + 3, phase_at=n + 3 + 3 * N_FRAMES)
     action = FrameToJointAction(features, ik_iters=cfg.ik_iters, max_speed=cfg.max_speed)
@@ -1462,6 +1479,50 @@ def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
     return report
 
 
+def add_tempered(cfg: MailRecipeConfig) -> MailReport:
+    """Add (or redo) only the tempered-belief EIOC rows of the report in ``cfg.out_dir``.
+
+    The data and the EIOC fit are redone with the report's settings (seeded, so they are the
+    EIOC row's), then the tempered policy runs the same Table 2 and 3 seeds.
+
+    Args:
+        cfg: Settings (only ``tempered_row`` is used; the rest come from the report).
+
+    Returns:
+        The updated report, also written to ``table.md`` and ``metrics.json``.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    report = load_report(out / "metrics.json")
+    cfg = replace(report.config, tempered_row=cfg.tempered_row)
+    report.config = cfg
+    arm = _arm(cfg)
+    small = _dataset(cfg, arm, cfg.n_per_mode, cfg.seed, out, f"mail_{md.N_MODES * cfg.n_per_mode}")
+    t_step = transition_per_step(
+        torch.tensor(cfg.transition, dtype=F64), cfg.dt, cfg.transition_period
+    )
+    eioc, raw, dyn = _fit(cfg, small, small.modes, members=cfg.members, gmm=False)
+    method = _tempered(cfg, _Method("EIOC (proposed)", eioc, raw, dyn, t_step))
+    report.table2 = [r for r in report.table2 if r.name != method.name]
+    report.table3 = [r for r in report.table3 if r.name != method.name]
+    seeds2, _ = _trial_seeds(cfg, 2, cfg.seed + 20_000, cfg.table2_layouts)
+    seeds3, _ = _trial_seeds(cfg, 3, cfg.seed + 30_000, cfg.table3_trials)
+    for table, seeds in ((2, seeds2), (3, seeds3)):
+        t0 = time.perf_counter()
+        roll = _rollout(cfg, method, _env_kwargs(cfg, table), seeds)
+        seconds = time.perf_counter() - t0
+        kw: dict[str, Any] = {"via": "env loop", "seconds": seconds, "notes": method.notes}
+        rows = report.table2 if table == 2 else report.table3
+        at = next((i for i, r in enumerate(rows) if r.via == "lerobot-eval"), len(rows))
+        if table == 2:
+            rows.insert(at, _table2_row(method.name, roll.success, roll.robot, **kw))
+        else:
+            rows.insert(at, _table3_row(method.name, roll.success, roll.robot, roll.human, **kw))
+        _write(report, out)
+    return report
+
+
 def add_peers(cfg: MailRecipeConfig) -> MailReport:
     """Add (or redo) only the LeRobot peer rows of the report in ``cfg.out_dir``.
 
@@ -1562,6 +1623,11 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         help="add only the LeRobot peer rows to the report in --out-dir",
     )
     parser.add_argument(
+        "--tempered-only",
+        action="store_true",
+        help="add only the tempered-belief EIOC rows to the report in --out-dir",
+    )
+    parser.add_argument(
         "--clustering-only",
         action="store_true",
         help="redo only the clustering rows of the report in --out-dir",
@@ -1587,7 +1653,15 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         changes["reuse_peers"] = True
     if args.contiguous_seeds:
         changes["contiguous_seeds"] = True
-    only = "clustering" if args.clustering_only else "peers" if args.peers_only else None
+    only = (
+        "clustering"
+        if args.clustering_only
+        else "peers"
+        if args.peers_only
+        else "tempered"
+        if args.tempered_only
+        else None
+    )
     return replace(cfg, **changes), only or args.train_peer
 
 
@@ -1597,6 +1671,8 @@ if __name__ == "__main__":
         print(render_table(rerun_clustering(config)))
     elif only_peer == "peers":
         print(render_table(add_peers(config)))
+    elif only_peer == "tempered":
+        print(render_table(add_tempered(config)))
     elif only_peer is not None:
         name, _, which = only_peer.partition(":")
         ckpt, secs = train_peer(config, name, which == "large")

@@ -14,6 +14,7 @@ pytest.importorskip("lerobot.datasets")
 from recipes.mail_delivery import (
     MailRecipeConfig,
     _parse,
+    add_tempered,
     load_report,
     main,
     quick_config,
@@ -44,6 +45,13 @@ def test_quick_recipe_writes_both_tables(tmp_path):
     assert (tmp_path / "work" / "datasets" / "mail_12" / "meta" / "info.json").is_file()
     back = load_report(tmp_path / "metrics.json")
     assert back.config == report.config and render_table(back) == text
+    # the tempered-belief row is in the run, and --tempered-only adds another tau to the report
+    assert "EIOC, tempered belief (tau = 1)" in names
+    again = add_tempered(quick_config(out_dir=str(tmp_path), tempered_row=2.0))
+    for table in (again.table2, again.table3):
+        assert [r.name for r in table] == [*names, "EIOC, tempered belief (tau = 2)"]
+        assert all(c.trials >= 1 for c in table[-1].cells)
+    assert again.config.tempered_row == 2.0
 
 
 def test_transition_per_step_is_a_matrix_root():
@@ -74,6 +82,7 @@ def test_cli_flags_reach_the_config():
     assert only == "diffusion:large" and cfg.diffusion_steps == 7 and not cfg.reuse_peers
     assert _parse(["--clustering-only"])[1] == "clustering"
     assert _parse(["--peers-only"])[1] == "peers"
+    assert _parse(["--tempered-only"])[1] == "tempered"
 
 
 def test_mail_notebook_is_saved_with_outputs_and_linked_from_the_readme():

@@ -1438,6 +1438,14 @@ def load_report(path: str | Path) -> MailReport:
     )
 
 
+def _open_report(cfg: MailRecipeConfig) -> tuple[Path, MailReport]:
+    """Set ``cfg.threads`` and read the report in ``cfg.out_dir`` (for the partial stages)."""
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    return out, load_report(out / "metrics.json")
+
+
 def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
     """Redo only the clustering rows (and Fig. 18) of the report in ``cfg.out_dir``.
 
@@ -1450,10 +1458,7 @@ def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
     Returns:
         The updated report, also written to ``table.md`` and ``metrics.json``.
     """
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out_dir)
-    report = load_report(out / "metrics.json")
+    out, report = _open_report(cfg)
     old = report.config
     changed = {k: getattr(cfg, k) for k in asdict(cfg) if k.startswith(("cluster", "kmeans"))}
     report.config = replace(old, **changed)
@@ -1491,10 +1496,7 @@ def add_tempered(cfg: MailRecipeConfig) -> MailReport:
     Returns:
         The updated report, also written to ``table.md`` and ``metrics.json``.
     """
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out_dir)
-    report = load_report(out / "metrics.json")
+    out, report = _open_report(cfg)
     cfg = replace(report.config, tempered_row=cfg.tempered_row)
     report.config = cfg
     arm = _arm(cfg)
@@ -1537,10 +1539,7 @@ def add_peers(cfg: MailRecipeConfig) -> MailReport:
     Returns:
         The updated report, also written to ``table.md`` and ``metrics.json``.
     """
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out_dir)
-    report = load_report(out / "metrics.json")
+    out, report = _open_report(cfg)
     peer_fields = ("peers", "act_steps", "diffusion_steps", "peer_batch", "peer_eval_batch")
     cfg = replace(
         report.config, reuse_peers=cfg.reuse_peers, **{k: getattr(cfg, k) for k in peer_fields}

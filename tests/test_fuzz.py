@@ -70,7 +70,7 @@ from torch_eioc import (
     weighted_moments,
 )
 from torch_eioc.data import load_demonstrations, save_demonstrations
-from torch_eioc.learn import _CONFIG_SPECS
+from torch_eioc.learn import CONFIG_SPECS
 from torch_eioc.sim import (
     PendulumParams,
     ValueIterationConfig,
@@ -422,7 +422,7 @@ def _point_mass_specs() -> dict[str, Any]:
 
 
 FIELD_CASES = (
-    _field_cases(EIOCConfig, _CONFIG_SPECS, "")
+    _field_cases(EIOCConfig, CONFIG_SPECS, "")
     + _field_cases(PendulumParams, _pendulum_specs(), "PendulumParams.")
     + _field_cases(ValueIterationConfig, _vi_specs(), "ValueIterationConfig.")
     + _field_cases(PointMassConfig, _point_mass_specs(), "")
@@ -440,7 +440,7 @@ def test_config_fields_all_have_specs():
     # A new EIOCConfig field without a row in the table fails at construction.
     import dataclasses
 
-    assert {f.name for f in dataclasses.fields(EIOCConfig)} == set(_CONFIG_SPECS)
+    assert {f.name for f in dataclasses.fields(EIOCConfig)} == set(CONFIG_SPECS)
     assert EIOCConfig(reg=1).reg == 1.0 and isinstance(EIOCConfig(reg=1).reg, float)
 
 
@@ -1703,7 +1703,7 @@ def test_dtype_rule_modules_and_controllers():
 
 
 # ---------------------------------------------------------------------- 4. hypothesis
-_INT_FIELDS = [name for name, spec in _CONFIG_SPECS.items() if spec.kind == "int"]
+_INT_FIELDS = [name for name, spec in CONFIG_SPECS.items() if spec.kind == "int"]
 _NOT_INT = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.text(max_size=4),

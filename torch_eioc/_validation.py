@@ -587,6 +587,31 @@ class ValidatedModule(nn.Module):
         return load_state_dict_safely(self, state_dict, strict=strict, assign=assign)
 
 
+def check_index(name: str, index: object, n_comp: int) -> int:
+    """Validate a ``(K,)`` mode or member index; return the number of groups (``max + 1``)."""
+    check_tensor(name, index)
+    assert isinstance(index, torch.Tensor)
+    if index.is_floating_point() or index.is_complex() or index.dtype == torch.bool:
+        raise TypeError(f"{name} must be an integer tensor, got dtype {index.dtype}")
+    if index.shape != (n_comp,):
+        raise ValueError(f"{name} must have shape (K,) = ({n_comp},), got {tuple(index.shape)}")
+    if n_comp == 0:
+        return 0
+    if bool((index < 0).any()):
+        raise ValueError(f"{name} must hold non-negative integers, got minimum {int(index.min())}")
+    count = int(index.max()) + 1
+    if count > n_comp:
+        raise ValueError(
+            f"{name} values must be contiguous from 0 (at most K - 1 = {n_comp - 1}), "
+            f"got maximum {count - 1}"
+        )
+    present = torch.bincount(index.long(), minlength=count) > 0
+    if not bool(present.all()):
+        missing = (~present).nonzero().flatten().tolist()
+        raise ValueError(f"{name} values must be contiguous from 0; missing {missing}")
+    return count
+
+
 def check_loaded_tensor(
     state_dict: Mapping[str, object],
     key: str,

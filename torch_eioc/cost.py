@@ -31,6 +31,7 @@ from torch_eioc._validation import (
     ValidatedModule,
     check_finite,
     check_float,
+    check_index,
     check_last_dim,
     check_loaded_tensor,
     check_overflow,
@@ -261,31 +262,6 @@ def apply_quadratic_form(
     return torch.addmm(bias, feats, weights.T).to(x.dtype if dtype is None else dtype)  # (N, K)
 
 
-def _check_index(name: str, index: object, n_comp: int) -> int:
-    """Validate a ``(K,)`` mode or member index; return the number of groups (``max + 1``)."""
-    check_tensor(name, index)
-    assert isinstance(index, torch.Tensor)
-    if index.is_floating_point() or index.is_complex() or index.dtype == torch.bool:
-        raise TypeError(f"{name} must be an integer tensor, got dtype {index.dtype}")
-    if index.shape != (n_comp,):
-        raise ValueError(f"{name} must have shape (K,) = ({n_comp},), got {tuple(index.shape)}")
-    if n_comp == 0:
-        return 0
-    if bool((index < 0).any()):
-        raise ValueError(f"{name} must hold non-negative integers, got minimum {int(index.min())}")
-    count = int(index.max()) + 1
-    if count > n_comp:
-        raise ValueError(
-            f"{name} values must be contiguous from 0 (at most K - 1 = {n_comp - 1}), "
-            f"got maximum {count - 1}"
-        )
-    present = torch.bincount(index.long(), minlength=count) > 0
-    if not bool(present.all()):
-        missing = (~present).nonzero().flatten().tolist()
-        raise ValueError(f"{name} values must be contiguous from 0; missing {missing}")
-    return count
-
-
 class QuadraticCostToGo(ValidatedModule):
     """``K`` batched local quadratic cost-to-go models (eq. 5), normalised as Gaussian densities.
 
@@ -398,7 +374,7 @@ class QuadraticCostToGo(ValidatedModule):
     ) -> int:
         if index is None:
             index = torch.zeros(n_comp, dtype=torch.long, device=device)
-        count = _check_index(name, index, n_comp)
+        count = check_index(name, index, n_comp)
         self.register_buffer(name, index.detach().clone().long().to(device))
         return count
 
@@ -639,7 +615,7 @@ class QuadraticCostToGo(ValidatedModule):
         for name in ("mode_index", "member_index"):
             index = check_loaded_tensor(state_dict, prefix + name, kind="int")
             if index is not None:
-                _check_index(f"state_dict[{prefix + name!r}]", index, k)
+                check_index(f"state_dict[{prefix + name!r}]", index, k)
         mask = check_loaded_tensor(state_dict, prefix + "tril_mask", shape=(d, d), kind="bool")
         if mask is not None and not torch.equal(mask.cpu(), self.tril_mask.cpu()):
             raise ValueError(

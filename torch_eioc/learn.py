@@ -179,14 +179,14 @@ class EIOCConfig:
     progress: bool = False
 
     def __post_init__(self) -> None:
-        """Validate every field against :data:`_CONFIG_SPECS`; the message names the bad one.
+        """Validate every field against :data:`CONFIG_SPECS`; the message names the bad one.
 
         Raises:
             TypeError: On a field of the wrong type (``state_trees=2.5``, ``"2"``,
                 ``phase_feature="false"``).
             ValueError: On a field out of range.
         """
-        validate_fields(self, _CONFIG_SPECS)
+        validate_fields(self, CONFIG_SPECS)
         for name in ("blocks", "split_dims"):  # stored as tuples (hashable, frozen)
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, tuple(getattr(self, name)))
@@ -203,7 +203,7 @@ class EIOCConfig:
 
 
 #: Validation table of :class:`EIOCConfig`: one row per field (type, range, choices).
-_CONFIG_SPECS: dict[str, Spec] = {
+CONFIG_SPECS: dict[str, Spec] = {
     "n_modes": Spec("int", low=1, optional=True),
     "trajectory_trees": Spec("int", low=1),
     "trajectory_candidates": Spec("int", low=1),

@@ -18,7 +18,7 @@ from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from torch_eioc._validation import Spec, validate_fields
-from torch_eioc.learn import _CONFIG_SPECS, EIOCConfig
+from torch_eioc.learn import CONFIG_SPECS, EIOCConfig
 
 __all__ = ["LeRobotEIOCConfig"]
 
@@ -506,10 +506,10 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
 #: ``EIOCConfig``'s table (shared names), plus the renamed and the policy's fields. LeRobot's
 #: own fields (``device``, ``push_to_hub``, ...) are validated by LeRobot.
 _SPECS: dict[str, Spec] = {
-    **{k: v for k, v in _CONFIG_SPECS.items() if k not in ("seed", "dtype", "device", "progress")},
+    **{k: v for k, v in CONFIG_SPECS.items() if k not in ("seed", "dtype", "device", "progress")},
     "n_obs_steps": Spec("int", low=1, high=1),
-    "fit_seed": _CONFIG_SPECS["seed"],
-    "fit_dtype": _CONFIG_SPECS["dtype"],
+    "fit_seed": CONFIG_SPECS["seed"],
+    "fit_dtype": CONFIG_SPECS["dtype"],
     "horizon": Spec("int", low=1, optional=True),
     "dynamics": Spec("choice", choices=_DYNAMICS),
     "dt": Spec("float", low=0, low_open=True, optional=True),

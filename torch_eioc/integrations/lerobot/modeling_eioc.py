@@ -47,9 +47,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import nn
 
-from torch_eioc._validation import float_data, load_state_dict_safely
+from torch_eioc._validation import check_index, float_data, load_state_dict_safely
 from torch_eioc.belief import ModeBeliefFilter
-from torch_eioc.cost import QuadraticCostToGo, _check_index
+from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, transition_log_likelihood
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import phase_augmented_dynamics
@@ -622,8 +622,8 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
         n_comp = mean.shape[0]
         modes = state_dict[_PREFIX + "mode_index"]
         members = state_dict[_PREFIX + "member_index"]
-        _check_index(f"state_dict[{_PREFIX + 'mode_index'!r}]", modes, n_comp)
-        _check_index(f"state_dict[{_PREFIX + 'member_index'!r}]", members, n_comp)
+        check_index(f"state_dict[{_PREFIX + 'mode_index'!r}]", modes, n_comp)
+        check_index(f"state_dict[{_PREFIX + 'member_index'!r}]", members, n_comp)
         previous, previous_step = self.model, self._step
         current = None if previous is None else previous.ensemble.components
         try:

@@ -54,6 +54,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from recipes._report import jsonable, save_figure
 from torch_eioc import (
     Demonstrations,
     EIOCConfig,
@@ -1021,31 +1022,14 @@ def render_table(report: HandwritingReport) -> str:
 
 
 def _jsonable(report: HandwritingReport) -> dict[str, Any]:
-    def conv(value: Any) -> Any:
-        if isinstance(value, SuccessRate):
-            return value._asdict()
-        if isinstance(value, dict):
-            return {k: conv(v) for k, v in value.items()}
-        if isinstance(value, list | tuple):
-            return [conv(v) for v in value]
-        return value
-
     return {
-        "config": conv(asdict(report.config)),
-        "discovery": [conv(asdict(r)) for r in report.discovery],
-        "reproduction": [conv(asdict(r)) for r in report.reproduction],
-        "adaptation": [conv(asdict(r)) for r in report.adaptation],
+        "config": jsonable(asdict(report.config)),
+        "discovery": [jsonable(asdict(r)) for r in report.discovery],
+        "reproduction": [jsonable(asdict(r)) for r in report.reproduction],
+        "adaptation": [jsonable(asdict(r)) for r in report.adaptation],
         "threshold": report.threshold,
         "timings": report.timings,
     }
-
-
-def _save(fig: Any, path: Path) -> str:
-    import matplotlib.pyplot as plt
-
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
 
 
 def _plots(
@@ -1080,7 +1064,7 @@ def _plots(
         ax.set_xlabel("u (mm)")
     axes[0, 0].set_ylabel("v (mm)")
     fig.tight_layout()
-    files.append(_save(fig, out / "styles.png"))
+    files.append(save_figure(fig, out / "styles.png"))
 
     # 2. Fig. 14: snapshots of one pushed EIOC trial and of the fixed-mode tracker
     names = hw.LETTERS[main_data.letter]
@@ -1119,7 +1103,7 @@ def _plots(
             ax.set_title(f"{name.split(' (')[0]}, step {t}", fontsize=9)
             ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig14_adaptation.png"))
+    files.append(save_figure(fig, out / "fig14_adaptation.png"))
 
     # 3. belief in style B over time
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -1138,7 +1122,7 @@ def _plots(
     ax.legend(fontsize=7)
     ax.set_title("mode belief under the push (thin: single trials, thick: mean)", fontsize=9)
     fig.tight_layout()
-    files.append(_save(fig, out / "belief.png"))
+    files.append(save_figure(fig, out / "belief.png"))
 
     # 4. reproduction of each style
     fig, axes = plt.subplots(1, len(repro), figsize=(3.6 * len(repro), 3.8), squeeze=False)
@@ -1151,7 +1135,7 @@ def _plots(
         ax.set_title(f"reproduction: {names[s]}", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    files.append(_save(fig, out / "reproduction.png"))
+    files.append(save_figure(fig, out / "reproduction.png"))
     return files
 
 

@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from recipes._report import jsonable, save_figure
 from torch_eioc import (
     Demonstrations,
     EIOCConfig,
@@ -1208,31 +1209,14 @@ def render_table(report: MailReport) -> str:
 
 
 def _jsonable(report: MailReport) -> dict[str, Any]:
-    def conv(value: Any) -> Any:
-        if isinstance(value, SuccessRate):
-            return value._asdict()
-        if isinstance(value, dict):
-            return {k: conv(v) for k, v in value.items()}
-        if isinstance(value, list | tuple):
-            return [conv(v) for v in value]
-        return value
-
     return {
-        "config": conv(asdict(report.config)),
-        "clustering": [conv(asdict(r)) for r in report.clustering],
-        "table2": [conv(asdict(r)) for r in report.table2],
-        "table3": [conv(asdict(r)) for r in report.table3],
+        "config": jsonable(asdict(report.config)),
+        "clustering": [jsonable(asdict(r)) for r in report.clustering],
+        "table2": [jsonable(asdict(r)) for r in report.table2],
+        "table3": [jsonable(asdict(r)) for r in report.table3],
         "notes": report.notes,
         "timings": report.timings,
     }
-
-
-def _save(fig: Any, path: Path) -> str:
-    import matplotlib.pyplot as plt
-
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
 
 
 _LANDMARK_STYLE = (
@@ -1274,7 +1258,7 @@ def _plot_clustering(data: _Data, labels: tuple[torch.Tensor, torch.Tensor], out
         ax.set_aspect("equal")
     axes[0].set_ylabel("y in the mailbox-0 frame (m)")
     fig.tight_layout()
-    return _save(fig, out / "fig18_clustering.png")
+    return save_figure(fig, out / "fig18_clustering.png")
 
 
 def _plots(
@@ -1342,7 +1326,7 @@ def _plots(
         path_plot(axes[row, 0], roll, i, f"{name.split(':')[0]}: mode 1 commanded ({ok})")
         belief_plot(axes[row, 1], roll, i, "mode belief (Fig. 20 / 21)")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig20_21_belief.png"))
+    files.append(save_figure(fig, out / "fig20_21_belief.png"))
 
     # Figs. 22/23: rejection (R1 -> H0) and yielding (R1 -> H2) with EIOC
     roll3 = logs[eioc].get(3)
@@ -1366,7 +1350,7 @@ def _plots(
             ax.set_title("observation likelihood -J_s (Fig. 22d / 23d)", fontsize=9)
             ax.legend(fontsize=7)
         fig.tight_layout()
-        files.append(_save(fig, out / "fig22_23_intervention.png"))
+        files.append(save_figure(fig, out / "fig22_23_intervention.png"))
 
     # Fig. 24: the cost-to-go with mode, time and z collapsed, on the first Table 2 layout
     roll2 = logs[eioc][2]
@@ -1404,7 +1388,7 @@ def _plots(
     ax.set_title("Fig. 24: learned cost-to-go of EIOC on an unseen layout", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig24_cost.png"))
+    files.append(save_figure(fig, out / "fig24_cost.png"))
     return files
 
 

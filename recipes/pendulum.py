@@ -65,6 +65,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from recipes._report import save_figure
 from torch_eioc import (
     CostToGoEnsemble,
     Demonstrations,
@@ -1207,7 +1208,7 @@ def _plots(
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig08_cost_maps.png"))
+    files.append(save_figure(fig, out / "fig08_cost_maps.png"))
 
     # Fig. 10: cost-map errors and training time vs M.
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
@@ -1231,7 +1232,7 @@ def _plots(
         ax.legend(fontsize=7)
     axes[3].set_yscale("log")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig10_error_time.png"))
+    files.append(save_figure(fig, out / "fig10_error_time.png"))
 
     # Fig. 11: closed-loop trajectories of EIOC (largest M) vs the optimal ones.
     m_best = max(cfg.members)
@@ -1263,7 +1264,7 @@ def _plots(
     ax.set_title("closed-loop trajectories from test initial states")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    files.append(_save(fig, out / "fig11_trajectories.png"))
+    files.append(save_figure(fig, out / "fig11_trajectories.png"))
 
     # Fig. 12: trajectory error (and control time) vs M, with the SVR baselines.
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
@@ -1288,7 +1289,7 @@ def _plots(
         ax.set_xlabel("M (ensemble members)")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    files.append(_save(fig, out / "fig12_trajectory_error.png"))
+    files.append(save_figure(fig, out / "fig12_trajectory_error.png"))
 
     # Fig. 13: accumulated true cost.
     rows = [report.find("optimal")]
@@ -1307,16 +1308,8 @@ def _plots(
     ax.set_ylabel("accumulated true cost")
     ax.set_title("accumulated true cost of the test rollouts (nominal plant)")
     fig.tight_layout()
-    files.append(_save(fig, out / "fig13_accumulated_cost.png"))
+    files.append(save_figure(fig, out / "fig13_accumulated_cost.png"))
     return files
-
-
-def _save(fig: object, path: Path) -> str:
-    import matplotlib.pyplot as plt
-
-    fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
-    plt.close(fig)  # type: ignore[arg-type]
-    return str(path)
 
 
 def _parse(argv: Sequence[str] | None = None) -> PendulumRecipeConfig:

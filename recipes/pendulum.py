@@ -438,7 +438,7 @@ def periodic_ensemble(
     )
 
 
-def _wrapped(x: torch.Tensor) -> torch.Tensor:
+def wrapped_states(x: torch.Tensor) -> torch.Tensor:
     """States ``(..., 2)`` with the angle mapped to ``[0, 2π)``."""
     return torch.stack([pend.wrap_angle(x[..., 0]), x[..., 1]], dim=-1)
 
@@ -513,7 +513,7 @@ def closed_loop(
     dyn = _control_dynamics(model, temperature, dtype)
 
     def policy(x: torch.Tensor) -> torch.Tensor:
-        xw = _wrapped(x).to(dtype)
+        xw = wrapped_states(x).to(dtype)
         if controller == "lq_control":
             return lq_control(ensemble, dyn, xw)
         if controller == "soft_min":
@@ -736,7 +736,7 @@ def _setup(cfg: PendulumRecipeConfig, timings: dict[str, float]) -> _Setup:
 def _map_metrics(setup: _Setup, ensemble: CostToGoEnsemble, row: MethodResult) -> torch.Tensor:
     """Fill the cost-map metrics of ``row``; returns the map ``(n_theta, n_omega)``."""
     with torch.no_grad():
-        learned = ensemble.cost(_wrapped(setup.grid).to(setup.fit_dtype)).double()  # (G,)
+        learned = ensemble.cost(wrapped_states(setup.grid).to(setup.fit_dtype)).double()  # (G,)
     row.reconstruction_error = float(pend.reconstruction_error(learned, setup.truth))
     row.pearson = float(pend.pearson(learned, setup.truth))
     row.spearman = float(pend.spearman(learned, setup.truth))

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from recipes.pendulum import _wrapped, periodic_ensemble
+from recipes.pendulum import periodic_ensemble, wrapped_states
 from torch_eioc import Demonstrations, EIOCConfig, EnsembleIOC, PassiveDynamics
 from torch_eioc.dynamics import transition_log_likelihood
 from torch_eioc.sim import pendulum as pend
@@ -194,7 +194,7 @@ def main(cfg: AblationConfig) -> list[AblationRow]:
     }
     vi = truths[0.999]
     theta, omega = torch.meshgrid(vi.theta_grid, vi.omega_grid, indexing="ij")
-    grid = _wrapped(torch.stack([theta, omega], dim=-1).reshape(-1, 2))  # (G, 2)
+    grid = wrapped_states(torch.stack([theta, omega], dim=-1).reshape(-1, 2))  # (G, 2)
     rows: list[AblationRow] = []
 
     def fit(

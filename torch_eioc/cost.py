@@ -150,7 +150,7 @@ def weighted_moments(
     if weight.layout == torch.strided:
         if bool((weight < 0).any()):
             raise ValueError("weight must be non-negative")
-        sums = weight.T @ stats  # (K, 1 + D + D²)
+        sums = (stats.T @ weight).T  # (K, 1 + D + D²); this order is ~5x faster on CPU
     else:
         coo = (
             weight

@@ -73,7 +73,13 @@ from torch_eioc._validation import (
     validate_fields,
 )
 from torch_eioc.cluster import spectral_clustering
-from torch_eioc.cost import QuadraticCostToGo, shrink_covariance, weighted_moments
+from torch_eioc.cost import (
+    QuadraticCostToGo,
+    apply_quadratic_form,
+    quadratic_form_weights,
+    shrink_covariance,
+    weighted_moments,
+)
 from torch_eioc.data import Demonstrations
 from torch_eioc.dynamics import (
     PassiveDynamics,
@@ -95,6 +101,10 @@ __all__ = [
 ]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_LOG_2PI = math.log(2.0 * math.pi)
+#: Entries of the float64 ``(rows, L M)`` block one chunk of the EM evaluations computes at a
+#: time: small enough (4 MiB) for the allocator to reuse it rather than map fresh pages.
+_CHUNK_ELEMS = 2**19
 #: The local-model estimators of :attr:`EIOCConfig.estimator`.
 ESTIMATORS = ("maxent", "passive_weighted", "exact")
 
@@ -479,6 +489,44 @@ def _passive_within(
     return log_within.exp()
 
 
+class _SlotLayout:
+    """The components of every member in a padded ``(L, M)`` slot table (member ``m``: column m).
+
+    Slot-major, a per-pair quantity of all components is a ``(P, L, M)`` tensor whose reduction
+    over a member's components runs over the middle axis, vectorised over the members (several
+    times faster on CPU than gathering every member's components into a contiguous last axis).
+
+    Attributes:
+        table: ``(L, M)`` component in every slot (``K`` marks padding).
+        position: ``(K,)`` flat position ``l M + m`` of every component in the table.
+    """
+
+    def __init__(self, member_index: torch.Tensor, n_members: int) -> None:
+        k = int(member_index.numel())
+        order = torch.argsort(member_index, stable=True)  # (K,)
+        counts = torch.bincount(member_index, minlength=n_members)  # (M,)
+        starts = counts.cumsum(0) - counts
+        member = member_index[order]
+        slot = torch.arange(k, device=member_index.device) - starts[member]  # (K,)
+        width = max(int(counts.max()), 1) if k > 0 else 1
+        self.n_members, self.width, self.n_comp = n_members, width, k
+        self.table = torch.full(
+            (width, n_members), k, dtype=torch.long, device=member_index.device
+        )
+        self.table[slot, member] = order
+        self.position = torch.empty_like(order)
+        self.position[order] = slot * n_members + member
+
+    def padded(self, values: torch.Tensor, fill: float, ids: torch.Tensor | None = None) -> torch.Tensor:
+        """``(L M', ...)`` per-slot copy of per-component ``values`` ``(K, ...)`` for members ``ids``."""
+        table = self.table if ids is None else self.table[:, ids]
+        ext = torch.cat([values, values.new_full((1, *values.shape[1:]), fill)])
+        return ext[table.reshape(-1)]
+
+
+_Form = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
 class _EMState:
     """Pairs, memberships and cached per-component terms shared by the EM iterations."""
 
@@ -506,6 +554,8 @@ class _EMState:
                     "demonstrated pairs (check f and Σ0)"
                 )
             self.passive = (pair_member * self.log_p0[:, None]).sum(0)  # (M,)
+        self.f_x = None if dynamics is None else dynamics.passive(x)  # (P, D), fixed
+        self.layout: _SlotLayout | None = None
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -546,6 +596,120 @@ class _EMState:
 
     def mean(self, member_ll: torch.Tensor) -> float:
         return float(member_ll.sum() / self.count.sum())
+
+    # -------------------------------------------------------- chunked EM evaluations
+    def forms(
+        self, mean: torch.Tensor, chol: torch.Tensor
+    ) -> tuple[_Form, _Form | None]:
+        """Expanded quadratic forms of ``J_k`` (at ``x'``) and of ``log Z_k`` (at ``f(x)``).
+
+        The same expansions as ``QuadraticCostToGo.forward`` and :func:`log_partition`.
+
+        Args:
+            mean: ``(K, D)`` means.
+            chol: ``(K, D, D)`` Cholesky factors of the covariances.
+
+        Returns:
+            ``(centre, weights, bias)`` of the costs and of the log-partitions (``None``
+            without dynamics).
+        """
+        dim = mean.shape[-1]
+        log_norm = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * _LOG_2PI
+        cost = quadratic_form_weights(mean, chol, scale=0.5, offset=log_norm)
+        if self.dynamics is None:
+            return cost, None
+        total = self.dynamics.noise_cov + chol @ chol.transpose(-1, -2)  # Σ0 + S_k
+        chol_t = torch.linalg.cholesky(total)
+        half_logdet = torch.diagonal(chol_t, dim1=-2, dim2=-1).log().sum(-1)
+        log_z = quadratic_form_weights(
+            mean, chol_t, scale=-0.5, offset=-half_logdet - 0.5 * dim * _LOG_2PI
+        )
+        return cost, log_z
+
+    def _rows(self, width: int) -> Iterator[slice]:
+        step = max(64, _CHUNK_ELEMS // max(width, 1))
+        for start in range(0, self.x.shape[0], step):
+            yield slice(start, start + step)
+
+    def _padded_form(self, form: _Form, ids: torch.Tensor | None) -> _Form:
+        assert self.layout is not None
+        centre, weights, bias = form
+        return centre, self.layout.padded(weights, 0.0, ids), self.layout.padded(bias, 0.0, ids)
+
+    def member_sums(
+        self,
+        forms: tuple[_Form, _Form | None],
+        log_within: torch.Tensor,
+        ids: torch.Tensor,
+    ) -> torch.Tensor:
+        """Exact log-likelihood of the members ``ids`` summed over their pairs, in row chunks.
+
+        The value of :meth:`member_log_likelihood` (``LSE_k(log w_k - J_k(x')) -
+        LSE_k(log w_k + log Z_k(x))`` per pair, plus ``log P0``) without any ``(P, K)`` tensor:
+        the members' components are laid out ``(rows, L, M')`` and reduced over the slots.
+
+        Args:
+            forms: :meth:`forms` of every component (``K`` rows).
+            log_within: ``(K,)`` log-weights normalised within each member.
+            ids: ``(M',)`` members to evaluate.
+
+        Returns:
+            ``(M',)`` float64 log-likelihoods.
+        """
+        assert self.layout is not None
+        width, m = self.layout.width, int(ids.numel())
+        cost = self._padded_form(forms[0], ids)
+        log_z = None if forms[1] is None else self._padded_form(forms[1], ids)
+        log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
+        mask = None if self.everywhere else self.pair_member[:, ids]
+        total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
+        for rows in self._rows(width * m):
+            q = apply_quadratic_form(self.x_next[rows], *cost, dtype=self.x.dtype)  # (c, L M')
+            ll = logsumexp(q.neg_().add_(log_w).view(-1, width, m), dim=1, overwrite=True)
+            if log_z is not None:
+                assert self.f_x is not None
+                q = apply_quadratic_form(self.f_x[rows], *log_z, dtype=self.x.dtype)
+                ll = ll - logsumexp(q.add_(log_w).view(-1, width, m), dim=1, overwrite=True)
+            if mask is not None:
+                ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
+            total += ll.sum(0, dtype=torch.float64)
+        return total + self.passive[ids].to(torch.float64)
+
+    def responsibilities(
+        self, cost: _Form, log_within: torch.Tensor, out: torch.Tensor
+    ) -> torch.Tensor:
+        """E-step of eq. (12), ``I_k ∝ w_k e^{-J_k(x')}`` within each member, in row chunks.
+
+        As the dense computation ``exp(max(logits - LSE_member(logits), -80))`` (zero on pairs
+        outside the member's mode), with one exponential per entry:
+        ``max(exp(logits - peak) / Σ exp(logits - peak), e^-80)``.
+
+        Args:
+            cost: The cost form of :meth:`forms`.
+            log_within: ``(K,)`` log-weights normalised within each member.
+            out: ``(P, L M)`` buffer for the responsibilities in slot layout (padding: 0).
+
+        Returns:
+            ``out``.
+        """
+        assert self.layout is not None
+        width, m = self.layout.width, self.layout.n_members
+        form = self._padded_form(cost, None)
+        log_w = self.layout.padded(log_within, -math.inf)  # (L M,)
+        valid = (self.layout.table < self.layout.n_comp).to(out.dtype)  # (L, M)
+        floor = -80.0 if torch.finfo(out.dtype).bits <= 32 else -700.0  # that of logsumexp
+        for rows in self._rows(width * m):
+            logits = apply_quadratic_form(self.x_next[rows], *form, dtype=self.x.dtype)
+            logits = logits.neg_().add_(log_w).view(-1, width, m)  # (c, L, M)
+            peak = logits.amax(1, keepdim=True)
+            shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
+            terms = logits.sub_(shift).clamp_(min=floor).exp_()
+            terms.div_(terms.sum(1, keepdim=True)).clamp_min_(math.exp(-80.0))
+            block = out[rows].view(-1, width, m)
+            torch.mul(terms, valid, out=block)
+            if not self.everywhere:
+                block.mul_(self.pair_member[rows, None, :])
+        return out
 
 
 class EnsembleIOC:
@@ -848,24 +1012,30 @@ class EnsembleIOC:
         # Member weights stay fixed; the weights within each member are updated by EM.
         log_member = segment_logsumexp(comps.log_weights(), member_index, n_members)  # (M,)
         mean, cov = comps.mean.detach(), comps.covariance().detach()
+        chol = comps.scale_tril().detach()
         within = (comps.log_weights() - log_member[member_index]).exp().detach()  # (K,)
-        cost, log_z = em.terms(comps)  # (P, K) each
-        ll = em.member_log_likelihood(cost, log_z, within.log(), member_index)  # (M,)
+        # Every evaluation below runs in row chunks over the members' components laid out
+        # (rows, L, M): no (P, K) tensor is formed but the responsibilities (one buffer).
+        em.layout = layout = _SlotLayout(member_index, n_members)
+        everyone = torch.arange(n_members, device=member_index.device)
+        slot_member = everyone.repeat(layout.width)  # (L M,) member of every slot
+        forms = em.forms(mean, chol)
+        ll = em.member_sums(forms, within.log(), everyone)  # (M,)
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
+        resp: torch.Tensor | None = None
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
-            logits = within.log() - cost  # (P, K)
-            norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
-            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range);
-            # in place on logits: fresh (P, K) temporaries cost as much as the passes
-            log_resp = logits.sub_(norm.index_select(1, member_index)).clamp_(min=-80.0)
-            resp = em.mask(log_resp.exp_(), member_index)
+            if resp is None:
+                resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
+            em.responsibilities(forms[0], within.log(), resp)  # (P, L M), slot layout
+            pos = layout.position  # (K,) slot of every component
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
             if estimator == "maxent":
                 total, mean_new, cov_new = weighted_moments(em.x_next, resp)
+                total, mean_new, cov_new = total[pos], mean_new[pos], cov_new[pos]
                 within_new = total / em.count[member_index]  # (K,)
             else:
                 assert em.log_p0 is not None
@@ -873,8 +1043,10 @@ class EnsembleIOC:
                     em.log_p0, resp, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
                 )
                 _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights)
-                within_new = _passive_within(em.log_p0, resp, member_index, n_members)
-                em_stats = (ess, tau)
+                del pair_weights
+                mean_new, cov_new = mean_new[pos], cov_new[pos]
+                within_new = _passive_within(em.log_p0, resp, slot_member, n_members)[pos]
+                em_stats = (ess[pos], tau[pos])
             if cfg.shrinkage > 0:
                 cov_new = shrink_covariance(cov_new, cfg.shrinkage, blocks=comps.blocks)
             cov_new = cov_new + cfg.reg * eye
@@ -884,28 +1056,26 @@ class EnsembleIOC:
             pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
             alpha, halved = 1.0, 0
             for attempt in range(cfg.max_backtracks + 1):
-                sel = pending[member_index].nonzero().squeeze(-1)  # (K',)
-                trial_mean = mean[sel] + alpha * (mean_new[sel] - mean[sel])
-                trial_cov = cov[sel] + alpha * (cov_new[sel] - cov[sel])
-                trial_within = within[sel] + alpha * (within_new[sel] - within[sel])
-                trial = QuadraticCostToGo.from_moments(
+                ids = pending.nonzero().squeeze(-1)  # (M',)
+                sel = pending[member_index]  # (K,)
+                trial_mean = torch.where(sel[:, None], mean + alpha * (mean_new - mean), mean)
+                trial_cov = torch.where(sel[:, None, None], cov + alpha * (cov_new - cov), cov)
+                trial_within = torch.where(sel, within + alpha * (within_new - within), within)
+                trial_chol = QuadraticCostToGo.from_moments(
                     trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
-                )
-                t_cost, t_log_z = em.terms(trial)
-                t_ll = em.member_log_likelihood(
-                    t_cost, t_log_z, trial_within.log(), member_index[sel]
-                )  # (M',)
-                ids = pending.nonzero().squeeze(-1)
+                ).scale_tril()
+                t_forms = em.forms(trial_mean, trial_chol)
+                t_ll = em.member_sums(t_forms, trial_within.log(), ids)  # (M',)
                 slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
                 ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
                 if bool(ok.any()):
-                    won = ok[torch.unique(member_index[sel], return_inverse=True)[1]]  # (K',)
-                    take = sel[won]
-                    mean[take], cov[take] = trial_mean[won], trial_cov[won]
-                    within[take] = trial_within[won]
-                    cost[:, take] = t_cost[:, won]
-                    if log_z is not None and t_log_z is not None:
-                        log_z[:, take] = t_log_z[:, won]
+                    won = torch.zeros_like(pending)
+                    won[ids[ok]] = True
+                    take = won[member_index]  # (K,)
+                    mean = torch.where(take[:, None], trial_mean, mean)
+                    cov = torch.where(take[:, None, None], trial_cov, cov)
+                    chol = torch.where(take[:, None, None], trial_chol, chol)
+                    within = torch.where(take, trial_within, within)
                     ll[ids[ok]] = t_ll[ok]
                     pending[ids[ok]] = False
                 if not bool(pending.any()):
@@ -913,6 +1083,7 @@ class EnsembleIOC:
                 if attempt == 0:
                     halved = int(pending.sum())
                 alpha *= 0.5
+            forms = em.forms(mean, chol)
             backtracks.append(halved)
             history.append(em.mean(ll))
             if history[-1] - history[-2] < cfg.tol:

@@ -105,7 +105,7 @@ def shrink_covariance(
 
 
 def weighted_moments(
-    x: torch.Tensor, weight: torch.Tensor
+    x: torch.Tensor, weight: torch.Tensor, *, check: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Weighted means and (biased, maximum-likelihood) covariances of ``K`` weightings of data.
 
@@ -116,6 +116,8 @@ def weighted_moments(
     Args:
         x: Data of shape ``(N, D)``, finite (integers are promoted to the default dtype).
         weight: Non-negative, finite weights of shape ``(N, K)``, dense or sparse COO/CSR.
+        check: Validate the entries of a dense ``weight`` (finite, non-negative); ``False``
+            skips those two passes over it for weights the caller built so (e.g. EM's).
 
     Returns:
         ``(total, mean, cov)`` of shapes ``(K,)``, ``(K, D)`` and ``(K, D, D)``, in the promoted
@@ -135,7 +137,7 @@ def weighted_moments(
             f"x must be (N, D) and weight (N, K), got {tuple(x.shape)} and {tuple(weight.shape)}"
         )
     if weight.layout == torch.strided:
-        weight, w_dtype = float_data("weight", weight, out_dtype)
+        weight, w_dtype = float_data("weight", weight, out_dtype, finite=check)
         out_dtype = result_dtype(out_dtype, w_dtype)
         weight = weight.to(out_dtype)
     x = x.to(out_dtype)
@@ -148,7 +150,7 @@ def weighted_moments(
         [x.new_ones(x.shape[0], 1), x, (x[:, :, None] * x[:, None, :]).reshape(-1, dim * dim)], 1
     )  # (N, 1 + D + D²)
     if weight.layout == torch.strided:
-        if bool((weight < 0).any()):
+        if check and bool((weight < 0).any()):
             raise ValueError("weight must be non-negative")
         sums = (stats.T @ weight).T  # (K, 1 + D + D²); this order is ~5x faster on CPU
     else:

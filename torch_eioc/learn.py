@@ -363,12 +363,12 @@ class _LogPairWeights:
             # one (P, K) allocation, updated in place (fresh large tensors cost a pass each)
             log_a = torch.addcmul(self.log_r, self.log_p0, tau)  # (P, K)
             top = log_a.amax(0)
-            return log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)).exp_()
+            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)))
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
             top = top.scatter_reduce(0, self.col, log_a, "amax")[self.col]
-        return (log_a - top.clamp_min(torch.finfo(log_a.dtype).min)).exp()
+        return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)))
 
     def ess(self, tau: torch.Tensor) -> torch.Tensor:
         """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
@@ -382,6 +382,19 @@ class _LogPairWeights:
             zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
             first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
         return _ess(first, second)
+
+
+def _exp_flushed(x: torch.Tensor) -> torch.Tensor:
+    """``exp(x)`` in place, with results below the smallest normal number flushed to zero.
+
+    The weights ``exp(log a - top)`` span hundreds of nats, and on CPU the exponential of an
+    argument whose result is subnormal or zero is ~10x slower than a normal one; clamping the
+    argument and zeroing afterwards changes no entry by more than ``finfo.tiny`` (``1e-38`` in
+    float32, on a scale where the largest weight is one).
+    """
+    floor = math.log(torch.finfo(x.dtype).tiny) + 0.5
+    below = x < floor
+    return x.clamp_(min=floor).exp_().masked_fill_(below, 0.0)
 
 
 def _ess(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
@@ -434,15 +447,81 @@ def passive_pair_weights(
     check_finite("log_p0", log_p0)
     if not 0.0 <= min_ess <= 1.0 or not max_ess > 0:
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
-    pairs = _LogPairWeights(log_p0, membership)
-    ones = torch.ones(pairs.n_comp, dtype=log_p0.dtype, device=log_p0.device)
-    target = (min_ess * pairs.ess0).clamp_max(max_ess)  # (K,)
-    values = pairs.weights(ones)  # the untempered weights, kept for the result
-    ess = pairs.ess_of(values)
+    weights, ess, tau, _ = _passive_pair_weights(log_p0, membership, min_ess, max_ess, iters)
+    return weights, ess, tau
+
+
+def _dense_untempered(
+    log_p0: torch.Tensor, membership: torch.Tensor, out: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Untempered passive weights of a dense membership, in row chunks.
+
+    The dense ``_LogPairWeights(...).weights(1)`` with its ESS and the ESS at ``τ = 0`` in
+    two passes over one ``(P, K)`` result (no other ``(P, K)`` temporary): pass 1 stores
+    ``log a = log r + log p0`` and the column maxima, pass 2 scales and exponentiates in place.
+
+    Returns:
+        ``(values, ess, ess0, top, first)``: weights ``exp(log a - top)`` ``(P, K)``, their
+        ESS, the ESS of ``r``, the column maxima ``top`` of ``log a`` and ``Σ_n values``.
+    """
+    n, k = membership.shape
+    values = torch.empty_like(membership) if out is None else out
+    first0, second0 = membership.new_zeros(k), membership.new_zeros(k)
+    top = membership.new_full((k,), -math.inf)
+    step = max(64, _CHUNK_ELEMS // max(k, 1))
+    chunks = [slice(i, i + step) for i in range(0, n, step)]
+    for rows in chunks:
+        block = values[rows]
+        torch.clamp_min(membership[rows], 0, out=block)
+        first0 += block.sum(0)
+        second0 += block.square().sum(0)
+        top = torch.maximum(top, block.log_().add_(log_p0[rows, None]).amax(0))
+    shift = top.clamp_min(torch.finfo(top.dtype).min)
+    first, second = membership.new_zeros(k), membership.new_zeros(k)
+    for rows in chunks:
+        block = _exp_flushed(values[rows].sub_(shift))
+        first += block.sum(0)
+        second += block.square().sum(0)
+    return values, _ess(first, second), _ess(first0, second0), top, first
+
+
+def _passive_pair_weights(
+    log_p0: torch.Tensor,
+    membership: torch.Tensor,
+    min_ess: float,
+    max_ess: float,
+    iters: int,
+    out: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """:func:`passive_pair_weights` (validated input), with the untempered log passive mass.
+
+    Args:
+        out: ``(P, K)`` buffer for the dense weights (``None``: a new tensor).
+
+    Returns:
+        ``(weights, ess, tau, log_mass)``; ``log_mass`` ``(K,)`` is ``log Σ_n r_nk p0_n``
+        (dense memberships only, else ``None``).
+    """
+    ones = torch.ones(membership.shape[1], dtype=log_p0.dtype, device=log_p0.device)
+    log_mass: torch.Tensor | None = None
+    if membership.layout == torch.strided:
+        pairs: _LogPairWeights | None = None
+        values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
+        log_mass = top + first.log()
+    else:
+        pairs = _LogPairWeights(log_p0, membership)
+        ess0 = pairs.ess0
+        values = pairs.weights(ones)  # the untempered weights, kept for the result
+        ess = pairs.ess_of(values)
+    target = (min_ess * ess0).clamp_max(max_ess)  # (K,)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
     if cols.numel() > 0:
-        sub, sub_target = pairs.restrict(cols), target[cols]
+        if pairs is None:
+            sub = _LogPairWeights(log_p0, membership[:, cols])
+        else:
+            sub = pairs.restrict(cols)
+        sub_target = target[cols]
         lo, hi = torch.zeros_like(sub_target), torch.ones_like(sub_target)
         for _ in range(iters):
             mid = 0.5 * (lo + hi)
@@ -451,17 +530,26 @@ def passive_pair_weights(
         tau = ones.index_copy(0, cols, lo)
         tempered = sub.weights(lo)  # weights are normalised per component: only these change
         ess = ess.index_copy(0, cols, sub.ess_of(tempered))
-        if pairs.dense:
+        if pairs is None:
             values[:, cols] = tempered
         else:
             keep = pairs.remap(cols)[pairs.col] >= 0
             values[keep] = tempered
-    if pairs.dense:
-        return values, ess, tau
+    if pairs is None:
+        return values, ess, tau, log_mass
     with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
         # The entries are those of the coalesced input, so the checks are skipped explicitly.
         weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
-    return weights, ess, tau
+    return weights, ess, tau, None
+
+
+def _within_from_mass(
+    log_mass: torch.Tensor, member_index: torch.Tensor, n_members: int
+) -> torch.Tensor:
+    """``(K,)`` weights ``mass_k / Σ_{k' ∈ m} mass_k'`` from log masses, floored at ``1e-30``."""
+    log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
+    log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
+    return log_within.exp()
 
 
 def _passive_within(
@@ -484,9 +572,7 @@ def _passive_within(
         top = top.clamp_min(torch.finfo(log_a.dtype).min)
         total = torch.zeros_like(top).index_add(0, col, (log_a - top[col]).exp())
         log_mass = top + total.log()
-    log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
-    log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
-    return log_within.exp()
+    return _within_from_mass(log_mass, member_index, n_members)
 
 
 class _SlotLayout:
@@ -1024,6 +1110,7 @@ class EnsembleIOC:
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
         resp: torch.Tensor | None = None
+        weights_buf: torch.Tensor | None = None
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
@@ -1034,18 +1121,20 @@ class EnsembleIOC:
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
             if estimator == "maxent":
-                total, mean_new, cov_new = weighted_moments(em.x_next, resp)
+                total, mean_new, cov_new = weighted_moments(em.x_next, resp, check=False)
                 total, mean_new, cov_new = total[pos], mean_new[pos], cov_new[pos]
                 within_new = total / em.count[member_index]  # (K,)
             else:
                 assert em.log_p0 is not None
-                pair_weights, ess, tau = passive_pair_weights(
-                    em.log_p0, resp, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+                if weights_buf is None:
+                    weights_buf = torch.empty_like(resp)
+                pair_weights, ess, tau, log_mass = _passive_pair_weights(
+                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf
                 )
-                _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights)
-                del pair_weights
+                _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights, check=False)
                 mean_new, cov_new = mean_new[pos], cov_new[pos]
-                within_new = _passive_within(em.log_p0, resp, slot_member, n_members)[pos]
+                assert log_mass is not None  # dense responsibilities
+                within_new = _within_from_mass(log_mass, slot_member, n_members)[pos]
                 em_stats = (ess[pos], tau[pos])
             if cfg.shrinkage > 0:
                 cov_new = shrink_covariance(cov_new, cfg.shrinkage, blocks=comps.blocks)

@@ -389,12 +389,12 @@ def _exp_flushed(x: torch.Tensor) -> torch.Tensor:
 
     The weights ``exp(log a - top)`` span hundreds of nats, and on CPU the exponential of an
     argument whose result is subnormal or zero is ~10x slower than a normal one; clamping the
-    argument and zeroing afterwards changes no entry by more than ``finfo.tiny`` (``1e-38`` in
-    float32, on a scale where the largest weight is one).
+    argument and zeroing afterwards changes no entry by more than ``2 finfo.tiny`` (``2e-38``
+    in float32, on a scale where the largest weight is one).
     """
     floor = math.log(torch.finfo(x.dtype).tiny) + 0.5
-    below = x < floor
-    return x.clamp_(min=floor).exp_().masked_fill_(below, 0.0)
+    # clamped entries come out at e^floor (<= 2 tiny); one in-place pass zeroes them
+    return torch.threshold_(x.clamp_(min=floor).exp_(), 1.001 * math.exp(floor), 0.0)
 
 
 def _ess(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
@@ -504,7 +504,8 @@ def _passive_pair_weights(
     """
     ones = torch.ones(membership.shape[1], dtype=log_p0.dtype, device=log_p0.device)
     log_mass: torch.Tensor | None = None
-    if membership.layout == torch.strided:
+    grad = torch.is_grad_enabled() and (membership.requires_grad or log_p0.requires_grad)
+    if membership.layout == torch.strided and not grad:
         pairs: _LogPairWeights | None = None
         values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
         log_mass = top + first.log()
@@ -530,12 +531,12 @@ def _passive_pair_weights(
         tau = ones.index_copy(0, cols, lo)
         tempered = sub.weights(lo)  # weights are normalised per component: only these change
         ess = ess.index_copy(0, cols, sub.ess_of(tempered))
-        if pairs is None:
+        if pairs is None or pairs.dense:
             values[:, cols] = tempered
         else:
             keep = pairs.remap(cols)[pairs.col] >= 0
             values[keep] = tempered
-    if pairs is None:
+    if pairs is None or pairs.dense:
         return values, ess, tau, log_mass
     with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
         # The entries are those of the coalesced input, so the checks are skipped explicitly.
@@ -596,14 +597,14 @@ class _SlotLayout:
         slot = torch.arange(k, device=member_index.device) - starts[member]  # (K,)
         width = max(int(counts.max()), 1) if k > 0 else 1
         self.n_members, self.width, self.n_comp = n_members, width, k
-        self.table = torch.full(
-            (width, n_members), k, dtype=torch.long, device=member_index.device
-        )
+        self.table = torch.full((width, n_members), k, dtype=torch.long, device=member_index.device)
         self.table[slot, member] = order
         self.position = torch.empty_like(order)
         self.position[order] = slot * n_members + member
 
-    def padded(self, values: torch.Tensor, fill: float, ids: torch.Tensor | None = None) -> torch.Tensor:
+    def padded(
+        self, values: torch.Tensor, fill: float, ids: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``(L M', ...)`` per-slot copy of per-component ``values`` ``(K, ...)`` for members ``ids``."""
         table = self.table if ids is None else self.table[:, ids]
         ext = torch.cat([values, values.new_full((1, *values.shape[1:]), fill)])
@@ -684,9 +685,7 @@ class _EMState:
         return float(member_ll.sum() / self.count.sum())
 
     # -------------------------------------------------------- chunked EM evaluations
-    def forms(
-        self, mean: torch.Tensor, chol: torch.Tensor
-    ) -> tuple[_Form, _Form | None]:
+    def forms(self, mean: torch.Tensor, chol: torch.Tensor) -> tuple[_Form, _Form | None]:
         """Expanded quadratic forms of ``J_k`` (at ``x'``) and of ``log Z_k`` (at ``f(x)``).
 
         The same expansions as ``QuadraticCostToGo.forward`` and :func:`log_partition`.
@@ -999,13 +998,21 @@ class EnsembleIOC:
         t_trees = time.perf_counter()
         n_comp = offset
         index = torch.stack([torch.cat(rows), torch.cat(cols)])
+        # One mode lists the entries row by row, trees (hence columns) in increasing order:
+        # already the coalesced order (no duplicates), which a linear check confirms; other
+        # layouts are sorted once (every consumer needs a coalesced tensor).
+        linear = index[0] * n_comp + index[1]
+        ordered = bool((linear[1:] > linear[:-1]).all())
         with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
             # Indices are built in range above, so the invariant checks are skipped explicitly.
             onehot = torch.sparse_coo_tensor(
                 index,
                 torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
                 (x.shape[0], n_comp),
-            ).coalesce()  # once: every consumer needs it coalesced
+                is_coalesced=ordered,
+            )
+        if not ordered:
+            onehot = onehot.coalesce()
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)

@@ -1,0 +1,268 @@
+"""The chunked EM of ``EnsembleIOC`` against a slow, dense reference written from its definition.
+
+The reference forms the full ``(P, K)`` responsibilities of eq. (12) with the public
+``CostToGoEnsemble.responsibilities`` (clamped below ``e^-80``, as the algorithm specifies), the
+M-step with ``weighted_moments`` / ``passive_pair_weights`` and the generalised-EM acceptance
+member by member in a Python loop, with the members' exact log-likelihoods from
+``transition_log_likelihood`` / ``maxent_log_likelihood`` (``reduction="member"``). The fitted
+learner works in row chunks over a padded slot layout and never forms those tensors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torch_eioc import (
+    CostToGoEnsemble,
+    Demonstrations,
+    EIOCConfig,
+    EnsembleIOC,
+    QuadraticCostToGo,
+    maxent_log_likelihood,
+    transition_log_likelihood,
+    weighted_moments,
+)
+from torch_eioc.learn import _exp_flushed, _SlotLayout, passive_pair_weights
+from torch_eioc.sim.pendulum import (
+    PendulumParams,
+    ValueIterationConfig,
+    generate_demonstrations,
+    pendulum_dynamics,
+    value_iteration,
+)
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    params = PendulumParams()
+    vi = value_iteration(
+        params, ValueIterationConfig(n_theta=21, n_omega=21, progress=False), dtype=F64
+    )
+    gen = torch.Generator().manual_seed(3)
+    train, _ = generate_demonstrations(
+        params, vi, n_trajectories=13, horizon=30, n_train=12, generator=gen
+    )
+    return train, pendulum_dynamics(params)
+
+
+def _member_ll(comps, within, dyn, x, x_next, pair_member):
+    """(M,) exact log-likelihood of every member over its pairs (reference, dense)."""
+    model = QuadraticCostToGo(
+        comps.mean,
+        comps.scale_tril(),
+        log_weights=within.log(),
+        mode_index=comps.mode_index,
+        member_index=comps.member_index,
+    )
+    if dyn is None:
+        per_pair = maxent_log_likelihood(model, x_next, reduction="member")  # (P, M)
+    else:
+        per_pair = transition_log_likelihood(model, dyn, x, x_next, reduction="member")
+    return torch.where(pair_member, per_pair, torch.zeros_like(per_pair)).sum(0)
+
+
+@torch.no_grad()
+def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
+    """Dense generalised EM of the module docs of ``torch_eioc.learn`` (no chunks, no layout)."""
+    comps = init.components
+    member, n_members = comps.member_index, comps.n_members
+    weights = comps.log_weights().exp()
+    member_total = torch.zeros(n_members, dtype=F64).index_add(0, member, weights)
+    within = weights / member_total[member]
+    mean, cov = comps.mean.detach().clone(), comps.covariance().detach().clone()
+    count = pair_member.sum(0).to(F64)  # (M,)
+    log_p0 = None if dyn is None else dyn.passive_log_prob(x, x_next)
+
+    def build(m, c):
+        return QuadraticCostToGo.from_moments(
+            m, c, mode_index=comps.mode_index, member_index=member
+        )
+
+    current = build(mean, cov)
+    ll = _member_ll(current, within, dyn, x, x_next, pair_member)
+    history, backtracks = [float(ll.sum() / count.sum())], []
+    for _ in range(cfg.em_iters):
+        model = QuadraticCostToGo(
+            mean, current.scale_tril(), log_weights=within.log(), member_index=member
+        )
+        resp = CostToGoEnsemble(model).responsibilities(x_next, within="member")  # (P, K)
+        resp = resp.clamp_min(math.exp(-80.0)) * pair_member[:, member]
+        if estimator == "maxent":
+            total, mean_new, cov_new = weighted_moments(x_next, resp)
+            within_new = total / count[member]
+        else:
+            pair_w, _, _ = passive_pair_weights(
+                log_p0, resp, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+            )
+            _, mean_new, cov_new = weighted_moments(x_next, pair_w)
+            log_mass = torch.logsumexp(resp.log() + log_p0[:, None], 0)  # (K,)
+            within_new = torch.empty_like(log_mass)
+            for m in range(n_members):
+                ks = member == m
+                share = (log_mass[ks] - torch.logsumexp(log_mass[ks], 0)).clamp_min(math.log(1e-30))
+                within_new[ks] = share.exp()
+        cov_new = cov_new + cfg.reg * torch.eye(x.shape[1], dtype=F64)
+        halved = 0
+        for m in range(n_members):  # every member on its own: accept or halve
+            ks = member == m
+            alpha = 1.0
+            for attempt in range(cfg.max_backtracks + 1):
+                t_mean, t_cov, t_within = mean.clone(), cov.clone(), within.clone()
+                t_mean[ks] = mean[ks] + alpha * (mean_new[ks] - mean[ks])
+                t_cov[ks] = cov[ks] + alpha * (cov_new[ks] - cov[ks])
+                t_within[ks] = within[ks] + alpha * (within_new[ks] - within[ks])
+                t_ll = _member_ll(build(t_mean, t_cov), t_within, dyn, x, x_next, pair_member)
+                if bool(t_ll[m] >= ll[m] - 1e-12 * max(abs(float(ll[m])), 1.0)):
+                    mean, cov, within = t_mean, t_cov, t_within
+                    ll[m] = t_ll[m]
+                    break
+                if attempt == 0:
+                    halved += 1
+                alpha *= 0.5
+        current = build(mean, cov)
+        backtracks.append(halved)
+        history.append(float(ll.sum() / count.sum()))
+    return mean, cov, within, history, backtracks
+
+
+@pytest.mark.parametrize(
+    ("estimator", "with_dynamics", "two_modes"),
+    [
+        ("maxent", False, False),
+        ("maxent", True, False),
+        ("passive_weighted", True, False),
+        ("passive_weighted", True, True),
+    ],
+)
+def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, two_modes):
+    train, dyn = pendulum
+    dyn = dyn if with_dynamics else None
+    base = dict(
+        state_trees=3,
+        n_candidates=2,
+        min_leaf=8,
+        max_depth=2,
+        dtype="float64",
+        tol=0.0,
+        estimator=estimator,
+        n_modes=2 if two_modes else 1,
+    )
+    labels = (torch.arange(train.n_trajectories) % 2) if two_modes else None
+    cfg = EIOCConfig(**base, em_iters=4)  # type: ignore[arg-type]
+    init, _ = EnsembleIOC(EIOCConfig(**{**base, "em_iters": 0})).fit(  # type: ignore[arg-type]
+        train, dyn, mode_labels=labels
+    )
+    fitted, report = EnsembleIOC(cfg).fit(train, dyn, mode_labels=labels)
+
+    x, x_next = train.state_pairs()
+    x, x_next = x.to(F64), x_next.to(F64)
+    pair_mode = (
+        torch.nn.functional.one_hot(labels, 2).bool().repeat_interleave(train.horizon, 0)
+        if two_modes
+        else torch.ones(x.shape[0], 1, dtype=torch.bool)
+    )
+    pair_member = pair_mode[:, init.components.member_index.unique() // cfg.state_trees]
+    mean, cov, within, history, backtracks = _reference_em(
+        init, x, x_next, dyn, pair_member, cfg, estimator
+    )
+    comps = fitted.components
+    assert report.backtracks == backtracks
+    assert report.log_likelihood == pytest.approx(history, rel=1e-10, abs=1e-10)
+    torch.testing.assert_close(comps.mean, mean, rtol=1e-8, atol=1e-9)
+    torch.testing.assert_close(comps.covariance(), cov, rtol=1e-8, atol=1e-9)
+    member = comps.member_index
+    log_w = comps.log_weights()
+    fitted_within = (log_w - torch.logsumexp(log_w, 0)).exp()
+    totals = torch.zeros(comps.n_members, dtype=F64).index_add(0, member, fitted_within)
+    torch.testing.assert_close(fitted_within / totals[member], within, rtol=1e-8, atol=1e-12)
+    if estimator == "passive_weighted":
+        assert sum(backtracks) > 0  # the halving path is exercised
+
+
+def test_slot_layout_places_every_component_once_in_its_member():
+    member = torch.tensor([2, 0, 0, 1, 2, 2, 0, 1, 2])
+    layout = _SlotLayout(member, 4)
+    k = member.numel()
+    table = layout.table  # (L, M)
+    assert table.shape == (4, 4)
+    seen = sorted(int(c) for c in table.flatten() if c < k)
+    assert seen == list(range(k))
+    for (slot, m), comp in zip(
+        torch.cartesian_prod(torch.arange(4), torch.arange(4)).tolist(), table.flatten().tolist()
+    ):
+        if comp < k:
+            assert int(member[comp]) == m
+            assert int(layout.position[comp]) == slot * 4 + m
+    values = torch.arange(k, dtype=F64) * 10
+    padded = layout.padded(values, -1.0)
+    expected = torch.tensor([float(values[c]) if c < k else -1.0 for c in table.flatten()])
+    torch.testing.assert_close(padded, expected.to(F64))
+    ids = torch.tensor([2, 3])
+    sub = layout.padded(values, -1.0, ids).reshape(4, 2)
+    torch.testing.assert_close(sub, padded.reshape(4, 4)[:, ids])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_exp_flushed_is_exp_down_to_the_smallest_normal(dtype):
+    tiny = torch.finfo(dtype).tiny
+    x = torch.cat(
+        [
+            torch.linspace(-2000.0, 5.0, 4001, dtype=dtype),
+            torch.tensor([-math.inf, math.log(tiny) + 0.4, math.log(tiny) + 0.6], dtype=dtype),
+        ]
+    )
+    out = _exp_flushed(x.clone())
+    ref = torch.exp(x)
+    assert bool(((out - ref).abs() <= 2 * tiny).all())
+    big = ref >= 2.1 * tiny
+    torch.testing.assert_close(out[big], ref[big], rtol=4 * torch.finfo(dtype).eps, atol=0.0)
+    assert bool((out[x < math.log(tiny)] == 0).all())
+
+
+def test_weighted_moments_unchecked_equals_checked():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(50, 3, generator=gen, dtype=F64)
+    w = torch.rand(50, 4, generator=gen, dtype=F64)
+    for a, b in zip(weighted_moments(x, w), weighted_moments(x, w, check=False), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # and the checked path, with its brute-force meaning
+    total, mean, cov = weighted_moments(x, w)
+    for k in range(4):
+        wk = w[:, k]
+        mu = (wk[:, None] * x).sum(0) / wk.sum()
+        c = ((x - mu).T * wk) @ (x - mu) / wk.sum()
+        torch.testing.assert_close(mean[k], mu)
+        torch.testing.assert_close(cov[k], c)
+    with pytest.raises(ValueError, match="non-negative"):
+        weighted_moments(x, -w)
+
+
+def test_single_mode_one_hot_needs_no_sort(pendulum):
+    """The one-mode leaf memberships are built in coalesced order; the fit equals a re-sort."""
+    train, _ = pendulum
+    cfg = EIOCConfig(state_trees=3, n_candidates=2, min_leaf=8, max_depth=2, em_iters=0)
+    _, report = EnsembleIOC(cfg).fit(train)
+    forest = report.state_forests[0]
+    leaves = forest.train_leaves_ + forest.leaf_offsets  # (P, M)
+    rows = torch.arange(leaves.shape[0])[:, None].expand_as(leaves).reshape(-1)
+    linear = rows * forest.total_leaves + leaves.reshape(-1)
+    assert bool((linear[1:] > linear[:-1]).all())
+    assert isinstance(train, Demonstrations)
+
+
+def test_dense_passive_weights_chunked_path_equals_autograd_path():
+    """The chunked two-pass dense weights equal the autograd-capable in-memory path."""
+    gen = torch.Generator().manual_seed(1)
+    log_p0 = -300.0 * torch.rand(400, generator=gen, dtype=F64)  # spans hundreds of nats
+    r = torch.rand(400, 7, generator=gen, dtype=F64) ** 8
+    r[:, 3] = 0.0  # an empty column
+    fast = passive_pair_weights(log_p0, r, min_ess=1.0, max_ess=20.0)
+    slow = passive_pair_weights(log_p0, r.clone().requires_grad_(), min_ess=1.0, max_ess=20.0)
+    assert bool((fast[2] < 1).any())  # some column is tempered
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-300)

@@ -193,7 +193,9 @@ def test_slot_layout_places_every_component_once_in_its_member():
     seen = sorted(int(c) for c in table.flatten() if c < k)
     assert seen == list(range(k))
     for (slot, m), comp in zip(
-        torch.cartesian_prod(torch.arange(4), torch.arange(4)).tolist(), table.flatten().tolist()
+        torch.cartesian_prod(torch.arange(4), torch.arange(4)).tolist(),
+        table.flatten().tolist(),
+        strict=True,
     ):
         if comp < k:
             assert int(member[comp]) == m
@@ -231,7 +233,7 @@ def test_weighted_moments_unchecked_equals_checked():
     for a, b in zip(weighted_moments(x, w), weighted_moments(x, w, check=False), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     # and the checked path, with its brute-force meaning
-    total, mean, cov = weighted_moments(x, w)
+    _, mean, cov = weighted_moments(x, w)
     for k in range(4):
         wk = w[:, k]
         mu = (wk[:, None] * x).sum(0) / wk.sum()

@@ -496,6 +496,11 @@ def _passive_pair_weights(
     """:func:`passive_pair_weights` (validated input), with the untempered log passive mass.
 
     Args:
+        log_p0: ``(P,)`` passive log-likelihoods.
+        membership: ``(P, K)`` memberships, dense or sparse COO.
+        min_ess: Required fraction of the untempered ESS.
+        max_ess: Cap of the required ESS.
+        iters: Bisection steps.
         out: ``(P, K)`` buffer for the dense weights (``None``: a new tensor).
 
     Returns:
@@ -605,7 +610,16 @@ class _SlotLayout:
     def padded(
         self, values: torch.Tensor, fill: float, ids: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """``(L M', ...)`` per-slot copy of per-component ``values`` ``(K, ...)`` for members ``ids``."""
+        """Per-slot copy ``(L M', ...)`` of per-component ``values`` ``(K, ...)``.
+
+        Args:
+            values: Per-component values, ``(K, ...)``.
+            fill: Value of the padding slots.
+            ids: Members to lay out (``M'`` columns); ``None``: all.
+
+        Returns:
+            The values of ``table[:, ids]`` flattened slot-major, ``fill`` on padding.
+        """
         table = self.table if ids is None else self.table[:, ids]
         ext = torch.cat([values, values.new_full((1, *values.shape[1:]), fill)])
         return ext[table.reshape(-1)]

@@ -211,6 +211,7 @@ def quadratic_form_weights(
     *,
     scale: float = 1.0,
     offset: torch.Tensor | None = None,
+    centre: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The parameter-only half of :func:`mahalanobis` (cacheable while parameters are fixed).
 
@@ -219,13 +220,16 @@ def quadratic_form_weights(
         scale_tril: Cholesky factors of the covariances, ``(K, D, D)``.
         scale: Factor of the squared distance.
         offset: Per-Gaussian constant of shape ``(K,)``; zero if ``None``.
+        centre: Expansion point ``(D,)`` (in ``mean``'s dtype); ``None``: the mean of the
+            ``μ_k``. A fixed centre near the data lets callers reuse the points' features
+            across parameter updates (the cancellation error is the same).
 
     Returns:
         ``(centre (D,), weights (K, D² + D), bias (K,))``, the last two in float64 (or wider).
     """
     dtype = mean.dtype
     wide = torch.float64 if dtype in (torch.float16, torch.bfloat16, torch.float32) else dtype
-    centre = mean.detach().mean(0)  # (D,)
+    centre = mean.detach().mean(0) if centre is None else centre  # (D,)
     mc = (mean - centre).to(wide)  # (K, D)
     prec = torch.cholesky_inverse(scale_tril.to(wide))  # (K, D, D)
     pm = (prec @ mc.unsqueeze(-1)).squeeze(-1)  # (K, D) = Λ μ

@@ -75,7 +75,6 @@ from torch_eioc._validation import (
 from torch_eioc.cluster import spectral_clustering
 from torch_eioc.cost import (
     QuadraticCostToGo,
-    apply_quadratic_form,
     quadratic_form_weights,
     shrink_covariance,
     weighted_moments,
@@ -581,6 +580,21 @@ def _passive_within(
     return _within_from_mass(log_mass, member_index, n_members)
 
 
+def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c]`` ``(P, D² + D)``.
+
+    ``c = x - centre`` in float64 (or wider), as in :func:`apply_quadratic_form`, so that
+    ``features @ weights.T + bias`` evaluates the forms of ``quadratic_form_weights(...,
+    centre=centre)``.
+    """
+    wide = torch.promote_types(points.dtype, torch.float64)
+    centre = points.mean(0)
+    xc = (points - centre).to(wide)
+    dim = points.shape[-1]
+    outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)
+    return centre, torch.cat([outer, xc], dim=-1)
+
+
 class _SlotLayout:
     """The components of every member in a padded ``(L, M)`` slot table (member ``m``: column m).
 
@@ -657,6 +671,12 @@ class _EMState:
             self.passive = (pair_member * self.log_p0[:, None]).sum(0)  # (M,)
         self.f_x = None if dynamics is None else dynamics.passive(x)  # (P, D), fixed
         self.layout: _SlotLayout | None = None
+        # The quadratic forms of the chunked evaluations are expanded about fixed centres
+        # (the points' means), so the points' features [vec(c cᵀ), c] are formed once.
+        self.centre_next, self.feats_next = _quadratic_features(x_next)
+        self.centre_f, self.feats_f = (
+            (None, None) if self.f_x is None else _quadratic_features(self.f_x)
+        )
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -714,19 +734,29 @@ class _EMState:
         """
         dim = mean.shape[-1]
         log_norm = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * _LOG_2PI
-        cost = quadratic_form_weights(mean, chol, scale=0.5, offset=log_norm)
+        cost = quadratic_form_weights(
+            mean, chol, scale=0.5, offset=log_norm, centre=self.centre_next
+        )
         if self.dynamics is None:
             return cost, None
         total = self.dynamics.noise_cov + chol @ chol.transpose(-1, -2)  # Σ0 + S_k
         chol_t = torch.linalg.cholesky(total)
         half_logdet = torch.diagonal(chol_t, dim1=-2, dim2=-1).log().sum(-1)
         log_z = quadratic_form_weights(
-            mean, chol_t, scale=-0.5, offset=-half_logdet - 0.5 * dim * _LOG_2PI
+            mean,
+            chol_t,
+            scale=-0.5,
+            offset=-half_logdet - 0.5 * dim * _LOG_2PI,
+            centre=self.centre_f,
         )
         return cost, log_z
 
+    @staticmethod
+    def _step(width: int) -> int:
+        return max(64, _CHUNK_ELEMS // max(width, 1))
+
     def _rows(self, width: int) -> Iterator[slice]:
-        step = max(64, _CHUNK_ELEMS // max(width, 1))
+        step = self._step(width)
         for start in range(0, self.x.shape[0], step):
             yield slice(start, start + step)
 
@@ -757,18 +787,23 @@ class _EMState:
         """
         assert self.layout is not None
         width, m = self.layout.width, int(ids.numel())
-        cost = self._padded_form(forms[0], ids)
+        _, cost_w, cost_b = self._padded_form(forms[0], ids)
         log_z = None if forms[1] is None else self._padded_form(forms[1], ids)
         log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
         mask = None if self.everywhere else self.pair_member[:, ids]
         total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
+        wide = self.feats_next.new_empty(self._step(width * m), width * m)
+        work = log_w.new_empty(wide.shape)
         for rows in self._rows(width * m):
-            q = apply_quadratic_form(self.x_next[rows], *cost, dtype=self.x.dtype)  # (c, L M')
-            ll = logsumexp(q.neg_().add_(log_w).view(-1, width, m), dim=1, overwrite=True)
+            c = self.feats_next[rows].shape[0]
+            q = torch.addmm(cost_b, self.feats_next[rows], cost_w.T, out=wide[:c])  # J_k(x')
+            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)
+            ll = logsumexp(logits, dim=1, overwrite=True)  # (c, M')
             if log_z is not None:
-                assert self.f_x is not None
-                q = apply_quadratic_form(self.f_x[rows], *log_z, dtype=self.x.dtype)
-                ll = ll - logsumexp(q.add_(log_w).view(-1, width, m), dim=1, overwrite=True)
+                assert self.feats_f is not None
+                q = torch.addmm(log_z[2], self.feats_f[rows], log_z[1].T, out=wide[:c])  # log Z
+                gates = torch.add(log_w, q, out=work[:c]).view(c, width, m)
+                ll = ll - logsumexp(gates, dim=1, overwrite=True)
             if mask is not None:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)
@@ -797,9 +832,12 @@ class _EMState:
         log_w = self.layout.padded(log_within, -math.inf)  # (L M,)
         valid = (self.layout.table < self.layout.n_comp).to(out.dtype)  # (L, M)
         floor = -80.0 if torch.finfo(out.dtype).bits <= 32 else -700.0  # that of logsumexp
+        wide = self.feats_next.new_empty(self._step(width * m), width * m)
+        work = log_w.new_empty(wide.shape)
         for rows in self._rows(width * m):
-            logits = apply_quadratic_form(self.x_next[rows], *form, dtype=self.x.dtype)
-            logits = logits.neg_().add_(log_w).view(-1, width, m)  # (c, L, M)
+            c = self.feats_next[rows].shape[0]
+            q = torch.addmm(form[2], self.feats_next[rows], form[1].T, out=wide[:c])
+            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)  # (c, L, M)
             peak = logits.amax(1, keepdim=True)
             shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
             terms = logits.sub_(shift).clamp_(min=floor).exp_()

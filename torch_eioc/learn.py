@@ -674,9 +674,10 @@ class _EMState:
         # The quadratic forms of the chunked evaluations are expanded about fixed centres
         # (the points' means), so the points' features [vec(c cᵀ), c] are formed once.
         self.centre_next, self.feats_next = _quadratic_features(x_next)
-        self.centre_f, self.feats_f = (
-            (None, None) if self.f_x is None else _quadratic_features(self.f_x)
-        )
+        self.centre_f: torch.Tensor | None = None
+        self.feats_f: torch.Tensor | None = None
+        if self.f_x is not None:
+            self.centre_f, self.feats_f = _quadratic_features(self.f_x)
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""

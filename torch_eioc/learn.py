@@ -580,6 +580,20 @@ def _passive_within(
     return _within_from_mass(log_mass, member_index, n_members)
 
 
+def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
+    """``logsumexp`` of ``(c, L, M)`` over the slots, in place, for rows with a finite peak.
+
+    ``torch_eioc._validation.logsumexp(values, 1, overwrite=True)`` (terms more than 80 nats,
+    float32, or 700, float64, below the peak clamped there) without its guards for all-``-inf``
+    rows: every member has a component of finite weight, and a non-finite cost gives a
+    non-finite member log-likelihood, which the callers reject or report.
+    """
+    floor = -80.0 if torch.finfo(values.dtype).bits <= 32 else -700.0
+    peak = values.amax(1, keepdim=True)
+    total = values.sub_(peak).clamp_(min=floor).exp_().sum(1)
+    return total.log_().add_(peak.squeeze(1))
+
+
 def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c]`` ``(P, D² + D)``.
 
@@ -799,12 +813,12 @@ class _EMState:
             c = self.feats_next[rows].shape[0]
             q = torch.addmm(cost_b, self.feats_next[rows], cost_w.T, out=wide[:c])  # J_k(x')
             logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)
-            ll = logsumexp(logits, dim=1, overwrite=True)  # (c, M')
+            ll = _slot_logsumexp(logits)  # (c, M')
             if log_z is not None:
                 assert self.feats_f is not None
                 q = torch.addmm(log_z[2], self.feats_f[rows], log_z[1].T, out=wide[:c])  # log Z
                 gates = torch.add(log_w, q, out=work[:c]).view(c, width, m)
-                ll = ll - logsumexp(gates, dim=1, overwrite=True)
+                ll = ll - _slot_logsumexp(gates)
             if mask is not None:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)
@@ -839,9 +853,7 @@ class _EMState:
             c = self.feats_next[rows].shape[0]
             q = torch.addmm(form[2], self.feats_next[rows], form[1].T, out=wide[:c])
             logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)  # (c, L, M)
-            peak = logits.amax(1, keepdim=True)
-            shift = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
-            terms = logits.sub_(shift).clamp_(min=floor).exp_()
+            terms = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
             terms.div_(terms.sum(1, keepdim=True)).clamp_min_(math.exp(-80.0))
             block = out[rows].view(-1, width, m)
             torch.mul(terms, valid, out=block)

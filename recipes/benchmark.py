@@ -116,7 +116,10 @@ def _pendulum_set(quick: bool):  # type: ignore[no-untyped-def]
 
 
 def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
-    """Learner rows (issue: fit M=75 <= 0.25 s, 5 EM <= 1.2 s, grid <= 10 ms).
+    """Learner rows (fit M=75 <= 0.25 s, 5 EM <= 1.2 s, grid <= 10 ms; ratios as in issue 14).
+
+    Issue 14's targets are ratios to sklearn's 5-EM fit in the same run: the fit without EM
+    <= 0.02x, with 5 EM and the dynamics <= 0.1x.
 
     Two data sizes: the issue's "~5k pairs" (50 trajectories x 100 steps) and the full section
     6.1 training set (150 x 100 = 15k pairs). Trees are totally random (``n_candidates=1``), as
@@ -137,26 +140,9 @@ def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
         ens, _ = fit0.fit(train)
         k = ens.n_components
         tag = f"{n_pairs} pairs, K={k}"
-        rows.append((f"fit M={members}, no EM, MaxEnt ({tag})", _fmt(t0), "", "target 0.25 s"))
         t_pw0, _ = _median_time(lambda tr=train, f=fit0: f.fit(tr, dyn), cfg.repeats)
-        rows.append(
-            (
-                f"fit M={members}, no EM, passive-weighted ({tag})",
-                _fmt(t_pw0),
-                f"{t_pw0 / t0:.2f}x MaxEnt",
-                "target <= 1.5x MaxEnt",
-            )
-        )
         exact = EnsembleIOC(EIOCConfig(**base, em_iters=0, estimator="exact", exact_steps=10))  # type: ignore[arg-type]
         t_x, _ = _median_time(lambda tr=train, f=exact: f.fit(tr, dyn), max(1, cfg.repeats // 2))
-        rows.append(
-            (
-                f"fit M={members}, exact M-step, 10 L-BFGS ({tag})",
-                _fmt(t_x),
-                f"{t_x / t_pw0:.2f}x passive-weighted",
-                "",
-            )
-        )
         fit5 = EnsembleIOC(EIOCConfig(**base, em_iters=5, tol=0.0))  # type: ignore[arg-type]
         t_me, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr), max(1, cfg.repeats // 2))
         t_ex, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr, dyn), max(1, cfg.repeats // 2))
@@ -169,13 +155,41 @@ def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
                 GaussianMixture(k, max_iter=5, tol=0.0, reg_covar=1e-3, random_state=0).fit(data)
 
         t_sk, _ = _median_time(sk, max(1, cfg.repeats // 2))
-        for name, value in (("MaxEnt", t_me), ("passive-weighted, GEM on eq. (7)", t_ex)):
+        # Issue 14's measure: our time as a fraction of the peer's 5-EM fit, same run.
+        rows.append(
+            (
+                f"fit M={members}, no EM, MaxEnt ({tag})",
+                _fmt(t0),
+                f"{t0 / t_sk:.3f}x sklearn's time",
+                "target 0.25 s, <= 0.02x sklearn",
+            )
+        )
+        rows.append(
+            (
+                f"fit M={members}, no EM, passive-weighted ({tag})",
+                _fmt(t_pw0),
+                f"{t_pw0 / t0:.2f}x MaxEnt",
+                "target <= 1.5x MaxEnt",
+            )
+        )
+        rows.append(
+            (
+                f"fit M={members}, exact M-step, 10 L-BFGS ({tag})",
+                _fmt(t_x),
+                f"{t_x / t_pw0:.2f}x passive-weighted",
+                "",
+            )
+        )
+        for name, value, target in (
+            ("MaxEnt", t_me, "target 1.2 s"),
+            ("passive-weighted, GEM on eq. (7)", t_ex, "target 1.2 s, <= 0.1x sklearn"),
+        ):
             rows.append(
                 (
                     f"fit + 5 EM, {name} ({tag})",
                     _fmt(value),
-                    f"{t_sk / value:.2f}x vs sklearn GMM",
-                    "target 1.2 s",
+                    f"{value / t_sk:.3f}x sklearn's time ({t_sk / value:.2f}x faster)",
+                    target,
                 )
             )
         rows.append((f"sklearn GaussianMixture, 5 EM ({tag})", _fmt(t_sk), "1.00x", "peer"))

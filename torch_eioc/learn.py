@@ -29,7 +29,14 @@ Algorithm 2, as implemented here:
    parameters if no step is accepted. The mean exact log-likelihood is therefore
    non-decreasing. Without dynamics (the MaxEnt, "MEIOC", variant) the proposal is the exact
    GMM EM step and is always accepted. EM stops when the mean log-likelihood improves by less
-   than ``tol``.
+   than ``tol``. *Implementation*: no ``(P, K)`` cost or log-partition matrix is formed. The
+   components sit in a padded slot table, member ``m`` in column ``m``, so that every per-pair
+   quantity is a ``(rows, L, M)`` block reduced over the ``L`` slots of each member; the exact
+   log-likelihoods of the trial steps (only of the members still pending) and the E-step run in
+   row chunks of a few MiB on the quadratic features of the points, formed once; the only
+   ``(P, L M)`` tensors are the responsibilities and the passive pair weights, one buffer each
+   for all iterations. The result equals the dense computation up to rounding (see
+   ``tests/test_em_reference.py``).
 **Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
 ``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
 estimator: the leaf fits and every M-step weight each pair by its passive likelihood,

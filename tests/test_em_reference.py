@@ -17,7 +17,6 @@ import torch
 
 from torch_eioc import (
     CostToGoEnsemble,
-    Demonstrations,
     EIOCConfig,
     EnsembleIOC,
     QuadraticCostToGo,
@@ -245,7 +244,7 @@ def test_weighted_moments_unchecked_equals_checked():
 
 
 def test_single_mode_one_hot_needs_no_sort(pendulum):
-    """The one-mode leaf memberships are built in coalesced order; the fit equals a re-sort."""
+    """The one-mode leaf memberships come out in coalesced order, so the fit skips the sort."""
     train, _ = pendulum
     cfg = EIOCConfig(state_trees=3, n_candidates=2, min_leaf=8, max_depth=2, em_iters=0)
     _, report = EnsembleIOC(cfg).fit(train)
@@ -254,7 +253,6 @@ def test_single_mode_one_hot_needs_no_sort(pendulum):
     rows = torch.arange(leaves.shape[0])[:, None].expand_as(leaves).reshape(-1)
     linear = rows * forest.total_leaves + leaves.reshape(-1)
     assert bool((linear[1:] > linear[:-1]).all())
-    assert isinstance(train, Demonstrations)
 
 
 def test_dense_passive_weights_chunked_path_equals_autograd_path():

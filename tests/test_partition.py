@@ -678,3 +678,58 @@ def test_forest_matches_loop_reference(
     assert torch.all(leaves >= 0)
     assert torch.equal(forest.train_leaves_, leaves)
     assert torch.equal(forest.apply(z), leaves)
+
+
+@pytest.mark.parametrize(
+    ("dtype", "n_features", "n_candidates", "max_depth"),
+    [
+        (torch.float64, 3, 1, 3),
+        (torch.float32, 3, 3, 3),
+        (torch.float64, 10, 2, 2),  # 67 moments: the one-hot product sums
+        (torch.float64, 2, 1, 0),  # the root only
+    ],
+)
+def test_train_leaf_moments_match_weighted_moments(
+    dtype: torch.dtype, n_features: int, n_candidates: int, max_depth: int
+) -> None:
+    from torch_eioc.cost import weighted_moments
+
+    gen = torch.Generator().manual_seed(21)
+    z = (3.0 + torch.randn(120, n_features, generator=gen, dtype=torch.float64)).to(dtype)
+    weight = torch.rand(120, generator=gen, dtype=torch.float64).to(dtype)
+    weight[::7] = 0.0  # zero-weight samples are routed but do not count
+    forest = RandomSubspaceForest(
+        n_trees=6,
+        n_candidates=n_candidates,
+        min_leaf=4,
+        max_depth=max_depth,
+        generator=torch.Generator().manual_seed(22),
+    ).fit(z, sample_weight=weight)
+    total, mean, cov = forest.train_leaf_moments()
+    # Oracle: the float64 moments of the sample-weighted one-hot leaf memberships.
+    onehot = forest.embedding(z.double()).to_dense() * weight.double()[:, None]
+    ref_total, ref_mean, ref_cov = weighted_moments(z.double(), onehot)
+    assert total.dtype == mean.dtype == cov.dtype == dtype
+    assert total.shape == (forest.total_leaves,)
+    assert mean.shape == (forest.total_leaves, n_features)
+    assert cov.shape == (forest.total_leaves, n_features, n_features)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(total.double(), ref_total, rtol=tol, atol=tol)
+    torch.testing.assert_close(mean.double(), ref_mean, rtol=tol, atol=tol)
+    torch.testing.assert_close(cov.double(), ref_cov, rtol=tol, atol=tol)
+    assert torch.equal(cov, cov.transpose(-1, -2))
+
+
+def test_train_leaf_moments_need_a_fit_without_groups() -> None:
+    z = _forest_inputs(23)
+    forest = RandomSubspaceForest(n_trees=3, max_depth=2)
+    with pytest.raises(RuntimeError, match="fitted in this process"):
+        forest.train_leaf_moments()
+    forest.fit(z)
+    fresh = RandomSubspaceForest(n_trees=3, max_depth=2)
+    fresh.load_state_dict(forest.state_dict())
+    with pytest.raises(RuntimeError, match="fitted in this process"):
+        fresh.train_leaf_moments()
+    grouped = RandomSubspaceForest(n_trees=3, max_depth=2, feature_groups=torch.tensor([0, 0, 1]))
+    with pytest.raises(RuntimeError, match="without feature_groups"):
+        grouped.fit(z).train_leaf_moments()

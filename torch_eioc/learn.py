@@ -1046,6 +1046,9 @@ class EnsembleIOC:
         # State-level forests, one per mode; leaves -> sparse (P, K) one-hot memberships.
         forests: list[RandomSubspaceForest] = []
         rows, cols, mode_of, member_of = [], [], [], []
+        # The MaxEnt fit on all dimensions takes the leaf moments from the trees' own sums; the
+        # other fits weight the pairs within the leaves through the sparse one-hot memberships.
+        need_onehot = estimator != "maxent" or cfg.split_dims is not None
         offset = 0
         for s in range(n_modes):
             idx = pair_mode[:, s].nonzero().squeeze(-1)  # (P_s,)
@@ -1058,9 +1061,10 @@ class EnsembleIOC:
                 generator=gen,
             ).fit(x_next[idx] if cfg.split_dims is None else x_next[idx][:, list(cfg.split_dims)])
             forests.append(forest)
-            leaves = forest.train_leaves_ + forest.leaf_offsets + offset  # (P_s, M_x)
-            rows.append(idx[:, None].expand_as(leaves).reshape(-1))
-            cols.append(leaves.reshape(-1))
+            if need_onehot:
+                leaves = forest.train_leaves_ + forest.leaf_offsets + offset  # (P_s, M_x)
+                rows.append(idx[:, None].expand_as(leaves).reshape(-1))
+                cols.append(leaves.reshape(-1))
             tree_of_leaf = torch.repeat_interleave(
                 torch.arange(cfg.state_trees, device=x.device), forest.n_leaves
             )
@@ -1069,31 +1073,38 @@ class EnsembleIOC:
             offset += forest.total_leaves
         t_trees = time.perf_counter()
         n_comp = offset
-        index = torch.stack([torch.cat(rows), torch.cat(cols)])
-        # One mode lists the entries row by row, trees (hence columns) in increasing order:
-        # already the coalesced order (no duplicates), which a linear check confirms; other
-        # layouts are sorted once (every consumer needs a coalesced tensor).
-        linear = index[0] * n_comp + index[1]
-        ordered = bool((linear[1:] > linear[:-1]).all())
-        with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
-            # Indices are built in range above, so the invariant checks are skipped explicitly.
-            onehot = torch.sparse_coo_tensor(
-                index,
-                torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
-                (x.shape[0], n_comp),
-                is_coalesced=ordered,
-            )
-        if not ordered:
-            onehot = onehot.coalesce()
+        onehot: torch.Tensor | None = None
+        if need_onehot:
+            index = torch.stack([torch.cat(rows), torch.cat(cols)])
+            # One mode lists the entries row by row, trees (hence columns) in increasing order:
+            # already the coalesced order (no duplicates), which a linear check confirms; other
+            # layouts are sorted once (every consumer needs a coalesced tensor).
+            linear = index[0] * n_comp + index[1]
+            ordered = bool((linear[1:] > linear[:-1]).all())
+            with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
+                # Indices are built in range above, so the invariant checks are skipped.
+                onehot = torch.sparse_coo_tensor(
+                    index,
+                    torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
+                    (x.shape[0], n_comp),
+                    is_coalesced=ordered,
+                )
+            if not ordered:
+                onehot = onehot.coalesce()
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
         ]  # (P, M)
         em = _EMState(x, x_next, pair_member, dyn)
-        count, mean, cov = weighted_moments(x_next, onehot)
+        if cfg.split_dims is None:  # the leaves' moments from the trees' sums (same pairs)
+            leaf_moments = [forest.train_leaf_moments() for forest in forests]
+            count, mean, cov = (torch.cat(parts) for parts in zip(*leaf_moments, strict=True))
+        else:
+            assert onehot is not None
+            count, mean, cov = weighted_moments(x_next, onehot)
         ess, tau = count, torch.zeros_like(count)
         if estimator != "maxent":
-            assert em.log_p0 is not None
+            assert em.log_p0 is not None and onehot is not None
             pair_weights, ess, tau = passive_pair_weights(
                 em.log_p0, onehot, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
             )
@@ -1102,7 +1113,7 @@ class EnsembleIOC:
         if estimator != "maxent":
             # Weighted-likelihood weights: the passive mass of each leaf within its member,
             # times the member's share |D_s| / (|D| M) of eq. (10).
-            assert em.log_p0 is not None
+            assert em.log_p0 is not None and onehot is not None
             within = _passive_within(em.log_p0, onehot, member_index, cfg.state_trees * n_modes)
             weights = (
                 within

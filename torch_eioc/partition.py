@@ -199,6 +199,11 @@ def _group_layout(
     return _GroupLayout(index, mask)
 
 
+def _weighted_centre(z: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Weighted mean of the features, shape ``(F,)`` (the centre of :func:`_moment_features`)."""
+    return (weight[:, None] * z).sum(0) / weight.sum()
+
+
 def _moment_features(z: torch.Tensor, weight: torch.Tensor, layout: _GroupLayout) -> torch.Tensor:
     """Weighted per-sample moment features, shape ``(N, P)`` with ``P = 2 + F + G * S(S+1)/2``.
 
@@ -208,7 +213,7 @@ def _moment_features(z: torch.Tensor, weight: torch.Tensor, layout: _GroupLayout
     round-off).
     """
     n = z.shape[0]
-    zc = z - (weight[:, None] * z).sum(0) / weight.sum()  # (N, F)
+    zc = z - _weighted_centre(z, weight)  # (N, F)
     zg = zc[:, layout.feature_index] * layout.mask  # (N, G, S)
     iu, ju = torch.triu_indices(layout.size, layout.size, device=z.device)
     outer = zg[:, :, iu] * zg[:, :, ju]  # (N, G, S(S+1)/2)
@@ -691,7 +696,7 @@ def _score(
     layout: _GroupLayout,
     reg: float,
     min_leaf: int,
-) -> SplitScores:
+) -> tuple[SplitScores, torch.Tensor, torch.Tensor]:
     """Batched scoring of candidate splits of all nodes of all trees at one depth.
 
     Args:
@@ -706,12 +711,12 @@ def _score(
         min_leaf: Minimum child size.
 
     Returns:
-        The scores, shape ``(T, L, C)``.
+        The scores, shape ``(T, L, C)``, and the moment sums of the left and right children,
+        shape ``(T, L, C, P)``, as accumulated (:func:`_split_sums`).
     """
     n_features = z.shape[1]
-    parent, left, right = (
-        t.to(z.dtype) for t in _split_sums(z, phi, node, first, feature, threshold)
-    )
+    sums = _split_sums(z, phi, node, first, feature, threshold)
+    parent, left, right = (t.to(z.dtype) for t in sums)
     count_right = right[..., -1].round().long()  # (T, L, C)
     count_left = left[..., -1].round().long()
     h_parent, ok_parent = _entropy_from_sums(parent, layout, n_features, reg)  # (T, L)
@@ -728,7 +733,7 @@ def _score(
         & ok_right
     )
     gain = torch.where(valid, gain, torch.full_like(gain, -math.inf))
-    return SplitScores(gain, count_left, count_right)
+    return SplitScores(gain, count_left, count_right), sums[1], sums[2]
 
 
 def candidate_gains(
@@ -808,7 +813,7 @@ def candidate_gains(
     weight = _check_sample_weight(sample_weight, z)
     layout = _group_layout(groups, n_features, z.device)
     phi = _moment_features(z, weight, layout)
-    return _score(
+    scores, _, _ = _score(
         z,
         phi,
         node.to(z.device),
@@ -819,6 +824,7 @@ def candidate_gains(
         reg,
         min_leaf,
     )
+    return scores
 
 
 def gaussian_entropy(cov: torch.Tensor, *, reg: float = 0.0) -> torch.Tensor:
@@ -998,6 +1004,8 @@ class RandomSubspaceForest(ValidatedModule):
         self.register_buffer("n_leaves", torch.zeros(self.n_trees, dtype=torch.long))
         self.register_buffer("train_leaves_", torch.zeros(0, self.n_trees, dtype=torch.long))
         self.register_buffer("feature_groups", groups)
+        # Leaf moment sums and centre of the last fit in this process (not saved).
+        self._train_sums: tuple[torch.Tensor, torch.Tensor] | None = None
         self.register_buffer("n_features_", torch.zeros((), dtype=torch.long))
 
     # ------------------------------------------------------------------ properties
@@ -1074,6 +1082,10 @@ class RandomSubspaceForest(ValidatedModule):
         # Global node id of every sample; samples with node < first sit in earlier leaves.
         node = torch.zeros(n_trees, n, dtype=torch.long, device=device)
         counts = positive.sum().expand(n_trees, 1)  # (T, L) positive members per node
+        # Moment sums of every node (the root's, then the chosen children's at every depth).
+        acc = _accumulation_dtype(dtype, device)
+        node_sums = torch.zeros(n_trees, v, phi.shape[1], dtype=acc, device=device)
+        node_sums[:, 0] = phi.to(acc).sum(0)
         for depth in range(self.max_depth):
             n_nodes, first = 2**depth, 2**depth - 1
             cand_feature = _draw_int(n_features, (n_trees, n_nodes, n_cand), self.generator, device)
@@ -1081,7 +1093,7 @@ class RandomSubspaceForest(ValidatedModule):
             cand_threshold = _pair_thresholds(
                 zt, cand_feature, node, first, positive, counts, u
             )  # (T, L, C)
-            scores = _score(
+            scores, sum_left, sum_right = _score(
                 z, phi, node, first, cand_feature, cand_threshold, layout, self.reg, self.min_leaf
             )
             best_gain, best = scores.gain.max(dim=-1)  # (T, L)
@@ -1098,6 +1110,12 @@ class RandomSubspaceForest(ValidatedModule):
             child = torch.cat([scores.count_left, scores.count_right], 2)  # (T, L, 2C)
             child = child.gather(2, torch.stack([best, best + n_cand], -1))  # (T, L, 2)
             counts = torch.where(split[..., None], child, 0).reshape(n_trees, 2 * n_nodes)
+            pick = best[..., None, None].expand(-1, -1, 1, phi.shape[1])  # (T, L, 1, P)
+            child_sums = torch.cat([sum_left.gather(2, pick), sum_right.gather(2, pick)], 2)
+            child_sums = torch.where(split[..., None, None], child_sums.to(acc), 0)
+            node_sums[:, 2 * first + 1 : 2 * first + 1 + 2 * n_nodes] = child_sums.reshape(
+                n_trees, 2 * n_nodes, -1
+            )  # children of node first + l: 2 (first + l) + 1 and + 2
             inf = torch.full_like(best_threshold, math.inf)
             _descend(
                 zt,
@@ -1122,9 +1140,52 @@ class RandomSubspaceForest(ValidatedModule):
         self.leaf_id = leaf_id
         self.n_leaves = is_leaf.sum(1)
         self.train_leaves_ = _leaf_of(leaf_id, node)
+        self._train_sums = (node_sums[is_leaf], _weighted_centre(z, weight))
         self.n_features_ = torch.tensor(n_features, dtype=torch.long, device=device)
         self.feature_groups = self.feature_groups.to(device)
         return self
+
+    def train_leaf_moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Weighted moments of the training samples of every leaf, from the fit's own sums.
+
+        The moment sums that scored the chosen splits (accumulated in float64, float32 on MPS)
+        give, for every leaf in the global leaf order (:attr:`leaf_offsets`), what
+        :func:`torch_eioc.cost.weighted_moments` computes from ``z`` and the sample-weighted
+        embedding ``sample_weight[:, None] * embedding(z)``, up to rounding, without another
+        pass over the samples.
+
+        Returns:
+            ``(total, mean, cov)`` of shapes ``(K,)``, ``(K, F)`` and ``(K, F, F)`` with
+            ``K = total_leaves``, in the fitted ``z``'s dtype and on its device; a leaf with zero
+            total weight gets a zero mean and covariance.
+
+        Raises:
+            RuntimeError: If the forest was not fitted in this process (e.g. loaded from a state
+                dict) or was fitted with ``feature_groups`` (whose sums hold only the
+                within-group second moments).
+        """
+        if self._train_sums is None:
+            raise RuntimeError(
+                "train_leaf_moments needs a forest fitted in this process; call fit(z) first"
+            )
+        if self.feature_groups.numel() > 0 and int(torch.unique(self.feature_groups).numel()) > 1:
+            raise RuntimeError(
+                "train_leaf_moments needs a forest fitted without feature_groups (one group)"
+            )
+        sums, centre = self._train_sums
+        f = centre.shape[0]
+        total = sums[:, 0]  # (K,)
+        safe = torch.where(total > 0, total, torch.ones_like(total))
+        mean = sums[:, 1 : 1 + f] / safe[:, None]  # centred, (K, F)
+        iu, ju = torch.triu_indices(f, f, device=sums.device)
+        upper = sums[:, 1 + f : 1 + f + iu.shape[0]] / safe[:, None]
+        second = sums.new_zeros(sums.shape[0], f, f)
+        second[:, iu, ju] = upper
+        second[:, ju, iu] = upper
+        cov = second - mean[:, :, None] * mean[:, None, :]  # (K, F, F), symmetric
+        mean = torch.where(total[:, None] > 0, mean + centre.to(sums.dtype), mean)
+        dtype = centre.dtype
+        return total.to(dtype), mean.to(dtype), cov.to(dtype)
 
     # ------------------------------------------------------------------ inference
     def _check_input(self, z: torch.Tensor) -> torch.Tensor:
@@ -1296,6 +1357,7 @@ class RandomSubspaceForest(ValidatedModule):
         # Data-dependent buffers (thresholds' dtype, training assignment size, feature groups)
         # are resized to the incoming tensors so a fresh module loads a fitted state exactly.
         n_trees, v = self.n_trees, self.n_nodes_max
+        self._train_sums = None  # the loaded state has no training sums
         for name in ("threshold", "train_leaves_", "feature_groups"):
             incoming = state_dict.get(prefix + name)
             if not isinstance(incoming, torch.Tensor):

@@ -314,6 +314,7 @@ def _pattern_sums(
     first: int,
     feature: torch.Tensor,
     threshold: torch.Tensor,
+    patterns: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Node and right-child sums by bit patterns (few moments, see :func:`_split_sums`).
 
@@ -330,6 +331,10 @@ def _pattern_sums(
         first: Id of node ``0``.
         feature: Candidate features, shape ``(T, L, C)``.
         threshold: Candidate thresholds, shape ``(T, L, C)``, in ``z``'s dtype.
+        patterns: If a list and all candidates fit one pattern (``C <= b``), the pattern of
+            every sample's own node (bit ``c``: ``z[n, feature] >= threshold`` of candidate
+            ``c``; arbitrary for samples in no scored node), shape ``(T, N)``, uint8, is
+            appended to it.
 
     Returns:
         Node sums ``(T, L, P)`` and right-child sums ``(T, L, C, P)``.
@@ -340,6 +345,10 @@ def _pattern_sums(
     device = z.device
     bits = _pattern_bits(n_cand, n_nodes, n, n_trees, p)
     n_groups = -(-n_cand // bits)
+    record = None
+    if patterns is not None and n_groups == 1:
+        record = torch.empty(n_trees, n, dtype=torch.uint8, device=device)
+        patterns.append(record)
     n_bins = (n_nodes + 1) << bits  # bin row 0: samples in no scored node
     # Row 0 of the tables is a dummy for samples outside the scored nodes.
     feat_tab = torch.cat([feature.new_zeros(n_trees, 1, n_cand), feature], 1)
@@ -385,6 +394,8 @@ def _pattern_sums(
             right = torch.empty(n_trees, m, n_cand, dtype=torch.float32, device=device)
             torch.ge(values, thr, out=right)
             pattern = (right @ pack).transpose(1, 2)  # (T, G, m)
+        if record is not None:
+            record[:, s:e] = pattern[:, 0]  # exact small integers
         key = pattern.long().add_(((local << bits) + copy_of[s:e])[:, None, :])  # (T, G, m)
         src = phi_t[None, :, s:e].expand(n_trees, p, m)
         for g in range(n_groups):  # one group unless more than _MAX_PATTERN_BITS candidates
@@ -485,6 +496,7 @@ def _split_sums(
     first: int,
     feature: torch.Tensor,
     threshold: torch.Tensor,
+    patterns: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sums of moment features per node and per (node, candidate) child.
 
@@ -504,6 +516,8 @@ def _split_sums(
         first: Id of node ``0`` of ``feature``.
         feature: Candidate features, shape ``(T, L, C)``, long in ``[0, F)``.
         threshold: Candidate thresholds, shape ``(T, L, C)``, in ``z``'s dtype.
+        patterns: Passed to :func:`_pattern_sums` (the bit patterns of the candidates' tests,
+            when that path is taken with one pattern group).
 
     Returns:
         Node sums ``(T, L, P)``, left-child sums ``(T, L, C, P)`` and right-child sums
@@ -528,7 +542,7 @@ def _split_sums(
     else:
         signature = _signatures(positive, n, acc)
         moments = phi.to(acc) if signature is None else torch.cat([phi.to(acc), signature], 1)
-        parent, right = _pattern_sums(z, moments, node, first, feature, threshold)
+        parent, right = _pattern_sums(z, moments, node, first, feature, threshold, patterns)
     if signature is not None:
         key = right[..., p - 1 :]  # (T, L, C, 1 + S): count and signature sums, exact
         same = (key[..., :, None, :] == key[..., None, :, :]).all(-1)  # (T, L, C, C)
@@ -669,6 +683,35 @@ def _descend(
         current += value >= thr_tab.gather(1, local)
 
 
+def _descend_by_pattern(
+    node: torch.Tensor, first: int, pattern: torch.Tensor, best: torch.Tensor, step: torch.Tensor
+) -> None:
+    """One level of descent by the recorded outcomes of the candidates' tests, in place.
+
+    Same moves as :func:`_descend` with the chosen candidates' features and thresholds: the
+    outcomes were computed by the same comparisons when the candidates were scored
+    (:func:`_pattern_sums`), so one table lookup per (tree, sample) replaces the feature lookup.
+
+    Args:
+        node: Node id of each sample, shape ``(T, N)``, long; updated in place.
+        first: Id of the first node of the tables.
+        pattern: Bit patterns of the candidates' outcomes at each sample's node, shape
+            ``(T, N)``, uint8 (bit ``c`` for candidate ``c < 8``).
+        best: Chosen candidate per node, shape ``(T, L)``, long; ``-1`` where not split.
+        step: ``left child − node`` per split node, ``0`` elsewhere, shape ``(T, L)``, long.
+    """
+    n_trees = node.shape[0]
+    # code = step · 256 + (bit mask of the chosen candidate); column 0: samples at other depths.
+    mask = torch.where(best >= 0, torch.ones_like(best) << best.clamp_min(0), 0)  # (T, L)
+    code = torch.cat([step.new_zeros(n_trees, 1), (step << 8) + mask], 1)  # (T, L + 1)
+    for s, e in _chunks(node.shape[1], n_trees, 1, node.device):
+        current = node[:, s:e]  # a view: updated in place
+        local = (current - (first - 1)).clamp_min_(0)  # (T, m)
+        move = code.gather(1, local)
+        current += move >> 8
+        current += (pattern[:, s:e].long() & move) != 0
+
+
 def _leaf_of(leaf_id: torch.Tensor, node: torch.Tensor) -> torch.Tensor:
     """Leaf ids of the final nodes, transposed to ``(N, T)``, in chunks of samples.
 
@@ -696,6 +739,7 @@ def _score(
     layout: _GroupLayout,
     reg: float,
     min_leaf: int,
+    patterns: list[torch.Tensor] | None = None,
 ) -> tuple[SplitScores, torch.Tensor, torch.Tensor]:
     """Batched scoring of candidate splits of all nodes of all trees at one depth.
 
@@ -709,13 +753,14 @@ def _score(
         layout: Feature group layout.
         reg: Covariance ridge.
         min_leaf: Minimum child size.
+        patterns: Passed to :func:`_split_sums`.
 
     Returns:
         The scores, shape ``(T, L, C)``, and the moment sums of the left and right children,
         shape ``(T, L, C, P)``, as accumulated (:func:`_split_sums`).
     """
     n_features = z.shape[1]
-    sums = _split_sums(z, phi, node, first, feature, threshold)
+    sums = _split_sums(z, phi, node, first, feature, threshold, patterns)
     parent, left, right = (t.to(z.dtype) for t in sums)
     count_right = right[..., -1].round().long()  # (T, L, C)
     count_left = left[..., -1].round().long()
@@ -1093,8 +1138,18 @@ class RandomSubspaceForest(ValidatedModule):
             cand_threshold = _pair_thresholds(
                 zt, cand_feature, node, first, positive, counts, u
             )  # (T, L, C)
+            patterns: list[torch.Tensor] = []
             scores, sum_left, sum_right = _score(
-                z, phi, node, first, cand_feature, cand_threshold, layout, self.reg, self.min_leaf
+                z,
+                phi,
+                node,
+                first,
+                cand_feature,
+                cand_threshold,
+                layout,
+                self.reg,
+                self.min_leaf,
+                patterns,
             )
             best_gain, best = scores.gain.max(dim=-1)  # (T, L)
             split = torch.isfinite(best_gain)  # (T, L)
@@ -1116,15 +1171,14 @@ class RandomSubspaceForest(ValidatedModule):
             node_sums[:, 2 * first + 1 : 2 * first + 1 + 2 * n_nodes] = child_sums.reshape(
                 n_trees, 2 * n_nodes, -1
             )  # children of node first + l: 2 (first + l) + 1 and + 2
-            inf = torch.full_like(best_threshold, math.inf)
-            _descend(
-                zt,
-                node,
-                first,
-                best_feature,
-                torch.where(split, best_threshold, inf),
-                torch.where(split, global_id + 1, 0),  # left child 2 i + 1 = i + (i + 1)
-            )
+            step = torch.where(split, global_id + 1, 0)  # left child 2 i + 1 = i + (i + 1)
+            if patterns:  # the scores' own test outcomes send the samples down
+                _descend_by_pattern(node, first, patterns[0], torch.where(split, best, -1), step)
+            else:
+                inf = torch.full_like(best_threshold, math.inf)
+                _descend(
+                    zt, node, first, best_feature, torch.where(split, best_threshold, inf), step
+                )
 
         parent = (torch.arange(1, v, device=device) - 1) // 2  # (V - 1,)
         reached = torch.ones(n_trees, v, dtype=torch.bool, device=device)

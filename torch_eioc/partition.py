@@ -1093,7 +1093,10 @@ class RandomSubspaceForest(ValidatedModule):
         with no sort (for depths with at most 16 nodes) and no ``(T, L, N)`` one-hot. The
         Python loops are over depth and over cache-sized chunks of samples. The buffers are
         replaced by tensors on ``z``'s device (thresholds in ``z``'s dtype), and
-        ``train_leaves_`` holds the leaf of each training sample (equal to ``apply(z)``).
+        ``train_leaves_`` holds the leaf of each training sample (equal to ``apply(z)``). The
+        samples go down by the outcomes of the tests that scored the chosen candidates (when
+        the candidates fit one bit pattern), and the chosen children's moment sums are kept for
+        :meth:`train_leaf_moments`.
 
         Args:
             z: Features, shape ``(N, F)``.

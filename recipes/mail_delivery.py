@@ -96,6 +96,7 @@ __all__ = [
     "quick_config",
     "render_table",
     "rerun_clustering",
+    "rerun_eioc",
     "train_peer",
 ]
 
@@ -303,6 +304,8 @@ class TableRow:
         via: How the trials ran (``"env loop"`` or ``"lerobot-eval"``).
         seconds: Time of the trials (and training, for the peers).
         notes: Settings.
+        failures: Table 3 env-loop rows: per (robot, human) cell with a failure, what the
+            failed trials did (:func:`diagnose_failures`); empty otherwise.
     """
 
     name: str
@@ -311,6 +314,7 @@ class TableRow:
     via: str
     seconds: float
     notes: str = ""
+    failures: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass
@@ -772,20 +776,111 @@ def _rollout(
     )
 
 
-def _table2_row(name: str, success: torch.Tensor, robot: torch.Tensor, **kw: Any) -> TableRow:
-    cells = [success_rate(success[robot == m]) for m in range(md.N_MODES)]
-    return TableRow(name, cells, success_rate(success), **kw)
-
-
-def _table3_row(
-    name: str, success: torch.Tensor, robot: torch.Tensor, human: torch.Tensor, **kw: Any
-) -> TableRow:
-    cells = [
+def _cells(
+    success: torch.Tensor, robot: torch.Tensor, human: torch.Tensor | None
+) -> list[SuccessRate]:
+    """Success per commanded mode (``human`` None: Table 2) or per (robot, human) pair."""
+    if human is None:
+        return [success_rate(success[robot == m]) for m in range(md.N_MODES)]
+    return [
         success_rate(success[(robot == r) & (human == h)])
         for r in range(md.N_MODES)
         for h in range(md.N_MODES)
     ]
-    return TableRow(name, cells, success_rate(success), **kw)
+
+
+def _table_row(
+    name: str,
+    success: torch.Tensor,
+    robot: torch.Tensor,
+    human: torch.Tensor | None = None,
+    **kw: Any,
+) -> TableRow:
+    """A Table 2 row (``human`` None) or a Table 3 row from per-trial successes."""
+    return TableRow(name, _cells(success, robot, human), success_rate(success), **kw)
+
+
+def diagnose_failures(roll: _Rollout, push_duration: int) -> list[dict[str, Any]]:
+    """What the failed Table 3 trials did, per (robot, human) cell with a failure.
+
+    For every failed trial: the mode the robot believed (argmax of the belief) at the push's
+    first step and after its last pushed step, the mailbox it delivered to (``-1``: none), and,
+    for a robot in an orange mode, whether the pushed tool passed closer to the *other* orange
+    mailbox than to the robot's own (the closest approach over the push window, horizontally).
+
+    Args:
+        roll: Table 3 rollouts (with a push in every trial).
+        push_duration: Steps of the push.
+
+    Returns:
+        One dict per cell with a failure: ``robot``, ``human``, ``failures``,
+        ``lost_before_push`` (believed another mode when the push began), ``switched_in_push``
+        (believed its own mode when the push began, another one at its end), ``kept_mode``
+        (believed its own mode at the end of the push), ``delivered`` (counts per mailbox,
+        ``"none"`` for no delivery) and ``push_nearer_other`` (orange modes only: failures whose
+        push passed closer to the other orange mailbox than to the robot's own).
+    """
+    out: dict[tuple[int, int], dict[str, Any]] = {}
+    for i in (~roll.success).nonzero().flatten().tolist():
+        r, h = int(roll.robot[i]), int(roll.human[i])
+        p = int(roll.push_step[i])
+        belief, tool, layout = roll.belief[i], roll.tool[i], roll.layouts[i]
+        if p < 0 or h < 0:
+            continue
+        before = int(np.argmax(belief[min(p, len(belief) - 1)]))
+        after = int(np.argmax(belief[min(p + push_duration, len(belief) - 1)]))
+        cell = out.setdefault(
+            (r, h),
+            {"robot": r, "human": h, "failures": 0, "lost_before_push": 0, "switched_in_push": 0,
+             "kept_mode": 0, "delivered": {}, "push_nearer_other": 0},
+        )  # fmt: skip
+        cell["failures"] += 1
+        if before != r:
+            cell["lost_before_push"] += 1
+        elif after != r:
+            cell["switched_in_push"] += 1
+        if after == r:
+            cell["kept_mode"] += 1
+        key = str(int(roll.delivered[i])) if int(roll.delivered[i]) >= 0 else "none"
+        cell["delivered"][key] = cell["delivered"].get(key, 0) + 1
+        if r in (1, 2):
+            seg = tool[p : p + push_duration + 1, :2]
+            boxes = layout[min(p, len(layout) - 1), 3:, :2]  # (3, 2) where they are at the push
+            approach = np.linalg.norm(seg[:, None] - boxes[None], axis=-1).min(0)  # (3,)
+            cell["push_nearer_other"] += int(approach[3 - r] < approach[r])
+    return [out[k] for k in sorted(out)]
+
+
+def _table_rows(
+    cfg: MailRecipeConfig,
+    method: _Method,
+    seeds2: Sequence[int],
+    seeds3: Sequence[int] | None,
+) -> tuple[TableRow, TableRow | None, dict[int, _Rollout]]:
+    """Run a method on the Table 2 (and 3) seeds in the env loop; its rows and rollouts."""
+    rows: list[TableRow] = []
+    logs: dict[int, _Rollout] = {}
+    for table, seeds in ((2, seeds2), (3, seeds3)):
+        if seeds is None:
+            continue
+        t0 = time.perf_counter()
+        roll = _rollout(cfg, method, _env_kwargs(cfg, table), seeds)
+        human = roll.human if table == 3 else None
+        failures = diagnose_failures(roll, cfg.push_duration) if table == 3 else []
+        rows.append(
+            _table_row(
+                method.name,
+                roll.success,
+                roll.robot,
+                human,
+                via="env loop",
+                seconds=time.perf_counter() - t0,
+                notes=method.notes,
+                failures=failures,
+            )
+        )
+        logs[table] = roll
+    return rows[0], rows[1] if len(rows) > 1 else None, logs
 
 
 # ---------------------------------------------------------------------------- LeRobot peers
@@ -975,7 +1070,7 @@ def _peer_rows(
     t0 = time.perf_counter()
     s2 = _eval_peer(cfg, checkpoint, 2, trials2[0], out, f"{peer}_{data.name}")
     report.table2.append(
-        _table2_row(
+        _table_row(
             name,
             s2,
             trials2[1],
@@ -988,7 +1083,7 @@ def _peer_rows(
         t0 = time.perf_counter()
         s3 = _eval_peer(cfg, checkpoint, 3, trials3[0], out, f"{peer}_{data.name}")
         report.table3.append(
-            _table3_row(
+            _table_row(
                 name,
                 s3,
                 trials3[1],
@@ -1071,35 +1166,11 @@ def main(cfg: MailRecipeConfig) -> MailReport:
     human3 = torch.tensor([c[1] for c in cells3])
     logs: dict[str, dict[int, _Rollout]] = {}
     for method in methods:
-        t0 = time.perf_counter()
-        roll2 = _rollout(cfg, method, _env_kwargs(cfg, 2), seeds2)
-        report.table2.append(
-            _table2_row(
-                method.name,
-                roll2.success,
-                roll2.robot,
-                via="env loop",
-                seconds=time.perf_counter() - t0,
-                notes=method.notes,
-            )
-        )
         skip3 = method.name.startswith("EIOC on its own")
-        roll3 = None
-        if not skip3:
-            t0 = time.perf_counter()
-            roll3 = _rollout(cfg, method, _env_kwargs(cfg, 3), seeds3)
-            report.table3.append(
-                _table3_row(
-                    method.name,
-                    roll3.success,
-                    roll3.robot,
-                    roll3.human,
-                    via="env loop",
-                    seconds=time.perf_counter() - t0,
-                    notes=method.notes,
-                )
-            )
-        logs[method.name] = {2: roll2} | ({} if roll3 is None else {3: roll3})
+        row2, row3, logs[method.name] = _table_rows(cfg, method, seeds2, None if skip3 else seeds3)
+        report.table2.append(row2)
+        if row3 is not None:
+            report.table3.append(row3)
         _write(report, out)
     report.timings["trials"] = sum(r.seconds for r in report.table2 + report.table3)
     report.files += _plots(cfg, small, labels[small.name], methods, logs, out)
@@ -1200,12 +1271,39 @@ def render_table(report: MailReport) -> str:
             lines.append(f"| R{r} H{h} ({kind}) | {cells} | {paper} |")
     overall = " | ".join(_rate(row.overall) for row in report.table3)
     lines.append(f"| all | {overall} | {_rate(_counts_rate(42, 45))} |")
+    diagnosed = [r for r in report.table3 if r.failures and r.name.startswith("EIOC")]
+    if diagnosed:
+        title = "Table 3 failures of the EIOC rows (believed mode = argmax of the belief):"
+        lines += ["", title, ""]
+        for row in diagnosed:
+            lines.append(f"- {row.name}:")
+            lines += [f"  - {_failure_text(cell)}" for cell in row.failures]
     notes = [f"- {r.name}: {r.notes}" for r in report.table2 if r.notes]
     notes += [f"- {note}" for note in report.notes]
     if notes:
         lines += ["", "Notes:", *notes]
     lines += ["", "95% Wilson intervals in brackets; every method ran the same seeds (paired)."]
     return "\n".join(lines) + "\n"
+
+
+def _failure_text(cell: dict[str, Any]) -> str:
+    """One line of :func:`diagnose_failures`'s summary of a cell."""
+    delivered = ", ".join(
+        f"{'no delivery' if k == 'none' else 'mailbox ' + k}: {v}"
+        for k, v in sorted(cell["delivered"].items())
+    )
+    text = (
+        f"R{cell['robot']} H{cell['human']}: {cell['failures']} failed; "
+        f"{cell['lost_before_push']} believed another mode before the push, "
+        f"{cell['switched_in_push']} switched during it, {cell['kept_mode']} kept their own "
+        f"mode through it; delivered to {delivered}"
+    )
+    if cell["robot"] in (1, 2):
+        text += (
+            f"; the push passed nearer the other orange mailbox than the robot's own in "
+            f"{cell['push_nearer_other']}"
+        )
+    return text
 
 
 def _jsonable(report: MailReport) -> dict[str, Any]:
@@ -1480,6 +1578,25 @@ def add_tempered(cfg: MailRecipeConfig) -> MailReport:
     Returns:
         The updated report, also written to ``table.md`` and ``metrics.json``.
     """
+    return _redo_eioc_rows(cfg, proposed=False)
+
+
+def rerun_eioc(cfg: MailRecipeConfig) -> MailReport:
+    """Redo only the EIOC (proposed) and tempered-belief rows of the report in ``cfg.out_dir``.
+
+    As :func:`add_tempered`, for both rows (e.g. to record their Table 3 failure diagnosis);
+    the other rows are kept. The rows replace those of the same name, in place.
+
+    Args:
+        cfg: Settings (only ``tempered_row`` is used; the rest come from the report).
+
+    Returns:
+        The updated report, also written to ``table.md`` and ``metrics.json``.
+    """
+    return _redo_eioc_rows(cfg, proposed=True)
+
+
+def _redo_eioc_rows(cfg: MailRecipeConfig, *, proposed: bool) -> MailReport:
     out, report = _open_report(cfg)
     cfg = replace(report.config, tempered_row=cfg.tempered_row)
     report.config = cfg
@@ -1489,22 +1606,31 @@ def add_tempered(cfg: MailRecipeConfig) -> MailReport:
         torch.tensor(cfg.transition, dtype=F64), cfg.dt, cfg.transition_period
     )
     eioc, raw, dyn = _fit(cfg, small, small.modes, members=cfg.members, gmm=False)
-    method = _tempered(cfg, _Method("EIOC (proposed)", eioc, raw, dyn, t_step))
-    report.table2 = [r for r in report.table2 if r.name != method.name]
-    report.table3 = [r for r in report.table3 if r.name != method.name]
+    base = _Method(
+        "EIOC (proposed)",
+        eioc,
+        raw,
+        dyn,
+        t_step,
+        f"{cfg.members} members per mode, paper's T per {cfg.transition_period:g} s "
+        f"(per step: switch {float(t_step[1, 2]):.3f})",
+    )
+    methods = [base] if proposed else []
+    if cfg.tempered_row is not None:
+        methods.append(_tempered(cfg, base))
     seeds2, _ = _trial_seeds(cfg, 2, cfg.seed + 20_000, cfg.table2_layouts)
     seeds3, _ = _trial_seeds(cfg, 3, cfg.seed + 30_000, cfg.table3_trials)
-    for table, seeds in ((2, seeds2), (3, seeds3)):
-        t0 = time.perf_counter()
-        roll = _rollout(cfg, method, _env_kwargs(cfg, table), seeds)
-        seconds = time.perf_counter() - t0
-        kw: dict[str, Any] = {"via": "env loop", "seconds": seconds, "notes": method.notes}
-        rows = report.table2 if table == 2 else report.table3
-        at = next((i for i, r in enumerate(rows) if r.via == "lerobot-eval"), len(rows))
-        if table == 2:
-            rows.insert(at, _table2_row(method.name, roll.success, roll.robot, **kw))
-        else:
-            rows.insert(at, _table3_row(method.name, roll.success, roll.robot, roll.human, **kw))
+    for method in methods:
+        row2, row3, _ = _table_rows(cfg, method, seeds2, seeds3)
+        if row3 is None:  # not reached: the Table 3 seeds are given
+            raise RuntimeError(f"{method.name}: no Table 3 row")
+        for rows, row in ((report.table2, row2), (report.table3, row3)):
+            same = [i for i, r in enumerate(rows) if r.name == row.name]
+            if same:
+                rows[same[0]] = row
+            else:
+                at = next((i for i, r in enumerate(rows) if r.via == "lerobot-eval"), len(rows))
+                rows.insert(at, row)
         _write(report, out)
     return report
 
@@ -1611,6 +1737,11 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         help="add only the tempered-belief EIOC rows to the report in --out-dir",
     )
     parser.add_argument(
+        "--eioc-only",
+        action="store_true",
+        help="redo only the EIOC (proposed) and tempered-belief rows of the report in --out-dir",
+    )
+    parser.add_argument(
         "--clustering-only",
         action="store_true",
         help="redo only the clustering rows of the report in --out-dir",
@@ -1643,6 +1774,8 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         if args.peers_only
         else "tempered"
         if args.tempered_only
+        else "eioc"
+        if args.eioc_only
         else None
     )
     return replace(cfg, **changes), only or args.train_peer
@@ -1656,6 +1789,8 @@ if __name__ == "__main__":
         print(render_table(add_peers(config)))
     elif only_peer == "tempered":
         print(render_table(add_tempered(config)))
+    elif only_peer == "eioc":
+        print(render_table(rerun_eioc(config)))
     elif only_peer is not None:
         name, _, which = only_peer.partition(":")
         ckpt, secs = train_peer(config, name, which == "large")

@@ -11,14 +11,18 @@ import torch
 pytest.importorskip("pytorch_kinematics")
 pytest.importorskip("lerobot.datasets")
 
+import numpy as np
+
 from recipes.mail_delivery import (
     MailRecipeConfig,
     _parse,
-    add_tempered,
+    _Rollout,
+    diagnose_failures,
     load_report,
     main,
     quick_config,
     render_table,
+    rerun_eioc,
     transition_per_step,
 )
 
@@ -45,13 +49,19 @@ def test_quick_recipe_writes_both_tables(tmp_path):
     assert (tmp_path / "work" / "datasets" / "mail_12" / "meta" / "info.json").is_file()
     back = load_report(tmp_path / "metrics.json")
     assert back.config == report.config and render_table(back) == text
-    # the tempered-belief row is in the run, and --tempered-only adds another tau to the report
+    # the tempered-belief row is in the run; --eioc-only redoes the EIOC rows in place (on the
+    # same seeds: the same outcomes) and adds a tempered row of another tau after them
     assert "EIOC, tempered belief (tau = 1)" in names
-    again = add_tempered(quick_config(out_dir=str(tmp_path), tempered_row=2.0))
-    for table in (again.table2, again.table3):
+    again = rerun_eioc(quick_config(out_dir=str(tmp_path), tempered_row=2.0))
+    for table, before in ((again.table2, report.table2), (again.table3, report.table3)):
         assert [r.name for r in table] == [*names, "EIOC, tempered belief (tau = 2)"]
         assert all(c.trials >= 1 for c in table[-1].cells)
+        assert table[0].cells == before[0].cells and table[0].name == "EIOC (proposed)"
     assert again.config.tempered_row == 2.0
+    eioc3 = again.table3[0]
+    failed = eioc3.overall.trials - eioc3.overall.successes
+    assert sum(f["failures"] for f in eioc3.failures) == failed
+    assert load_report(tmp_path / "metrics.json").table3[0].failures == eioc3.failures
 
 
 def test_transition_per_step_is_a_matrix_root():
@@ -83,6 +93,55 @@ def test_cli_flags_reach_the_config():
     assert _parse(["--clustering-only"])[1] == "clustering"
     assert _parse(["--peers-only"])[1] == "peers"
     assert _parse(["--tempered-only"])[1] == "tempered"
+    assert _parse(["--eioc-only"])[1] == "eioc"
+
+
+def _scripted_rollout() -> _Rollout:
+    """Three failed Table 3 trials with hand-set beliefs and tool paths (push at step 2, 3 steps).
+
+    Layout: mailboxes 0, 1, 2 at x = 0, 1, 2 (y = 0); the tool moves along y = 0.5.
+    """
+    layout = np.zeros((6, 3))
+    layout[3:, 0] = (0.0, 1.0, 2.0)
+    one_hot = np.eye(3)
+    # trial 0: robot 1, human 0; believes 1 until the push, 2 from its second step; the pushed
+    # tool passes x = 1.9 (nearer mailbox 2 than mailbox 1), delivered to mailbox 2
+    b0 = np.stack([one_hot[1]] * 3 + [one_hot[2]] * 4)
+    x0 = np.array([1.0, 1.0, 1.2, 1.5, 1.9, 1.9, 2.0, 2.0])
+    # trial 1: robot 2, human 1; believes 1 already before the push; the tool stays at x = 2
+    b1 = np.stack([one_hot[2]] * 2 + [one_hot[1]] * 5)
+    x1 = np.full(8, 2.0)
+    # trial 2: robot 2, human 1; keeps mode 2 throughout; the push goes from x = 1.8 to 1.1
+    b2 = np.stack([one_hot[2]] * 7)
+    x2 = np.array([1.8, 1.8, 1.8, 1.5, 1.1, 1.1, 1.6, 2.0])
+    tools = [np.stack([x, np.full(8, 0.5), np.zeros(8)], -1) for x in (x0, x1, x2)]
+    return _Rollout(
+        success=torch.tensor([False, False, False]),
+        delivered=torch.tensor([2, 1, -1]),
+        robot=torch.tensor([1, 2, 2]),
+        human=torch.tensor([0, 1, 1]),
+        tool=tools,
+        belief=[b0, b1, b2],
+        costs=[np.zeros((7, 3))] * 3,
+        layouts=[np.repeat(layout[None], 8, 0)] * 3,
+        push_step=torch.tensor([2, 2, 2]),
+        moved_step=torch.tensor([-1, -1, -1]),
+    )
+
+
+def test_diagnose_failures_counts_a_scripted_case():
+    cells = diagnose_failures(_scripted_rollout(), push_duration=3)
+    assert [(c["robot"], c["human"]) for c in cells] == [(1, 0), (2, 1)]
+    r1h0, r2h1 = cells
+    assert r1h0["failures"] == 1 and r1h0["switched_in_push"] == 1 and r1h0["kept_mode"] == 0
+    assert r1h0["lost_before_push"] == 0 and r1h0["delivered"] == {"2": 1}
+    # closest approaches (y = 0.5): mailbox 2 at x = 1.9, hypot(0.1, 0.5); mailbox 1 at 1.2
+    assert r1h0["push_nearer_other"] == 1
+    assert r2h1["failures"] == 2 and r2h1["lost_before_push"] == 1 and r2h1["kept_mode"] == 1
+    assert r2h1["switched_in_push"] == 0 and r2h1["delivered"] == {"1": 1, "none": 1}
+    # trial 2: hypot(0.1, 0.5) from mailbox 1 (x = 1.1) < hypot(0.2, 0.5) from mailbox 2 (1.8);
+    # trial 1 stays at mailbox 2's x
+    assert r2h1["push_nearer_other"] == 1
 
 
 def test_mail_notebook_is_saved_with_outputs_and_linked_from_the_readme():

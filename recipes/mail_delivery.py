@@ -39,6 +39,17 @@ Pipeline (everything seeded by ``cfg.seed``):
    when compatible (equal modes, or 1 and 2, which share the orange area) and the robot's own
    otherwise. Both tables are run in :class:`~torch_eioc.sim.mail_delivery_env.MailDeliveryEnv`
    with the same seeds for every method (paired trials), 95% Wilson intervals.
+   :func:`diagnose_failures` summarises the failed Table 3 trials of every env-loop row per cell
+   (the believed mode when the push begins and ends, the delivery, where the push passed);
+   ``table.md`` lists it for the EIOC rows.
+   The push (horizontal, at the tool's height, ``push_fraction`` of the distance over
+   ``push_duration`` steps from ``push_phase``) is our reading of the paper's "impulsive
+   correction" (section 6.2.2 gives neither its size and timing nor the mailboxes'
+   arrangement); the variants tried on development seeds are listed in the README.
+
+Partial stages on an existing report (``--out-dir``): ``--clustering-only``, ``--peers-only``,
+``--tempered-only`` (add a tempered-belief row) and ``--eioc-only`` (redo the EIOC and
+tempered rows, e.g. to record their diagnosis; seeded, so the counts are reproduced).
 
 The transition ``T = [[1, 0, 0], [0, .8, .2], [0, .2, .8]]`` needs a time base, which the paper
 does not give: ``transition_period`` is the time (s) over which ``T`` applies, and the filter

@@ -625,7 +625,8 @@ def _tempered(cfg: MailRecipeConfig, eioc: _Method) -> _Method:
     return replace(
         eioc,
         name=f"EIOC, tempered belief (tau = {tau:g})",
-        notes=f"the same ensembles and T; evidence tempered by the modes' cost spread, tau {tau:g}",
+        notes=f"the same ensembles and T; evidence tempered by the modes' cost spread, "
+        f"tau = {tau:g}",
         tempering=tau,
     )
 
@@ -1284,11 +1285,17 @@ def render_table(report: MailReport) -> str:
     lines.append(f"| all | {overall} | {_rate(_counts_rate(42, 45))} |")
     diagnosed = [r for r in report.table3 if r.failures and r.name.startswith("EIOC")]
     if diagnosed:
-        title = "Table 3 failures of the EIOC rows (believed mode = argmax of the belief):"
-        lines += ["", title, ""]
-        for row in diagnosed:
-            lines.append(f"- {row.name}:")
-            lines += [f"  - {_failure_text(cell)}" for cell in row.failures]
+        lines += [
+            "",
+            "Table 3 failures of the EIOC rows, by what the belief (its argmax) did around the "
+            "push; last column: orange modes only, pushes that passed nearer the other orange "
+            "mailbox than the robot's own:",
+            "",
+            "| method | cell | failed | lost its mode before | switched during | kept its mode "
+            "| delivered to | pushed nearer the other |",
+            "| --- " * 8 + "|",
+        ]
+        lines += [_failure_row(row.name, cell) for row in diagnosed for cell in row.failures]
     notes = [f"- {r.name}: {r.notes}" for r in report.table2 if r.notes]
     notes += [f"- {note}" for note in report.notes]
     if notes:
@@ -1297,24 +1304,18 @@ def render_table(report: MailReport) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _failure_text(cell: dict[str, Any]) -> str:
-    """One line of :func:`diagnose_failures`'s summary of a cell."""
+def _failure_row(method: str, cell: dict[str, Any]) -> str:
+    """One table row of :func:`diagnose_failures`'s summary of a cell."""
     delivered = ", ".join(
-        f"{'no delivery' if k == 'none' else 'mailbox ' + k}: {v}"
+        f"{'none' if k == 'none' else 'mailbox ' + k}: {v}"
         for k, v in sorted(cell["delivered"].items())
     )
-    text = (
-        f"R{cell['robot']} H{cell['human']}: {cell['failures']} failed; "
-        f"{cell['lost_before_push']} believed another mode before the push, "
-        f"{cell['switched_in_push']} switched during it, {cell['kept_mode']} kept their own "
-        f"mode through it; delivered to {delivered}"
+    nearer = str(cell["push_nearer_other"]) if cell["robot"] in (1, 2) else "-"
+    return (
+        f"| {method} | R{cell['robot']} H{cell['human']} | {cell['failures']} "
+        f"| {cell['lost_before_push']} | {cell['switched_in_push']} | {cell['kept_mode']} "
+        f"| {delivered} | {nearer} |"
     )
-    if cell["robot"] in (1, 2):
-        text += (
-            f"; the push passed nearer the other orange mailbox than the robot's own in "
-            f"{cell['push_nearer_other']}"
-        )
-    return text
 
 
 def _jsonable(report: MailReport) -> dict[str, Any]:

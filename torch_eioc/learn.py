@@ -29,7 +29,14 @@ Algorithm 2, as implemented here:
    parameters if no step is accepted. The mean exact log-likelihood is therefore
    non-decreasing. Without dynamics (the MaxEnt, "MEIOC", variant) the proposal is the exact
    GMM EM step and is always accepted. EM stops when the mean log-likelihood improves by less
-   than ``tol``.
+   than ``tol``. *Implementation*: no ``(P, K)`` cost or log-partition matrix is formed. The
+   components sit in a padded slot table, member ``m`` in column ``m``, so that every per-pair
+   quantity is a ``(rows, L, M)`` block reduced over the ``L`` slots of each member; the exact
+   log-likelihoods of the trial steps (only of the members still pending) and the E-step run in
+   row chunks of a few MiB on the quadratic features of the points, formed once; the only
+   ``(P, L M)`` tensors are the responsibilities and the passive pair weights, one buffer each
+   for all iterations. The result equals the dense computation up to rounding (see
+   ``tests/test_em_reference.py``).
 **Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
 ``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
 estimator: the leaf fits and every M-step weight each pair by its passive likelihood,
@@ -73,7 +80,12 @@ from torch_eioc._validation import (
     validate_fields,
 )
 from torch_eioc.cluster import spectral_clustering
-from torch_eioc.cost import QuadraticCostToGo, shrink_covariance, weighted_moments
+from torch_eioc.cost import (
+    QuadraticCostToGo,
+    quadratic_form_weights,
+    shrink_covariance,
+    weighted_moments,
+)
 from torch_eioc.data import Demonstrations
 from torch_eioc.dynamics import (
     PassiveDynamics,
@@ -95,6 +107,10 @@ __all__ = [
 ]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_LOG_2PI = math.log(2.0 * math.pi)
+#: Entries of the float64 ``(rows, L M)`` block one chunk of the EM evaluations computes at a
+#: time: small enough (4 MiB) for the allocator to reuse it rather than map fresh pages.
+_CHUNK_ELEMS = 2**19
 #: The local-model estimators of :attr:`EIOCConfig.estimator`.
 ESTIMATORS = ("maxent", "passive_weighted", "exact")
 
@@ -353,12 +369,12 @@ class _LogPairWeights:
             # one (P, K) allocation, updated in place (fresh large tensors cost a pass each)
             log_a = torch.addcmul(self.log_r, self.log_p0, tau)  # (P, K)
             top = log_a.amax(0)
-            return log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)).exp_()
+            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)))
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
             top = top.scatter_reduce(0, self.col, log_a, "amax")[self.col]
-        return (log_a - top.clamp_min(torch.finfo(log_a.dtype).min)).exp()
+        return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)))
 
     def ess(self, tau: torch.Tensor) -> torch.Tensor:
         """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
@@ -372,6 +388,19 @@ class _LogPairWeights:
             zeros = torch.zeros(self.n_comp, dtype=a.dtype, device=a.device)
             first, second = zeros.index_add(0, self.col, a), zeros.index_add(0, self.col, a * a)
         return _ess(first, second)
+
+
+def _exp_flushed(x: torch.Tensor) -> torch.Tensor:
+    """``exp(x)`` in place, with results below the smallest normal number flushed to zero.
+
+    The weights ``exp(log a - top)`` span hundreds of nats, and on CPU the exponential of an
+    argument whose result is subnormal or zero is ~10x slower than a normal one; clamping the
+    argument and zeroing afterwards changes no entry by more than ``2 finfo.tiny`` (``2e-38``
+    in float32, on a scale where the largest weight is one).
+    """
+    floor = math.log(torch.finfo(x.dtype).tiny) + 0.5
+    # clamped entries come out at e^floor (<= 2 tiny); one in-place pass zeroes them
+    return torch.threshold_(x.clamp_(min=floor).exp_(), 1.001 * math.exp(floor), 0.0)
 
 
 def _ess(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
@@ -424,15 +453,87 @@ def passive_pair_weights(
     check_finite("log_p0", log_p0)
     if not 0.0 <= min_ess <= 1.0 or not max_ess > 0:
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
-    pairs = _LogPairWeights(log_p0, membership)
-    ones = torch.ones(pairs.n_comp, dtype=log_p0.dtype, device=log_p0.device)
-    target = (min_ess * pairs.ess0).clamp_max(max_ess)  # (K,)
-    values = pairs.weights(ones)  # the untempered weights, kept for the result
-    ess = pairs.ess_of(values)
+    weights, ess, tau, _ = _passive_pair_weights(log_p0, membership, min_ess, max_ess, iters)
+    return weights, ess, tau
+
+
+def _dense_untempered(
+    log_p0: torch.Tensor, membership: torch.Tensor, out: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Untempered passive weights of a dense membership, in row chunks.
+
+    The dense ``_LogPairWeights(...).weights(1)`` with its ESS and the ESS at ``τ = 0`` in
+    two passes over one ``(P, K)`` result (no other ``(P, K)`` temporary): pass 1 stores
+    ``log a = log r + log p0`` and the column maxima, pass 2 scales and exponentiates in place.
+
+    Returns:
+        ``(values, ess, ess0, top, first)``: weights ``exp(log a - top)`` ``(P, K)``, their
+        ESS, the ESS of ``r``, the column maxima ``top`` of ``log a`` and ``Σ_n values``.
+    """
+    n, k = membership.shape
+    values = torch.empty_like(membership) if out is None else out
+    first0, second0 = membership.new_zeros(k), membership.new_zeros(k)
+    top = membership.new_full((k,), -math.inf)
+    step = max(64, _CHUNK_ELEMS // max(k, 1))
+    chunks = [slice(i, i + step) for i in range(0, n, step)]
+    for rows in chunks:
+        block = values[rows]
+        torch.clamp_min(membership[rows], 0, out=block)
+        first0 += block.sum(0)
+        second0 += block.square().sum(0)
+        top = torch.maximum(top, block.log_().add_(log_p0[rows, None]).amax(0))
+    shift = top.clamp_min(torch.finfo(top.dtype).min)
+    first, second = membership.new_zeros(k), membership.new_zeros(k)
+    for rows in chunks:
+        block = _exp_flushed(values[rows].sub_(shift))
+        first += block.sum(0)
+        second += block.square().sum(0)
+    return values, _ess(first, second), _ess(first0, second0), top, first
+
+
+def _passive_pair_weights(
+    log_p0: torch.Tensor,
+    membership: torch.Tensor,
+    min_ess: float,
+    max_ess: float,
+    iters: int,
+    out: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """:func:`passive_pair_weights` (validated input), with the untempered log passive mass.
+
+    Args:
+        log_p0: ``(P,)`` passive log-likelihoods.
+        membership: ``(P, K)`` memberships, dense or sparse COO.
+        min_ess: Required fraction of the untempered ESS.
+        max_ess: Cap of the required ESS.
+        iters: Bisection steps.
+        out: ``(P, K)`` buffer for the dense weights (``None``: a new tensor).
+
+    Returns:
+        ``(weights, ess, tau, log_mass)``; ``log_mass`` ``(K,)`` is ``log Σ_n r_nk p0_n``
+        (dense memberships only, else ``None``).
+    """
+    ones = torch.ones(membership.shape[1], dtype=log_p0.dtype, device=log_p0.device)
+    log_mass: torch.Tensor | None = None
+    grad = torch.is_grad_enabled() and (membership.requires_grad or log_p0.requires_grad)
+    if membership.layout == torch.strided and not grad:
+        pairs: _LogPairWeights | None = None
+        values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
+        log_mass = top + first.log()
+    else:
+        pairs = _LogPairWeights(log_p0, membership)
+        ess0 = pairs.ess0
+        values = pairs.weights(ones)  # the untempered weights, kept for the result
+        ess = pairs.ess_of(values)
+    target = (min_ess * ess0).clamp_max(max_ess)  # (K,)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
     if cols.numel() > 0:
-        sub, sub_target = pairs.restrict(cols), target[cols]
+        if pairs is None:
+            sub = _LogPairWeights(log_p0, membership[:, cols])
+        else:
+            sub = pairs.restrict(cols)
+        sub_target = target[cols]
         lo, hi = torch.zeros_like(sub_target), torch.ones_like(sub_target)
         for _ in range(iters):
             mid = 0.5 * (lo + hi)
@@ -441,17 +542,26 @@ def passive_pair_weights(
         tau = ones.index_copy(0, cols, lo)
         tempered = sub.weights(lo)  # weights are normalised per component: only these change
         ess = ess.index_copy(0, cols, sub.ess_of(tempered))
-        if pairs.dense:
+        if pairs is None or pairs.dense:
             values[:, cols] = tempered
         else:
             keep = pairs.remap(cols)[pairs.col] >= 0
             values[keep] = tempered
-    if pairs.dense:
-        return values, ess, tau
+    if pairs is None or pairs.dense:
+        return values, ess, tau, log_mass
     with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
         # The entries are those of the coalesced input, so the checks are skipped explicitly.
         weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
-    return weights, ess, tau
+    return weights, ess, tau, None
+
+
+def _within_from_mass(
+    log_mass: torch.Tensor, member_index: torch.Tensor, n_members: int
+) -> torch.Tensor:
+    """``(K,)`` weights ``mass_k / Σ_{k' ∈ m} mass_k'`` from log masses, floored at ``1e-30``."""
+    log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
+    log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
+    return log_within.exp()
 
 
 def _passive_within(
@@ -474,9 +584,83 @@ def _passive_within(
         top = top.clamp_min(torch.finfo(log_a.dtype).min)
         total = torch.zeros_like(top).index_add(0, col, (log_a - top[col]).exp())
         log_mass = top + total.log()
-    log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
-    log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
-    return log_within.exp()
+    return _within_from_mass(log_mass, member_index, n_members)
+
+
+def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
+    """``logsumexp`` of ``(c, L, M)`` over the slots, in place, for rows with a finite peak.
+
+    ``torch_eioc._validation.logsumexp(values, 1, overwrite=True)`` (terms more than 80 nats,
+    float32, or 700, float64, below the peak clamped there) without its guards for all-``-inf``
+    rows: every member has a component of finite weight, and a non-finite cost gives a
+    non-finite member log-likelihood, which the callers reject or report.
+    """
+    floor = -80.0 if torch.finfo(values.dtype).bits <= 32 else -700.0
+    peak = values.amax(1, keepdim=True)
+    total = values.sub_(peak).clamp_(min=floor).exp_().sum(1)
+    return total.log_().add_(peak.squeeze(1))
+
+
+def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c]`` ``(P, D² + D)``.
+
+    ``c = x - centre`` in float64 (or wider), as in :func:`apply_quadratic_form`, so that
+    ``features @ weights.T + bias`` evaluates the forms of ``quadratic_form_weights(...,
+    centre=centre)``.
+    """
+    wide = torch.promote_types(points.dtype, torch.float64)
+    centre = points.mean(0)
+    xc = (points - centre).to(wide)
+    dim = points.shape[-1]
+    outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)
+    return centre, torch.cat([outer, xc], dim=-1)
+
+
+class _SlotLayout:
+    """The components of every member in a padded ``(L, M)`` slot table (member ``m``: column m).
+
+    Slot-major, a per-pair quantity of all components is a ``(P, L, M)`` tensor whose reduction
+    over a member's components runs over the middle axis, vectorised over the members (several
+    times faster on CPU than gathering every member's components into a contiguous last axis).
+
+    Attributes:
+        table: ``(L, M)`` component in every slot (``K`` marks padding).
+        position: ``(K,)`` flat position ``l M + m`` of every component in the table.
+    """
+
+    def __init__(self, member_index: torch.Tensor, n_members: int) -> None:
+        k = int(member_index.numel())
+        order = torch.argsort(member_index, stable=True)  # (K,)
+        counts = torch.bincount(member_index, minlength=n_members)  # (M,)
+        starts = counts.cumsum(0) - counts
+        member = member_index[order]
+        slot = torch.arange(k, device=member_index.device) - starts[member]  # (K,)
+        width = max(int(counts.max()), 1) if k > 0 else 1
+        self.n_members, self.width, self.n_comp = n_members, width, k
+        self.table = torch.full((width, n_members), k, dtype=torch.long, device=member_index.device)
+        self.table[slot, member] = order
+        self.position = torch.empty_like(order)
+        self.position[order] = slot * n_members + member
+
+    def padded(
+        self, values: torch.Tensor, fill: float, ids: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Per-slot copy ``(L M', ...)`` of per-component ``values`` ``(K, ...)``.
+
+        Args:
+            values: Per-component values, ``(K, ...)``.
+            fill: Value of the padding slots.
+            ids: Members to lay out (``M'`` columns); ``None``: all.
+
+        Returns:
+            The values of ``table[:, ids]`` flattened slot-major, ``fill`` on padding.
+        """
+        table = self.table if ids is None else self.table[:, ids]
+        ext = torch.cat([values, values.new_full((1, *values.shape[1:]), fill)])
+        return ext[table.reshape(-1)]
+
+
+_Form = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 class _EMState:
@@ -506,6 +690,15 @@ class _EMState:
                     "demonstrated pairs (check f and Σ0)"
                 )
             self.passive = (pair_member * self.log_p0[:, None]).sum(0)  # (M,)
+        self.f_x = None if dynamics is None else dynamics.passive(x)  # (P, D), fixed
+        self.layout: _SlotLayout | None = None
+        # The quadratic forms of the chunked evaluations are expanded about fixed centres
+        # (the points' means), so the points' features [vec(c cᵀ), c] are formed once.
+        self.centre_next, self.feats_next = _quadratic_features(x_next)
+        self.centre_f: torch.Tensor | None = None
+        self.feats_f: torch.Tensor | None = None
+        if self.f_x is not None:
+            self.centre_f, self.feats_f = _quadratic_features(self.f_x)
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -546,6 +739,134 @@ class _EMState:
 
     def mean(self, member_ll: torch.Tensor) -> float:
         return float(member_ll.sum() / self.count.sum())
+
+    # -------------------------------------------------------- chunked EM evaluations
+    def forms(self, mean: torch.Tensor, chol: torch.Tensor) -> tuple[_Form, _Form | None]:
+        """Expanded quadratic forms of ``J_k`` (at ``x'``) and of ``log Z_k`` (at ``f(x)``).
+
+        The same expansions as ``QuadraticCostToGo.forward`` and :func:`log_partition`.
+
+        Args:
+            mean: ``(K, D)`` means.
+            chol: ``(K, D, D)`` Cholesky factors of the covariances.
+
+        Returns:
+            ``(centre, weights, bias)`` of the costs and of the log-partitions (``None``
+            without dynamics).
+        """
+        dim = mean.shape[-1]
+        log_norm = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * _LOG_2PI
+        cost = quadratic_form_weights(
+            mean, chol, scale=0.5, offset=log_norm, centre=self.centre_next
+        )
+        if self.dynamics is None:
+            return cost, None
+        total = self.dynamics.noise_cov + chol @ chol.transpose(-1, -2)  # Σ0 + S_k
+        chol_t = torch.linalg.cholesky(total)
+        half_logdet = torch.diagonal(chol_t, dim1=-2, dim2=-1).log().sum(-1)
+        log_z = quadratic_form_weights(
+            mean,
+            chol_t,
+            scale=-0.5,
+            offset=-half_logdet - 0.5 * dim * _LOG_2PI,
+            centre=self.centre_f,
+        )
+        return cost, log_z
+
+    @staticmethod
+    def _step(width: int) -> int:
+        return max(64, _CHUNK_ELEMS // max(width, 1))
+
+    def _rows(self, width: int) -> Iterator[slice]:
+        step = self._step(width)
+        for start in range(0, self.x.shape[0], step):
+            yield slice(start, start + step)
+
+    def _padded_form(self, form: _Form, ids: torch.Tensor | None) -> _Form:
+        assert self.layout is not None
+        centre, weights, bias = form
+        return centre, self.layout.padded(weights, 0.0, ids), self.layout.padded(bias, 0.0, ids)
+
+    def member_sums(
+        self,
+        forms: tuple[_Form, _Form | None],
+        log_within: torch.Tensor,
+        ids: torch.Tensor,
+    ) -> torch.Tensor:
+        """Exact log-likelihood of the members ``ids`` summed over their pairs, in row chunks.
+
+        The value of :meth:`member_log_likelihood` (``LSE_k(log w_k - J_k(x')) -
+        LSE_k(log w_k + log Z_k(x))`` per pair, plus ``log P0``) without any ``(P, K)`` tensor:
+        the members' components are laid out ``(rows, L, M')`` and reduced over the slots.
+
+        Args:
+            forms: :meth:`forms` of every component (``K`` rows).
+            log_within: ``(K,)`` log-weights normalised within each member.
+            ids: ``(M',)`` members to evaluate.
+
+        Returns:
+            ``(M',)`` float64 log-likelihoods.
+        """
+        assert self.layout is not None
+        width, m = self.layout.width, int(ids.numel())
+        _, cost_w, cost_b = self._padded_form(forms[0], ids)
+        log_z = None if forms[1] is None else self._padded_form(forms[1], ids)
+        log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
+        mask = None if self.everywhere else self.pair_member[:, ids]
+        total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
+        wide = self.feats_next.new_empty(self._step(width * m), width * m)
+        work = log_w.new_empty(wide.shape)
+        for rows in self._rows(width * m):
+            c = self.feats_next[rows].shape[0]
+            q = torch.addmm(cost_b, self.feats_next[rows], cost_w.T, out=wide[:c])  # J_k(x')
+            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)
+            ll = _slot_logsumexp(logits)  # (c, M')
+            if log_z is not None:
+                assert self.feats_f is not None
+                q = torch.addmm(log_z[2], self.feats_f[rows], log_z[1].T, out=wide[:c])  # log Z
+                gates = torch.add(log_w, q, out=work[:c]).view(c, width, m)
+                ll = ll - _slot_logsumexp(gates)
+            if mask is not None:
+                ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
+            total += ll.sum(0, dtype=torch.float64)
+        return total + self.passive[ids].to(torch.float64)
+
+    def responsibilities(
+        self, cost: _Form, log_within: torch.Tensor, out: torch.Tensor
+    ) -> torch.Tensor:
+        """E-step of eq. (12), ``I_k ∝ w_k e^{-J_k(x')}`` within each member, in row chunks.
+
+        As the dense computation ``exp(max(logits - LSE_member(logits), -80))`` (zero on pairs
+        outside the member's mode), with one exponential per entry:
+        ``max(exp(logits - peak) / Σ exp(logits - peak), e^-80)``.
+
+        Args:
+            cost: The cost form of :meth:`forms`.
+            log_within: ``(K,)`` log-weights normalised within each member.
+            out: ``(P, L M)`` buffer for the responsibilities in slot layout (padding: 0).
+
+        Returns:
+            ``out``.
+        """
+        assert self.layout is not None
+        width, m = self.layout.width, self.layout.n_members
+        form = self._padded_form(cost, None)
+        log_w = self.layout.padded(log_within, -math.inf)  # (L M,)
+        valid = (self.layout.table < self.layout.n_comp).to(out.dtype)  # (L, M)
+        floor = -80.0 if torch.finfo(out.dtype).bits <= 32 else -700.0  # that of logsumexp
+        wide = self.feats_next.new_empty(self._step(width * m), width * m)
+        work = log_w.new_empty(wide.shape)
+        for rows in self._rows(width * m):
+            c = self.feats_next[rows].shape[0]
+            q = torch.addmm(form[2], self.feats_next[rows], form[1].T, out=wide[:c])
+            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)  # (c, L, M)
+            terms = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
+            terms.div_(terms.sum(1, keepdim=True)).clamp_min_(math.exp(-80.0))
+            block = out[rows].view(-1, width, m)
+            torch.mul(terms, valid, out=block)
+            if not self.everywhere:
+                block.mul_(self.pair_member[rows, None, :])
+        return out
 
 
 class EnsembleIOC:
@@ -749,13 +1070,21 @@ class EnsembleIOC:
         t_trees = time.perf_counter()
         n_comp = offset
         index = torch.stack([torch.cat(rows), torch.cat(cols)])
+        # One mode lists the entries row by row, trees (hence columns) in increasing order:
+        # already the coalesced order (no duplicates), which a linear check confirms; other
+        # layouts are sorted once (every consumer needs a coalesced tensor).
+        linear = index[0] * n_comp + index[1]
+        ordered = bool((linear[1:] > linear[:-1]).all())
         with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
             # Indices are built in range above, so the invariant checks are skipped explicitly.
             onehot = torch.sparse_coo_tensor(
                 index,
                 torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
                 (x.shape[0], n_comp),
-            ).coalesce()  # once: every consumer needs it coalesced
+                is_coalesced=ordered,
+            )
+        if not ordered:
+            onehot = onehot.coalesce()
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
@@ -848,33 +1177,44 @@ class EnsembleIOC:
         # Member weights stay fixed; the weights within each member are updated by EM.
         log_member = segment_logsumexp(comps.log_weights(), member_index, n_members)  # (M,)
         mean, cov = comps.mean.detach(), comps.covariance().detach()
+        chol = comps.scale_tril().detach()
         within = (comps.log_weights() - log_member[member_index]).exp().detach()  # (K,)
-        cost, log_z = em.terms(comps)  # (P, K) each
-        ll = em.member_log_likelihood(cost, log_z, within.log(), member_index)  # (M,)
+        # Every evaluation below runs in row chunks over the members' components laid out
+        # (rows, L, M): no (P, K) tensor is formed but the responsibilities (one buffer).
+        em.layout = layout = _SlotLayout(member_index, n_members)
+        everyone = torch.arange(n_members, device=member_index.device)
+        slot_member = everyone.repeat(layout.width)  # (L M,) member of every slot
+        forms = em.forms(mean, chol)
+        ll = em.member_sums(forms, within.log(), everyone)  # (M,)
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
+        resp: torch.Tensor | None = None
+        weights_buf: torch.Tensor | None = None
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
             # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
-            logits = within.log() - cost  # (P, K)
-            norm = segment_logsumexp(logits, member_index, n_members)  # (P, M)
-            # (clamped below e^-80, i.e. < 1e-34: keeps exp out of its slow subnormal range);
-            # in place on logits: fresh (P, K) temporaries cost as much as the passes
-            log_resp = logits.sub_(norm.index_select(1, member_index)).clamp_(min=-80.0)
-            resp = em.mask(log_resp.exp_(), member_index)
+            if resp is None:
+                resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
+            em.responsibilities(forms[0], within.log(), resp)  # (P, L M), slot layout
+            pos = layout.position  # (K,) slot of every component
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
             if estimator == "maxent":
-                total, mean_new, cov_new = weighted_moments(em.x_next, resp)
+                total, mean_new, cov_new = weighted_moments(em.x_next, resp, check=False)
+                total, mean_new, cov_new = total[pos], mean_new[pos], cov_new[pos]
                 within_new = total / em.count[member_index]  # (K,)
             else:
                 assert em.log_p0 is not None
-                pair_weights, ess, tau = passive_pair_weights(
-                    em.log_p0, resp, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+                if weights_buf is None:
+                    weights_buf = torch.empty_like(resp)
+                pair_weights, ess, tau, log_mass = _passive_pair_weights(
+                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf
                 )
-                _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights)
-                within_new = _passive_within(em.log_p0, resp, member_index, n_members)
-                em_stats = (ess, tau)
+                _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights, check=False)
+                mean_new, cov_new = mean_new[pos], cov_new[pos]
+                assert log_mass is not None  # dense responsibilities
+                within_new = _within_from_mass(log_mass, slot_member, n_members)[pos]
+                em_stats = (ess[pos], tau[pos])
             if cfg.shrinkage > 0:
                 cov_new = shrink_covariance(cov_new, cfg.shrinkage, blocks=comps.blocks)
             cov_new = cov_new + cfg.reg * eye
@@ -884,28 +1224,26 @@ class EnsembleIOC:
             pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
             alpha, halved = 1.0, 0
             for attempt in range(cfg.max_backtracks + 1):
-                sel = pending[member_index].nonzero().squeeze(-1)  # (K',)
-                trial_mean = mean[sel] + alpha * (mean_new[sel] - mean[sel])
-                trial_cov = cov[sel] + alpha * (cov_new[sel] - cov[sel])
-                trial_within = within[sel] + alpha * (within_new[sel] - within[sel])
-                trial = QuadraticCostToGo.from_moments(
+                ids = pending.nonzero().squeeze(-1)  # (M',)
+                sel = pending[member_index]  # (K,)
+                trial_mean = torch.where(sel[:, None], mean + alpha * (mean_new - mean), mean)
+                trial_cov = torch.where(sel[:, None, None], cov + alpha * (cov_new - cov), cov)
+                trial_within = torch.where(sel, within + alpha * (within_new - within), within)
+                trial_chol = QuadraticCostToGo.from_moments(
                     trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
-                )
-                t_cost, t_log_z = em.terms(trial)
-                t_ll = em.member_log_likelihood(
-                    t_cost, t_log_z, trial_within.log(), member_index[sel]
-                )  # (M',)
-                ids = pending.nonzero().squeeze(-1)
+                ).scale_tril()
+                t_forms = em.forms(trial_mean, trial_chol)
+                t_ll = em.member_sums(t_forms, trial_within.log(), ids)  # (M',)
                 slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
                 ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
                 if bool(ok.any()):
-                    won = ok[torch.unique(member_index[sel], return_inverse=True)[1]]  # (K',)
-                    take = sel[won]
-                    mean[take], cov[take] = trial_mean[won], trial_cov[won]
-                    within[take] = trial_within[won]
-                    cost[:, take] = t_cost[:, won]
-                    if log_z is not None and t_log_z is not None:
-                        log_z[:, take] = t_log_z[:, won]
+                    won = torch.zeros_like(pending)
+                    won[ids[ok]] = True
+                    take = won[member_index]  # (K,)
+                    mean = torch.where(take[:, None], trial_mean, mean)
+                    cov = torch.where(take[:, None, None], trial_cov, cov)
+                    chol = torch.where(take[:, None, None], trial_chol, chol)
+                    within = torch.where(take, trial_within, within)
                     ll[ids[ok]] = t_ll[ok]
                     pending[ids[ok]] = False
                 if not bool(pending.any()):
@@ -913,6 +1251,7 @@ class EnsembleIOC:
                 if attempt == 0:
                     halved = int(pending.sum())
                 alpha *= 0.5
+            forms = em.forms(mean, chol)
             backtracks.append(halved)
             history.append(em.mean(ll))
             if history[-1] - history[-2] < cfg.tol:

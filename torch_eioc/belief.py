@@ -28,7 +28,7 @@ from torch_eioc._validation import (
     result_dtype,
 )
 
-__all__ = ["ModeBeliefFilter", "ModeCostModel", "TransitionFitReport"]
+__all__ = ["ModeBeliefFilter", "ModeCostModel", "TransitionFitReport", "filter_update"]
 
 _TRANSITION_NAMES = ("uniform", "identity", "sticky")
 
@@ -247,6 +247,34 @@ def _centred_costs(
             f"NaN, -inf or all-+inf costs at {int((~torch.isfinite(shift)).sum())} state(s)"
         )
     return (mode_costs - shift).to(dtype), shift, out
+
+
+def filter_update(
+    log_belief: torch.Tensor,
+    mode_costs: torch.Tensor,
+    log_transition: torch.Tensor | None,
+    *,
+    tempering: float | None,
+) -> torch.Tensor:
+    """The update of :meth:`ModeBeliefFilter.update` as a function of tensors (no checks).
+
+    Args:
+        log_belief: Normalised log-belief ``(..., S)``.
+        mode_costs: Finite per-mode costs ``(..., S)``.
+        log_transition: ``log T`` ``(S, S)`` for the prediction of eq. (13), or ``None`` for a
+            correction only.
+        tempering: ``τ`` of the tempered update, or ``None``.
+
+    Returns:
+        The normalised posterior log-belief ``(..., S)``.
+    """
+    centred = mode_costs - mode_costs.amin(dim=-1, keepdim=True)
+    pred = log_belief if log_transition is None else _predict(log_belief, log_transition)
+    posterior = torch.log_softmax(pred - centred, dim=-1)
+    if tempering is not None:
+        before = torch.log_softmax(log_belief, dim=-1)
+        posterior = _temper(before, posterior, centred, tempering)
+    return posterior
 
 
 class ModeBeliefFilter(ValidatedModule):
@@ -599,6 +627,29 @@ class ModeBeliefFilter(ValidatedModule):
         """
         value, out = _check_log_belief(log_belief, self.n_modes, self._dtype)
         return self._correct(_predict(value, self.log_transition()), out, mode_costs, value)
+
+    def update(
+        self, log_belief: torch.Tensor, mode_costs: torch.Tensor, *, predict: bool = True
+    ) -> torch.Tensor:
+        """:meth:`step` (``predict=True``) or :meth:`correct` of inputs the caller has checked.
+
+        For a control loop that validated its inputs once: ``log_belief`` is a normalised
+        log-belief ``(..., S)`` and ``mode_costs`` ``(..., S)`` are finite, both in the
+        module's dtype. Nothing is checked and nothing synchronises (a fixed graph for
+        ``torch.compile``); the values are those of :meth:`step` / :meth:`correct`.
+
+        Args:
+            log_belief: The current log-belief (``predict=True``) or the predicted one
+                ``(..., S)``.
+            mode_costs: Finite per-mode costs ``J_s(x⁺)`` ``(..., S)``.
+            predict: Apply the Markov prediction first (:meth:`step`); ``False`` corrects
+                ``log_belief`` directly (:meth:`correct`, e.g. the prior at the first step).
+
+        Returns:
+            The normalised posterior log-belief ``(..., S)``.
+        """
+        log_t = self.log_transition() if predict else None
+        return filter_update(log_belief, mode_costs, log_t, tempering=self.tempering)
 
     def forward(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`step` (eq. 13).

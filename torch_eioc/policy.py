@@ -140,6 +140,7 @@ class EIOCPolicy(ValidatedModule):
         lqr_horizon: int | None = None,
         u_lower: torch.Tensor | None = None,
         u_upper: torch.Tensor | None = None,
+        compile_step: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -158,6 +159,7 @@ class EIOCPolicy(ValidatedModule):
             )
         check_choice("controller", controller, _CONTROLLERS)
         check_bool("belief_weighted", belief_weighted)
+        check_bool("compile_step", compile_step)
         n_modes = ensemble.n_modes
         if mode is not None and (
             isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode < n_modes
@@ -201,6 +203,7 @@ class EIOCPolicy(ValidatedModule):
         self.max_iter = max_iter
         self.tol = tol
         self.n_starts = n_starts
+        self.compile_step = bool(compile_step)
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
         # the policy checks its observations and actions itself
@@ -335,13 +338,43 @@ class EIOCPolicy(ValidatedModule):
                 f"obs must have batch shape {self._batch_shape} (set by reset), got {batch}"
             )
         solver = self.solver
-        costs = solver.mode_costs(x)  # (..., S), the evidence J_s(x)
+        fused = (
+            self.compile_step
+            and self._started
+            and self.belief_filter.prior_logits.dtype == x.dtype
+            and self.controller == "belief"
+            and not self.belief_weighted
+            and self.action_map is None
+        )
+        if fused:  # evidence, belief and control as one compiled graph
+            step = solver.belief_step(
+                x.reshape(-1, x.shape[-1]),
+                self.log_belief.reshape(-1, self.n_modes),
+                self.belief_filter.log_transition(),
+                tempering=self.belief_filter.tempering,
+                max_iter=self.max_iter,
+                tol=self.tol,
+                n_starts=self.n_starts,
+                compile=True,
+            )
+            if step is not None:
+                check_overflow("obs", step.costs, self.n_modes)
+                self.log_belief = step.log_belief.reshape(*batch, self.n_modes)
+                return step.u.reshape(*batch, -1).to(x.dtype)
+        evidence = solver.evidence(x)
+        costs = evidence.costs  # (..., S), the evidence J_s(x)
         check_overflow("obs", costs, self.n_modes)  # finite obs, overflowing evidence
+        bf = self.belief_filter
+        trusted = bf.prior_logits.dtype == costs.dtype  # costs checked, the belief is ours
         if self._started:
-            log_belief = self.belief_filter.step(self.log_belief, costs)
+            log_belief = (
+                bf.update(self.log_belief, costs) if trusted else bf.step(self.log_belief, costs)
+            )
         else:
-            prior = self.belief_filter.initial_log_belief(batch).to(x.device)
-            log_belief = self.belief_filter.correct(prior, costs)
+            prior = bf.initial_log_belief(batch).to(x.device)
+            log_belief = (
+                bf.update(prior, costs, predict=False) if trusted else bf.correct(prior, costs)
+            )
         self.log_belief = log_belief
         self._started = True
         self._batch_shape = batch
@@ -357,8 +390,16 @@ class EIOCPolicy(ValidatedModule):
         if self.controller == "belief":
             if self.belief_weighted:
                 mode, belief = None, log_belief.exp()
-            else:
-                mode = log_belief.argmax(-1)
+            else:  # the fused step: J_k(x) of the evidence, each state's mode block
+                modes = log_belief.argmax(-1)
+                u = solver.solve_modes(
+                    evidence,
+                    modes,
+                    max_iter=self.max_iter,
+                    tol=self.tol,
+                    n_starts=self.n_starts,
+                )
+                return self._to_action(obs, x, u)
         u = solver.solve(
             x,
             mode=mode,

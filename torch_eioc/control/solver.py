@@ -68,6 +68,8 @@ cost of one iteration.
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -84,14 +86,17 @@ from torch_eioc._validation import (
     float_data,
     segment_logsumexp,
 )
+from torch_eioc.belief import filter_update
 from torch_eioc.cost import QuadraticCostToGo
-from torch_eioc.dynamics import PassiveDynamics
+from torch_eioc.dynamics import LinearDynamics, PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = [
     "DECISIONS",
     "METHODS",
+    "BeliefStep",
     "MixtureSolver",
+    "ModeEvidence",
     "ObjectiveValue",
     "OneStepSolution",
     "check_solver_options",
@@ -135,6 +140,43 @@ class OneStepSolution(NamedTuple):
 
 
 # ---------------------------------------------------------------------- compiled data
+class BeliefStep(NamedTuple):
+    """Result of :meth:`MixtureSolver.belief_step`.
+
+    Attributes:
+        costs: Per-mode costs ``J_s(x)`` ``(N, S)``.
+        log_belief: The updated log-belief ``(N, S)``.
+        u: Controls ``(N, Du)`` for the argmax mode of ``log_belief``.
+    """
+
+    costs: torch.Tensor
+    log_belief: torch.Tensor
+    u: torch.Tensor
+
+
+class ModeEvidence(NamedTuple):
+    """Result of :meth:`MixtureSolver.evidence`: the mode costs and what a fast solve reuses.
+
+    Attributes:
+        costs: Per-mode costs ``J_s(x)`` ``(..., S)`` (the belief filter's evidence, eq. 13).
+        x: The states ``(N, D)``, flattened, in the cost's dtype.
+        batch: The batch shape ``(...)`` of the states.
+        out_dtype: The dtype of the results (the package's dtype rule).
+        logits: ``log w_k - J_k(x)`` ``(N, S Kp)`` (within-mode weights, every mode's padded
+            slots) in the dtype of the expansion, or ``None`` when the exact terms were used.
+        x1: ``[x - c, 1]`` ``(N, D+1)`` of the expansion (or ``None``).
+        phi: Its pairs ``(N, F)`` (or ``None``).
+    """
+
+    costs: torch.Tensor
+    x: torch.Tensor
+    batch: tuple[int, ...]
+    out_dtype: torch.dtype
+    logits: torch.Tensor | None
+    x1: torch.Tensor | None
+    phi: torch.Tensor | None
+
+
 class ObjectiveValue(NamedTuple):
     """Result of :meth:`MixtureSolver.objective`.
 
@@ -218,6 +260,23 @@ class _Expansion(NamedTuple):
     radius2: float  # the largest admitted ‖x1‖² (negative: never accurate)
 
 
+class _StepData(NamedTuple):
+    """Parameter-only data of :meth:`MixtureSolver.solve_modes`, every mode in the slot layout.
+
+    ``S Kp`` components (mode ``s`` in the slots ``s Kp ... s Kp + Kp - 1``, padding with
+    ``-inf`` log-weight); the expanded weights are those of :class:`_Group`.
+    """
+
+    w_q: torch.Tensor  # (F, S Kp): lw_k - J_k(f) with bias_q (= the expansion's w_ev)
+    bias_q: torch.Tensor  # (S Kp,)
+    w_s: torch.Tensor  # (F, S Kp): lw_k - (single-component bound) with bias_s
+    bias_s: torch.Tensor  # (S Kp,)
+    g1: torch.Tensor  # (S Kp, n, D+1): a_k = g1_k x1 (zero for padding)
+    mp: torch.Tensor  # (S Kp, n, n): M'_k = M_k + P
+    h_inv: torch.Tensor  # (S Kp, n, n): (M'_k)⁻¹
+    width: int  # Kp
+
+
 class _Compiled(NamedTuple):
     key: tuple[object, ...]
     refs: list[torch.Tensor]  # keeps the storages alive, so their addresses stay unique
@@ -226,6 +285,8 @@ class _Compiled(NamedTuple):
     members: tuple[torch.Tensor, ...]  # S index tensors (K_s,)
     groups: dict[tuple[object, ...], _Group]  # by (layout, dtype)
     expansions: dict[torch.dtype, _Expansion]
+    steps: dict[torch.dtype, _StepData]
+    flags: dict[str, bool]
 
 
 def _sym(m: torch.Tensor) -> torch.Tensor:
@@ -689,6 +750,214 @@ def _minimise_one(
     return v_new.view(1, n), v.new_zeros(1, dtype=torch.bool), max_iter
 
 
+# ---------------------------------------------------------------------- the fast step
+_FUSED_ITERS = 4  # Newton steps of the fused step (states still moving are re-solved)
+
+
+def _neg_lse(z: torch.Tensor) -> torch.Tensor:
+    """``-logsumexp`` over the last axis in three dispatches (``torch.logsumexp`` takes ~10).
+
+    The maximum of ``log_softmax(z)`` is ``-log Σ exp(z - max z)``; every row must hold a
+    finite entry (no ``+inf``).
+    """
+    return torch.log_softmax(z, dim=-1).amax(-1).sub_(z.amax(-1))
+
+
+def _eval_kept(
+    z0: torch.Tensor, a: torch.Tensor, mp: torch.Tensor, v: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Value ``(N,)``, gradient ``(N, n)`` and Hessian ``(N, n, n)`` of ``F`` (one group).
+
+    ``z0`` ``(N, m)`` (``lw_k - q_k``), ``a`` ``(N, m, n)`` and ``M'_k`` ``(N, m, n, n)`` hold
+    each state's own ``m`` components; ``v`` ``(N, n)``. The formulas of :func:`_evaluate`,
+    written as broadcast products and sums (``torch.compile`` fuses them into a few loops).
+    """
+    h = a + (mp * v[:, None, None, :]).sum(-1)  # (N, m, n), a_k + M'_k v
+    z = z0 - 0.5 * ((h + a) * v[:, None, :]).sum(-1)  # (N, m)
+    r = torch.softmax(z, dim=-1)
+    value = r.amax(-1).log() - z.amax(-1)  # -LSE(z)
+    hr = h * r[..., None]
+    grad = hr.sum(1)  # (N, n)
+    hess = (r[..., None, None] * mp).sum(1) - (hr[..., :, None] * h[..., None, :]).sum(1)
+    return value, grad, hess + grad[:, :, None] * grad[:, None, :]
+
+
+def _unrolled_newton(hess: torch.Tensor, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``-hess⁻¹ grad`` ``(N, n)`` by an unrolled Cholesky factorisation, and ``ok`` ``(N,)``.
+
+    Elementwise operations only (``n`` is small and static), so that ``torch.compile`` fuses
+    the factorisation and both triangular solves into the surrounding kernel; ``ok`` is
+    ``False`` where a pivot is not positive (the Hessian is not positive definite).
+    """
+    n = hess.shape[-1]
+    cols: list[list[torch.Tensor]] = []  # cols[j][i - j] = L[i, j], i >= j
+    ok = torch.ones_like(hess[:, 0, 0], dtype=torch.bool)
+    for j in range(n):
+        s = hess[:, j, j]
+        for k in range(j):
+            s = s - cols[k][j - k].square()
+        ok = ok & (s > 0)
+        d = s.clamp_min(torch.finfo(hess.dtype).tiny).sqrt()
+        col = [d]
+        for i in range(j + 1, n):
+            t = hess[:, i, j]
+            for k in range(j):
+                t = t - cols[k][i - k] * cols[k][j - k]
+            col.append(t / d)
+        cols.append(col)
+    y: list[torch.Tensor] = []  # L y = grad
+    for i in range(n):
+        t = grad[:, i]
+        for k in range(i):
+            t = t - cols[k][i - k] * y[k]
+        y.append(t / cols[i][0])
+    x: list[torch.Tensor | None] = [None] * n  # Lᵀ x = y
+    for i in reversed(range(n)):
+        t = y[i]
+        for k in range(i + 1, n):
+            xk = x[k]
+            assert xk is not None
+            t = t - cols[i][k - i] * xk
+        x[i] = t / cols[i][0]
+    return -torch.stack([t for t in x if t is not None], dim=-1), ok
+
+
+def _fast_core(
+    x1: torch.Tensor,
+    phi: torch.Tensor,
+    z0_all: torch.Tensor,
+    mode: torch.Tensor,
+    w_s: torch.Tensor,
+    bias_s: torch.Tensor,
+    g1: torch.Tensor,
+    mp_all: torch.Tensor,
+    h_inv_all: torch.Tensor,
+    *,
+    width: int,
+    n_starts: int,
+    tol: float,
+    iters: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fused per-state Newton solve of :meth:`MixtureSolver.solve_modes` (a fixed graph).
+
+    Gathers each state's mode block (``width`` slots) of the logits ``z0_all`` ``(N, S Kp)``,
+    of the single-component bounds ``phi @ w_s + bias_s`` and of the per-component ``a_k``
+    (``g1``), ``M'_k`` and ``(M'_k)⁻¹`` ``(S Kp, n, ...)``, starts from the best (lowest
+    ``F``) of ``v = 0`` and the optima of the ``n_starts`` best-bounded components and runs
+    exactly ``iters`` Newton steps of :func:`_minimise` (the direction by an unrolled Cholesky
+    factorisation). A state whose step meets the tolerance takes it and is frozen, as in
+    :func:`_minimise`. No data-dependent branch and no synchronisation, so that
+    ``torch.compile`` turns it into one fixed graph.
+
+    Returns:
+        ``v`` ``(N, n)`` and ``redo`` ``(N,)`` (bool): the states to solve with
+        :func:`_minimise` instead, where it branches (an indefinite Hessian, a failed Armijo
+        test) or that did not converge within ``iters`` steps.
+    """
+    n_batch = x1.shape[0]
+    n = mp_all.shape[-1]
+    score_all = torch.addmm(bias_s, phi, w_s)  # (N, S Kp): lw_k - bound_k
+    block = (mode * width).unsqueeze(-1) + torch.arange(width, device=mode.device)  # (N, Kp)
+    z0 = z0_all.gather(1, block)
+    score = score_all.gather(1, block)
+    flat = block.reshape(-1)
+    dim1 = x1.shape[-1]
+    a = (g1.index_select(0, flat).view(n_batch, width, n, dim1) * x1[:, None, None, :]).sum(-1)
+    mp = mp_all.index_select(0, flat).view(n_batch, width, n, n)  # (N, Kp, n, n)
+    ns = min(n_starts, width)
+    top = block.gather(1, score.topk(ns, dim=-1).indices)  # (N, ns) slots, best bounds first
+    top_flat = top.reshape(-1)
+    a_top = (g1.index_select(0, top_flat).view(n_batch, ns, n, dim1) * x1[:, None, None, :]).sum(-1)
+    h_inv = h_inv_all.index_select(0, top_flat).view(n_batch, ns, n, n)
+    optima = -(h_inv * a_top[..., None, :]).sum(-1)  # (N, ns, n): v_k = -(M'_k)⁻¹ a_k
+    cand = torch.cat([optima, optima.new_zeros(n_batch, 1, n)], dim=1)  # and v = 0
+    # F at every candidate: z_k = z0_k - a_kᵀ v - ½ vᵀ M'_k v, per state
+    c4 = cand[:, :, None, :]  # (N, C, 1, n)
+    lin = (c4 * a[:, None]).sum(-1)  # (N, C, Kp)
+    quad = ((mp[:, None] * c4[..., None, :]).sum(-1) * c4).sum(-1)  # (N, C, Kp)
+    best = _neg_lse(z0[:, None] - lin - 0.5 * quad).argmin(-1)  # (N,)
+    v = cand.gather(1, best.view(n_batch, 1, 1).expand(n_batch, 1, n)).view(n_batch, n)
+    value, grad, hess = _eval_kept(z0, a, mp, v)
+    redo = torch.zeros(n_batch, dtype=torch.bool, device=v.device)
+    done = torch.zeros_like(redo)
+    vn = torch.linalg.vector_norm
+    for it in range(iters):
+        if torch.compiler.is_compiling():  # fused into the graph
+            d, pd = _unrolled_newton(hess, grad)
+        else:  # eagerly: two dispatches
+            chol, info = torch.linalg.cholesky_ex(hess)
+            d = torch.cholesky_solve(grad.unsqueeze(-1), chol).view(n_batch, n).neg()
+            pd = info == 0
+        small = vn(d, dim=-1) <= vn(v, dim=-1) * tol + tol  # ‖d‖ <= tol (1 + ‖v‖)
+        redo = redo | (~pd & ~done)  # indefinite: _minimise's saddle-free step
+        d = d.masked_fill((done | redo).unsqueeze(-1), 0.0)
+        v = v + d
+        done = done | small
+        if it == iters - 1:
+            break
+        value_new, grad_new, hess_new = _eval_kept(z0, a, mp, v)
+        armijo = value_new <= value + _ARMIJO * (grad * d).sum(-1)  # NaN counts as a failure
+        redo = redo | ~(armijo | done)  # _minimise re-tests and backtracks
+        value, grad, hess = value_new, grad_new, hess_new
+    return v, redo | ~done
+
+
+def _fused_step(
+    x: torch.Tensor,
+    center: torch.Tensor,
+    tri0: torch.Tensor,
+    tri1: torch.Tensor,
+    w_ev: torch.Tensor,
+    bias_ev: torch.Tensor,
+    w_s: torch.Tensor,
+    bias_s: torch.Tensor,
+    g1: torch.Tensor,
+    mp: torch.Tensor,
+    h_inv: torch.Tensor,
+    log_belief: torch.Tensor,
+    log_transition: torch.Tensor,
+    *,
+    tempering: float | None,
+    n_modes: int,
+    width: int,
+    n_starts: int,
+    tol: float,
+    iters: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The graph of :meth:`MixtureSolver.belief_step` (no branch, no synchronisation).
+
+    Returns:
+        Mode costs ``(N, S)``, the new log-belief ``(N, S)``, ``v (N, n)``, ``redo (N,)`` and
+        the largest ``‖x1‖²`` ``()`` (for the accuracy test of the expansion).
+    """
+    x1 = torch.constant_pad_nd(x - center, (0, 1), 1.0)  # (N, D+1)
+    phi = x1.index_select(-1, tri0) * x1.index_select(-1, tri1)  # (N, F)
+    logits = torch.addmm(bias_ev, phi, w_ev)  # (N, S Kp): lw_k - J_k(x)
+    costs = _neg_lse(logits.view(x.shape[0], n_modes, width))  # (N, S), eq. (13)'s evidence
+    log_belief = filter_update(log_belief, costs, log_transition, tempering=tempering)
+    mode = log_belief.argmax(-1)
+    v, redo = _fast_core(
+        x1, phi, logits, mode, w_s, bias_s, g1, mp, h_inv,
+        width=width, n_starts=n_starts, tol=tol, iters=iters,
+    )  # fmt: skip
+    return costs, log_belief, v, redo, x1.square().sum(-1).amax()
+
+
+_StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+_COMPILED_STEP: list[_StepFn] = []  # the torch.compile'd _fused_step, built on first use
+_COMPILE_FAILED: list[bool] = []  # set once compiling failed: the fused step runs eagerly
+
+
+def _compiled_step() -> _StepFn:
+    """``torch.compile(_fused_step)`` (inductor, C++ wrapper), built once per process."""
+    if not _COMPILED_STEP:
+        fn = torch.compile(
+            _fused_step, fullgraph=True, dynamic=False, options={"cpp_wrapper": True}
+        )
+        _COMPILED_STEP.append(fn)
+    return _COMPILED_STEP[0]
+
+
 # ---------------------------------------------------------------------- the public object
 class MixtureSolver:
     """One-step mixture problems of eq. (6) / eq. (3) for a cost and passive dynamics.
@@ -796,6 +1065,8 @@ class MixtureSolver:
         comps, dyn = self.components, self.dynamics
         out = [comps.mean, comps.raw_scale_tril, comps.weight_logits, comps.mode_index]
         out += [comps.tril_mask, dyn.B, dyn.R]
+        if isinstance(dyn, LinearDynamics):  # the fast step reuses J_k(x) when f(x) = x
+            out += [dyn.A, dyn.c]
         if self.decision == "next_state":
             out.append(dyn.noise_cov if self.covariance is None else self.covariance)
         return out
@@ -842,7 +1113,7 @@ class MixtureSolver:
             mode_index = self.components.mode_index
             slots = _padded_slots(mode_index, self.n_modes)
             members = tuple((mode_index == s).nonzero().squeeze(-1) for s in range(self.n_modes))
-        c = _Compiled(key, [t.detach() for t in tensors], params, slots, members, {}, {})
+        c = _Compiled(key, [t.detach() for t in tensors], params, slots, members, {}, {}, {}, {})
         self._compiled = c
         return c
 
@@ -1096,6 +1367,243 @@ class MixtureSolver:
         log_w_mode = log_w - segment_logsumexp(log_w, mode_index, n_modes)[mode_index]
         out = -segment_logsumexp(log_w_mode - comps(flat), mode_index, n_modes)
         return out.reshape(*batch, n_modes).to(out_dtype)
+
+    def evidence(self, x: torch.Tensor) -> ModeEvidence:
+        """The mode costs ``J_s(x)`` with the component costs a following solve reuses.
+
+        :meth:`mode_costs` plus, without autograd, the expanded per-component logits
+        ``log w_k - J_k(x)`` that :meth:`solve_modes` takes as its ``J_k(f(x))`` when the
+        passive map is the identity (the fused belief-and-control step of the policy).
+
+        Args:
+            x: States ``(..., D)``.
+
+        Returns:
+            A :class:`ModeEvidence` with ``costs (..., S)``.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
+                cost's device.
+        """
+        x, out_dtype = self.check_state(x)
+        batch = tuple(x.shape[:-1])
+        flat = x if x.dim() == 2 else x.reshape(-1, self.dim)
+        if self.expanded and not (torch.is_grad_enabled() and self._needs_grad(flat)):
+            c = self._compile()
+            feats = self._features(c, flat)
+            if feats is not None:
+                e, x1, phi = feats
+                logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
+                out = _neg_lse(logits.view(-1, e.n_modes, logits.shape[-1] // e.n_modes))
+                if out.dtype != out_dtype:
+                    out = out.to(out_dtype)
+                costs = out if len(batch) == 1 else out.reshape(*batch, self.n_modes)
+                return ModeEvidence(costs, flat, batch, out_dtype, logits, x1, phi)
+        costs = self.mode_costs(x)
+        return ModeEvidence(costs, flat, batch, out_dtype, None, None, None)
+
+    def solve_modes(
+        self,
+        evidence: ModeEvidence,
+        mode: torch.Tensor,
+        *,
+        max_iter: int = 20,
+        tol: float | None = None,
+        n_starts: int = 4,
+    ) -> torch.Tensor:
+        """Eq. (6) for one mode per state: the controls of :meth:`solve` with ``mode``.
+
+        The step of a control loop after :meth:`evidence`: without autograd, when the passive
+        map is the identity (a :class:`~torch_eioc.dynamics.LinearDynamics` with ``A = I``,
+        ``c = 0``), the expanded features of the evidence are reused, so the states are
+        expanded once for the belief filter and the control. Otherwise :meth:`solve`.
+
+        Args:
+            evidence: :meth:`evidence` of the states ``x``.
+            mode: Integer modes ``(...)`` in ``[0, S)`` with the batch shape of ``x`` (not
+                validated: the caller's, e.g. the belief's argmax).
+            max_iter: See :meth:`solve`.
+            tol: See :meth:`solve`.
+            n_starts: See :meth:`solve`.
+
+        Returns:
+            Controls ``u`` ``(..., Du)`` in the dtype of the results.
+
+        Raises:
+            ValueError: See :meth:`solve`.
+        """
+        max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, evidence.x.dtype)
+        x, batch = evidence.x, evidence.batch
+        v: torch.Tensor | None = None
+        if (
+            self.decision == "control"
+            and evidence.x1 is not None
+            and evidence.phi is not None
+            and not (torch.is_grad_enabled() and self._needs_grad(x))
+        ):
+            c = self._compile()
+            if self._identity_passive(c):
+                feats = (self._expansion(c, evidence.x1.dtype), evidence.x1, evidence.phi)
+                choice = self._mode_tensor(mode.reshape(-1), x)
+                v = self._iterate(
+                    c, x, choice, None, "newton", max_iter, tol_, n_starts, None, feats
+                )[0]
+        if v is None:
+            xb = x.reshape(*batch, self.dim)
+            v = self.solve(
+                xb, mode=mode.reshape(batch), max_iter=max_iter, tol=tol_, n_starts=n_starts
+            ).u
+            return v.to(evidence.out_dtype)
+        u = self.check_result(v, x)
+        if u.dtype != evidence.out_dtype:
+            u = u.to(evidence.out_dtype)
+        return u if len(batch) == 1 else u.reshape(*batch, -1)
+
+    def belief_step(
+        self,
+        x: torch.Tensor,
+        log_belief: torch.Tensor,
+        log_transition: torch.Tensor,
+        *,
+        tempering: float | None = None,
+        max_iter: int = 20,
+        tol: float | None = None,
+        n_starts: int = 4,
+        compile: bool = False,
+    ) -> BeliefStep | None:
+        """One fused control-loop step: evidence, belief update, eq. (6) for the believed mode.
+
+        For states ``x`` (``N`` of them): the mode costs ``J_s(x)``, the new log-belief of
+        the (tempered) filter update of eq. (13), :func:`~torch_eioc.belief.filter_update`,
+        and the controls of :meth:`solve` with ``mode`` its argmax, as one fixed graph on the
+        expanded quadratics: the component costs ``J_k(x)`` are computed once for both (the
+        passive map must be the identity), every state's mode block is gathered (no loop over
+        the modes), the best of ``v = 0`` and the ``n_starts`` single-component optima starts
+        exactly ``min(max_iter, 4)`` Newton steps of :meth:`solve`'s iteration, with no
+        data-dependent branch and no synchronisation.
+        Then, eagerly, the states where :meth:`solve` would branch (an indefinite Hessian, a
+        failed Armijo test) or that have not converged are re-solved by :meth:`solve`, so the
+        controls are :meth:`solve`'s up to rounding.
+
+        ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
+        wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
+        seconds), later calls run the compiled kernels. If compiling fails the step runs
+        eagerly, with a warning.
+
+        Args:
+            x: States ``(N, D)`` in the cost's dtype, finite (not checked).
+            log_belief: The current normalised log-belief ``(N, S)``.
+            log_transition: The filter's ``log T`` ``(S, S)``.
+            tempering: The filter's ``τ`` (``None``: the plain update).
+            max_iter: See :meth:`solve`.
+            tol: See :meth:`solve`.
+            n_starts: See :meth:`solve` (``>= 1`` here).
+            compile: Compile the graph with ``torch.compile``.
+
+        Returns:
+            A :class:`BeliefStep` (``costs``, ``log_belief``, ``u``), or ``None`` where the
+            fused step does not apply: under autograd, for ``decision="next_state"``, a
+            non-identity passive map, ``n_starts = 0``, or states where the expanded
+            quadratics are not accurate in ``x``'s dtype (the caller then takes the general
+            path: :meth:`evidence`, its update, :meth:`solve_modes`).
+
+        Raises:
+            ValueError: If an option is out of range or ``x`` is not ``(N, D)``.
+        """
+        max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, x.dtype)
+        check_bool("compile", compile)
+        if x.dim() != 2 or x.shape[-1] != self.dim:
+            raise ValueError(f"x must have shape (N, {self.dim}), got {tuple(x.shape)}")
+        if (
+            self.decision != "control"
+            or not self.expanded
+            or n_starts < 1
+            or (torch.is_grad_enabled() and self._needs_grad(x))
+        ):
+            return None
+        c = self._compile()
+        if not self._identity_passive(c):
+            return None
+        e = self._expansion(c, x.dtype)
+        if e.radius2 < 0:
+            return None
+        sd = self._step_data(c, x.dtype)
+        args: tuple[torch.Tensor, ...] = (x, e.center, *e.tri, e.w_ev, e.bias_ev, sd.w_s)
+        args += (sd.bias_s, sd.g1, sd.mp, sd.h_inv, log_belief, log_transition)
+        iters = min(max_iter, _FUSED_ITERS)
+        out = None
+        with torch.no_grad():
+            if compile and not _COMPILE_FAILED:
+                try:
+                    fn = _compiled_step()
+                    out = fn(
+                        *args, tempering=tempering, n_modes=self.n_modes, width=sd.width,
+                        n_starts=n_starts, tol=tol_, iters=iters,
+                    )  # fmt: skip
+                except Exception as err:  # any compiler failure: run eagerly
+                    _COMPILE_FAILED.append(True)
+                    warnings.warn(
+                        f"torch.compile of the fused step failed ({type(err).__name__}: {err}); "
+                        "running it eagerly",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+            if out is None:
+                out = _fused_step(
+                    *args,
+                    tempering=tempering, n_modes=self.n_modes, width=sd.width,
+                    n_starts=n_starts, tol=tol_, iters=iters,
+                )  # fmt: skip
+            costs, new_belief, v, redo, radius2 = out
+            if e.radius2 != float("inf") and float(radius2) > e.radius2:
+                return None  # far states: the general path (float64 or exact terms)
+            if bool(redo.any()):  # the states where solve() branches or needs more steps
+                rows = redo.nonzero().squeeze(-1)
+                sub = self.solve(
+                    x[rows], mode=new_belief[rows].argmax(-1), max_iter=max_iter, tol=tol_,
+                    n_starts=n_starts,
+                )  # fmt: skip
+                v = v.index_put((rows,), sub.v.to(v.dtype))
+        return BeliefStep(costs, new_belief, self.check_result(v, x))
+
+    def _identity_passive(self, c: _Compiled) -> bool:
+        """Whether the passive map is exactly ``f(x) = x`` (cached with the compiled data)."""
+        flag = c.flags.get("identity")
+        if flag is None:
+            dyn = self.dynamics
+            flag = False
+            if isinstance(dyn, LinearDynamics):
+                eye = torch.eye(self.dim, dtype=dyn.A.dtype, device=dyn.A.device)
+                flag = bool(torch.equal(dyn.A, eye)) and not bool(dyn.c.any())
+            c.flags["identity"] = flag
+        return flag
+
+    def _step_data(self, c: _Compiled, dtype: torch.dtype) -> _StepData:
+        """The cached :class:`_StepData` in ``dtype`` (built in float64 off MPS)."""
+        sd = c.steps.get(dtype)
+        if sd is not None:
+            return sd
+        dev = c.params.mean.device
+        work = dtype if (dev.type == "mps" or dtype == torch.float64) else torch.float64
+        p = _Params(*(t.to(work) for t in c.params))
+        g = self._group(p, c.slots.reshape(-1), self.n_modes, "belief")
+        w_f, bias_f, w_av = self._expanded_weights(p, g)
+        kk, n = g.idx.shape[0], p.P.shape[0]
+        dim1 = w_av.shape[0]
+        g1 = w_av[:, : n * kk].reshape(dim1, n, kk).permute(2, 1, 0)  # (S Kp, n, D+1)
+        sd = _StepData(
+            w_f[:, :kk].to(dtype).contiguous(),
+            bias_f[:kk].to(dtype).contiguous(),
+            w_f[:, kk : 2 * kk].to(dtype).contiguous(),
+            bias_f[kk : 2 * kk].to(dtype).contiguous(),
+            g1.to(dtype).contiguous(),
+            g.mp_flat.reshape(kk, n, n).to(dtype).contiguous(),
+            g.h_inv.to(dtype).contiguous(),
+            c.slots.shape[1],
+        )
+        c.steps[dtype] = sd
+        return sd
 
     def solve(
         self,
@@ -1461,14 +1969,19 @@ class MixtureSolver:
         tol: float,
         n_starts: int,
         v0: torch.Tensor | None,
+        feats: tuple[_Expansion, torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, int, torch.dtype | None]:
-        """The iteration without autograd: ``v (N, n)``, converged ``(N,)``, iterations."""
+        """The iteration without autograd: ``v (N, n)``, converged ``(N,)``, iterations.
+
+        ``feats``: the expanded features of ``f`` if already computed (else from ``f``).
+        """
         n_batch = f.shape[0]
         n = self.decision_dim
         with torch.no_grad():
             f = f.detach() if f.requires_grad else f
             beta_d = None if beta is None else beta.detach()
-            feats = self._features(c, f)
+            if feats is None:
+                feats = self._features(c, f)
             wd = f.dtype if feats is None else feats[1].dtype
             expansion = None if feats is None else wd
             parts = self._split(c, choice, beta_d, n_batch, f.device)

@@ -1,0 +1,208 @@
+"""The fused policy step: evidence, belief update and eq. (6) against the reference path."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+import torch
+from conftest import random_components, random_spd
+
+import torch_eioc.control.solver as solver_module
+from torch_eioc.belief import ModeBeliefFilter, filter_update
+from torch_eioc.control import MixtureSolver
+from torch_eioc.dynamics import LinearDynamics
+from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.policy import EIOCPolicy
+
+F64 = torch.float64
+DIM, DU, S = 3, 2, 3
+TOL = {torch.float32: 1e-4, F64: 1e-10}
+
+
+def _problem(seed: int, dtype: torch.dtype, *, n: int = 7, k: int = 9, identity: bool = True):
+    gen = torch.Generator().manual_seed(seed)
+    ens = CostToGoEnsemble(
+        random_components(k, DIM, gen, n_modes=S, n_members=2, spread=1.5, dtype=F64)
+    )
+    A = torch.eye(DIM, dtype=F64) if identity else torch.eye(DIM, dtype=F64) + 0.1
+    B = 1.2 * torch.randn(DIM, DU, generator=gen, dtype=F64)
+    dyn = LinearDynamics(A, B, random_spd(1, DU, gen)[0])
+    x = 1.5 * torch.randn(n, DIM, generator=gen, dtype=F64)
+    log_belief = torch.log_softmax(torch.randn(n, S, generator=gen, dtype=F64), -1)
+    filt = ModeBeliefFilter.sticky(S, 0.9, tempering=1.0)
+    return ens.to(dtype), dyn.to(dtype), filt.to(dtype), x.to(dtype), log_belief.to(dtype)
+
+
+def _reference(ens, dyn, filt, x, log_belief, **kw):
+    """Independent path: the ensemble's mode costs, the checked filter step, the exact solver."""
+    costs = ens.mode_costs(x)
+    belief = filt.step(log_belief, costs)
+    exact = MixtureSolver(ens, dyn, expanded=False)
+    u = exact.solve(x, mode=belief.argmax(-1), **kw).u
+    return costs, belief, u
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("n", [1, 7])
+@pytest.mark.parametrize("iters", [4, 1])  # 1: most states are re-solved by solve()
+def test_belief_step_matches_reference(dtype, n, iters, monkeypatch):
+    monkeypatch.setattr(solver_module, "_FUSED_ITERS", iters)
+    ens, dyn, filt, x, log_belief = _problem(1, dtype, n=n)
+    kw = {"max_iter": 50, "tol": 1e-10 if dtype == F64 else None}
+    with torch.no_grad():
+        step = MixtureSolver(ens, dyn).belief_step(
+            x, log_belief, filt.log_transition(), tempering=filt.tempering, **kw
+        )
+        costs, belief, u = _reference(ens, dyn, filt, x, log_belief, **kw)
+    assert step is not None
+    tol = TOL[dtype]
+    torch.testing.assert_close(step.costs, costs, rtol=tol, atol=tol)
+    torch.testing.assert_close(step.log_belief, belief, rtol=tol, atol=tol)
+    torch.testing.assert_close(step.u, u, rtol=10 * tol, atol=10 * tol)
+    # the same modes as the float64 exact path (the benchmark's float32 case included)
+    ref64 = _reference(ens.double(), dyn.double(), filt.double(), x.double(), log_belief.double())
+    torch.testing.assert_close(step.u.double(), ref64[2], rtol=1e-3, atol=1e-3)
+
+
+def test_belief_step_batched_equals_looped():
+    ens, dyn, filt, x, log_belief = _problem(2, F64, n=6)
+    solver = MixtureSolver(ens, dyn)
+    args = (filt.log_transition(),)
+    with torch.no_grad():
+        full = solver.belief_step(x, log_belief, *args, tempering=1.0)
+        rows = [
+            solver.belief_step(x[i : i + 1], log_belief[i : i + 1], *args, tempering=1.0)
+            for i in range(6)
+        ]
+    assert full is not None and all(r is not None for r in rows)
+    torch.testing.assert_close(torch.cat([r.u for r in rows if r is not None]), full.u)
+
+
+def test_belief_step_declines_where_it_does_not_apply():
+    ens, dyn, filt, x, log_belief = _problem(3, F64, identity=False)
+    log_t = filt.log_transition()
+    with torch.no_grad():  # f(x) != x: the evidence cannot be reused
+        assert MixtureSolver(ens, dyn).belief_step(x, log_belief, log_t) is None
+    ens, dyn, filt, x, log_belief = _problem(3, F64)
+    solver = MixtureSolver(ens, dyn)
+    assert solver.belief_step(x, log_belief, log_t) is None  # autograd: the exact path
+    with torch.no_grad():
+        assert solver.belief_step(x, log_belief, log_t, n_starts=0) is None
+        assert solver.belief_step(x + 1e9, log_belief, log_t) is None  # expansion inaccurate
+        with pytest.raises(ValueError, match="x must have shape"):
+            solver.belief_step(x[0], log_belief, log_t)
+
+
+def test_unrolled_newton_is_the_cholesky_solve():
+    gen = torch.Generator().manual_seed(4)
+    hess = random_spd(5, 7, gen)
+    grad = torch.randn(5, 7, generator=gen, dtype=F64)
+    d, ok = solver_module._unrolled_newton(hess, grad)
+    assert bool(ok.all())
+    torch.testing.assert_close(d, -torch.linalg.solve(hess, grad), rtol=1e-10, atol=1e-12)
+    indefinite = hess - 2.0 * torch.linalg.eigvalsh(hess)[:, -1:, None] * torch.eye(7, dtype=F64)
+    assert not bool(solver_module._unrolled_newton(indefinite, grad)[1].any())
+
+
+@pytest.mark.parametrize("tempering", [None, 0.5])
+@pytest.mark.parametrize("predict", [True, False])
+def test_filter_update_is_step_or_correct(tempering, predict):
+    gen = torch.Generator().manual_seed(5)
+    filt = ModeBeliefFilter.sticky(S, 0.8, tempering=tempering).to(F64)
+    log_belief = torch.log_softmax(torch.randn(4, S, generator=gen, dtype=F64), -1)
+    costs = 3.0 * torch.randn(4, S, generator=gen, dtype=F64)
+    costs[0] = 1.0  # equal costs: the tempered update keeps the belief
+    ref = filt.step(log_belief, costs) if predict else filt.correct(log_belief, costs)
+    out = filt.update(log_belief, costs, predict=predict)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-14)
+    log_t = filt.log_transition() if predict else None
+    torch.testing.assert_close(filter_update(log_belief, costs, log_t, tempering=tempering), out)
+
+
+@pytest.mark.parametrize("batch", [(), (1,), (3, 4)])
+@pytest.mark.parametrize("identity", [True, False])
+def test_solve_modes_is_solve(batch, identity):
+    ens, dyn, _, x, _ = _problem(6, F64, n=12, identity=identity)
+    x = x[: math.prod(batch)].reshape(*batch, DIM)
+    gen = torch.Generator().manual_seed(6)
+    mode = torch.randint(0, S, batch, generator=gen)
+    solver = MixtureSolver(ens, dyn)
+    with torch.no_grad():
+        ev = solver.evidence(x)
+        u = solver.solve_modes(ev, mode, tol=1e-12, max_iter=50)
+        ref = MixtureSolver(ens, dyn, expanded=False).solve(x, mode=mode, tol=1e-12, max_iter=50)
+    torch.testing.assert_close(ev.costs, ens.mode_costs(x), rtol=0, atol=1e-10)
+    assert u.shape == (*batch, DU)
+    torch.testing.assert_close(u, ref.u, rtol=0, atol=1e-9)
+
+
+def _policy(seed: int, dtype: torch.dtype, **kw) -> tuple[EIOCPolicy, torch.Tensor]:
+    ens, dyn, _, x, _ = _problem(seed, dtype, n=5)
+    return EIOCPolicy(ens, dyn, **kw), x
+
+
+def _rollout(policy: EIOCPolicy, x: torch.Tensor, steps: int = 3) -> torch.Tensor:
+    policy.reset(batch_size=x.shape[0])
+    return torch.stack([policy.select_action(x + 0.3 * t) for t in range(steps)])
+
+
+def test_policy_compile_falls_back_to_the_eager_graph(monkeypatch):
+    """A compiler failure warns once and runs the same graph eagerly (no compiling here)."""
+
+    def broken() -> object:
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(solver_module, "_compiled_step", broken)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    policy, x = _policy(7, F64)
+    ref = _rollout(policy, x)
+    policy.compile_step = True
+    with pytest.warns(RuntimeWarning, match="no compiler"):
+        out = _rollout(policy, x)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-9)
+    torch.testing.assert_close(_rollout(policy, x), ref, rtol=0, atol=1e-9)  # warned once
+
+
+def test_policy_compile_keeps_gradients():
+    """Under autograd the compiled policy takes the differentiable path (nothing compiles)."""
+    ens, dyn, _, x, _ = _problem(8, F64, n=2, k=6)
+    mean = ens.components.mean
+    assert mean.requires_grad
+
+    def loss(policy: EIOCPolicy) -> torch.Tensor:
+        policy.reset(batch_size=2)
+        policy(x)
+        return policy(x + 0.2).square().sum()
+
+    compiled, eager = EIOCPolicy(ens, dyn, compile_step=True), EIOCPolicy(ens, dyn)
+    (g_compiled,) = torch.autograd.grad(loss(compiled), mean)
+    (g_eager,) = torch.autograd.grad(loss(eager), mean)
+    torch.testing.assert_close(g_compiled, g_eager, rtol=0, atol=0)
+    direction = torch.randn(mean.shape, generator=torch.Generator().manual_seed(8), dtype=F64)
+    eps = 1e-6
+    with torch.no_grad():
+        mean.add_(eps * direction)
+        plus = loss(eager)
+        mean.sub_(2 * eps * direction)
+        minus = loss(eager)
+        mean.add_(eps * direction)
+    fd = (plus - minus) / (2 * eps)
+    assert float(g_eager.abs().max()) > 0
+    torch.testing.assert_close((g_eager * direction).sum(), fd, rtol=1e-5, atol=1e-8)
+
+
+@pytest.mark.skipif(
+    os.environ.get("TORCH_EIOC_TEST_COMPILE") != "1",
+    reason="torch.compile takes 20-70 s on the project's 2-core machines; "
+    "set TORCH_EIOC_TEST_COMPILE=1",
+)
+@pytest.mark.parametrize("dtype", [torch.float32])
+def test_policy_compiled_step_equals_eager(dtype):
+    policy, x = _policy(9, dtype)
+    ref = _rollout(policy, x)
+    policy.compile_step = True
+    with torch.no_grad():
+        out = _rollout(policy, x)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)

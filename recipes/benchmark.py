@@ -22,10 +22,11 @@ Rows:
 - the policy step (belief update + LQ control), S = 3, K = 240, D = 18, Du = 7: one environment
   (median and p99) and 1,024 environments, each also in dispatch floors (the best timing of a
   4-element add, measured in the same run) with the thread count, and the number of torch calls
-  one step dispatches (machine-independent);
+  one step dispatches (machine-independent); for the default step, the unfused step it
+  replaced and (not with ``--quick``) the compiled step (``compile_step=True``);
 - the kinematic arm (iiwa7, float32): FK, FK + Jacobian and one DLS step for 1 and 1,024 arms,
-  in dispatch floors (the median time of one trivial torch op, ``a + b`` on one element, in
-  the same run) and against pytorch-kinematics' own ``forward_kinematics`` /
+  in dispatch floors (:func:`dispatch_floor`, the same definition as the policy rows, measured
+  in the same run) and against pytorch-kinematics' own ``forward_kinematics`` /
   ``jacobian(..., locations=tool, ret_eef_pose=True)``; and the arm policy step (FK feature
   map + phase, belief update + LQ control, DLS IK action map), S = 2, K = 240, D = 3, one
   environment (median and p99).
@@ -561,12 +562,32 @@ def _mail_size_policy():  # type: ignore[no-untyped-def]
     return policy, gen
 
 
+def _unfused_step(policy, obs: torch.Tensor) -> torch.Tensor:  # type: ignore[no-untyped-def]
+    """The step before the fusion: mode costs, the checked filter step, then ``solve``."""
+    solver, bf = policy.solver, policy.belief_filter
+    x = policy.features(obs)
+    costs = solver.mode_costs(x)
+    log_belief, started, batch = policy.episode_state()
+    if started:
+        log_belief = bf.step(log_belief, costs)
+    else:
+        log_belief = bf.correct(bf.initial_log_belief(tuple(x.shape[:-1])), costs)
+    policy.set_episode_state((log_belief, True, batch))
+    mode = log_belief.argmax(-1)
+    return solver.solve(
+        x, mode=mode, max_iter=policy.max_iter, tol=policy.tol, n_starts=policy.n_starts
+    ).u
+
+
 def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     """Policy step latency (belief update + LQ control), S=3, K=240, D=18, Du=7, float32.
 
     Every latency is also given in dispatch floors (:func:`dispatch_floor`, measured in the
     same run), which makes numbers from busy and quiet machines comparable. Rows: one
-    environment and 1,024 environments (a fixed observation per environment).
+    environment and 1,024 environments (a fixed observation per environment), for the
+    default (eager) step, the unfused step it replaced (:func:`_unfused_step`, same
+    iteration) and, unless ``quick``, the compiled step (``compile_step=True``, with the
+    compile time of its first call).
     """
     rows: list[Row] = []
     threads = torch.get_num_threads()
@@ -574,25 +595,40 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     rows.append(
         (f"dispatch floor (4-element add), {threads} thread(s)", f"{floor * 1e6:.2f} us", "", "")
     )
+    variants = [("", False, False), (", unfused (before the fusion)", False, True)]
+    if not cfg.quick:
+        variants.append((", compile_step=True", True, False))
     with torch.no_grad():
         for name, batch in (("1 env", 1), ("1024 envs", 1024)):
-            policy, gen = _mail_size_policy()
-            policy.reset(batch_size=batch)
-            obs = torch.randn(batch, 18, generator=gen)
-            n_calls = (200 if batch == 1 else 5) if cfg.quick else (2000 if batch == 1 else 50)
-            median, times = _median_time(lambda p=policy, o=obs: p.select_action(o), n_calls, 10)
-            p99 = sorted(times)[int(0.99 * (len(times) - 1))]
-            target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
-            n_ops = torch_calls(lambda p=policy, o=obs: p.select_action(o))
-            rows.append(
-                (
-                    f"policy step, {name}",
-                    f"median {_fmt(median)} ({median / floor:.0f} floors), "
-                    f"p99 {_fmt(p99)} ({p99 / floor:.0f} floors)",
-                    f"{n_ops:.0f} torch calls per step",
-                    target,
+            for label, compiled, unfused in variants:
+                policy, gen = _mail_size_policy()
+                policy.compile_step = compiled
+                policy.reset(batch_size=batch)
+                obs = torch.randn(batch, 18, generator=gen)
+                fn: Callable[[], object] = (
+                    (lambda p=policy, o=obs: _unfused_step(p, o))
+                    if unfused
+                    else (lambda p=policy, o=obs: p.select_action(o))
                 )
-            )
+                start = time.perf_counter()
+                fn()
+                fn()  # the first started step (compiles with compile_step=True)
+                first = time.perf_counter() - start
+                n_calls = (200 if batch == 1 else 5) if cfg.quick else (2000 if batch == 1 else 50)
+                median, times = _median_time(fn, n_calls, 10)
+                p99 = sorted(times)[int(0.99 * (len(times) - 1))]
+                target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
+                n_ops = torch_calls(fn)
+                extra = f", first two calls {_fmt(first)}" if compiled else ""
+                rows.append(
+                    (
+                        f"policy step{label}, {name}",
+                        f"median {_fmt(median)} ({median / floor:.0f} floors), "
+                        f"p99 {_fmt(p99)} ({p99 / floor:.0f} floors){extra}",
+                        f"{n_ops:.0f} torch calls per step",
+                        target,
+                    )
+                )
     return rows
 
 
@@ -618,10 +654,11 @@ def bench_arm(cfg: BenchmarkConfig) -> list[Row]:
     arm = KinematicArm.from_asset("iiwa7", tool_offset=(0.0, 0.0, 0.1))
     chain = pk.build_serial_chain_from_urdf(asset_urdf("iiwa7"), "iiwa7_flange")
     tool = torch.tensor([0.0, 0.0, 0.1])
-    one, two = torch.ones(1), torch.ones(1)
-    n_floor = 500 if cfg.quick else 5000
-    floor, _ = _median_time(lambda: one + two, n_floor, warmup=50)
-    rows: list[Row] = [("dispatch floor (a + b, 1 element)", _fmt(floor), "", "unit")]
+    floor = dispatch_floor()
+    threads = torch.get_num_threads()
+    rows: list[Row] = [
+        (f"dispatch floor (4-element add), {threads} thread(s)", f"{floor * 1e6:.2f} us", "", "")
+    ]
     with torch.no_grad():
         for batch in (1, 1024):
             q = arm.q_home + 0.2 * torch.randn(batch, 7, generator=gen)

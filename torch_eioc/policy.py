@@ -31,6 +31,7 @@ from torch_eioc.ensemble import CostToGoEnsemble
 __all__ = ["EIOCPolicy"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
+_COMPILE_MAX_BATCH = 16  # larger batches: the eager step is faster than inductor's CPU code
 
 
 class EIOCPolicy(ValidatedModule):
@@ -83,7 +84,19 @@ class EIOCPolicy(ValidatedModule):
     where they are accurate in the ensemble's dtype, else in float64, else from the exact
     per-component terms; the Newton iteration runs on each believed mode's components only.
     :meth:`forward` runs the same iteration and then one differentiable Newton step, so its
-    actions equal :meth:`select_action`'s up to rounding.
+    actions equal :meth:`select_action`'s up to rounding. The evidence's expanded component
+    costs are reused by the control when the passive map is the identity, and the filter
+    update skips re-validating what the step has checked.
+
+    ``compile_step=True`` (opt-in) runs :meth:`select_action` of the ``"belief"`` controller
+    (not belief-weighted, no action map, at most 16 environments, after the first step of an
+    episode) as one graph compiled by ``torch.compile``,
+    :meth:`~torch_eioc.control.MixtureSolver.belief_step`: the first such call per batch size
+    compiles (20–70 s on a 2-core machine), later calls are about 3x faster than the eager
+    step for one environment. Its actions are the eager step's up to rounding (the states
+    where the fixed graph would differ are re-solved eagerly); if compiling fails, the same
+    graph runs eagerly with a warning. Under autograd (:meth:`forward` with parameters that
+    require gradients) the differentiable eager path is used.
 
     Args:
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.
@@ -110,6 +123,7 @@ class EIOCPolicy(ValidatedModule):
             ``controller="lqr"``).
         u_lower: Lower control bounds ``(Du,)`` of the ``"lqr"`` controller.
         u_upper: Upper control bounds ``(Du,)`` of the ``"lqr"`` controller.
+        compile_step: Compile the fused step of the ``"belief"`` controller (see above).
 
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
@@ -341,6 +355,7 @@ class EIOCPolicy(ValidatedModule):
         fused = (
             self.compile_step
             and self._started
+            and x.numel() <= _COMPILE_MAX_BATCH * x.shape[-1]
             and self.belief_filter.prior_logits.dtype == x.dtype
             and self.controller == "belief"
             and not self.belief_weighted

@@ -669,7 +669,7 @@ def _evaluate_one(
     h = torch.addmv(a, g.mp_stack, v).view(n, k)  # a_k + M'_k v
     z = torch.addmv(z0, (h + a2).T, v, alpha=-0.5)  # z0 - ½ (h_k + a_k)ᵀ v
     r = torch.softmax(z, 0)
-    value = torch.logsumexp(z, 0).neg_()  # -LSE(z), two dispatches
+    value = r.amax().log_().sub_(z.amax())  # -LSE(z) = log max r - max z (torch.logsumexp: slow)
     hr = h * r
     grad = hr.sum(-1)
     hess_pd = (r @ g.mp_flat).view(n, n)
@@ -716,7 +716,7 @@ def _minimise_one(
     else:  # the objective at every candidate, from the exact quadratic costs
         z = torch.addmm(z0, cand, a2, alpha=-1.0)  # z0 - a_kᵀ v
         z = torch.addmm(z, _pairs(cand, g.tri), g.m_sym, alpha=-0.5)  # - ½ vᵀ M'_k v
-        i = int(torch.logsumexp(z, -1).argmax())  # the lowest F = -LSE
+        i = int(_neg_lse(z).argmin())  # the lowest F = -LSE
         v = cand[i]
     ev = _evaluate_one(g, z0, a, a2, v)
     t1 = _Terms(t.z0, t.a, None, t.neg_score, t.optima)

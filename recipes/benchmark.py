@@ -586,8 +586,9 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     same run), which makes numbers from busy and quiet machines comparable. Rows: one
     environment and 1,024 environments (a fixed observation per environment), for the
     default (eager) step, the unfused step it replaced (:func:`_unfused_step`, same
-    iteration) and, unless ``quick``, the compiled step (``compile_step=True``, with the
-    compile time of its first call).
+    iteration) and, unless ``quick``, the compiled step (``compile_step=True``, one
+    environment only: it applies up to 16), with the time of its first two calls (the
+    second compiles).
     """
     rows: list[Row] = []
     threads = torch.get_num_threads()
@@ -601,6 +602,8 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     with torch.no_grad():
         for name, batch in (("1 env", 1), ("1024 envs", 1024)):
             for label, compiled, unfused in variants:
+                if compiled and batch > 16:  # compile_step applies up to 16 environments
+                    continue
                 policy, gen = _mail_size_policy()
                 policy.compile_step = compiled
                 policy.reset(batch_size=batch)
@@ -618,14 +621,15 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
                 median, times = _median_time(fn, n_calls, 10)
                 p99 = sorted(times)[int(0.99 * (len(times) - 1))]
                 target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
-                n_ops = torch_calls(fn)
+                # a TorchFunctionMode sees inside no compiled graph (and makes dynamo re-trace)
+                calls = "one compiled graph" if compiled else f"{torch_calls(fn):.0f} torch calls"
                 extra = f", first two calls {_fmt(first)}" if compiled else ""
                 rows.append(
                     (
                         f"policy step{label}, {name}",
                         f"median {_fmt(median)} ({median / floor:.0f} floors), "
                         f"p99 {_fmt(p99)} ({p99 / floor:.0f} floors){extra}",
-                        f"{n_ops:.0f} torch calls per step",
+                        f"{calls} per step",
                         target,
                     )
                 )

@@ -622,7 +622,7 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
                 p99 = sorted(times)[int(0.99 * (len(times) - 1))]
                 target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
                 # a TorchFunctionMode sees inside no compiled graph (and makes dynamo re-trace)
-                calls = "one compiled graph" if compiled else f"{torch_calls(fn):.0f} torch calls"
+                calls = "one compiled graph + checks" if compiled else f"{torch_calls(fn):.0f} torch calls"
                 extra = f", first two calls {_fmt(first)}" if compiled else ""
                 rows.append(
                     (

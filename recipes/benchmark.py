@@ -489,8 +489,11 @@ def bench_mpc_pendulum(cfg: BenchmarkConfig) -> list[Row]:
     return rows
 
 
-def dispatch_floor(repeats: int = 7, calls: int = 1000) -> float:
+def dispatch_floor(repeats: int = 25, calls: int = 200) -> float:
     """The per-op dispatch floor: the best of ``repeats`` mean timings of a 4-element add.
+
+    Many short timings, so that on a shared, loaded machine at least one of them runs
+    undisturbed (the floor is a property of the machine, not of its load).
 
     Args:
         repeats: Number of timings (the best is returned).
@@ -588,7 +591,8 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
     default (eager) step, the unfused step it replaced (:func:`_unfused_step`, same
     iteration) and, unless ``quick``, the compiled step (``compile_step=True``, one
     environment only: it applies up to 16), with the time of its first two calls (the
-    second compiles).
+    second compiles). The variants of one batch size are timed round robin, so that they see
+    the same load of a shared machine.
     """
     rows: list[Row] = []
     threads = torch.get_num_threads()
@@ -601,6 +605,7 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
         variants.append((", compile_step=True", True, False))
     with torch.no_grad():
         for name, batch in (("1 env", 1), ("1024 envs", 1024)):
+            fns: list[tuple[str, bool, Callable[[], object], float]] = []
             for label, compiled, unfused in variants:
                 if compiled and batch > 16:  # compile_step applies up to 16 environments
                     continue
@@ -616,13 +621,26 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
                 start = time.perf_counter()
                 fn()
                 fn()  # the first started step (compiles with compile_step=True)
-                first = time.perf_counter() - start
-                n_calls = (200 if batch == 1 else 5) if cfg.quick else (2000 if batch == 1 else 50)
-                median, times = _median_time(fn, n_calls, 10)
-                p99 = sorted(times)[int(0.99 * (len(times) - 1))]
-                target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
+                fns.append((label, compiled, fn, time.perf_counter() - start))
+            # round robin: every variant sees the same load of a shared machine
+            n_calls = (200 if batch == 1 else 5) if cfg.quick else (2000 if batch == 1 else 50)
+            times: list[list[float]] = [[] for _ in fns]
+            for it in range(n_calls + 10):
+                for timing, (_, _, fn, _) in zip(times, fns, strict=True):
+                    start = time.perf_counter()
+                    fn()
+                    if it >= 10:  # warm-up
+                        timing.append(time.perf_counter() - start)
+            target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
+            for timing, (label, compiled, fn, first) in zip(times, fns, strict=True):
+                median = statistics.median(timing)
+                p99 = sorted(timing)[int(0.99 * (len(timing) - 1))]
                 # a TorchFunctionMode sees inside no compiled graph (and makes dynamo re-trace)
-                calls = "one compiled graph + checks" if compiled else f"{torch_calls(fn):.0f} torch calls"
+                calls = (
+                    "one compiled graph + checks"
+                    if compiled
+                    else f"{torch_calls(fn):.0f} torch calls"
+                )
                 extra = f", first two calls {_fmt(first)}" if compiled else ""
                 rows.append(
                     (

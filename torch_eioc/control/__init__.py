@@ -32,13 +32,21 @@ from torch_eioc.control.phase import (
 )
 from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.soft_min import soft_min_control
-from torch_eioc.control.solver import MixtureSolver, ObjectiveValue, OneStepSolution
+from torch_eioc.control.solver import (
+    BeliefStep,
+    MixtureSolver,
+    ModeEvidence,
+    ObjectiveValue,
+    OneStepSolution,
+)
 from torch_eioc.lqr import FiniteHorizonLQR, LQRSolution, solve_lqr
 
 __all__ = [
+    "BeliefStep",
     "FiniteHorizonLQR",
     "LQRSolution",
     "MixtureSolver",
+    "ModeEvidence",
     "NextStateTarget",
     "ObjectiveValue",
     "OneStepSolution",

@@ -58,6 +58,13 @@ bound is at most ``1e-3``, otherwise in float64 (then rounded back), otherwise (
 exact per-component terms are used (``expanded=False`` forces them). All paths run the same
 iteration on the same quadratics and agree up to rounding.
 
+**Control loops**: :meth:`MixtureSolver.evidence` returns the mode costs of the belief filter
+with the expanded component costs, which :meth:`MixtureSolver.solve_modes` reuses when the
+passive map is the identity; :meth:`MixtureSolver.belief_step` fuses evidence, filter update
+and the Newton solve of the believed mode into one fixed graph (gathered mode blocks, a fixed
+number of steps, no synchronisation; optionally ``torch.compile``'d), re-solving eagerly the
+states where the iteration above would branch.
+
 **Gradients**: the iteration runs without autograd, then one Newton step is taken from the
 detached solution with the exact, differentiable quadratics (the implicit-function-theorem
 gradient, exact at a stationary point), so the solution is differentiable in the cost

@@ -95,8 +95,8 @@ class EIOCPolicy(ValidatedModule):
     compiles (20–70 s on a 2-core machine), later calls are about 3x faster than the eager
     step for one environment. Its actions are the eager step's up to rounding (the states
     where the fixed graph would differ are re-solved eagerly); if compiling fails, the same
-    graph runs eagerly with a warning. Under autograd (:meth:`forward` with parameters that
-    require gradients) the differentiable eager path is used.
+    graph runs eagerly with a warning. With autograd enabled (:meth:`forward`) the
+    differentiable eager path is used.
 
     Args:
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.
@@ -355,6 +355,7 @@ class EIOCPolicy(ValidatedModule):
         fused = (
             self.compile_step
             and self._started
+            and not torch.is_grad_enabled()  # select_action: the belief needs no history
             and x.numel() <= _COMPILE_MAX_BATCH * x.shape[-1]
             and self.belief_filter.prior_logits.dtype == x.dtype
             and self.controller == "belief"
@@ -405,7 +406,7 @@ class EIOCPolicy(ValidatedModule):
         if self.controller == "belief":
             if self.belief_weighted:
                 mode, belief = None, log_belief.exp()
-            else:  # the fused step: J_k(x) of the evidence, each state's mode block
+            else:  # the evidence's expanded J_k(x) are reused by the control
                 modes = log_belief.argmax(-1)
                 u = solver.solve_modes(
                     evidence,

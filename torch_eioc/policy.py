@@ -31,6 +31,7 @@ from torch_eioc.ensemble import CostToGoEnsemble
 __all__ = ["EIOCPolicy"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
+_COMPILE_MAX_BATCH = 16  # larger batches: the eager step is faster than inductor's CPU code
 
 
 class EIOCPolicy(ValidatedModule):
@@ -83,7 +84,19 @@ class EIOCPolicy(ValidatedModule):
     where they are accurate in the ensemble's dtype, else in float64, else from the exact
     per-component terms; the Newton iteration runs on each believed mode's components only.
     :meth:`forward` runs the same iteration and then one differentiable Newton step, so its
-    actions equal :meth:`select_action`'s up to rounding.
+    actions equal :meth:`select_action`'s up to rounding. The evidence's expanded component
+    costs are reused by the control when the passive map is the identity, and the filter
+    update skips re-validating what the step has checked.
+
+    ``compile_step=True`` (opt-in) runs :meth:`select_action` of the ``"belief"`` controller
+    (not belief-weighted, no action map, at most 16 environments, after the first step of an
+    episode) as one graph compiled by ``torch.compile``,
+    :meth:`~torch_eioc.control.MixtureSolver.belief_step`: the first such call per batch size
+    compiles (20–70 s on a 2-core machine), later calls are about 3x faster than the eager
+    step for one environment. Its actions are the eager step's up to rounding (the states
+    where the fixed graph would differ are re-solved eagerly); if compiling fails, the same
+    graph runs eagerly with a warning. With autograd enabled (:meth:`forward`) the
+    differentiable eager path is used.
 
     Args:
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.
@@ -110,6 +123,7 @@ class EIOCPolicy(ValidatedModule):
             ``controller="lqr"``).
         u_lower: Lower control bounds ``(Du,)`` of the ``"lqr"`` controller.
         u_upper: Upper control bounds ``(Du,)`` of the ``"lqr"`` controller.
+        compile_step: Compile the fused step of the ``"belief"`` controller (see above).
 
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
@@ -140,6 +154,7 @@ class EIOCPolicy(ValidatedModule):
         lqr_horizon: int | None = None,
         u_lower: torch.Tensor | None = None,
         u_upper: torch.Tensor | None = None,
+        compile_step: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -158,6 +173,7 @@ class EIOCPolicy(ValidatedModule):
             )
         check_choice("controller", controller, _CONTROLLERS)
         check_bool("belief_weighted", belief_weighted)
+        check_bool("compile_step", compile_step)
         n_modes = ensemble.n_modes
         if mode is not None and (
             isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode < n_modes
@@ -201,6 +217,7 @@ class EIOCPolicy(ValidatedModule):
         self.max_iter = max_iter
         self.tol = tol
         self.n_starts = n_starts
+        self.compile_step = bool(compile_step)
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
         # the policy checks its observations and actions itself
@@ -335,13 +352,45 @@ class EIOCPolicy(ValidatedModule):
                 f"obs must have batch shape {self._batch_shape} (set by reset), got {batch}"
             )
         solver = self.solver
-        costs = solver.mode_costs(x)  # (..., S), the evidence J_s(x)
+        fused = (
+            self.compile_step
+            and self._started
+            and not torch.is_grad_enabled()  # select_action: the belief needs no history
+            and x.numel() <= _COMPILE_MAX_BATCH * x.shape[-1]
+            and self.belief_filter.prior_logits.dtype == x.dtype
+            and self.controller == "belief"
+            and not self.belief_weighted
+            and self.action_map is None
+        )
+        if fused:  # evidence, belief and control as one compiled graph
+            step = solver.belief_step(
+                x.reshape(-1, x.shape[-1]),
+                self.log_belief.reshape(-1, self.n_modes),
+                self.belief_filter.log_transition(),
+                tempering=self.belief_filter.tempering,
+                max_iter=self.max_iter,
+                tol=self.tol,
+                n_starts=self.n_starts,
+                compile=True,
+            )
+            if step is not None:
+                check_overflow("obs", step.costs, self.n_modes)
+                self.log_belief = step.log_belief.reshape(*batch, self.n_modes)
+                return step.u.reshape(*batch, -1).to(x.dtype)
+        evidence = solver.evidence(x)
+        costs = evidence.costs  # (..., S), the evidence J_s(x)
         check_overflow("obs", costs, self.n_modes)  # finite obs, overflowing evidence
+        bf = self.belief_filter
+        trusted = bf.prior_logits.dtype == costs.dtype  # costs checked, the belief is ours
         if self._started:
-            log_belief = self.belief_filter.step(self.log_belief, costs)
+            log_belief = (
+                bf.update(self.log_belief, costs) if trusted else bf.step(self.log_belief, costs)
+            )
         else:
-            prior = self.belief_filter.initial_log_belief(batch).to(x.device)
-            log_belief = self.belief_filter.correct(prior, costs)
+            prior = bf.initial_log_belief(batch).to(x.device)
+            log_belief = (
+                bf.update(prior, costs, predict=False) if trusted else bf.correct(prior, costs)
+            )
         self.log_belief = log_belief
         self._started = True
         self._batch_shape = batch
@@ -357,8 +406,16 @@ class EIOCPolicy(ValidatedModule):
         if self.controller == "belief":
             if self.belief_weighted:
                 mode, belief = None, log_belief.exp()
-            else:
-                mode = log_belief.argmax(-1)
+            else:  # the evidence's expanded J_k(x) are reused by the control
+                modes = log_belief.argmax(-1)
+                u = solver.solve_modes(
+                    evidence,
+                    modes,
+                    max_iter=self.max_iter,
+                    tol=self.tol,
+                    n_starts=self.n_starts,
+                )
+                return self._to_action(obs, x, u)
         u = solver.solve(
             x,
             mode=mode,

@@ -41,10 +41,14 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
+from typing import cast
 
 import torch
 
+from recipes._report import dispatch_floor
 from torch_eioc import EIOCConfig, EnsembleIOC, solve_lqr
+from torch_eioc.policy import EIOCPolicy
 
 Row = tuple[str, str, str, str]
 SECTIONS = ("fit", "scaling", "lqr", "lqr_box", "mpc_pendulum", "policy", "arm")
@@ -137,16 +141,16 @@ def bench_fit(cfg: BenchmarkConfig) -> list[Row]:
         train = full.subset(slice(0, n_traj))
         n_pairs = train.n_trajectories * train.horizon
         fit0 = EnsembleIOC(EIOCConfig(**base, em_iters=0))  # type: ignore[arg-type]
-        t0, _ = _median_time(lambda tr=train, f=fit0: f.fit(tr), cfg.repeats)
+        t0, _ = _median_time(partial(fit0.fit, train), cfg.repeats)
         ens, _ = fit0.fit(train)
         k = ens.n_components
         tag = f"{n_pairs} pairs, K={k}"
-        t_pw0, _ = _median_time(lambda tr=train, f=fit0: f.fit(tr, dyn), cfg.repeats)
+        t_pw0, _ = _median_time(partial(fit0.fit, train, dyn), cfg.repeats)
         exact = EnsembleIOC(EIOCConfig(**base, em_iters=0, estimator="exact", exact_steps=10))  # type: ignore[arg-type]
-        t_x, _ = _median_time(lambda tr=train, f=exact: f.fit(tr, dyn), max(1, cfg.repeats // 2))
+        t_x, _ = _median_time(partial(exact.fit, train, dyn), max(1, cfg.repeats // 2))
         fit5 = EnsembleIOC(EIOCConfig(**base, em_iters=5, tol=0.0))  # type: ignore[arg-type]
-        t_me, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr), max(1, cfg.repeats // 2))
-        t_ex, _ = _median_time(lambda tr=train, f=fit5: f.fit(tr, dyn), max(1, cfg.repeats // 2))
+        t_me, _ = _median_time(partial(fit5.fit, train), max(1, cfg.repeats // 2))
+        t_ex, _ = _median_time(partial(fit5.fit, train, dyn), max(1, cfg.repeats // 2))
         _, x_next = train.state_pairs()
         data = x_next.double().numpy()
 
@@ -222,7 +226,7 @@ def bench_scaling(cfg: BenchmarkConfig) -> list[Row]:
         learner = EnsembleIOC(
             EIOCConfig(state_trees=members, n_candidates=5, min_leaf=5, max_depth=3, em_iters=0)
         )
-        t, _ = _median_time(lambda lrn=learner, dm=demos: lrn.fit(dm), 1 if exponent >= 6 else 3)
+        t, _ = _median_time(partial(learner.fit, demos), 1 if exponent >= 6 else 3)
         sizes.append(n_traj * horizon)
         times.append(t)
     xs = [math.log(s) for s in sizes]
@@ -301,7 +305,7 @@ def bench_lqr(cfg: BenchmarkConfig) -> list[Row]:
         _, u_mpc, _ = ctrl(xi, mpc_mod.QuadCost(ci, c), mpc_mod.LinDx(F))
         if backward:
             u_mpc[:-1].square().sum().backward()
-        return u_mpc[:-1].detach().transpose(0, 1)
+        return cast(torch.Tensor, u_mpc[:-1].detach().transpose(0, 1))
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -351,7 +355,7 @@ def _pypose_rows(  # type: ignore[no-untyped-def]
         _, u_pp, _ = pp.module.LQR(system, ci, p, big)(xi, 1)
         if backward:
             u_pp[:, :-1].square().sum().backward()
-        return u_pp[:, :-1].detach()
+        return cast(torch.Tensor, u_pp[:, :-1].detach())
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -407,7 +411,7 @@ def bench_lqr_box(cfg: BenchmarkConfig) -> list[Row]:
             exit_unconverged=False, detach_unconverged=False, backprop=False, n_batch=batch,
         )  # fmt: skip
         _, u_mpc, _ = ctrl(x0, mpc_mod.QuadCost(C, c), mpc_mod.LinDx(F))
-        return u_mpc[:-1].transpose(0, 1)
+        return cast(torch.Tensor, u_mpc[:-1].transpose(0, 1))
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -503,31 +507,6 @@ def bench_mpc_pendulum(cfg: BenchmarkConfig) -> list[Row]:
     return rows
 
 
-def dispatch_floor(repeats: int = 25, calls: int = 200) -> float:
-    """The per-op dispatch floor: the best of ``repeats`` mean timings of a 4-element add.
-
-    Many short timings, so that on a shared, loaded machine at least one of them runs
-    undisturbed (the floor is a property of the machine, not of its load).
-
-    Args:
-        repeats: Number of timings (the best is returned).
-        calls: Adds per timing.
-
-    Returns:
-        Seconds per add.
-    """
-    a, b = torch.randn(4), torch.randn(4)
-    for _ in range(calls):
-        a + b
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(calls):
-            a + b
-        best = min(best, (time.perf_counter() - start) / calls)
-    return best
-
-
 def torch_calls(fn: Callable[[], object], calls: int = 5) -> float:
     """Mean number of torch functions and tensor methods one call of ``fn`` dispatches.
 
@@ -562,10 +541,9 @@ def torch_calls(fn: Callable[[], object], calls: int = 5) -> float:
     return counter.n / calls
 
 
-def _mail_size_policy():  # type: ignore[no-untyped-def]
+def _mail_size_policy() -> tuple[EIOCPolicy, torch.Generator]:
     """The benchmark's mail-delivery-size policy: S=3, K=240, D=18, Du=7, float32."""
     from torch_eioc import CostToGoEnsemble, LinearDynamics, QuadraticCostToGo
-    from torch_eioc.policy import EIOCPolicy
 
     gen = torch.Generator().manual_seed(3)
     s, k, d, du = 3, 240, 18, 7
@@ -579,7 +557,7 @@ def _mail_size_policy():  # type: ignore[no-untyped-def]
     return policy, gen
 
 
-def _unfused_step(policy, obs: torch.Tensor) -> torch.Tensor:  # type: ignore[no-untyped-def]
+def _unfused_step(policy: EIOCPolicy, obs: torch.Tensor) -> torch.Tensor:
     """The step before the fusion: mode costs, the checked filter step, then ``solve``."""
     solver, bf = policy.solver, policy.belief_filter
     x = policy.features(obs)
@@ -628,9 +606,9 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
                 policy.reset(batch_size=batch)
                 obs = torch.randn(batch, 18, generator=gen)
                 fn: Callable[[], object] = (
-                    (lambda p=policy, o=obs: _unfused_step(p, o))
+                    partial(_unfused_step, policy, obs)
                     if unfused
-                    else (lambda p=policy, o=obs: p.select_action(o))
+                    else partial(policy.select_action, obs)
                 )
                 start = time.perf_counter()
                 fn()

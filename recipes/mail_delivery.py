@@ -72,6 +72,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from recipes._report import jsonable, save_figure
 from torch_eioc import (
@@ -699,10 +700,10 @@ class _Rollout:
     delivered: torch.Tensor  # (B,) long
     robot: torch.Tensor  # (B,)
     human: torch.Tensor  # (B,) (-1: none)
-    tool: list[np.ndarray]  # per trial (L+1, 3)
-    belief: list[np.ndarray]  # per trial (L, S)
-    costs: list[np.ndarray]  # per trial (L, S) mode costs of the observed states
-    layouts: list[np.ndarray]  # per trial (L+1, 6, 3)
+    tool: list[NDArray[Any]]  # per trial (L+1, 3)
+    belief: list[NDArray[Any]]  # per trial (L, S)
+    costs: list[NDArray[Any]]  # per trial (L, S) mode costs of the observed states
+    layouts: list[NDArray[Any]]  # per trial (L+1, 6, 3)
     push_step: torch.Tensor  # (B,)
     moved_step: torch.Tensor  # (B,)
 
@@ -740,9 +741,9 @@ def _rollout(
     b = len(seeds)
     done = np.zeros(b, dtype=bool)
     success = np.zeros(b, dtype=bool)
-    beliefs: list[list[np.ndarray]] = [[] for _ in range(b)]
-    costs: list[list[np.ndarray]] = [[] for _ in range(b)]
-    layouts: list[list[np.ndarray]] = [[env.layout.copy()] for env in envs]
+    beliefs: list[list[NDArray[Any]]] = [[] for _ in range(b)]
+    costs: list[list[NDArray[Any]]] = [[] for _ in range(b)]
+    layouts: list[list[NDArray[Any]]] = [[env.layout.copy()] for env in envs]
     for mode in range(md.N_MODES):
         idx = (robot == mode).nonzero().flatten().tolist()
         if not idx:
@@ -1274,13 +1275,13 @@ def render_table(report: MailReport) -> str:
         "| robot, human | " + " | ".join(r.name for r in report.table3) + " | paper (proposed) |",
         "| --- " * (len(report.table3) + 2) + "|",
     ]
-    for r in range(md.N_MODES):
-        for h in range(md.N_MODES):
-            kind = "follow" if md.compatible_modes(r, h) and r != h else (
-                "keep" if r == h else "reject")  # fmt: skip
-            cells = " | ".join(_rate(row.cells[3 * r + h]) for row in report.table3)
-            paper = _rate(_counts_rate(_PAPER_TABLE3[h][r], 5))
-            lines.append(f"| R{r} H{h} ({kind}) | {cells} | {paper} |")
+    for rm in range(md.N_MODES):
+        for hm in range(md.N_MODES):
+            kind = "follow" if md.compatible_modes(rm, hm) and rm != hm else (
+                "keep" if rm == hm else "reject")  # fmt: skip
+            cells = " | ".join(_rate(row.cells[3 * rm + hm]) for row in report.table3)
+            paper = _rate(_counts_rate(_PAPER_TABLE3[hm][rm], 5))
+            lines.append(f"| R{rm} H{hm} ({kind}) | {cells} | {paper} |")
     overall = " | ".join(_rate(row.overall) for row in report.table3)
     lines.append(f"| all | {overall} | {_rate(_counts_rate(42, 45))} |")
     diagnosed = [r for r in report.table3 if r.failures and r.name.startswith("EIOC")]
@@ -1339,7 +1340,7 @@ _LANDMARK_STYLE = (
 )
 
 
-def _draw_layout(ax: Any, layout: np.ndarray, *, legend: bool = False) -> None:
+def _draw_layout(ax: Any, layout: NDArray[Any], *, legend: bool = False) -> None:
     for (name, colour, marker), point in zip(_LANDMARK_STYLE, layout, strict=True):
         ax.plot(
             point[0], point[1], marker, color=colour, ms=11, mec="k", label=name if legend else None

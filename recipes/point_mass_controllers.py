@@ -17,9 +17,11 @@ import argparse
 import statistics
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
+from recipes._report import dispatch_floor
 from torch_eioc import EIOCConfig, EIOCPolicy, EnsembleIOC
 from torch_eioc.sim.point_mass import (
     PointMassConfig,
@@ -66,18 +68,6 @@ class ControllersConfig:
             raise ValueError(f"threads must be positive, got {self.threads}")
 
 
-def _floor() -> float:
-    """Best mean time of a 4-element add (the dispatch floor)."""
-    a, b = torch.randn(4), torch.randn(4)
-    best = float("inf")
-    for _ in range(7):
-        start = time.perf_counter()
-        for _ in range(1000):
-            a + b
-        best = min(best, (time.perf_counter() - start) / 1000)
-    return best
-
-
 def main(cfg: ControllersConfig) -> dict[str, dict[str, float]]:
     """Fit once, then run every controller on the same episodes.
 
@@ -107,10 +97,12 @@ def main(cfg: ControllersConfig) -> dict[str, dict[str, float]]:
     noise = cfg.noise_std * torch.randn(
         steps, cfg.n_episodes, 2, generator=gen, dtype=torch.float64
     )
-    floor = _floor()
+    floor = dispatch_floor()
     results: dict[str, dict[str, float]] = {}
     for name in CONTROLLERS:
-        extra = {"lqr_horizon": H, "u_lower": -bound, "u_upper": bound} if name == "lqr" else {}
+        extra: dict[str, Any] = {}
+        if name == "lqr":
+            extra = {"lqr_horizon": H, "u_lower": -bound, "u_upper": bound}
         policy = EIOCPolicy(ensemble, dynamics, controller=name, **extra)
         policy.reset(batch_size=cfg.n_episodes)
         x, passed, us, times = start.clone(), torch.zeros(cfg.n_episodes, dtype=torch.bool), [], []

@@ -568,19 +568,9 @@ def _fit(
 
 def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> list[_Method]:
     t_paper = torch.tensor(cfg.transition, dtype=F64)
-    t_step = transition_per_step(t_paper, cfg.dt, cfg.transition_period)
-    eioc, raw, dyn = _fit(cfg, data, data.modes, members=cfg.members, gmm=False)
-    methods = [
-        _Method(
-            "EIOC (proposed)",
-            eioc,
-            raw,
-            dyn,
-            t_step,
-            f"{cfg.members} members per mode, paper's T per {cfg.transition_period:g} s "
-            f"(per step: switch {float(t_step[1, 2]):.3f})",
-        )
-    ]
+    proposed = _proposed(cfg, data)
+    eioc, raw, dyn, t_step = proposed.ensemble, proposed.raw, proposed.dynamics, proposed.transition
+    methods = [proposed]
     gmm, gmm_raw, gmm_dyn = _fit(cfg, data, data.modes, members=1, gmm=True)
     methods.append(
         _Method(
@@ -618,6 +608,23 @@ def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> li
             )
         )
     return methods
+
+
+def _proposed(cfg: MailRecipeConfig, data: _Data) -> _Method:
+    """The proposed policy: per-mode ensembles on the true modes, the paper's ``T`` per step."""
+    t_step = transition_per_step(
+        torch.tensor(cfg.transition, dtype=F64), cfg.dt, cfg.transition_period
+    )
+    eioc, raw, dyn = _fit(cfg, data, data.modes, members=cfg.members, gmm=False)
+    return _Method(
+        "EIOC (proposed)",
+        eioc,
+        raw,
+        dyn,
+        t_step,
+        f"{cfg.members} members per mode, paper's T per {cfg.transition_period:g} s "
+        f"(per step: switch {float(t_step[1, 2]):.3f})",
+    )
 
 
 def _tempered(cfg: MailRecipeConfig, eioc: _Method) -> _Method:
@@ -1615,19 +1622,7 @@ def _redo_eioc_rows(cfg: MailRecipeConfig, *, proposed: bool) -> MailReport:
     report.config = cfg
     arm = _arm(cfg)
     small = _dataset(cfg, arm, cfg.n_per_mode, cfg.seed, out, f"mail_{md.N_MODES * cfg.n_per_mode}")
-    t_step = transition_per_step(
-        torch.tensor(cfg.transition, dtype=F64), cfg.dt, cfg.transition_period
-    )
-    eioc, raw, dyn = _fit(cfg, small, small.modes, members=cfg.members, gmm=False)
-    base = _Method(
-        "EIOC (proposed)",
-        eioc,
-        raw,
-        dyn,
-        t_step,
-        f"{cfg.members} members per mode, paper's T per {cfg.transition_period:g} s "
-        f"(per step: switch {float(t_step[1, 2]):.3f})",
-    )
+    base = _proposed(cfg, small)
     methods = [base] if proposed else []
     if cfg.tempered_row is not None:
         methods.append(_tempered(cfg, base))

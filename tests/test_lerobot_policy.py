@@ -225,6 +225,16 @@ def test_loaded_policy_follows_config_overrides(policy, tmp_path):
         assert torch.equal(loaded.state_dict()[name], policy.state_dict()[name])
 
 
+def test_compile_step_reaches_the_model(policy, tmp_path):
+    with pytest.raises(TypeError, match=r"compile_step must be a bool \(True or False\), got str"):
+        _config(compile_step="yes")
+    assert policy.config.compile_step is False and policy.model.compile_step is False
+    policy.save_pretrained(tmp_path / "ckpt")
+    cfg = PreTrainedConfig.from_pretrained(tmp_path / "ckpt", cli_overrides=["--compile_step=true"])
+    loaded = LeRobotEIOCPolicy.from_pretrained(tmp_path / "ckpt", config=cfg)
+    assert loaded.config.compile_step is True and loaded.model.compile_step is True
+
+
 def test_lqr_controller_override_reaches_the_goal(policy, tmp_path):
     policy.save_pretrained(tmp_path / "ckpt")
     overrides = ["--controller=lqr", "--control_bound=3.0"]

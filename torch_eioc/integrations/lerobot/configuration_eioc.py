@@ -131,6 +131,10 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         belief_tempering: ``τ`` of the filter's tempered update (nats; the belief holds where
             the modes' costs coincide, see :class:`~torch_eioc.belief.ModeBeliefFilter`), or
             ``None`` for eq. (13) as written.
+        compile_step: Run the ``"belief"`` controller's step as one ``torch.compile`` graph
+            (``EIOCPolicy(compile_step=True)``: no action map, not belief-weighted, at most
+            16 environments; the first step compiles, 20-70 s on 2 cores; the actions are the
+            eager step's up to rounding).
         chunk_size: Actions returned by :meth:`LeRobotEIOCPolicy.predict_action_chunk` (a
             look-ahead in the model that leaves the policy's episode state unchanged).
         mode_names: Optional names of the modes, in the fitted mode order (set them after
@@ -212,6 +216,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     belief_transition: str = "sticky"
     stickiness: float = 0.9
     belief_tempering: float | None = 1.0
+    compile_step: bool = False
     chunk_size: int = 1
 
     # Mode bookkeeping (filled by the fit, saved in config.json).
@@ -523,6 +528,7 @@ _SPECS: dict[str, Spec] = {
     "belief_transition": Spec("choice", choices=_TRANSITIONS),
     "stickiness": Spec("float", low=0, high=1),
     "belief_tempering": Spec("float", low=0, low_open=True, optional=True),
+    "compile_step": Spec("bool"),
     "chunk_size": Spec("int", low=1),
     "nll_weight": Spec("float", low=0),
     "action_weight": Spec("float", low=0),

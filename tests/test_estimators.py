@@ -158,8 +158,9 @@ def test_exact_mstep_is_monotone_per_member(pendulum_train):
     x, x_next = train.state_pairs()
     pw, _ = EnsembleIOC(_cfg(estimator="passive_weighted")).fit(train, dyn)
     ex, report = EnsembleIOC(_cfg(estimator="exact", exact_steps=15)).fit(train, dyn)
-    before = transition_log_likelihood(pw, dyn, x, x_next, reduction="member").sum(0)
-    after = transition_log_likelihood(ex, dyn, x, x_next, reduction="member").sum(0)
+    with torch.no_grad():
+        before = transition_log_likelihood(pw, dyn, x, x_next, reduction="member").sum(0)
+        after = transition_log_likelihood(ex, dyn, x, x_next, reduction="member").sum(0)
     assert bool((after >= before - 1e-8).all()) and float((after - before).max()) > 1.0
     assert report.log_likelihood[-1] > report.log_likelihood[0]
     torch.testing.assert_close(  # member weights are unchanged
@@ -192,7 +193,7 @@ def test_exact_estimator_recovers_a_known_cost_to_go():
     def estimate(**kw):
         ens, _ = EnsembleIOC(EIOCConfig(**one, **kw)).fit(demos, dyn)
         comps = ens.components
-        return float(comps.mean[0, 0]), float(comps.precision()[0, 0, 0])
+        return float(comps.mean[0, 0].detach()), float(comps.precision()[0, 0, 0].detach())
 
     mu_ex, lam_ex = estimate(estimator="exact", exact_steps=100, reg=1e-9)
     # Sampling error of 20k pairs: about 0.01 on μ and 0.08 on Λ; 4 standard errors allowed.

@@ -81,6 +81,11 @@ class BenchmarkConfig:
             raise ValueError(f"only must list sections of {SECTIONS}, got {sorted(unknown)}")
 
 
+def _p99(times: list[float]) -> float:
+    """The 99th percentile of ``times`` (the lower sample at that rank)."""
+    return sorted(times)[int(0.99 * (len(times) - 1))]
+
+
 def _median_time(
     fn: Callable[[], object], repeats: int, warmup: int = 1
 ) -> tuple[float, list[float]]:
@@ -626,7 +631,7 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
             target = "target p99 120 floors" if batch == 1 else "target median 1000 floors"
             for timing, (label, compiled, fn, first) in zip(times, fns, strict=True):
                 median = statistics.median(timing)
-                p99 = sorted(timing)[int(0.99 * (len(timing) - 1))]
+                p99 = _p99(timing)
                 # a TorchFunctionMode sees inside no compiled graph (and makes dynamo re-trace)
                 calls = (
                     "one compiled graph + checks"
@@ -725,7 +730,7 @@ def bench_arm(cfg: BenchmarkConfig) -> list[Row]:
         maps, _ = _median_time(lambda: (feats(obs), action_map(obs, x, u)), n_calls, warmup=10)
         policy.reset(batch_size=1)
         median, times = _median_time(lambda: policy.select_action(obs), n_calls, warmup=10)
-    p99 = sorted(times)[int(0.99 * (len(times) - 1))]
+    p99 = _p99(times)
     rows.append(
         (
             "arm maps only: FK features + phase, DLS IK action, 1 env",

@@ -93,6 +93,10 @@ def test_belief_step_declines_where_it_does_not_apply():
         assert solver.belief_step(x + 1e9, log_belief, log_t) is None  # expansion inaccurate
         with pytest.raises(ValueError, match="x must have shape"):
             solver.belief_step(x[0], log_belief, log_t)
+        with pytest.raises(ValueError, match=r"log_belief must have shape \(N, S\) = \(7, 3\)"):
+            solver.belief_step(x, log_belief[:, :2], log_t)
+        with pytest.raises(ValueError, match=r"log_transition must have shape \(S, S\)"):
+            solver.belief_step(x, log_belief, log_t[:2])
 
 
 def test_unrolled_newton_is_the_cholesky_solve():
@@ -136,6 +140,8 @@ def test_solve_modes_is_solve(batch, identity):
     torch.testing.assert_close(ev.costs, ens.mode_costs(x), rtol=0, atol=1e-10)
     assert u.shape == (*batch, DU)
     torch.testing.assert_close(u, ref.u, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="mode must have the states' batch shape"):
+        solver.solve_modes(ev, mode[..., None])
 
 
 def _policy(seed: int, dtype: torch.dtype, **kw) -> tuple[EIOCPolicy, torch.Tensor]:

@@ -588,7 +588,21 @@ class ValidatedModule(nn.Module):
 
 
 def check_index(name: str, index: object, n_comp: int) -> int:
-    """Validate a ``(K,)`` mode or member index; return the number of groups (``max + 1``)."""
+    """Validate a ``(K,)`` mode or member index; return the number of groups (``max + 1``).
+
+    Args:
+        name: The argument's name, used in the error messages.
+        index: The index tensor, expected ``(K,)`` of an integer dtype.
+        n_comp: The number of components ``K``.
+
+    Returns:
+        The number of groups, ``max(index) + 1`` (``0`` when ``K = 0``).
+
+    Raises:
+        TypeError: If ``index`` is not a tensor or not of an integer dtype.
+        ValueError: If ``index`` is not ``(K,)``, holds a negative value, or
+            its values are not contiguous from 0.
+    """
     check_tensor(name, index)
     assert isinstance(index, torch.Tensor)
     if index.is_floating_point() or index.is_complex() or index.dtype == torch.bool:

@@ -690,15 +690,15 @@ class _EMState:
                     "demonstrated pairs (check f and Σ0)"
                 )
             self.passive = (pair_member * self.log_p0[:, None]).sum(0)  # (M,)
-        self.f_x = None if dynamics is None else dynamics.passive(x)  # (P, D), fixed
+        f_x = None if dynamics is None else dynamics.passive(x)  # (P, D), fixed
         self.layout: _SlotLayout | None = None
         # The quadratic forms of the chunked evaluations are expanded about fixed centres
         # (the points' means), so the points' features [vec(c cᵀ), c] are formed once.
         self.centre_next, self.feats_next = _quadratic_features(x_next)
         self.centre_f: torch.Tensor | None = None
         self.feats_f: torch.Tensor | None = None
-        if self.f_x is not None:
-            self.centre_f, self.feats_f = _quadratic_features(self.f_x)
+        if f_x is not None:
+            self.centre_f, self.feats_f = _quadratic_features(f_x)
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -732,10 +732,6 @@ class _EMState:
         if not self.everywhere:
             ll = torch.where(self.pair_member[:, ids], ll, torch.zeros_like(ll))
         return ll.sum(0) + self.passive[ids]
-
-    def mask(self, resp: torch.Tensor, member_index: torch.Tensor) -> torch.Tensor:
-        """Zero the responsibilities ``(P, K)`` of pairs outside each component's mode."""
-        return resp if self.everywhere else resp * self.pair_member[:, member_index]
 
     def mean(self, member_ll: torch.Tensor) -> float:
         return float(member_ll.sum() / self.count.sum())

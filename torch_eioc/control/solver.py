@@ -274,8 +274,6 @@ class _StepData(NamedTuple):
     ``-inf`` log-weight); the expanded weights are those of :class:`_Group`.
     """
 
-    w_q: torch.Tensor  # (F, S Kp): lw_k - J_k(f) with bias_q (= the expansion's w_ev)
-    bias_q: torch.Tensor  # (S Kp,)
     w_s: torch.Tensor  # (F, S Kp): lw_k - (single-component bound) with bias_s
     bias_s: torch.Tensor  # (S Kp,)
     g1: torch.Tensor  # (S Kp, n, D+1): a_k = g1_k x1 (zero for padding)
@@ -293,7 +291,7 @@ class _Compiled(NamedTuple):
     groups: dict[tuple[object, ...], _Group]  # by (layout, dtype)
     expansions: dict[torch.dtype, _Expansion]
     steps: dict[torch.dtype, _StepData]
-    flags: dict[str, bool]
+    identity: bool  # the passive map is exactly f(x) = x (LinearDynamics, A = I, c = 0)
 
 
 def _sym(m: torch.Tensor) -> torch.Tensor:
@@ -1120,7 +1118,14 @@ class MixtureSolver:
             mode_index = self.components.mode_index
             slots = _padded_slots(mode_index, self.n_modes)
             members = tuple((mode_index == s).nonzero().squeeze(-1) for s in range(self.n_modes))
-        c = _Compiled(key, [t.detach() for t in tensors], params, slots, members, {}, {}, {}, {})
+            dyn = self.dynamics
+            identity = False
+            if isinstance(dyn, LinearDynamics):
+                eye = torch.eye(self.dim, dtype=dyn.A.dtype, device=dyn.A.device)
+                identity = bool(torch.equal(dyn.A, eye)) and not bool(dyn.c.any())
+        c = _Compiled(
+            key, [t.detach() for t in tensors], params, slots, members, {}, {}, {}, identity
+        )
         self._compiled = c
         return c
 
@@ -1428,8 +1433,8 @@ class MixtureSolver:
 
         Args:
             evidence: :meth:`evidence` of the states ``x``.
-            mode: Integer modes ``(...)`` in ``[0, S)`` with the batch shape of ``x`` (not
-                validated: the caller's, e.g. the belief's argmax).
+            mode: Integer modes ``(...)`` in ``[0, S)`` with the batch shape of ``x`` (its
+                shape is checked, not its values: the caller's, e.g. the belief's argmax).
             max_iter: See :meth:`solve`.
             tol: See :meth:`solve`.
             n_starts: See :meth:`solve`.
@@ -1438,10 +1443,14 @@ class MixtureSolver:
             Controls ``u`` ``(..., Du)`` in the dtype of the results.
 
         Raises:
-            ValueError: See :meth:`solve`.
+            ValueError: See :meth:`solve`; also if ``mode`` does not have the batch shape.
         """
         max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, evidence.x.dtype)
         x, batch = evidence.x, evidence.batch
+        if tuple(mode.shape) != tuple(batch):
+            raise ValueError(
+                f"mode must have the states' batch shape {tuple(batch)}, got {tuple(mode.shape)}"
+            )
         v: torch.Tensor | None = None
         if (
             self.decision == "control"
@@ -1450,7 +1459,7 @@ class MixtureSolver:
             and not (torch.is_grad_enabled() and self._needs_grad(x))
         ):
             c = self._compile()
-            if self._identity_passive(c):
+            if c.identity:
                 feats = (self._expansion(c, evidence.x1.dtype), evidence.x1, evidence.phi)
                 choice = self._mode_tensor(mode.reshape(-1), x)
                 v = self._iterate(
@@ -1516,12 +1525,24 @@ class MixtureSolver:
             path: :meth:`evidence`, its update, :meth:`solve_modes`).
 
         Raises:
-            ValueError: If an option is out of range or ``x`` is not ``(N, D)``.
+            ValueError: If an option is out of range, ``x`` is not ``(N, D)``, ``log_belief`` not
+                ``(N, S)`` or ``log_transition`` not ``(S, S)``.
         """
         max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, x.dtype)
         check_bool("compile", compile)
         if x.dim() != 2 or x.shape[-1] != self.dim:
             raise ValueError(f"x must have shape (N, {self.dim}), got {tuple(x.shape)}")
+        s = self.n_modes
+        if tuple(log_belief.shape) != (x.shape[0], s):
+            raise ValueError(
+                f"log_belief must have shape (N, S) = {(x.shape[0], s)}, "
+                f"got {tuple(log_belief.shape)}"
+            )
+        if tuple(log_transition.shape) != (s, s):
+            raise ValueError(
+                f"log_transition must have shape (S, S) = {(s, s)}, "
+                f"got {tuple(log_transition.shape)}"
+            )
         if (
             self.decision != "control"
             or not self.expanded
@@ -1530,7 +1551,7 @@ class MixtureSolver:
         ):
             return None
         c = self._compile()
-        if not self._identity_passive(c):
+        if not c.identity:
             return None
         e = self._expansion(c, x.dtype)
         if e.radius2 < 0:
@@ -1574,18 +1595,6 @@ class MixtureSolver:
                 v = v.index_put((rows,), sub.v.to(v.dtype))
         return BeliefStep(costs, new_belief, self.check_result(v, x))
 
-    def _identity_passive(self, c: _Compiled) -> bool:
-        """Whether the passive map is exactly ``f(x) = x`` (cached with the compiled data)."""
-        flag = c.flags.get("identity")
-        if flag is None:
-            dyn = self.dynamics
-            flag = False
-            if isinstance(dyn, LinearDynamics):
-                eye = torch.eye(self.dim, dtype=dyn.A.dtype, device=dyn.A.device)
-                flag = bool(torch.equal(dyn.A, eye)) and not bool(dyn.c.any())
-            c.flags["identity"] = flag
-        return flag
-
     def _step_data(self, c: _Compiled, dtype: torch.dtype) -> _StepData:
         """The cached :class:`_StepData` in ``dtype`` (built in float64 off MPS)."""
         sd = c.steps.get(dtype)
@@ -1600,8 +1609,6 @@ class MixtureSolver:
         dim1 = w_av.shape[0]
         g1 = w_av[:, : n * kk].reshape(dim1, n, kk).permute(2, 1, 0)  # (S Kp, n, D+1)
         sd = _StepData(
-            w_f[:, :kk].to(dtype).contiguous(),
-            bias_f[:kk].to(dtype).contiguous(),
             w_f[:, kk : 2 * kk].to(dtype).contiguous(),
             bias_f[kk : 2 * kk].to(dtype).contiguous(),
             g1.to(dtype).contiguous(),

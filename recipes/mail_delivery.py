@@ -498,6 +498,7 @@ class _Method:
     transition: torch.Tensor | None  # per-step T, or None for uniform
     notes: str = ""
     tempering: float | None = None  # the belief filter's tempered evidence (None: eq. 13)
+    evidence: str = "state"  # the filter's evidence: "state" (eq. 13) or "transition"
 
 
 def transition_per_step(transition: torch.Tensor, dt: float, period: float) -> torch.Tensor:
@@ -732,6 +733,7 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
         controller="belief",
         feature_map=features,
         action_map=action,
+        evidence=method.evidence,
     )
 
 

@@ -21,16 +21,28 @@ from torch import nn
 from torch_eioc._validation import (
     ValidatedModule,
     check_bool,
+    check_choice,
     check_float,
     check_int,
     check_loaded_tensor,
     float_data,
     result_dtype,
+    segment_logsumexp,
 )
+from torch_eioc.dynamics import PassiveDynamics, log_partition
+from torch_eioc.ensemble import CostToGoEnsemble
 
-__all__ = ["ModeBeliefFilter", "ModeCostModel", "TransitionFitReport", "filter_update"]
+__all__ = [
+    "ModeBeliefFilter",
+    "ModeCostModel",
+    "TransitionFitReport",
+    "filter_update",
+    "mode_log_partition",
+    "transition_mode_costs",
+]
 
 _TRANSITION_NAMES = ("uniform", "identity", "sticky")
+_EVIDENCE = ("state", "transition")
 
 
 def _log_tiny(dtype: torch.dtype) -> float:
@@ -174,6 +186,31 @@ def _temper(
     return _logaddexp(log_keep + log_belief, log_weight + log_updated)
 
 
+def _posterior(
+    log_pred: torch.Tensor,
+    centred: torch.Tensor,
+    tempering: float | None,
+    log_before: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The correction of eq. (13), tempered when ``tempering`` is set, ``(..., S)``.
+
+    ``s⁺ = softmax(log_pred - centred)``; with ``tempering = τ`` the tempered update
+    ``(1 − β) s + β s⁺`` of the class docstring, with ``s`` the belief before the update,
+    ``log_before`` (``log_pred`` when ``None``: a correction without a prediction).
+
+    Args:
+        log_pred: The predicted log-belief ``(..., S)``.
+        centred: The centred evidence costs of the observation ``(..., S)``.
+        tempering: ``τ > 0`` or ``None``.
+        log_before: The belief before the prediction ``(..., S)``, or ``None``.
+    """
+    posterior = torch.log_softmax(log_pred - centred, dim=-1)
+    if tempering is None:
+        return posterior
+    before = torch.log_softmax(log_pred if log_before is None else log_before, dim=-1)
+    return _temper(before, posterior, centred, tempering)
+
+
 def _forward(
     log_pred: torch.Tensor, log_transition: torch.Tensor, costs: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -270,11 +307,86 @@ def filter_update(
     """
     centred = mode_costs - mode_costs.amin(dim=-1, keepdim=True)
     pred = log_belief if log_transition is None else _predict(log_belief, log_transition)
-    posterior = torch.log_softmax(pred - centred, dim=-1)
-    if tempering is not None:
-        before = torch.log_softmax(log_belief, dim=-1)
-        posterior = _temper(before, posterior, centred, tempering)
-    return posterior
+    return _posterior(pred, centred, tempering, log_belief)
+
+
+def _check_model(ensemble: object, dynamics: object) -> CostToGoEnsemble:
+    """Check an (ensemble, dynamics) pair of the transition evidence; the ensemble."""
+    if not isinstance(ensemble, CostToGoEnsemble):
+        raise TypeError(f"ensemble must be a CostToGoEnsemble, got {type(ensemble).__name__}")
+    if not isinstance(dynamics, PassiveDynamics):
+        raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
+    return ensemble
+
+
+def mode_log_partition(
+    ensemble: CostToGoEnsemble, dynamics: PassiveDynamics, x: torch.Tensor
+) -> torch.Tensor:
+    """Per-mode log normaliser of the transition density, ``log Z_s(x)``.
+
+    ``Z_s(x) = ∫ P0(x'|x) e^{-J_s(x')} dx' = Σ_{k ∈ s} (w_k / W_s) Z_k(x)`` with the
+    components' ``Z_k(x) = N(f(x); μ_k, Σ0 + S_k)`` (eq. 7,
+    :func:`~torch_eioc.dynamics.log_partition`) and ``J_s`` the mode cost of
+    :meth:`~torch_eioc.ensemble.CostToGoEnsemble.mode_costs` (weights renormalised within the
+    mode): the denominator of mode ``s``'s transition density
+    ``p(x'|x, s) = P0(x'|x) e^{-J_s(x')} / Z_s(x)`` (eq. 3).
+
+    Args:
+        ensemble: The cost-to-go ensemble over ``D`` features with ``S`` modes.
+        dynamics: Passive dynamics over the same ``D`` features, in the ensemble's dtype.
+        x: States ``(..., D)``.
+
+    Returns:
+        ``log Z_s(x)`` ``(..., S)`` in ``x``'s floating dtype.
+
+    Raises:
+        TypeError: If ``ensemble`` or ``dynamics`` has the wrong type or dtype.
+        ValueError: On mismatched dimensions or non-finite states.
+    """
+    comps = _check_model(ensemble, dynamics).components
+    log_z = log_partition(ensemble, dynamics, x)  # (..., K), validated
+    log_w = comps.log_weights().to(log_z.dtype)
+    index, s = comps.mode_index, comps.n_modes
+    return segment_logsumexp(log_w + log_z, index, s) - segment_logsumexp(log_w, index, s)
+
+
+def transition_mode_costs(
+    ensemble: CostToGoEnsemble,
+    dynamics: PassiveDynamics,
+    x: torch.Tensor,
+    x_next: torch.Tensor,
+) -> torch.Tensor:
+    """Transition evidence of the modes: ``-log p(x'|x, s)`` up to a mode-independent term.
+
+    With known passive dynamics ``P0(x'|x) = N(x'; f(x), Σ0)`` mode ``s``'s controlled
+    transition density is eq. (3), ``p(x'|x, s) = P0(x'|x) e^{-J_s(x')} / Z_s(x)``, so
+
+        ``-log p(x'|x, s) = J_s(x') + log Z_s(x) - log P0(x'|x)``;
+
+    this returns ``J_s(x') + log Z_s(x)`` (the last term is the same for every mode and drops
+    out of the belief). Used as the filter's evidence instead of ``J_s(x')`` (eq. 13),
+    ``s⁺ ∝ (sᵀ T) ⊙ p(x'|x, ·)``, every mode's evidence is normalised per starting state:
+    at a state far from a mode's demonstrations ``log Z_s(x)`` cancels the part of
+    ``J_s(x')`` that any step from ``x`` pays, and only how well the mode predicts the step
+    counts. In the MaxEnt limit ``Σ0 → ∞`` every ``Z_k(x)`` tends to the same value and the
+    evidence to eq. (13)'s ``J_s(x')``.
+
+    Args:
+        ensemble: The cost-to-go ensemble over ``D`` features with ``S`` modes.
+        dynamics: Passive dynamics over the same ``D`` features, in the ensemble's dtype.
+        x: States ``(..., D)``.
+        x_next: Next states ``(..., D)`` (same batch shape, or broadcastable to it).
+
+    Returns:
+        Costs ``(..., S)`` in the promoted floating dtype of ``x`` and ``x_next``.
+
+    Raises:
+        TypeError: If ``ensemble`` or ``dynamics`` has the wrong type or dtype.
+        ValueError: On mismatched dimensions or non-finite states.
+    """
+    log_z = mode_log_partition(ensemble, dynamics, x)
+    costs = ensemble.mode_costs(x_next)
+    return costs + log_z
 
 
 class ModeBeliefFilter(ValidatedModule):
@@ -598,11 +710,7 @@ class ModeBeliefFilter(ValidatedModule):
         centred, _, cost_out = _centred_costs(
             mode_costs, self.n_modes, 1, f"(..., {self.n_modes})", self._dtype
         )
-        posterior = torch.log_softmax(log_predicted - centred, dim=-1)
-        if self.tempering is not None:
-            before = log_predicted if log_before is None else log_before
-            before = torch.log_softmax(before, dim=-1)
-            posterior = _temper(before, posterior, centred, self.tempering)
+        posterior = _posterior(log_predicted, centred, self.tempering, log_before)
         return posterior.to(result_dtype(out, cost_out))
 
     def step(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
@@ -666,29 +774,28 @@ class ModeBeliefFilter(ValidatedModule):
         """
         return self.step(log_belief, mode_costs)
 
-    def _forward_pass(
-        self, mode_costs: torch.Tensor, log_belief0: torch.Tensor | None, tempering: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Validated forward pass: log-beliefs ``(..., L, S)``, log normalisers ``(..., L)``.
-
-        With ``tempering`` (and a tempered filter) the beliefs of the tempered recursion; the
-        second output is then meaningless.
-        """
+    def _prepare(
+        self, mode_costs: object, log_belief0: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.dtype]:
+        """Validated inputs of a sequence: centred costs ``(..., L, S)``, their shift
+        ``(..., L, 1)``, the predicted log-belief of the first observation ``(..., S)``, the
+        validated ``log_belief0`` (or ``None``) and the result dtype."""
         centred, shift, out = _centred_costs(
             mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})", self._dtype
         )
-        log_T = self.log_transition()
-        value0: torch.Tensor | None = None
         if log_belief0 is None:
-            log_pred = self.initial_log_belief()
-        else:
-            value, out0 = _check_log_belief(log_belief0, self.n_modes, self._dtype, "log_belief0")
-            out = result_dtype(out, out0)
-            log_pred = _predict(value, log_T)
-            value0 = value
-        if tempering and self.tempering is not None:
-            return self._forward_tempered(log_pred, log_T, centred, value0).to(out), shift
-        log_alpha, log_c = _forward(log_pred, log_T, centred)
+            return centred, shift, self.initial_log_belief(), None, out
+        value, out0 = _check_log_belief(log_belief0, self.n_modes, self._dtype, "log_belief0")
+        log_pred = _predict(value, self.log_transition())
+        return centred, shift, log_pred, value, result_dtype(out, out0)
+
+    def _forward_pass(
+        self, mode_costs: object, log_belief0: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validated exact forward pass of eq. (13) (never tempered): log-beliefs
+        ``(..., L, S)`` and the log normalisers of the uncentred costs ``(..., L)``."""
+        centred, shift, log_pred, _, out = self._prepare(mode_costs, log_belief0)
+        log_alpha, log_c = _forward(log_pred, self.log_transition(), centred)
         return log_alpha.to(out), (log_c - shift.squeeze(-1)).to(out)
 
     def _forward_tempered(
@@ -700,15 +807,13 @@ class ModeBeliefFilter(ValidatedModule):
     ) -> torch.Tensor:
         """The tempered recursion over a sequence: log-beliefs ``(..., L, S)``."""
         assert self.tempering is not None
-        before = torch.log_softmax(log_pred if log_belief0 is None else log_belief0, dim=-1)
+        before = log_pred if log_belief0 is None else log_belief0
         beliefs: list[torch.Tensor] = []
         for t in range(centred.shape[-2]):
             if t > 0:
                 before = beliefs[-1]
                 log_pred = _predict(before, log_T)
-            costs = centred[..., t, :]
-            updated = torch.log_softmax(log_pred - costs, dim=-1)
-            beliefs.append(_temper(before, updated, costs, self.tempering))
+            beliefs.append(_posterior(log_pred, centred[..., t, :], self.tempering, before))
         return torch.stack(beliefs, dim=-2)
 
     def filter(
@@ -733,7 +838,10 @@ class ModeBeliefFilter(ValidatedModule):
             ValueError: If a last dimension is not ``S``, ``mode_costs`` has no time axis, or
                 the costs are NaN, ``-inf`` or all ``+inf`` for some state.
         """
-        return self._forward_pass(mode_costs, log_belief0, tempering=True)[0]
+        if self.tempering is None:
+            return self._forward_pass(mode_costs, log_belief0)[0]
+        centred, _, log_pred, value0, out = self._prepare(mode_costs, log_belief0)
+        return self._forward_tempered(log_pred, self.log_transition(), centred, value0).to(out)
 
     def filter_states(
         self,

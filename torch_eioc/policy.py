@@ -22,7 +22,7 @@ from torch_eioc._validation import (
     check_overflow,
     float_data,
 )
-from torch_eioc.belief import ModeBeliefFilter
+from torch_eioc.belief import ModeBeliefFilter, mode_log_partition
 from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.solver import MixtureSolver, check_solver_options
 from torch_eioc.dynamics import PassiveDynamics
@@ -31,6 +31,9 @@ from torch_eioc.ensemble import CostToGoEnsemble
 __all__ = ["EIOCPolicy"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
+_EVIDENCE = ("state", "transition")
+# (log-belief, started, batch shape, log Z_s of the previous features or None)
+_EpisodeState = tuple[torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None]
 _COMPILE_MAX_BATCH = 16  # larger batches: the eager step is faster than inductor's CPU code
 
 
@@ -124,6 +127,12 @@ class EIOCPolicy(ValidatedModule):
         u_lower: Lower control bounds ``(Du,)`` of the ``"lqr"`` controller.
         u_upper: Upper control bounds ``(Du,)`` of the ``"lqr"`` controller.
         compile_step: Compile the fused step of the ``"belief"`` controller (see above).
+        evidence: The filter's evidence: ``"state"`` (eq. 13, ``J_s(x')`` of the observed
+            state) or ``"transition"`` (the transition likelihood ``p(x'|x, s)`` of eq. 3 of
+            the previous and the observed features under the known passive dynamics,
+            :func:`~torch_eioc.belief.transition_mode_costs`; the first call of an episode,
+            which has no previous state, corrects the prior with ``J_s(x)``). The fused
+            compiled step applies to ``"state"`` only.
 
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
@@ -155,6 +164,7 @@ class EIOCPolicy(ValidatedModule):
         u_lower: torch.Tensor | None = None,
         u_upper: torch.Tensor | None = None,
         compile_step: bool = False,
+        evidence: str = "state",
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -174,6 +184,7 @@ class EIOCPolicy(ValidatedModule):
         check_choice("controller", controller, _CONTROLLERS)
         check_bool("belief_weighted", belief_weighted)
         check_bool("compile_step", compile_step)
+        check_choice("evidence", evidence, _EVIDENCE)
         n_modes = ensemble.n_modes
         if mode is not None and (
             isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode < n_modes
@@ -218,6 +229,8 @@ class EIOCPolicy(ValidatedModule):
         self.tol = tol
         self.n_starts = n_starts
         self.compile_step = bool(compile_step)
+        self.evidence = evidence
+        self._log_partition: torch.Tensor | None = None  # log Z_s of the previous features
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
         # the policy checks its observations and actions itself
@@ -257,6 +270,7 @@ class EIOCPolicy(ValidatedModule):
             check_int("batch_size", batch_size, 1)
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
+        self._log_partition = None
         if self.lqr is not None:
             self.lqr.reset()
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
@@ -270,8 +284,9 @@ class EIOCPolicy(ValidatedModule):
         """Cut the autograd history of the belief (truncated back-propagation through time)."""
         self.log_belief = self.log_belief.detach()
 
-    def episode_state(self) -> tuple[torch.Tensor, bool, tuple[int, ...] | None]:
-        """The episode state (log-belief, started, batch shape), for :meth:`set_episode_state`.
+    def episode_state(self) -> _EpisodeState:
+        """The episode state (log-belief, started, batch shape and, with transition evidence,
+        the previous features' ``log Z_s``), for :meth:`set_episode_state`.
 
         The state of a stateful ``feature_map`` or ``action_map`` (one with ``reset``) is not
         part of it.
@@ -279,15 +294,15 @@ class EIOCPolicy(ValidatedModule):
         Returns:
             An opaque tuple; the log-belief tensor is not copied (steps replace it).
         """
-        return self.log_belief, self._started, self._batch_shape
+        return self.log_belief, self._started, self._batch_shape, self._log_partition
 
-    def set_episode_state(self, state: tuple[torch.Tensor, bool, tuple[int, ...] | None]) -> None:
+    def set_episode_state(self, state: _EpisodeState) -> None:
         """Restore an episode state saved by :meth:`episode_state` (e.g. after a look-ahead).
 
         Args:
             state: The tuple returned by :meth:`episode_state`.
         """
-        self.log_belief, self._started, self._batch_shape = state
+        self.log_belief, self._started, self._batch_shape, self._log_partition = state
 
     # ------------------------------------------------------------------ acting
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -325,7 +340,7 @@ class EIOCPolicy(ValidatedModule):
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         """One step; on any error the episode state (belief, batch shape) is left as it was."""
-        episode = (self.log_belief, self._started, self._batch_shape)
+        episode = self.episode_state()
         try:
             u = self._act_unchecked(obs)
             if not bool(torch.isfinite(u).all()):
@@ -334,7 +349,7 @@ class EIOCPolicy(ValidatedModule):
                     "belief was left unchanged"
                 )
         except BaseException:
-            self.log_belief, self._started, self._batch_shape = episode
+            self.set_episode_state(episode)
             raise
         floating = isinstance(obs, torch.Tensor) and obs.is_floating_point()
         return u.to(obs.dtype) if floating else u
@@ -359,6 +374,7 @@ class EIOCPolicy(ValidatedModule):
             and x.numel() <= _COMPILE_MAX_BATCH * x.shape[-1]
             and self.belief_filter.prior_logits.dtype == x.dtype
             and self.controller == "belief"
+            and self.evidence == "state"
             and not self.belief_weighted
             and self.action_map is None
         )
@@ -380,6 +396,11 @@ class EIOCPolicy(ValidatedModule):
         evidence = solver.evidence(x)
         costs = evidence.costs  # (..., S), the evidence J_s(x)
         check_overflow("obs", costs, self.n_modes)  # finite obs, overflowing evidence
+        if self.evidence == "transition":  # -log p(x|x_prev, s) + a mode-independent term
+            log_z = mode_log_partition(self.ensemble, self.dynamics, x).to(costs.dtype)
+            if self._started and self._log_partition is not None:
+                costs = check_overflow("obs", costs + self._log_partition, self.n_modes)
+            self._log_partition = log_z
         bf = self.belief_filter
         trusted = bf.prior_logits.dtype == costs.dtype  # costs checked, the belief is ours
         if self._started:

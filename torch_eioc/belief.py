@@ -21,7 +21,6 @@ from torch import nn
 from torch_eioc._validation import (
     ValidatedModule,
     check_bool,
-    check_choice,
     check_float,
     check_int,
     check_loaded_tensor,
@@ -42,7 +41,6 @@ __all__ = [
 ]
 
 _TRANSITION_NAMES = ("uniform", "identity", "sticky")
-_EVIDENCE = ("state", "transition")
 
 
 def _log_tiny(dtype: torch.dtype) -> float:
@@ -777,9 +775,12 @@ class ModeBeliefFilter(ValidatedModule):
     def _prepare(
         self, mode_costs: object, log_belief0: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.dtype]:
-        """Validated inputs of a sequence: centred costs ``(..., L, S)``, their shift
-        ``(..., L, 1)``, the predicted log-belief of the first observation ``(..., S)``, the
-        validated ``log_belief0`` (or ``None``) and the result dtype."""
+        """Validated inputs of a sequence (see :meth:`filter`).
+
+        Returns the centred costs ``(..., L, S)``, their shift ``(..., L, 1)``, the predicted
+        log-belief of the first observation ``(..., S)``, the validated ``log_belief0`` (or
+        ``None``) and the result dtype.
+        """
         centred, shift, out = _centred_costs(
             mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})", self._dtype
         )
@@ -792,8 +793,11 @@ class ModeBeliefFilter(ValidatedModule):
     def _forward_pass(
         self, mode_costs: object, log_belief0: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Validated exact forward pass of eq. (13) (never tempered): log-beliefs
-        ``(..., L, S)`` and the log normalisers of the uncentred costs ``(..., L)``."""
+        """Validated exact forward pass of eq. (13), never tempered.
+
+        Returns the log-beliefs ``(..., L, S)`` and the log normalisers of the uncentred costs
+        ``(..., L)`` (their sum is the log marginal likelihood).
+        """
         centred, shift, log_pred, _, out = self._prepare(mode_costs, log_belief0)
         log_alpha, log_c = _forward(log_pred, self.log_transition(), centred)
         return log_alpha.to(out), (log_c - shift.squeeze(-1)).to(out)

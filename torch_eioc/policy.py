@@ -43,8 +43,9 @@ class EIOCPolicy(ValidatedModule):
     Every call observes ``obs``, maps it to features ``x = feature_map(obs)`` (the space of the
     ensemble and the dynamics), updates the log-belief over the ``S`` modes with eq. (13) using
     ``J_s(x)`` as evidence (the observed state is the ``x'`` reached by the previous action; the
-    first call after :meth:`reset` corrects the filter's prior, without a transition), and
-    returns the control of the chosen ``controller``:
+    first call after :meth:`reset` corrects the filter's prior, without a transition) or, with
+    ``evidence="transition"``, the transition likelihood ``p(x | x_prev, s)`` of the previous and
+    the observed features, and returns the control of the chosen ``controller``:
 
     * ``"belief"``: eq. (6) for the believed mode, :func:`~torch_eioc.control.lq_control` with
       the most probable mode, or with ``belief_weighted=True`` the belief-weighted objective
@@ -285,8 +286,10 @@ class EIOCPolicy(ValidatedModule):
         self.log_belief = self.log_belief.detach()
 
     def episode_state(self) -> _EpisodeState:
-        """The episode state (log-belief, started, batch shape and, with transition evidence,
-        the previous features' ``log Z_s``), for :meth:`set_episode_state`.
+        """The episode state, for :meth:`set_episode_state`.
+
+        The log-belief, whether the episode has started, its batch shape and, with
+        ``evidence="transition"``, the previous features' ``log Z_s`` (else ``None``).
 
         The state of a stateful ``feature_map`` or ``action_map`` (one with ``reset``) is not
         part of it.

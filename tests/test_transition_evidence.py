@@ -177,3 +177,20 @@ def test_transition_costs_far_from_every_component_match_quadrature() -> None:
         want.append(-math.log(_mode_density(m, -8.0)) + math.log(z))
     assert float(ens.mode_costs(x).detach().min()) > 20.0
     np.testing.assert_allclose(trans.squeeze(0).numpy(), np.array(want), rtol=1e-9)
+
+
+def test_filter_states_with_dynamics_is_the_transition_filter() -> None:
+    gen = torch.Generator().manual_seed(3)
+    ens, dyn = _ensemble(dim=2), _dynamics(0.9, 0.4, 1.0, dim=2)
+    filt = ModeBeliefFilter.sticky(2, 0.8, tempering=0.5).double()
+    states = torch.randn(3, 5, 2, generator=gen, dtype=F64)  # (B, L, D)
+    out = filt.filter_states(ens, states, dynamics=dyn)
+    want = filt.correct(filt.initial_log_belief((3,)), ens.mode_costs(states[:, 0]))
+    torch.testing.assert_close(out[:, 0], want)
+    for t in range(1, 5):
+        want = filt.step(want, transition_mode_costs(ens, dyn, states[:, t - 1], states[:, t]))
+        torch.testing.assert_close(out[:, t], want)
+    # without dynamics: eq. (13) on J_s(x_t)
+    torch.testing.assert_close(filt.filter_states(ens, states), filt.filter(ens.mode_costs(states)))
+    with pytest.raises(TypeError, match="dynamics"):
+        filt.filter_states(ens, states, dynamics=object())  # type: ignore[arg-type]

@@ -852,20 +852,31 @@ class ModeBeliefFilter(ValidatedModule):
         ensemble: ModeCostModel,
         states: torch.Tensor,
         log_belief0: torch.Tensor | None = None,
+        *,
+        dynamics: PassiveDynamics | None = None,
     ) -> torch.Tensor:
         """Filter a state sequence, scoring it with ``ensemble.mode_costs``.
 
+        With ``dynamics`` the evidence of every state after the first is the transition
+        likelihood of the step that reached it, :func:`transition_mode_costs`
+        ``J_s(x_t) + log Z_s(x_{t-1})``; the first state (no step observed) is scored by
+        ``J_s(x_0)`` as in eq. (13) — the evidence of ``EIOCPolicy(evidence="transition")``.
+
         Args:
-            ensemble: A model with ``n_modes == S`` and ``mode_costs(x (..., D)) -> (..., S)``.
+            ensemble: A model with ``n_modes == S`` and ``mode_costs(x (..., D)) -> (..., S)``
+                (a :class:`~torch_eioc.ensemble.CostToGoEnsemble` with ``dynamics``).
             states: Observed states ``(..., L, D)``.
             log_belief0: As in :meth:`filter`, ``(..., S)`` or ``None``.
+            dynamics: Passive dynamics over the ``D`` states for the transition evidence, or
+                ``None`` for the state evidence of eq. (13).
 
         Returns:
             Normalised log-beliefs after each state ``(..., L, S)``.
 
         Raises:
             TypeError: If ``ensemble`` has no ``n_modes`` and ``mode_costs`` or ``states`` is
-                not a real tensor.
+                not a real tensor (with ``dynamics``: if ``ensemble`` is not a
+                ``CostToGoEnsemble`` or ``dynamics`` not a ``PassiveDynamics``).
             ValueError: If ``ensemble.n_modes`` differs from ``S``, ``states`` has no time axis
                 or is not finite, or the costs are invalid (see :meth:`filter`).
         """
@@ -883,7 +894,13 @@ class ModeBeliefFilter(ValidatedModule):
         float_data("states", states)
         if states.ndim < 2:
             raise ValueError(f"states must have shape (..., L, D), got {tuple(states.shape)}")
-        return self.filter(ensemble.mode_costs(states), log_belief0)
+        costs = ensemble.mode_costs(states)
+        if dynamics is not None:
+            log_z = mode_log_partition(
+                _check_model(ensemble, dynamics), dynamics, states[..., :-1, :]
+            )
+            costs = torch.cat([costs[..., :1, :], costs[..., 1:, :] + log_z.to(costs.dtype)], -2)
+        return self.filter(costs, log_belief0)
 
     def log_marginal_likelihood(self, mode_costs: torch.Tensor) -> torch.Tensor:
         """Log marginal likelihood of sequences by the forward algorithm (differentiable).

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from torch_eioc._math import LOG_2PI
 from torch_eioc._validation import (
     ValidatedModule,
     check_finite,
@@ -48,8 +49,6 @@ __all__ = [
     "shrink_covariance",
     "weighted_moments",
 ]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
@@ -509,7 +508,7 @@ class QuadraticCostToGo(ValidatedModule):
     def log_normalizer(self) -> torch.Tensor:
         """``½ log det(2π Λ_k⁻¹)`` of shape ``(K,)``, the constant making ``e^{-J_k}`` a density."""
         diag = torch.diagonal(self.scale_tril(), dim1=-2, dim2=-1)
-        return diag.log().sum(-1) + 0.5 * self.dim * _LOG_2PI
+        return diag.log().sum(-1) + 0.5 * self.dim * LOG_2PI
 
     # ------------------------------------------------------------------ evaluation
     def _input(self, x: object, name: str = "x") -> tuple[torch.Tensor, torch.dtype]:

@@ -24,12 +24,12 @@ With the ensemble ``J* = -log Σ_k w_k e^{-J_k}`` eq. (3) becomes a mixture of e
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 
 import torch
 from torch import nn
 
+from torch_eioc._math import LOG_2PI
 from torch_eioc._validation import (
     ValidatedModule,
     check_choice,
@@ -56,7 +56,6 @@ __all__ = [
     "transition_moments",
 ]
 
-_LOG_2PI = math.log(2.0 * math.pi)
 _REDUCTIONS = ("components", "global", "member", "mode")
 
 
@@ -357,7 +356,7 @@ def _gaussian_log_prob(diff: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
         chol, diff.unsqueeze(-1), upper=False
     ).squeeze(-1)
     half_logdet = torch.diagonal(chol).log().sum()
-    return -0.5 * white.square().sum(-1) - half_logdet - 0.5 * diff.shape[-1] * _LOG_2PI
+    return -0.5 * white.square().sum(-1) - half_logdet - 0.5 * diff.shape[-1] * LOG_2PI
 
 
 def _components(cost: QuadraticCostToGo | CostToGoEnsemble) -> QuadraticCostToGo:
@@ -431,7 +430,7 @@ def _log_partition(
     chol = torch.linalg.cholesky(total)  # (K, D, D)
     half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
     out = mahalanobis(
-        f, comps.mean, chol, scale=-0.5, offset=-half_logdet - 0.5 * comps.dim * _LOG_2PI
+        f, comps.mean, chol, scale=-0.5, offset=-half_logdet - 0.5 * comps.dim * LOG_2PI
     )
     return out.reshape(*x.shape[:-1], comps.n_components)  # (..., K)
 

@@ -69,6 +69,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from torch_eioc._math import LOG_2PI as _LOG_2PI
 from torch_eioc._validation import (
     Spec,
     check_finite,
@@ -107,7 +108,6 @@ __all__ = [
 ]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
-_LOG_2PI = math.log(2.0 * math.pi)
 #: Entries of the float64 ``(rows, L M)`` block one chunk of the EM evaluations computes at a
 #: time: small enough (4 MiB) for the allocator to reuse it rather than map fresh pages.
 _CHUNK_ELEMS = 2**19

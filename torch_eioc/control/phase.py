@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
 
+from torch_eioc._math import LOG_2PI
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = ["PhaseLQRCosts", "PhaseQuadratic", "phase_lqr_costs", "quadratic_at_phase"]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 def _components(cost: object) -> QuadraticCostToGo:
@@ -73,7 +71,7 @@ class PhaseQuadratic(NamedTuple):
         diff = x.unsqueeze(-2) - self.mean  # (..., K, D-1)
         maha = (diff.unsqueeze(-2) @ self.precision @ diff.unsqueeze(-1)).squeeze(-1).squeeze(-1)
         half_logdet = torch.linalg.cholesky(self.precision).diagonal(dim1=-2, dim2=-1).log().sum(-1)
-        costs = 0.5 * maha - half_logdet + 0.5 * diff.shape[-1] * _LOG_2PI  # (..., K)
+        costs = 0.5 * maha - half_logdet + 0.5 * diff.shape[-1] * LOG_2PI  # (..., K)
         return -torch.logsumexp(self.log_weight - costs, dim=-1)
 
 
@@ -123,7 +121,7 @@ def quadratic_at_phase(
     ph = phase.to(sel_mean).unsqueeze(-1)  # (..., 1)
     offset = ph - mu_p  # (..., K)
     mean = mu_x + (s_xp / s_pp.unsqueeze(-1)) * offset.unsqueeze(-1)  # (..., K, D-1)
-    log_marg = -0.5 * (offset.square() / s_pp + s_pp.log() + _LOG_2PI)  # (..., K)
+    log_marg = -0.5 * (offset.square() / s_pp + s_pp.log() + LOG_2PI)  # (..., K)
     return PhaseQuadratic(
         mean.to(out),
         precision.expand(*phase.shape, *precision.shape).to(out),

@@ -82,6 +82,7 @@ from typing import NamedTuple
 import torch
 from torch.nn import functional as F
 
+from torch_eioc._math import LOG_2PI
 from torch_eioc._validation import (
     all_finite,
     check_bool,
@@ -112,7 +113,6 @@ __all__ = [
 
 DECISIONS = ("control", "next_state")
 METHODS = ("newton", "mean_shift")
-_LOG_2PI = math.log(2.0 * math.pi)
 _ARMIJO = 1e-4
 _BACKTRACK = (0.5, 0.25, 0.125)
 _FAST_ERROR = 1e-3  # the largest admitted bound on the rounding error of an expanded cost
@@ -1085,7 +1085,7 @@ class MixtureSolver:
         chol = torch.cat([chol, eye.unsqueeze(0)])  # the padding component: identity
         mean = F.pad(comps.mean, (0, 0, 0, 1))
         precision = _sym(torch.cholesky_inverse(chol))
-        log_norm = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * _LOG_2PI
+        log_norm = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * LOG_2PI
         log_w = comps.log_weights()
         mode_index = comps.mode_index
         mode_norm = segment_logsumexp(log_w, mode_index, comps.n_modes)  # (S,)

@@ -585,52 +585,19 @@ def _solve_affine(
     """The Riccati solve of :func:`solve_lqr` without cross terms or bounds.
 
     ``q`` ``(..., T, n)`` / ``(n,)`` and ``q_T`` ``(..., n)`` are linear state costs added to
-    ``-Q r`` and ``-Q_T r_T``; the other arguments are those of :func:`solve_lqr` (validated
-    here). Returns the solution without its cost.
+    ``-Q r`` and ``-Q_T r_T``; the other arguments are those of :func:`solve_lqr`, whose types,
+    dtypes and trailing shapes it has checked (:func:`_check_problem`); the horizon, the batch
+    shapes and ``R`` are checked here. Returns the solution without its cost.
     """
-    # ---- validation -------------------------------------------------------------------------
-    check_choice("backward", backward, _BACKWARDS)
-    given = _common_dtype(
-        {"A": A, "B": B, "Q": Q, "R": R, "r": r, "c": c, "Q_T": Q_T, "r_T": r_T, "x0": x0}
-        | {"q": q, "q_T": q_T}
-    )
-    A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
-    r, c, Q_T, r_T, x0, q, q_T = given[4:]
-    if not isinstance(A, torch.Tensor):
-        raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
-    if not A.is_floating_point():
-        raise TypeError(f"A must be a floating-point tensor, got dtype {A.dtype}")
-    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
-        raise ValueError(f"A must have shape (..., T, n, n) or (n, n), got {tuple(A.shape)}")
-    n = A.shape[-1]
-    _check_tensor("B", B, A)
-    if B.ndim < 2 or B.shape[-2] != n:
-        raise ValueError(
-            f"B must have shape (..., T, n, m) or (n, m) with n={n}, got {tuple(B.shape)}"
-        )
-    m = B.shape[-1]
-    if m < 1 or n < 1:
-        raise ValueError(f"state and control dimensions must be positive, got n={n}, m={m}")
-    _check_tensor("Q", Q, A)
-    _check_event("Q", Q, (n, n), f"(..., T, {n}, {n}) or ({n}, {n})")
-    _check_tensor("R", R, A)
-    _check_event("R", R, (m, m), f"(..., T, {m}, {m}) or ({m}, {m})")
+    # ---- horizon and batch shape ------------------------------------------------------------
+    n, m = A.shape[-1], B.shape[-1]
     zeros_n = A.new_zeros(n)
-    r_ = zeros_n if r is None else _check_tensor("r", r, A)
-    _check_event("r", r_, (n,), f"(..., T, {n}) or ({n},)")
-    c_ = zeros_n if c is None else _check_tensor("c", c, A)
-    _check_event("c", c_, (n,), f"(..., T, {n}) or ({n},)")
-    QT = A.new_zeros(n, n) if Q_T is None else _check_tensor("Q_T", Q_T, A)
-    _check_event("Q_T", QT, (n, n), f"(..., {n}, {n})")
-    rT = zeros_n if r_T is None else _check_tensor("r_T", r_T, A)
-    _check_event("r_T", rT, (n,), f"(..., {n})")
-    if x0 is not None:
-        _check_tensor("x0", x0, A)
-        _check_event("x0", x0, (n,), f"(..., {n})")
-    q_ = zeros_n if q is None else _check_tensor("q", q, A)
-    _check_event("q", q_, (n,), f"(..., T, {n}) or ({n},)")
-    qT = zeros_n if q_T is None else _check_tensor("q_T", q_T, A)
-    _check_event("q_T", qT, (n,), f"(..., {n})")
+    r_ = zeros_n if r is None else r
+    c_ = zeros_n if c is None else c
+    QT = A.new_zeros(n, n) if Q_T is None else Q_T
+    rT = zeros_n if r_T is None else r_T
+    q_ = zeros_n if q is None else q
+    qT = zeros_n if q_T is None else q_T
 
     timed = {"A": (A, 2), "B": (B, 2), "Q": (Q, 2), "R": (R, 2), "r": (r_, 1), "c": (c_, 1)}
     timed["q"] = (q_, 1)
@@ -972,10 +939,61 @@ def _bound(name: str, value: object, A: torch.Tensor) -> torch.Tensor:
     return bound
 
 
-def _vector_arg(name: str, value: torch.Tensor | None, A: torch.Tensor, size: int) -> None:
-    if value is not None:
-        _check_tensor(name, value, A)
-        _check_event(name, value, (size,), f"(..., T, {size}) or ({size},)")
+def _check_arg(
+    name: str, value: torch.Tensor | None, A: torch.Tensor, event: tuple[int, ...], timed: bool
+) -> None:
+    """An optional argument with ``A``'s dtype and device and the trailing shape ``event``.
+
+    ``timed``: ``(..., T, *event)`` or exactly ``event`` (time-invariant); otherwise
+    ``(..., *event)`` (a terminal or initial argument, no time axis).
+    """
+    if value is None:
+        return
+    _check_tensor(name, value, A)
+    dims = ", ".join(str(d) for d in event)
+    expected = f"(..., T, {dims}) or {event}" if timed else f"(..., {dims})"
+    _check_event(name, value, event, expected)
+
+
+def _check_problem(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    c: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    x0: torch.Tensor | None,
+    q: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+) -> tuple[int, int]:
+    """Check the types and trailing shapes of :func:`solve_lqr`'s LQ arguments; ``(n, m)``."""
+    if not isinstance(A, torch.Tensor):
+        raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
+    if not A.is_floating_point():
+        raise TypeError(f"A must be a floating-point tensor, got dtype {A.dtype}")
+    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"A must have shape (..., T, n, n) or (n, n), got {tuple(A.shape)}")
+    n = A.shape[-1]
+    _check_tensor("B", B, A)
+    if B.ndim < 2 or B.shape[-2] != n:
+        raise ValueError(
+            f"B must have shape (..., T, n, m) or (n, m) with n={n}, got {tuple(B.shape)}"
+        )
+    m = B.shape[-1]
+    if m < 1 or n < 1:
+        raise ValueError(f"state and control dimensions must be positive, got n={n}, m={m}")
+    _check_arg("Q", Q, A, (n, n), timed=True)
+    _check_arg("R", R, A, (m, m), timed=True)
+    _check_arg("r", r, A, (n,), timed=True)
+    _check_arg("c", c, A, (n,), timed=True)
+    _check_arg("Q_T", Q_T, A, (n, n), timed=False)
+    _check_arg("r_T", r_T, A, (n,), timed=False)
+    _check_arg("x0", x0, A, (n,), timed=False)
+    _check_arg("q", q, A, (n,), timed=True)
+    _check_arg("q_T", q_T, A, (n,), timed=False)
+    return n, m
 
 
 def solve_lqr(
@@ -1118,19 +1136,15 @@ def solve_lqr(
     )
     A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
     r, c, Q_T, r_T, x0, S, s, q, q_T, u_init = given[4:]
-    if A.ndim < 2 or B.ndim < 2:  # let the Riccati solve raise its error
-        return _solve_affine(A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon)
-    n, m = A.shape[-1], B.shape[-1]
+    n, m = _check_problem(A, B, Q, R, r, c, Q_T, r_T, x0, q, q_T)
     if u_lower is not None:  # bounds may be infinite, not NaN
         u_lower = _bound("u_lower", u_lower, A)
     if u_upper is not None:
         u_upper = _bound("u_upper", u_upper, A)
-    if S is not None:
-        _check_tensor("S", S, A)
-        _check_event("S", S, (m, n), f"(..., T, {m}, {n}) or ({m}, {n})")
-    _vector_arg("s", s, A, m)
-    for name, value in (("u_lower", u_lower), ("u_upper", u_upper)):
-        _vector_arg(name, value, A, m)
+    _check_arg("S", S, A, (m, n), timed=True)
+    _check_arg("s", s, A, (m,), timed=True)
+    _check_arg("u_lower", u_lower, A, (m,), timed=True)
+    _check_arg("u_upper", u_upper, A, (m,), timed=True)
     if u_init is not None:
         _check_tensor("u_init", u_init, A)
         _check_event("u_init", u_init, (m,), f"(..., T, {m})")
@@ -1143,51 +1157,75 @@ def solve_lqr(
             A, B, Q, R, r, c, Q_T, r_T, x0, horizon, backward, S, s, q, q_T,
             u_lower, u_upper, u_init, max_iter, tol,
         )  # fmt: skip
-    if S is None and s is None:
-        sol = _solve_affine(
-            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
-            backward=backward, q=q, q_T=q_T,
-        )  # fmt: skip
-    else:  # eliminate the cross terms: u = ũ - L x - l with L = R⁻¹ S, l = R⁻¹ s
-        _check_tensor("R", R, A)
-        Rs = _sym(R)
-        L = torch.linalg.solve(Rs, S) if S is not None else None  # (..., T|, m, n)
-        l_ = torch.linalg.solve(Rs, s.unsqueeze(-1)).squeeze(-1) if s is not None else None
-        A2, c2, Q2 = A, c, Q
-        q2 = q
-        if r is not None:  # the tracking term becomes linear: Q stays for the quadratic part
-            qr = -_mv(_sym(Q), r)
-            q2 = qr if q2 is None else q2 + qr
-        if L is not None:
-            A2 = A - B @ L
-            Q2 = Q - _sym(S.transpose(-1, -2) @ L)  # type: ignore[union-attr]
-        if l_ is not None:
-            shift = -_mv(B, l_)
-            c2 = shift if c is None else c + shift
-            if S is not None:
-                lin = -_mv(S.transpose(-1, -2), l_)
-                q2 = lin if q2 is None else q2 + lin
-        sol = _solve_affine(
-            A2, B, Q2, R, c=c2, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
-            backward=backward, q=q2, q_T=q_T,
-        )  # fmt: skip
-        T = sol.k.shape[-2]
-        K, k = sol.K, sol.k
-        if L is not None:
-            K = K - (L if L.ndim > 2 else L.expand(T, m, n))
-        if l_ is not None:
-            k = k - (l_ if l_.ndim > 1 else l_.expand(T, m))
-        u = sol.u
-        if u is not None and sol.x is not None:
-            if L is not None:
-                u = u - _mv(L, sol.x[..., :-1, :])
-            if l_ is not None:
-                u = u - l_
-        sol = LQRSolution(K, k, sol.P, sol.p, sol.x, u)
+    sol = _solve_unbounded(A, B, Q, R, r, c, Q_T, r_T, x0, horizon, backward, S, s, q, q_T)
     if sol.x is None or sol.u is None:
         return sol
     cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
     return sol._replace(cost=cost.expand(sol.x.shape[:-2]))
+
+
+def _solve_unbounded(
+    A: torch.Tensor,
+    B: torch.Tensor,
+    Q: torch.Tensor,
+    R: torch.Tensor,
+    r: torch.Tensor | None,
+    c: torch.Tensor | None,
+    Q_T: torch.Tensor | None,
+    r_T: torch.Tensor | None,
+    x0: torch.Tensor | None,
+    horizon: int | None,
+    backward: Backward,
+    S: torch.Tensor | None,
+    s: torch.Tensor | None,
+    q: torch.Tensor | None,
+    q_T: torch.Tensor | None,
+) -> LQRSolution:
+    """:func:`solve_lqr` without bounds, of checked arguments; the solution without its cost.
+
+    The cross terms are eliminated, ``u = ũ - L x - l`` with ``L = R⁻¹ S``, ``l = R⁻¹ s``, and
+    the problem in ``ũ`` is solved by :func:`_solve_affine`.
+    """
+    if S is None and s is None:
+        return _solve_affine(
+            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+            backward=backward, q=q, q_T=q_T,
+        )  # fmt: skip
+    m, n = B.shape[-1], A.shape[-1]
+    Rs = _sym(R)
+    L = torch.linalg.solve(Rs, S) if S is not None else None  # (..., T|, m, n)
+    l_ = torch.linalg.solve(Rs, s.unsqueeze(-1)).squeeze(-1) if s is not None else None
+    A2, c2, Q2 = A, c, Q
+    q2 = q
+    if r is not None:  # the tracking term becomes linear: Q stays for the quadratic part
+        qr = -_mv(_sym(Q), r)
+        q2 = qr if q2 is None else q2 + qr
+    if L is not None:
+        A2 = A - B @ L
+        Q2 = Q - _sym(S.transpose(-1, -2) @ L)  # type: ignore[union-attr]
+    if l_ is not None:
+        shift = -_mv(B, l_)
+        c2 = shift if c is None else c + shift
+        if S is not None:
+            lin = -_mv(S.transpose(-1, -2), l_)
+            q2 = lin if q2 is None else q2 + lin
+    sol = _solve_affine(
+        A2, B, Q2, R, c=c2, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
+        backward=backward, q=q2, q_T=q_T,
+    )  # fmt: skip
+    T = sol.k.shape[-2]
+    K, k = sol.K, sol.k
+    if L is not None:
+        K = K - (L if L.ndim > 2 else L.expand(T, m, n))
+    if l_ is not None:
+        k = k - (l_ if l_.ndim > 1 else l_.expand(T, m))
+    u = sol.u
+    if u is not None and sol.x is not None:
+        if L is not None:
+            u = u - _mv(L, sol.x[..., :-1, :])
+        if l_ is not None:
+            u = u - l_
+    return LQRSolution(K, k, sol.P, sol.p, sol.x, u)
 
 
 def _time_major(
@@ -1330,10 +1368,7 @@ def _masked_lqr(
         S_b = S * freef.unsqueeze(-1)
         lin = _mv(S.transpose(-1, -2), w)
         q_b = lin if q_b is None else q_b + lin
-    sol = solve_lqr(
-        A, B_b, Q, R_b, r=r, c=c_b, Q_T=Q_T, r_T=r_T, x0=x0, horizon=T, backward=backward,
-        S=S_b, s=s_b, q=q_b, q_T=q_T,
-    )  # fmt: skip
+    sol = _solve_unbounded(A, B_b, Q, R_b, r, c_b, Q_T, r_T, x0, T, backward, S_b, s_b, q_b, q_T)
     assert sol.x is not None and sol.u is not None
     return LQRSolution(
         sol.K * freef.unsqueeze(-1), sol.k * freef + w, sol.P, sol.p, sol.x, sol.u * freef + w
@@ -1372,11 +1407,8 @@ def _solve_bounded(
     stops when the projected gradient ``u - P(u - ∇)`` is below ``tol (1 + max |∇|)``; the
     solution is then the LQR with the final active set held at the bounds (differentiable).
     """
-    with torch.no_grad():  # validation and the unconstrained solution (the default start)
-        probe = solve_lqr(
-            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
-            backward="autograd", S=S, s=s, q=q, q_T=q_T,
-        )  # fmt: skip
+    with torch.no_grad():  # the unconstrained solution (the default start)
+        probe = _solve_unbounded(A, B, Q, R, r, c, Q_T, r_T, x0, horizon, "autograd", S, s, q, q_T)
     assert probe.x is not None and probe.u is not None
     T, m = probe.u.shape[-2], probe.u.shape[-1]
     batch = tuple(probe.u.shape[:-2])

@@ -369,16 +369,33 @@ def _components(cost: QuadraticCostToGo | CostToGoEnsemble) -> QuadraticCostToGo
     )
 
 
-def _check_dynamics(comps: QuadraticCostToGo, dynamics: object) -> PassiveDynamics:
+def check_dynamics(
+    comps: QuadraticCostToGo, dynamics: object, cost: str = "cost"
+) -> PassiveDynamics:
+    """Check that ``dynamics`` is passive dynamics over the states of ``comps``, in its dtype.
+
+    Args:
+        comps: The cost's components (dimension ``D``).
+        dynamics: The object to check.
+        cost: How the messages name the cost (``"cost"``, ``"ensemble"``).
+
+    Returns:
+        ``dynamics``.
+
+    Raises:
+        TypeError: If ``dynamics`` is not a :class:`PassiveDynamics` or not in the cost's dtype.
+        ValueError: If its ``state_dim`` is not ``D``.
+    """
     if not isinstance(dynamics, PassiveDynamics):
         raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
     if dynamics.state_dim != comps.dim:
         raise ValueError(
-            f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension ({comps.dim})"
+            f"dynamics.state_dim ({dynamics.state_dim}) must equal the {cost} dimension "
+            f"({comps.dim})"
         )
     if dynamics.dtype != comps.mean.dtype:
         raise TypeError(
-            f"dynamics must have the cost's dtype {comps.mean.dtype}, got {dynamics.dtype}; "
+            f"dynamics must have the {cost}'s dtype {comps.mean.dtype}, got {dynamics.dtype}; "
             "convert one of them with .to(dtype)"
         )
     return dynamics
@@ -388,7 +405,7 @@ def _check_pair(
     comps: QuadraticCostToGo, dynamics: object, x: object, x_next: object | None
 ) -> tuple[PassiveDynamics, torch.Tensor, torch.Tensor | None, torch.dtype]:
     """Validated dynamics, ``x`` and ``x_next`` in the cost's dtype, and the result dtype."""
-    dyn = _check_dynamics(comps, dynamics)
+    dyn = check_dynamics(comps, dynamics)
     value, out = comps._input(x, "x")
     if x_next is None:
         return dyn, value, None, out

@@ -25,7 +25,7 @@ from torch_eioc._validation import (
 from torch_eioc.belief import ModeBeliefFilter
 from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.solver import MixtureSolver, check_solver_options
-from torch_eioc.dynamics import PassiveDynamics
+from torch_eioc.dynamics import PassiveDynamics, check_dynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = ["EIOCPolicy"]
@@ -159,18 +159,7 @@ class EIOCPolicy(ValidatedModule):
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
             raise TypeError(f"ensemble must be a CostToGoEnsemble, got {type(ensemble).__name__}")
-        if not isinstance(dynamics, PassiveDynamics):
-            raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
-        if dynamics.state_dim != ensemble.dim:
-            raise ValueError(
-                f"dynamics.state_dim ({dynamics.state_dim}) must equal the ensemble dimension "
-                f"({ensemble.dim})"
-            )
-        if dynamics.dtype != ensemble.components.mean.dtype:
-            raise TypeError(
-                f"dynamics must have the ensemble's dtype {ensemble.components.mean.dtype}, got "
-                f"{dynamics.dtype}; convert one of them with .to(dtype)"
-            )
+        dynamics = check_dynamics(ensemble.components, dynamics, "ensemble")
         check_choice("controller", controller, _CONTROLLERS)
         check_bool("belief_weighted", belief_weighted)
         check_bool("compile_step", compile_step)

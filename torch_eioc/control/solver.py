@@ -96,7 +96,7 @@ from torch_eioc._validation import (
 )
 from torch_eioc.belief import filter_update
 from torch_eioc.cost import QuadraticCostToGo
-from torch_eioc.dynamics import LinearDynamics, PassiveDynamics
+from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, check_dynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 
 __all__ = [
@@ -1013,18 +1013,7 @@ class MixtureSolver:
             raise TypeError(
                 f"cost must be a CostToGoEnsemble or QuadraticCostToGo, got {type(cost).__name__}"
             )
-        if not isinstance(dynamics, PassiveDynamics):
-            raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
-        if dynamics.state_dim != comps.dim:
-            raise ValueError(
-                f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension "
-                f"({comps.dim})"
-            )
-        if dynamics.dtype != comps.mean.dtype:
-            raise TypeError(
-                f"dynamics must have the ensemble's dtype {comps.mean.dtype}, got "
-                f"{dynamics.dtype}; convert one of them with .to(dtype)"
-            )
+        dynamics = check_dynamics(comps, dynamics, "ensemble")
         check_choice("decision", decision, DECISIONS)
         check_bool("expanded", expanded)
         check_bool("validate_args", validate_args)

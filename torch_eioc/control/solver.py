@@ -768,6 +768,16 @@ def _neg_lse(z: torch.Tensor) -> torch.Tensor:
     return torch.log_softmax(z, dim=-1).amax(-1).sub_(z.amax(-1))
 
 
+def _clamped_neg_lse(z: torch.Tensor) -> torch.Tensor:
+    """``-logsumexp`` over the last axis: few operations when small, clamped when large.
+
+    Large tensors go through :func:`_softmax_lse` (no subnormal exponentials).
+    """
+    if z.numel() <= _SMALL:
+        return torch.logsumexp(z, -1).neg_()
+    return _softmax_lse(z)[1]
+
+
 def _eval_kept(
     z0: torch.Tensor, a: torch.Tensor, mp: torch.Tensor, v: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -1346,18 +1356,7 @@ class MixtureSolver:
             ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
                 cost's device.
         """
-        x, out_dtype = self.check_state(x)
-        batch = tuple(x.shape[:-1])
-        flat = x if x.dim() == 2 else x.reshape(-1, self.dim)
-        expanded = self._expanded_logits(flat)
-        if expanded is None:
-            return self._exact_mode_costs(flat, batch, out_dtype)
-        logits = expanded[0].view(flat.shape[0], self.n_modes, -1)
-        if logits.numel() <= _SMALL:  # -LSE within each mode, (N, S)
-            out = torch.logsumexp(logits, -1).neg_()
-        else:  # (clamped: no subnormal exponentials)
-            out = _softmax_lse(logits)[1]
-        return self._mode_shaped(out, batch, out_dtype)
+        return self._evidence(x, _clamped_neg_lse).costs
 
     def evidence(self, x: torch.Tensor) -> ModeEvidence:
         """The mode costs ``J_s(x)`` with the component costs a following solve reuses.
@@ -1377,51 +1376,32 @@ class MixtureSolver:
             ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
                 cost's device.
         """
+        return self._evidence(x, _neg_lse)
+
+    def _evidence(
+        self, x: torch.Tensor, neg_lse: Callable[[torch.Tensor], torch.Tensor]
+    ) -> ModeEvidence:
+        """:meth:`evidence`, the expanded logits ``(N, S, Kp)`` reduced by ``neg_lse``."""
         x, out_dtype = self.check_state(x)
         batch = tuple(x.shape[:-1])
         flat = x if x.dim() == 2 else x.reshape(-1, self.dim)
-        expanded = self._expanded_logits(flat)
-        if expanded is None:
-            costs = self._exact_mode_costs(flat, batch, out_dtype)
+        feats = None
+        if self.expanded and not (torch.is_grad_enabled() and self._needs_grad(flat)):
+            feats = self._features(self._compile(), flat)
+        if feats is None:  # the exact, differentiable mode costs
+            comps = self.components
+            log_w, mode_index, n_modes = comps.log_weights(), comps.mode_index, comps.n_modes
+            log_w_mode = log_w - segment_logsumexp(log_w, mode_index, n_modes)[mode_index]
+            out = -segment_logsumexp(log_w_mode - comps(flat), mode_index, n_modes)
+            costs = out.reshape(*batch, n_modes).to(out_dtype)
             return ModeEvidence(costs, flat, batch, out_dtype, None, None, None)
-        logits, x1, phi = expanded
-        costs = _neg_lse(logits.view(flat.shape[0], self.n_modes, -1))  # (N, S)
-        costs = self._mode_shaped(costs, batch, out_dtype)
-        return ModeEvidence(costs, flat, batch, out_dtype, logits, x1, phi)
-
-    def _expanded_logits(
-        self, flat: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-        """The expanded logits ``log w_k - J_k(x)`` ``(N, S Kp)`` with ``x1`` and the pairs.
-
-        ``None`` under autograd or where the expanded quadratics are not accurate (the exact
-        path of :meth:`_exact_mode_costs` then applies). ``flat``: states ``(N, D)``.
-        """
-        if not self.expanded or (torch.is_grad_enabled() and self._needs_grad(flat)):
-            return None
-        feats = self._features(self._compile(), flat)
-        if feats is None:
-            return None
         e, x1, phi = feats
-        return torch.addmm(e.bias_ev, phi, e.w_ev), x1, phi
-
-    def _exact_mode_costs(
-        self, flat: torch.Tensor, batch: tuple[int, ...], out_dtype: torch.dtype
-    ) -> torch.Tensor:
-        """``J_s(x)`` ``(*batch, S)`` from the components (differentiable); ``flat`` ``(N, D)``."""
-        comps = self.components
-        log_w, mode_index, n_modes = comps.log_weights(), comps.mode_index, comps.n_modes
-        log_w_mode = log_w - segment_logsumexp(log_w, mode_index, n_modes)[mode_index]
-        out = -segment_logsumexp(log_w_mode - comps(flat), mode_index, n_modes)
-        return out.reshape(*batch, n_modes).to(out_dtype)
-
-    def _mode_shaped(
-        self, costs: torch.Tensor, batch: tuple[int, ...], out_dtype: torch.dtype
-    ) -> torch.Tensor:
-        """Flat mode costs ``(N, S)`` as ``(*batch, S)`` in ``out_dtype``."""
-        if costs.dtype != out_dtype:
-            costs = costs.to(out_dtype)
-        return costs if len(batch) == 1 else costs.reshape(*batch, self.n_modes)
+        logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
+        out = neg_lse(logits.view(flat.shape[0], self.n_modes, -1))  # (N, S)
+        if out.dtype != out_dtype:
+            out = out.to(out_dtype)
+        costs = out if len(batch) == 1 else out.reshape(*batch, self.n_modes)
+        return ModeEvidence(costs, flat, batch, out_dtype, logits, x1, phi)
 
     def solve_modes(
         self,

@@ -44,7 +44,7 @@ from torch_eioc._validation import (
     segment_logsumexp,
 )
 from torch_eioc.cost import QuadraticCostToGo, mahalanobis
-from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.ensemble import CostToGoEnsemble, cost_components
 
 __all__ = [
     "LinearDynamics",
@@ -359,16 +359,6 @@ def _gaussian_log_prob(diff: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
     return -0.5 * white.square().sum(-1) - half_logdet - 0.5 * diff.shape[-1] * LOG_2PI
 
 
-def _components(cost: QuadraticCostToGo | CostToGoEnsemble) -> QuadraticCostToGo:
-    if isinstance(cost, CostToGoEnsemble):
-        return cost.components
-    if isinstance(cost, QuadraticCostToGo):
-        return cost
-    raise TypeError(
-        f"cost must be a QuadraticCostToGo or CostToGoEnsemble, got {type(cost).__name__}"
-    )
-
-
 def check_dynamics(
     comps: QuadraticCostToGo, dynamics: object, cost: str = "cost"
 ) -> PassiveDynamics:
@@ -433,7 +423,7 @@ def log_partition(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions or non-finite states.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
     return check_overflow("x", _log_partition(comps, dyn, xs).to(out), comps.n_components)
 
@@ -510,7 +500,7 @@ def transition_log_likelihood(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions, non-finite states or an unknown ``reduction``.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     check_choice("reduction", reduction, _REDUCTIONS)
     dyn, xs, nxt, out = _check_pair(comps, dynamics, x, x_next)
     assert nxt is not None
@@ -540,7 +530,7 @@ def transition_moments(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions or non-finite states.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
     sigma0 = dyn.noise_cov  # (D, D)
     chol = torch.linalg.cholesky(sigma0 + comps.covariance())  # (K, D, D)
@@ -569,7 +559,7 @@ def maxent_log_likelihood(
         TypeError: If an argument has the wrong type.
         ValueError: On a wrong shape, non-finite states or an unknown ``reduction``.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     check_choice("reduction", reduction, _REDUCTIONS)
     nxt, out = comps._input(x_next, "x_next")
     return _reduce(comps, -comps.forward(nxt), None, reduction).to(out)
@@ -600,7 +590,7 @@ def maxent_lower_bound(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions or non-finite states.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     dyn, xs, nxt, out = _check_pair(comps, dynamics, x, x_next)
     assert nxt is not None
     diff = nxt - dyn._f_of(xs)

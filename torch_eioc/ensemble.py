@@ -247,3 +247,25 @@ class CostToGoEnsemble(ValidatedModule):
         grads = weighted.new_zeros(*xs.shape[:-1], self.n_modes, self.dim)
         grads = grads.index_add(-2, self.components.mode_index, weighted).to(out)
         return check_overflow("x", grads, self.n_modes * self.dim)
+
+
+def cost_components(cost: object, name: str = "cost") -> QuadraticCostToGo:
+    """The components of an ensemble, or a :class:`~torch_eioc.cost.QuadraticCostToGo` itself.
+
+    Args:
+        cost: A :class:`CostToGoEnsemble` or a :class:`~torch_eioc.cost.QuadraticCostToGo`.
+        name: The argument's name in the error message.
+
+    Returns:
+        The ``K`` quadratic components.
+
+    Raises:
+        TypeError: If ``cost`` is neither.
+    """
+    if isinstance(cost, CostToGoEnsemble):
+        return cost.components
+    if isinstance(cost, QuadraticCostToGo):
+        return cost
+    raise TypeError(
+        f"{name} must be a CostToGoEnsemble or QuadraticCostToGo, got {type(cost).__name__}"
+    )

@@ -8,19 +8,9 @@ import torch
 
 from torch_eioc._math import LOG_2PI
 from torch_eioc.cost import QuadraticCostToGo
-from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.ensemble import CostToGoEnsemble, cost_components
 
 __all__ = ["PhaseLQRCosts", "PhaseQuadratic", "phase_lqr_costs", "quadratic_at_phase"]
-
-
-def _components(cost: object) -> QuadraticCostToGo:
-    if isinstance(cost, CostToGoEnsemble):
-        return cost.components
-    if isinstance(cost, QuadraticCostToGo):
-        return cost
-    raise TypeError(
-        f"cost must be a CostToGoEnsemble or QuadraticCostToGo, got {type(cost).__name__}"
-    )
 
 
 def _select(
@@ -106,7 +96,7 @@ def quadratic_at_phase(
     """
     from torch_eioc.features import check_phase
 
-    comps = _components(ensemble)
+    comps = cost_components(ensemble, "ensemble")
     out = phase.dtype if isinstance(phase, torch.Tensor) and phase.is_floating_point() else None
     phase = check_phase("phase", phase, comps.mean.dtype)
     out = comps.mean.dtype if out is None else out

@@ -20,7 +20,7 @@ from torch_eioc._validation import check_int
 from torch_eioc.control.phase import phase_lqr_costs
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import PassiveDynamics
-from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.ensemble import CostToGoEnsemble, cost_components
 from torch_eioc.ilqr import linearize
 from torch_eioc.lqr import LQRSolution, solve_lqr
 
@@ -84,11 +84,7 @@ class PhaseLQRController:
         u_lower: torch.Tensor | None = None,
         u_upper: torch.Tensor | None = None,
     ) -> None:
-        comps = cost.components if isinstance(cost, CostToGoEnsemble) else cost
-        if not isinstance(comps, QuadraticCostToGo):
-            raise TypeError(
-                f"cost must be a CostToGoEnsemble or QuadraticCostToGo, got {type(cost).__name__}"
-            )
+        comps = cost_components(cost)
         if not isinstance(dynamics, PassiveDynamics):
             raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
         if comps.dim < 2 or dynamics.state_dim != comps.dim:

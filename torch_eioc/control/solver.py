@@ -97,7 +97,7 @@ from torch_eioc._validation import (
 from torch_eioc.belief import filter_update
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, check_dynamics
-from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.ensemble import CostToGoEnsemble, cost_components
 
 __all__ = [
     "DECISIONS",
@@ -1015,14 +1015,7 @@ class MixtureSolver:
         expanded: bool = True,
         validate_args: bool = True,
     ) -> None:
-        if isinstance(cost, CostToGoEnsemble):
-            comps = cost.components
-        elif isinstance(cost, QuadraticCostToGo):
-            comps = cost
-        else:
-            raise TypeError(
-                f"cost must be a CostToGoEnsemble or QuadraticCostToGo, got {type(cost).__name__}"
-            )
+        comps = cost_components(cost)
         dynamics = check_dynamics(comps, dynamics, "ensemble")
         check_choice("decision", decision, DECISIONS)
         check_bool("expanded", expanded)

@@ -586,7 +586,7 @@ def _solve_affine(
 
     ``q`` ``(..., T, n)`` / ``(n,)`` and ``q_T`` ``(..., n)`` are linear state costs added to
     ``-Q r`` and ``-Q_T r_T``; the other arguments are those of :func:`solve_lqr`, whose types,
-    dtypes and trailing shapes it has checked (:func:`_check_problem`); the horizon, the batch
+    dtypes and trailing shapes it has checked; the horizon, the batch
     shapes and ``R`` are checked here. Returns the solution without its cost.
     """
     # ---- horizon and batch shape ------------------------------------------------------------
@@ -955,47 +955,6 @@ def _check_arg(
     _check_event(name, value, event, expected)
 
 
-def _check_problem(
-    A: torch.Tensor,
-    B: torch.Tensor,
-    Q: torch.Tensor,
-    R: torch.Tensor,
-    r: torch.Tensor | None,
-    c: torch.Tensor | None,
-    Q_T: torch.Tensor | None,
-    r_T: torch.Tensor | None,
-    x0: torch.Tensor | None,
-    q: torch.Tensor | None,
-    q_T: torch.Tensor | None,
-) -> tuple[int, int]:
-    """Check the types and trailing shapes of :func:`solve_lqr`'s LQ arguments; ``(n, m)``."""
-    if not isinstance(A, torch.Tensor):
-        raise TypeError(f"A must be a torch.Tensor, got {type(A).__name__}")
-    if not A.is_floating_point():
-        raise TypeError(f"A must be a floating-point tensor, got dtype {A.dtype}")
-    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
-        raise ValueError(f"A must have shape (..., T, n, n) or (n, n), got {tuple(A.shape)}")
-    n = A.shape[-1]
-    _check_tensor("B", B, A)
-    if B.ndim < 2 or B.shape[-2] != n:
-        raise ValueError(
-            f"B must have shape (..., T, n, m) or (n, m) with n={n}, got {tuple(B.shape)}"
-        )
-    m = B.shape[-1]
-    if m < 1 or n < 1:
-        raise ValueError(f"state and control dimensions must be positive, got n={n}, m={m}")
-    _check_arg("Q", Q, A, (n, n), timed=True)
-    _check_arg("R", R, A, (m, m), timed=True)
-    _check_arg("r", r, A, (n,), timed=True)
-    _check_arg("c", c, A, (n,), timed=True)
-    _check_arg("Q_T", Q_T, A, (n, n), timed=False)
-    _check_arg("r_T", r_T, A, (n,), timed=False)
-    _check_arg("x0", x0, A, (n,), timed=False)
-    _check_arg("q", q, A, (n,), timed=True)
-    _check_arg("q_T", q_T, A, (n,), timed=False)
-    return n, m
-
-
 def solve_lqr(
     A: torch.Tensor,
     B: torch.Tensor,
@@ -1136,7 +1095,26 @@ def solve_lqr(
     )
     A, B, Q, R = (cast(torch.Tensor, t) for t in given[:4])
     r, c, Q_T, r_T, x0, S, s, q, q_T, u_init = given[4:]
-    n, m = _check_problem(A, B, Q, R, r, c, Q_T, r_T, x0, q, q_T)
+    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"A must have shape (..., T, n, n) or (n, n), got {tuple(A.shape)}")
+    n = A.shape[-1]
+    _check_tensor("B", B, A)
+    if B.ndim < 2 or B.shape[-2] != n:
+        raise ValueError(
+            f"B must have shape (..., T, n, m) or (n, m) with n={n}, got {tuple(B.shape)}"
+        )
+    m = B.shape[-1]
+    if m < 1 or n < 1:
+        raise ValueError(f"state and control dimensions must be positive, got n={n}, m={m}")
+    _check_arg("Q", Q, A, (n, n), timed=True)
+    _check_arg("R", R, A, (m, m), timed=True)
+    _check_arg("r", r, A, (n,), timed=True)
+    _check_arg("c", c, A, (n,), timed=True)
+    _check_arg("Q_T", Q_T, A, (n, n), timed=False)
+    _check_arg("r_T", r_T, A, (n,), timed=False)
+    _check_arg("x0", x0, A, (n,), timed=False)
+    _check_arg("q", q, A, (n,), timed=True)
+    _check_arg("q_T", q_T, A, (n,), timed=False)
     if u_lower is not None:  # bounds may be infinite, not NaN
         u_lower = _bound("u_lower", u_lower, A)
     if u_upper is not None:

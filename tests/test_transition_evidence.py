@@ -194,3 +194,26 @@ def test_filter_states_with_dynamics_is_the_transition_filter() -> None:
     torch.testing.assert_close(filt.filter_states(ens, states), filt.filter(ens.mode_costs(states)))
     with pytest.raises(TypeError, match="dynamics"):
         filt.filter_states(ens, states, dynamics=object())  # type: ignore[arg-type]
+
+
+def test_policy_transition_evidence_backpropagates_per_truncation() -> None:
+    """Truncated back-propagation with the transition evidence.
+
+    ``log Z_s(x_prev)`` is a function of the parameters and a past observation (no recurrent
+    state), so it keeps its graph across ``detach_belief``: each step's loss reaches the
+    parameters through it, and no graph is traversed twice.
+    """
+    gen = torch.Generator().manual_seed(4)
+    ens, dyn = _ensemble(dim=2), _dynamics(1.0, 0.3, 1.0, dim=2)
+    filt = ModeBeliefFilter.sticky(2, 0.9, tempering=None).double()
+    policy = EIOCPolicy(ens, dyn, belief_filter=filt, evidence="transition", belief_weighted=True)
+    xs = torch.randn(3, 2, 2, generator=gen, dtype=F64)
+    policy.reset(2)
+    policy(xs[0]).sum().backward()
+    policy.detach_belief()
+    policy(xs[1]).sum().backward()  # no second pass through the first step's graph
+    policy.detach_belief()
+    prev = policy.episode_state()[3]
+    assert prev is not None and prev.requires_grad
+    grads = torch.autograd.grad(policy(xs[2]).sum(), ens.components.mean)
+    assert bool(torch.isfinite(grads[0]).all()) and float(grads[0].abs().sum()) > 0

@@ -235,6 +235,23 @@ def test_compile_step_reaches_the_model(policy, tmp_path):
     assert loaded.config.compile_step is True and loaded.model.compile_step is True
 
 
+def test_belief_evidence_reaches_the_model(policy, tmp_path):
+    with pytest.raises(ValueError, match=r"belief_evidence must be one of"):
+        _config(belief_evidence="likelihood")
+    assert policy.config.belief_evidence == "state" and policy.model.evidence == "state"
+    policy.save_pretrained(tmp_path / "ckpt")
+    cfg = PreTrainedConfig.from_pretrained(
+        tmp_path / "ckpt", cli_overrides=["--belief_evidence=transition"]
+    )
+    loaded = LeRobotEIOCPolicy.from_pretrained(tmp_path / "ckpt", config=cfg)
+    assert loaded.config.belief_evidence == "transition" and loaded.model.evidence == "transition"
+    loaded.reset()
+    x = 0.02 * torch.randn(4, 2, generator=torch.Generator().manual_seed(1))
+    for _ in range(loaded.config.horizon + 1):
+        x = x + loaded.config.dt * loaded.select_action({"observation.state": x})
+    assert float((x - torch.tensor([1.0, 0.0])).norm(dim=-1).max()) < 0.1
+
+
 def test_lqr_controller_override_reaches_the_goal(policy, tmp_path):
     policy.save_pretrained(tmp_path / "ckpt")
     overrides = ["--controller=lqr", "--control_bound=3.0"]

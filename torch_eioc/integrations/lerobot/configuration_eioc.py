@@ -24,6 +24,7 @@ __all__ = ["LeRobotEIOCConfig"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
 _TRANSITIONS = ("uniform", "identity", "sticky")
+_EVIDENCE = ("state", "transition")
 _DYNAMICS = ("integrator", "position")
 _FEATURE_MAPS = ("state", "arm_task")
 _PHASES = ("clock", "progress")
@@ -131,6 +132,11 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         belief_tempering: ``τ`` of the filter's tempered update (nats; the belief holds where
             the modes' costs coincide, see :class:`~torch_eioc.belief.ModeBeliefFilter`), or
             ``None`` for eq. (13) as written.
+        belief_evidence: The filter's evidence: ``"state"`` (eq. 13, the cost-to-go
+            ``J_s(x')`` of the observed state) or ``"transition"`` (the passive dynamics'
+            transition likelihood ``p(x' | x, s)`` of eq. 3, which tends to ``"state"`` as the
+            noise grows; ``EIOCPolicy(evidence=...)``; ``compile_step`` applies to ``"state"``
+            only).
         compile_step: Run the ``"belief"`` controller's step as one ``torch.compile`` graph
             (``EIOCPolicy(compile_step=True)``: no action map, not belief-weighted, at most
             16 environments; the first step compiles, 20-70 s on 2 cores; the actions are the
@@ -216,6 +222,7 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     belief_transition: str = "sticky"
     stickiness: float = 0.9
     belief_tempering: float | None = 1.0
+    belief_evidence: str = "state"
     compile_step: bool = False
     chunk_size: int = 1
 
@@ -528,6 +535,7 @@ _SPECS: dict[str, Spec] = {
     "belief_transition": Spec("choice", choices=_TRANSITIONS),
     "stickiness": Spec("float", low=0, high=1),
     "belief_tempering": Spec("float", low=0, low_open=True, optional=True),
+    "belief_evidence": Spec("choice", choices=_EVIDENCE),
     "compile_step": Spec("bool"),
     "chunk_size": Spec("int", low=1),
     "nll_weight": Spec("float", low=0),

@@ -343,6 +343,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             u_upper=bound,
             feature_map=feature_map,
             action_map=action_map,
+            evidence=cfg.belief_evidence,
             compile_step=cfg.compile_step,
         )
         self._step = 0

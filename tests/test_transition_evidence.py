@@ -121,8 +121,46 @@ def test_transition_costs_bad_inputs() -> None:
         transition_mode_costs(ens, object(), x, x)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="x"):
         transition_mode_costs(ens, dyn, torch.full((2, 1), math.nan, dtype=F64), x)
+    with pytest.raises(ValueError, match="x_next must be finite"):
+        transition_mode_costs(ens, dyn, x, torch.full((2, 1), math.nan, dtype=F64))
     with pytest.raises(ValueError):
         transition_mode_costs(ens, dyn, x, torch.zeros(2, 3, dtype=F64))
+
+
+class _Evidence(torch.nn.Module):
+    def __init__(self, ens: CostToGoEnsemble, dyn: LinearDynamics) -> None:
+        super().__init__()
+        self.ens, self.dyn = ens, dyn
+
+    def forward(self, x: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+        return transition_mode_costs(self.ens, self.dyn, x, x_next)
+
+
+def test_transition_costs_gradcheck_in_states_and_means() -> None:
+    """float64 gradcheck of eq. 3's evidence in x, x' and the components' means (batch (1,))."""
+    gen = torch.Generator().manual_seed(3)
+    ens, dyn = _ensemble(dim=2), _dynamics(0.8, 0.5, 0.7, dim=2)
+    x = torch.randn(1, 2, generator=gen, dtype=F64, requires_grad=True)
+    x_next = torch.randn(1, 2, generator=gen, dtype=F64, requires_grad=True)
+    wrapper = _Evidence(ens, dyn)
+
+    def costs(x: torch.Tensor, x_next: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        params = {"ens.components.mean": mean}
+        return torch.func.functional_call(wrapper, params, (x, x_next), strict=False)
+
+    mean = ens.components.mean.detach().clone().requires_grad_(True)
+    grad = torch.autograd.grad(costs(x, x_next, mean).sum(), mean)[0]
+    assert float(grad.abs().max()) > 1e-3  # the evidence depends on the means
+    assert torch.autograd.gradcheck(costs, (x, x_next, mean))
+    assert torch.autograd.gradcheck(
+        lambda x: mode_log_partition(ens, dyn, x), (x.detach().requires_grad_(True),)
+    )
+
+
+def test_filter_rejects_an_empty_sequence() -> None:
+    filt = ModeBeliefFilter.sticky(2, 0.9, tempering=1.0).double()
+    with pytest.raises(ValueError, match="at least one step"):
+        filt.filter(torch.zeros(3, 0, 2, dtype=F64))
 
 
 def test_policy_transition_evidence_is_the_filter_on_transition_costs() -> None:

@@ -382,6 +382,7 @@ def transition_mode_costs(
         TypeError: If ``ensemble`` or ``dynamics`` has the wrong type or dtype.
         ValueError: On mismatched dimensions or non-finite states.
     """
+    float_data("x_next", x_next)  # named in its own errors (mode_costs would say "x")
     log_z = mode_log_partition(ensemble, dynamics, x)
     costs = ensemble.mode_costs(x_next)
     return costs + log_z
@@ -784,6 +785,11 @@ class ModeBeliefFilter(ValidatedModule):
         centred, shift, out = _centred_costs(
             mode_costs, self.n_modes, 2, f"(..., L, {self.n_modes})", self._dtype
         )
+        if centred.shape[-2] == 0:
+            raise ValueError(
+                f"mode_costs must hold at least one step, shape (..., L, {self.n_modes}) with "
+                f"L >= 1, got {tuple(centred.shape)}"
+            )
         if log_belief0 is None:
             return centred, shift, self.initial_log_belief(), None, out
         value, out0 = _check_log_belief(log_belief0, self.n_modes, self._dtype, "log_belief0")

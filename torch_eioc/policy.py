@@ -138,9 +138,10 @@ class EIOCPolicy(ValidatedModule):
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
             ``action_map`` has the wrong type.
-        ValueError: If ``controller`` is unknown, ``mode`` is missing for ``"fixed"`` or out of
-            range, the filter's ``n_modes`` differs from the ensemble's, the dynamics'
-            state dimension differs from the ensemble's, a solver option is out of range, or
+        ValueError: If ``controller`` or ``evidence`` is unknown, ``mode`` is missing for
+            ``"fixed"`` or out of range, the filter's ``n_modes`` differs from the ensemble's,
+            the dynamics' state dimension differs from the ensemble's, a solver option is out
+            of range, or
             ``lqr_horizon`` is missing for ``"lqr"`` (see also
             :class:`~torch_eioc.control.PhaseLQRController`).
     """
@@ -391,7 +392,8 @@ class EIOCPolicy(ValidatedModule):
         if self.evidence == "transition":  # -log p(x|x_prev, s) + a mode-independent term
             log_z = mode_log_partition(self.ensemble, self.dynamics, x).to(costs.dtype)
             if self._started and self._log_partition is not None:
-                costs = check_overflow("obs", costs + self._log_partition, self.n_modes)
+                prev = self._log_partition.to(costs)  # the module may have moved since
+                costs = check_overflow("obs", costs + prev, self.n_modes)
             self._log_partition = log_z
         bf = self.belief_filter
         trusted = bf.prior_logits.dtype == costs.dtype  # costs checked, the belief is ours

@@ -141,8 +141,7 @@ class EIOCPolicy(ValidatedModule):
         ValueError: If ``controller`` or ``evidence`` is unknown, ``mode`` is missing for
             ``"fixed"`` or out of range, the filter's ``n_modes`` differs from the ensemble's,
             the dynamics' state dimension differs from the ensemble's, a solver option is out
-            of range, or
-            ``lqr_horizon`` is missing for ``"lqr"`` (see also
+            of range, or ``lqr_horizon`` is missing for ``"lqr"`` (see also
             :class:`~torch_eioc.control.PhaseLQRController`).
     """
 

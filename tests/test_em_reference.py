@@ -4,8 +4,11 @@ The reference forms the full ``(P, K)`` responsibilities of eq. (12) with the pu
 ``CostToGoEnsemble.responsibilities`` (clamped below ``e^-80``, as the algorithm specifies), the
 M-step with ``weighted_moments`` / ``passive_pair_weights`` and the generalised-EM acceptance
 member by member in a Python loop, with the members' exact log-likelihoods from
-``transition_log_likelihood`` / ``maxent_log_likelihood`` (``reduction="member"``). The fitted
-learner works in row chunks over a padded slot layout and never forms those tensors.
+``transition_log_likelihood`` / ``maxent_log_likelihood`` (``reduction="member"``); a member
+whose full step is rejected is halved only if its likelihood increases along the step at
+``α = 0``, which the reference decides by a central finite difference of that likelihood. The
+fitted learner works in row chunks over a padded slot layout, never forms those tensors and
+takes the slope from the posteriors and the derivatives of the quadratic forms.
 """
 
 from __future__ import annotations
@@ -24,7 +27,14 @@ from torch_eioc import (
     transition_log_likelihood,
     weighted_moments,
 )
-from torch_eioc.learn import _exp_flushed, _SlotLayout, passive_pair_weights
+from torch_eioc.cost import quadratic_form_weights
+from torch_eioc.learn import (
+    _EMState,
+    _exp_flushed,
+    _form_tangent,
+    _SlotLayout,
+    passive_pair_weights,
+)
 from torch_eioc.sim.pendulum import (
     PendulumParams,
     ValueIterationConfig,
@@ -85,6 +95,7 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
     current = build(mean, cov)
     ll = _member_ll(current, within, dyn, x, x_next, pair_member)
     history, backtracks = [float(ll.sum() / count.sum())], []
+    gated = 0  # members whose full step was rejected and which were not halved
     for _ in range(cfg.em_iters):
         model = QuadraticCostToGo(
             mean, current.scale_tril(), log_weights=within.log(), member_index=member
@@ -109,24 +120,35 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
         halved = 0
         for m in range(n_members):  # every member on its own: accept or halve
             ks = member == m
-            alpha = 1.0
-            for attempt in range(cfg.max_backtracks + 1):
+
+            def trial(alpha, ks=ks):
                 t_mean, t_cov, t_within = mean.clone(), cov.clone(), within.clone()
                 t_mean[ks] = mean[ks] + alpha * (mean_new[ks] - mean[ks])
                 t_cov[ks] = cov[ks] + alpha * (cov_new[ks] - cov[ks])
                 t_within[ks] = within[ks] + alpha * (within_new[ks] - within[ks])
                 t_ll = _member_ll(build(t_mean, t_cov), t_within, dyn, x, x_next, pair_member)
+                return t_mean, t_cov, t_within, t_ll
+
+            alpha = 1.0
+            for attempt in range(cfg.max_backtracks + 1):
+                t_mean, t_cov, t_within, t_ll = trial(alpha)
                 if bool(t_ll[m] >= ll[m] - 1e-12 * max(abs(float(ll[m])), 1.0)):
                     mean, cov, within = t_mean, t_cov, t_within
                     ll[m] = t_ll[m]
                     break
+                if attempt == 0 and cfg.max_backtracks > 0:
+                    h = 1e-6  # d ll_m / dα at α = 0 by a central difference
+                    slope = (trial(h)[3][m] - trial(-h)[3][m]) / (2 * h)
+                    if bool(slope <= 0):
+                        gated += 1
+                        break  # no ascent along the step: keep the old parameters
                 if attempt == 0:
                     halved += 1
                 alpha *= 0.5
         current = build(mean, cov)
         backtracks.append(halved)
         history.append(float(ll.sum() / count.sum()))
-    return mean, cov, within, history, backtracks
+    return mean, cov, within, history, backtracks, gated
 
 
 @pytest.mark.parametrize(
@@ -142,10 +164,10 @@ def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, t
     train, dyn = pendulum
     dyn = dyn if with_dynamics else None
     base = dict(
-        state_trees=3,
+        state_trees=4,
         n_candidates=2,
-        min_leaf=8,
-        max_depth=2,
+        min_leaf=5,
+        max_depth=3,
         dtype="float64",
         tol=0.0,
         estimator=estimator,
@@ -166,7 +188,7 @@ def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, t
         else torch.ones(x.shape[0], 1, dtype=torch.bool)
     )
     pair_member = pair_mode[:, init.components.member_index.unique() // cfg.state_trees]
-    mean, cov, within, history, backtracks = _reference_em(
+    mean, cov, within, history, backtracks, gated = _reference_em(
         init, x, x_next, dyn, pair_member, cfg, estimator
     )
     comps = fitted.components
@@ -180,7 +202,83 @@ def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, t
     totals = torch.zeros(comps.n_members, dtype=F64).index_add(0, member, fitted_within)
     torch.testing.assert_close(fitted_within / totals[member], within, rtol=1e-8, atol=1e-12)
     if estimator == "passive_weighted":
-        assert sum(backtracks) > 0  # the halving path is exercised
+        assert sum(backtracks) > 0 and gated > 0  # both paths after a rejection are exercised
+
+
+def test_form_tangent_equals_finite_differences_of_the_forms():
+    gen = torch.Generator().manual_seed(4)
+    k, d = 5, 3
+    mean = torch.randn(k, d, generator=gen, dtype=F64)
+    a = torch.randn(k, d, d, generator=gen, dtype=F64)
+    cov = a @ a.mT + 0.5 * torch.eye(d, dtype=F64)
+    d_mean = torch.randn(k, d, generator=gen, dtype=F64)
+    b = torch.randn(k, d, d, generator=gen, dtype=F64)
+    d_cov = b + b.mT
+    centre = torch.randn(d, generator=gen, dtype=F64)
+
+    def form(t):
+        m, c = mean + t * d_mean, cov + t * d_cov
+        chol = torch.linalg.cholesky(c)
+        log_det = 2 * torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)
+        return quadratic_form_weights(m, chol, scale=-0.5, offset=0.25 * log_det, centre=centre)
+
+    h = 1e-6
+    (_, w_hi, b_hi), (_, w_lo, b_lo) = form(h), form(-h)
+    prec = torch.cholesky_inverse(torch.linalg.cholesky(cov))
+    d_w, d_b = _form_tangent(mean, prec, d_mean, d_cov, centre, -0.5, 0.25)
+    torch.testing.assert_close(d_w, (w_hi - w_lo) / (2 * h), rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(d_b, (b_hi - b_lo) / (2 * h), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize(("with_dynamics", "two_modes"), [(False, False), (True, False), (True, True)])
+def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
+    pendulum, with_dynamics, two_modes
+):
+    train, dyn = pendulum
+    dyn = dyn if with_dynamics else None
+    cfg = EIOCConfig(state_trees=3, n_candidates=2, min_leaf=8, max_depth=2, em_iters=0)
+    init, _ = EnsembleIOC(cfg).fit(train, dyn)
+    comps = init.components
+    member, n_members = comps.member_index, comps.n_members
+    x, x_next = (t.to(F64) for t in train.state_pairs())
+    pair_member = torch.ones(x.shape[0], n_members, dtype=torch.bool)
+    if two_modes:
+        pair_member[: x.shape[0] // 2, 0] = False
+        pair_member[x.shape[0] // 3 :, 2] = False
+    em = _EMState(x, x_next, pair_member, dyn)
+    em.layout = _SlotLayout(member, n_members)
+    gen = torch.Generator().manual_seed(5)
+    mean, chol = comps.mean.detach(), comps.scale_tril().detach()
+    cov = chol @ chol.mT
+    d_mean = 0.1 * torch.randn(mean.shape, generator=gen, dtype=F64)
+    b = 0.05 * torch.randn(cov.shape, generator=gen, dtype=F64)
+    d_cov = b + b.mT
+    log_w = comps.log_weights().detach()
+    within = (log_w - torch.logsumexp(log_w, 0)).exp()
+    within = within / torch.zeros(n_members, dtype=F64).index_add(0, member, within)[member]
+    d_within = 0.3 * within * torch.randn(within.shape, generator=gen, dtype=F64)
+    # an EM step keeps the weights normalised within every member (the dense likelihood
+    # renormalises them): the direction sums to zero over each member
+    d_within -= within * torch.zeros(n_members, dtype=F64).index_add(0, member, d_within)[member]
+    ids = torch.tensor([2, 0]) if n_members > 2 else torch.arange(n_members)
+    slopes = em.member_slopes(
+        em.forms(mean, chol),
+        within.log(),
+        em.tangents(mean, chol, d_mean, d_cov),
+        d_within / within,
+        ids,
+    )
+
+    def ll(t):
+        model = QuadraticCostToGo.from_moments(
+            mean + t * d_mean, cov + t * d_cov, member_index=member
+        )
+        return _member_ll(model, within + t * d_within, dyn, x, x_next, pair_member)
+
+    h = 1e-6
+    expected = ((ll(h) - ll(-h)) / (2 * h))[ids]
+    torch.testing.assert_close(slopes, expected, rtol=1e-5, atol=1e-5)
+    assert bool((expected.abs() > 1e-2).all())  # a non-trivial comparison
 
 
 def test_slot_layout_places_every_component_once_in_its_member():

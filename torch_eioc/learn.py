@@ -616,6 +616,48 @@ def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tenso
     return centre, torch.cat([outer, xc], dim=-1)
 
 
+def _form_tangent(
+    mean: torch.Tensor,
+    prec: torch.Tensor,
+    d_mean: torch.Tensor,
+    d_cov: torch.Tensor,
+    centre: torch.Tensor,
+    scale: float,
+    logdet: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Derivative of the forms of ``quadratic_form_weights`` along a step of the moments.
+
+    The form ``scale (x - μ)ᵀ Λ (x - μ) + logdet · log det S`` (``Λ = S⁻¹``) in the features
+    ``[vec(c cᵀ), c]`` of ``c = x - centre`` has weights ``scale [vec Λ, -2 Λ (μ - centre)]``
+    and bias ``scale (μ - centre)ᵀ Λ (μ - centre) + logdet · log det S``; with ``dΛ = -Λ dS Λ``
+    their derivatives along ``(dμ, dS)`` are linear in the step.
+
+    Args:
+        mean: ``(K, D)`` means.
+        prec: ``(K, D, D)`` precisions ``Λ`` (of the covariance whose log-determinant counts).
+        d_mean: ``(K, D)`` direction of the means.
+        d_cov: ``(K, D, D)`` direction of the covariances (symmetric).
+        centre: ``(D,)`` expansion point.
+        scale: Factor of the squared distance.
+        logdet: Factor of ``log det S`` in the bias.
+
+    Returns:
+        ``(d_weights (K, D² + D), d_bias (K,))`` in float64 (or wider).
+    """
+    wide = torch.promote_types(prec.dtype, torch.float64)
+    prec = prec.to(wide)
+    mc, dm, ds = (mean - centre).to(wide), d_mean.to(wide), d_cov.to(wide)
+    d_prec = -(prec @ ds @ prec)  # (K, D, D)
+    pm = (prec @ mc.unsqueeze(-1)).squeeze(-1)  # (K, D)
+    d_pm = (d_prec @ mc.unsqueeze(-1)).squeeze(-1) + (prec @ dm.unsqueeze(-1)).squeeze(-1)
+    dim = mean.shape[-1]
+    d_weights = scale * torch.cat([d_prec.reshape(-1, dim * dim), -2.0 * d_pm], dim=-1)
+    quad = (mc.unsqueeze(-2) @ d_prec @ mc.unsqueeze(-1)).reshape(-1)  # (K,)
+    trace = (prec * ds).sum((-2, -1))  # tr(Λ dS), both symmetric
+    d_bias = scale * (2.0 * (pm * dm).sum(-1) + quad) + logdet * trace
+    return d_weights, d_bias
+
+
 class _SlotLayout:
     """The components of every member in a padded ``(L, M)`` slot table (member ``m``: column m).
 
@@ -661,6 +703,7 @@ class _SlotLayout:
 
 
 _Form = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+_Tangent = tuple[torch.Tensor, torch.Tensor]
 
 
 class _EMState:
@@ -768,6 +811,98 @@ class _EMState:
             centre=self.centre_f,
         )
         return cost, log_z
+
+    def tangents(
+        self, mean: torch.Tensor, chol: torch.Tensor, d_mean: torch.Tensor, d_cov: torch.Tensor
+    ) -> tuple[_Tangent, _Tangent | None]:
+        """Derivatives of the :meth:`forms` along a step ``(d_mean, d_cov)`` of the moments.
+
+        Args:
+            mean: ``(K, D)`` means.
+            chol: ``(K, D, D)`` Cholesky factors of the covariances ``S_k``.
+            d_mean: ``(K, D)`` direction of the means.
+            d_cov: ``(K, D, D)`` direction of the covariances (symmetric).
+
+        Returns:
+            ``(d_weights, d_bias)`` of the costs and of the log-partitions (``None`` without
+            dynamics), float64.
+        """
+        wide = torch.promote_types(chol.dtype, torch.float64)
+        prec = torch.cholesky_inverse(chol.to(wide))
+        cost = _form_tangent(mean, prec, d_mean, d_cov, self.centre_next, 0.5, 0.5)
+        if self.dynamics is None:
+            return cost, None
+        assert self.centre_f is not None
+        total = self.dynamics.noise_cov.to(wide) + chol.to(wide) @ chol.to(wide).mT
+        prec_t = torch.cholesky_inverse(torch.linalg.cholesky(total))
+        return cost, _form_tangent(mean, prec_t, d_mean, d_cov, self.centre_f, -0.5, -0.5)
+
+    def member_slopes(
+        self,
+        forms: tuple[_Form, _Form | None],
+        log_within: torch.Tensor,
+        tangents: tuple[_Tangent, _Tangent | None],
+        d_log_within: torch.Tensor,
+        ids: torch.Tensor,
+    ) -> torch.Tensor:
+        """Derivative of the members' exact log-likelihoods along a step, in row chunks.
+
+        Per pair, ``d/dα [LSE_k(log w_k - J_k(x')) - LSE_k(log w_k + log Z_k(x))]`` is
+        ``Σ_k r_k (d log w_k - dJ_k(x')) - Σ_k g_k (d log w_k + d log Z_k(x))`` with the
+        posteriors ``r`` of the costs and ``g`` of the gates within the member; ``dJ`` and
+        ``d log Z`` are the :meth:`tangents` forms at the points' features.
+
+        Args:
+            forms: :meth:`forms` of every component at the current parameters.
+            log_within: ``(K,)`` current log-weights normalised within each member.
+            tangents: :meth:`tangents` of the step.
+            d_log_within: ``(K,)`` derivative of ``log_within`` along the step.
+            ids: ``(M',)`` members to evaluate.
+
+        Returns:
+            ``(M',)`` float64 slopes, summed over each member's pairs.
+        """
+        assert self.layout is not None
+        width, m = self.layout.width, int(ids.numel())
+        layout = self.layout
+        _, cost_w, cost_b = self._padded_form(forms[0], ids)
+        d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
+        log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
+        d_log_w = layout.padded(d_log_within.to(cost_w.dtype), 0.0, ids)
+        mask = None if self.everywhere else self.pair_member[:, ids]
+        total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
+        wide = self.feats_next.new_empty(self._step(width * m), width * m)
+        work = log_w.new_empty(wide.shape)
+
+        def posterior_dot(q: torch.Tensor, sign: float, dq: torch.Tensor, c: int) -> torch.Tensor:
+            """``Σ_k p_k (d log w_k + sign · dq_k)`` with ``p ∝ w e^{sign · q}`` per member."""
+            logits = torch.add(log_w, q, alpha=sign, out=work[:c]).view(c, width, m)
+            post = logits.sub_(logits.amax(1, keepdim=True)).exp_()
+            post.div_(post.sum(1, keepdim=True))
+            step = dq.mul_(sign).add_(d_log_w).view(c, width, m)
+            return (post * step).sum(1, dtype=torch.float64)  # (c, M')
+
+        gate: tuple[torch.Tensor, ...] | None = None
+        if forms[1] is not None:
+            assert tangents[1] is not None
+            gate = (*self._padded_form(forms[1], ids)[1:], *(layout.padded(t, 0.0, ids) for t in tangents[1]))
+        for rows in self._rows(width * m):
+            feats = self.feats_next[rows]
+            c = feats.shape[0]
+            q = torch.addmm(cost_b, feats, cost_w.T, out=wide[:c])
+            dq = torch.addmm(d_cost_b, feats, d_cost_w.T)
+            slope = posterior_dot(q, -1.0, dq, c)
+            if gate is not None:
+                assert self.feats_f is not None
+                z_w, z_b, d_z_w, d_z_b = gate
+                feats_f = self.feats_f[rows]
+                q = torch.addmm(z_b, feats_f, z_w.T, out=wide[:c])
+                dq = torch.addmm(d_z_b, feats_f, d_z_w.T)
+                slope = slope - posterior_dot(q, 1.0, dq, c)
+            if mask is not None:
+                slope = torch.where(mask[rows], slope, torch.zeros_like(slope))
+            total += slope.sum(0)
+        return total
 
     @staticmethod
     def _step(width: int) -> int:
@@ -1186,6 +1321,7 @@ class EnsembleIOC:
         mean, cov = comps.mean.detach(), comps.covariance().detach()
         chol = comps.scale_tril().detach()
         within = (comps.log_weights() - log_member[member_index]).exp().detach()  # (K,)
+        cov_mask = comps.tril_mask | comps.tril_mask.T  # (D, D) the covariances' free entries
         # Every evaluation below runs in row chunks over the members' components laid out
         # (rows, L, M): no (P, K) tensor is formed but the responsibilities (one buffer).
         em.layout = layout = _SlotLayout(member_index, n_members)
@@ -1230,6 +1366,7 @@ class EnsembleIOC:
             # re-evaluated).
             pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
             alpha, halved = 1.0, 0
+            sym = torch.where(cov_mask, 0.5 * (cov_new + cov_new.mT), torch.zeros_like(cov_new))
             for attempt in range(cfg.max_backtracks + 1):
                 ids = pending.nonzero().squeeze(-1)  # (M',)
                 sel = pending[member_index]  # (K,)
@@ -1255,6 +1392,18 @@ class EnsembleIOC:
                     pending[ids[ok]] = False
                 if not bool(pending.any()):
                     break
+                if attempt == 0 and cfg.max_backtracks > 0:
+                    # Any schedule keeps the step a GEM step (a member is only ever replaced by
+                    # a trial that does not lower its likelihood): a member whose likelihood
+                    # does not increase along the step at α = 0 is not halved at all.
+                    ids = pending.nonzero().squeeze(-1)
+                    tangents = em.tangents(mean, chol, mean_new - mean, sym - cov)
+                    slope = em.member_slopes(
+                        forms, within.log(), tangents, (within_new - within) / within, ids
+                    )
+                    pending[ids[slope <= 0]] = False
+                    if not bool(pending.any()):
+                        break
                 if attempt == 0:
                     halved = int(pending.sum())
                 alpha *= 0.5

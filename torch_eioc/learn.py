@@ -706,6 +706,20 @@ _Form = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 _Tangent = tuple[torch.Tensor, torch.Tensor]
 
 
+def _merge_forms(
+    take: torch.Tensor, new: tuple[_Form, _Form | None], old: tuple[_Form, _Form | None]
+) -> tuple[_Form, _Form | None]:
+    """The forms of ``new`` on the components ``take`` ``(K,)`` and of ``old`` elsewhere."""
+
+    def merge(a: _Form, b: _Form) -> _Form:
+        return a[0], torch.where(take[:, None], a[1], b[1]), torch.where(take, a[2], b[2])
+
+    cost = merge(new[0], old[0])
+    if new[1] is None or old[1] is None:
+        return cost, None
+    return cost, merge(new[1], old[1])
+
+
 class _EMState:
     """Pairs, memberships and cached per-component terms shared by the EM iterations."""
 
@@ -923,23 +937,32 @@ class _EMState:
         forms: tuple[_Form, _Form | None],
         log_within: torch.Tensor,
         ids: torch.Tensor,
+        resp: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Exact log-likelihood of the members ``ids`` summed over their pairs, in row chunks.
 
         The value of :meth:`member_log_likelihood` (``LSE_k(log w_k - J_k(x')) -
         LSE_k(log w_k + log Z_k(x))`` per pair, plus ``log P0``) without any ``(P, K)`` tensor:
         the members' components are laid out ``(rows, L, M')`` and reduced over the slots.
+        With ``resp`` the same pass also writes the E-step of eq. (12) at these parameters,
+        ``I_k ∝ w_k e^{-J_k(x')}`` within each member, as the dense computation
+        ``exp(max(logits - LSE_member(logits), -80))`` (zero on pairs outside the member's
+        mode), from the exponentials of the log-sum-exp: ``max(exp(logits - peak) /
+        Σ exp(logits - peak), e^-80)``.
 
         Args:
             forms: :meth:`forms` of every component (``K`` rows).
             log_within: ``(K,)`` log-weights normalised within each member.
             ids: ``(M',)`` members to evaluate.
+            resp: ``(P, L M)`` buffer of responsibilities in slot layout (padding: 0); the
+                columns of the members ``ids`` are overwritten. ``None``: not computed.
 
         Returns:
             ``(M',)`` float64 log-likelihoods.
         """
         assert self.layout is not None
         width, m = self.layout.width, int(ids.numel())
+        full = m == self.layout.n_members
         _, cost_w, cost_b = self._padded_form(forms[0], ids)
         log_z = None if forms[1] is None else self._padded_form(forms[1], ids)
         log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
@@ -947,11 +970,26 @@ class _EMState:
         total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
         wide = self.feats_next.new_empty(self._step(width * m), width * m)
         work = log_w.new_empty(wide.shape)
+        floor = -80.0 if torch.finfo(work.dtype).bits <= 32 else -700.0  # that of logsumexp
+        valid = (self.layout.table[:, ids] < self.layout.n_comp).to(work.dtype)  # (L, M')
         for rows in self._rows(width * m):
             c = self.feats_next[rows].shape[0]
             q = torch.addmm(cost_b, self.feats_next[rows], cost_w.T, out=wide[:c])  # J_k(x')
             logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)
-            ll = _slot_logsumexp(logits)  # (c, M')
+            if resp is None:
+                ll = _slot_logsumexp(logits)  # (c, M')
+            else:
+                peak = logits.amax(1, keepdim=True)
+                terms = logits.sub_(peak).clamp_(min=floor).exp_()
+                sums = terms.sum(1)  # (c, M')
+                ll = sums.log().add_(peak.squeeze(1))
+                terms.div_(sums.unsqueeze(1)).clamp_min_(math.exp(-80.0))
+                block = resp[rows].view(c, width, self.layout.n_members)
+                post = torch.mul(terms, valid, out=block) if full else terms.mul_(valid)
+                if mask is not None:
+                    post.mul_(mask[rows, None, :])
+                if not full:
+                    block.index_copy_(2, ids, post)
             if log_z is not None:
                 assert self.feats_f is not None
                 q = torch.addmm(log_z[2], self.feats_f[rows], log_z[1].T, out=wide[:c])  # log Z
@@ -961,43 +999,6 @@ class _EMState:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)
         return total + self.passive[ids].to(torch.float64)
-
-    def responsibilities(
-        self, cost: _Form, log_within: torch.Tensor, out: torch.Tensor
-    ) -> torch.Tensor:
-        """E-step of eq. (12), ``I_k ∝ w_k e^{-J_k(x')}`` within each member, in row chunks.
-
-        As the dense computation ``exp(max(logits - LSE_member(logits), -80))`` (zero on pairs
-        outside the member's mode), with one exponential per entry:
-        ``max(exp(logits - peak) / Σ exp(logits - peak), e^-80)``.
-
-        Args:
-            cost: The cost form of :meth:`forms`.
-            log_within: ``(K,)`` log-weights normalised within each member.
-            out: ``(P, L M)`` buffer for the responsibilities in slot layout (padding: 0).
-
-        Returns:
-            ``out``.
-        """
-        assert self.layout is not None
-        width, m = self.layout.width, self.layout.n_members
-        form = self._padded_form(cost, None)
-        log_w = self.layout.padded(log_within, -math.inf)  # (L M,)
-        valid = (self.layout.table < self.layout.n_comp).to(out.dtype)  # (L, M)
-        floor = -80.0 if torch.finfo(out.dtype).bits <= 32 else -700.0  # that of logsumexp
-        wide = self.feats_next.new_empty(self._step(width * m), width * m)
-        work = log_w.new_empty(wide.shape)
-        for rows in self._rows(width * m):
-            c = self.feats_next[rows].shape[0]
-            q = torch.addmm(form[2], self.feats_next[rows], form[1].T, out=wide[:c])
-            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)  # (c, L, M)
-            terms = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
-            terms.div_(terms.sum(1, keepdim=True)).clamp_min_(math.exp(-80.0))
-            block = out[rows].view(-1, width, m)
-            torch.mul(terms, valid, out=block)
-            if not self.everywhere:
-                block.mul_(self.pair_member[rows, None, :])
-        return out
 
 
 class EnsembleIOC:
@@ -1323,22 +1324,28 @@ class EnsembleIOC:
         within = (comps.log_weights() - log_member[member_index]).exp().detach()  # (K,)
         cov_mask = comps.tril_mask | comps.tril_mask.T  # (D, D) the covariances' free entries
         # Every evaluation below runs in row chunks over the members' components laid out
-        # (rows, L, M): no (P, K) tensor is formed but the responsibilities (one buffer).
+        # (rows, L, M): no (P, K) tensor is formed but the responsibilities (two buffers:
+        # the current ones and those of the trial steps).
         em.layout = layout = _SlotLayout(member_index, n_members)
         everyone = torch.arange(n_members, device=member_index.device)
         slot_member = everyone.repeat(layout.width)  # (L M,) member of every slot
+        resp: torch.Tensor | None = None
+        resp_trial: torch.Tensor | None = None
+        if cfg.em_iters > 0:
+            resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
+            resp_trial = torch.empty_like(resp)
         forms = em.forms(mean, chol)
-        ll = em.member_sums(forms, within.log(), everyone)  # (M,)
+        # The evaluation of the current parameters also gives their E-step: I_k ∝ w_k e^{-J_k(x')}
+        # within each member, on the member's pairs (eq. 12), (P, L M) in slot layout.
+        ll = em.member_sums(forms, within.log(), everyone, resp)  # (M,)
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
-        resp: torch.Tensor | None = None
         weights_buf: torch.Tensor | None = None
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
-            # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
-            if resp is None:
-                resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
-            em.responsibilities(forms[0], within.log(), resp)  # (P, L M), slot layout
+            assert resp is not None and resp_trial is not None
+            # The trial steps write their E-steps (for the next iteration) into resp_trial.
+            out = resp_trial if n_iter < cfg.em_iters else None
             pos = layout.position  # (K,) slot of every component
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
@@ -1365,6 +1372,7 @@ class EnsembleIOC:
             # otherwise halve the step towards the old parameters (only pending members are
             # re-evaluated).
             pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
+            accepted = torch.zeros_like(pending)
             alpha, halved = 1.0, 0
             sym = torch.where(cov_mask, 0.5 * (cov_new + cov_new.mT), torch.zeros_like(cov_new))
             for attempt in range(cfg.max_backtracks + 1):
@@ -1377,7 +1385,7 @@ class EnsembleIOC:
                     trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
                 ).scale_tril()
                 t_forms = em.forms(trial_mean, trial_chol)
-                t_ll = em.member_sums(t_forms, trial_within.log(), ids)  # (M',)
+                t_ll = em.member_sums(t_forms, trial_within.log(), ids, out)  # (M',)
                 slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
                 ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
                 if bool(ok.any()):
@@ -1388,8 +1396,10 @@ class EnsembleIOC:
                     cov = torch.where(take[:, None, None], trial_cov, cov)
                     chol = torch.where(take[:, None, None], trial_chol, chol)
                     within = torch.where(take, trial_within, within)
+                    forms = _merge_forms(take, t_forms, forms)
                     ll[ids[ok]] = t_ll[ok]
                     pending[ids[ok]] = False
+                    accepted[ids[ok]] = True
                 if not bool(pending.any()):
                     break
                 if attempt == 0 and cfg.max_backtracks > 0:
@@ -1407,7 +1417,14 @@ class EnsembleIOC:
                 if attempt == 0:
                     halved = int(pending.sum())
                 alpha *= 0.5
-            forms = em.forms(mean, chol)
+            if out is not None:
+                # members that kept their parameters keep their responsibilities
+                kept = (~accepted).nonzero().squeeze(-1)
+                if kept.numel() > 0:
+                    view = (t.view(t.shape[0], layout.width, n_members) for t in (out, resp))
+                    new_view, old_view = view
+                    new_view.index_copy_(2, kept, old_view.index_select(2, kept))
+                resp, resp_trial = out, resp
             backtracks.append(halved)
             history.append(em.mean(ll))
             if history[-1] - history[-2] < cfg.tol:

@@ -261,9 +261,13 @@ def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
     # renormalises them): the direction sums to zero over each member
     d_within -= within * torch.zeros(n_members, dtype=F64).index_add(0, member, d_within)[member]
     ids = torch.tensor([2, 0]) if n_members > 2 else torch.arange(n_members)
+    forms = em.forms(mean, chol)
+    resp = x.new_empty(x.shape[0], em.layout.width * n_members)
+    em.member_sums(forms, within.log(), torch.arange(n_members), resp)  # the E-step
     slopes = em.member_slopes(
-        em.forms(mean, chol),
+        forms,
         within.log(),
+        resp,
         em.tangents(mean, chol, d_mean, d_cov),
         d_within / within,
         ids,

@@ -855,6 +855,7 @@ class _EMState:
         self,
         forms: tuple[_Form, _Form | None],
         log_within: torch.Tensor,
+        resp: torch.Tensor,
         tangents: tuple[_Tangent, _Tangent | None],
         d_log_within: torch.Tensor,
         ids: torch.Tensor,
@@ -863,12 +864,15 @@ class _EMState:
 
         Per pair, ``d/dα [LSE_k(log w_k - J_k(x')) - LSE_k(log w_k + log Z_k(x))]`` is
         ``Σ_k r_k (d log w_k - dJ_k(x')) - Σ_k g_k (d log w_k + d log Z_k(x))`` with the
-        posteriors ``r`` of the costs and ``g`` of the gates within the member; ``dJ`` and
-        ``d log Z`` are the :meth:`tangents` forms at the points' features.
+        posteriors ``r`` of the costs (the E-step's responsibilities) and ``g`` of the gates
+        within the member. ``dJ`` and ``d log Z`` are linear in the points' features (the
+        :meth:`tangents` forms), so only the posterior-weighted sums of the features are
+        accumulated over the pairs.
 
         Args:
             forms: :meth:`forms` of every component at the current parameters.
             log_within: ``(K,)`` current log-weights normalised within each member.
+            resp: ``(P, L M)`` responsibilities at the current parameters (slot layout).
             tangents: :meth:`tangents` of the step.
             d_log_within: ``(K,)`` derivative of ``log_within`` along the step.
             ids: ``(M',)`` members to evaluate.
@@ -877,46 +881,46 @@ class _EMState:
             ``(M',)`` float64 slopes, summed over each member's pairs.
         """
         assert self.layout is not None
-        width, m = self.layout.width, int(ids.numel())
         layout = self.layout
-        _, cost_w, cost_b = self._padded_form(forms[0], ids)
-        d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
-        log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
-        d_log_w = layout.padded(d_log_within.to(cost_w.dtype), 0.0, ids)
-        mask = None if self.everywhere else self.pair_member[:, ids]
-        total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
-        wide = self.feats_next.new_empty(self._step(width * m), width * m)
-        work = log_w.new_empty(wide.shape)
-
-        def posterior_dot(q: torch.Tensor, sign: float, dq: torch.Tensor, c: int) -> torch.Tensor:
-            """``Σ_k p_k (d log w_k + sign · dq_k)`` with ``p ∝ w e^{sign · q}`` per member."""
-            logits = torch.add(log_w, q, alpha=sign, out=work[:c]).view(c, width, m)
-            post = logits.sub_(logits.amax(1, keepdim=True)).exp_()
-            post.div_(post.sum(1, keepdim=True))
-            step = dq.mul_(sign).add_(d_log_w).view(c, width, m)
-            return (post * step).sum(1, dtype=torch.float64)  # (c, M')
-
-        gate: tuple[torch.Tensor, ...] | None = None
+        width, m, n_members = layout.width, int(ids.numel()), layout.n_members
+        wide = self.feats_next.dtype
+        n_feat = self.feats_next.shape[1]
+        # Σ_n p_nk [1, features_n] of the cost (r) and gate (g) posteriors, (L M', 1 + F)
+        sums_r = self.feats_next.new_zeros(width * m, 1 + n_feat)
+        sums_g = torch.zeros_like(sums_r)
+        gate: tuple[torch.Tensor, torch.Tensor] | None = None
         if forms[1] is not None:
-            assert tangents[1] is not None
-            gate = (*self._padded_form(forms[1], ids)[1:], *(layout.padded(t, 0.0, ids) for t in tangents[1]))
+            gate = self._padded_form(forms[1], ids)[1:]
+        log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
+        mask = None if self.everywhere else self.pair_member[:, ids]
+        buf = self.feats_next.new_empty(self._step(width * m), width * m)
+        work = log_w.new_empty(buf.shape)
         for rows in self._rows(width * m):
             feats = self.feats_next[rows]
             c = feats.shape[0]
-            q = torch.addmm(cost_b, feats, cost_w.T, out=wide[:c])
-            dq = torch.addmm(d_cost_b, feats, d_cost_w.T)
-            slope = posterior_dot(q, -1.0, dq, c)
+            r = resp[rows].view(c, width, n_members).index_select(2, ids).view(c, -1).to(wide)
+            sums_r[:, 0] += r.sum(0)
+            sums_r[:, 1:].addmm_(r.T, feats)
             if gate is not None:
                 assert self.feats_f is not None
-                z_w, z_b, d_z_w, d_z_b = gate
                 feats_f = self.feats_f[rows]
-                q = torch.addmm(z_b, feats_f, z_w.T, out=wide[:c])
-                dq = torch.addmm(d_z_b, feats_f, d_z_w.T)
-                slope = slope - posterior_dot(q, 1.0, dq, c)
-            if mask is not None:
-                slope = torch.where(mask[rows], slope, torch.zeros_like(slope))
-            total += slope.sum(0)
-        return total
+                q = torch.addmm(gate[1], feats_f, gate[0].T, out=buf[:c])  # log Z_k(x)
+                logits = torch.add(log_w, q, out=work[:c]).view(c, width, m)
+                post = logits.sub_(logits.amax(1, keepdim=True)).exp_()
+                post.div_(post.sum(1, keepdim=True))
+                if mask is not None:
+                    post.mul_(mask[rows, None, :])
+                g = post.view(c, -1).to(wide)
+                sums_g[:, 0] += g.sum(0)
+                sums_g[:, 1:].addmm_(g.T, self.feats_f[rows])
+        d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
+        d_log_w = layout.padded(d_log_within.to(wide), 0.0, ids)
+        slope = (sums_r[:, 0] - sums_g[:, 0]) * d_log_w
+        slope -= (sums_r[:, 1:] * d_cost_w).sum(-1) + sums_r[:, 0] * d_cost_b
+        if tangents[1] is not None:
+            d_z_w, d_z_b = (layout.padded(t, 0.0, ids) for t in tangents[1])
+            slope -= (sums_g[:, 1:] * d_z_w).sum(-1) + sums_g[:, 0] * d_z_b
+        return slope.view(width, m).sum(0).to(torch.float64)
 
     @staticmethod
     def _step(width: int) -> int:
@@ -1409,7 +1413,7 @@ class EnsembleIOC:
                     ids = pending.nonzero().squeeze(-1)
                     tangents = em.tangents(mean, chol, mean_new - mean, sym - cov)
                     slope = em.member_slopes(
-                        forms, within.log(), tangents, (within_new - within) / within, ids
+                        forms, within.log(), resp, tangents, (within_new - within) / within, ids
                     )
                     pending[ids[slope <= 0]] = False
                     if not bool(pending.any()):

@@ -602,18 +602,18 @@ def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
 
 
 def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c]`` ``(P, D² + D)``.
+    """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c, 1]`` ``(P, D² + D + 1)``.
 
     ``c = x - centre`` in float64 (or wider), as in :func:`apply_quadratic_form`, so that
-    ``features @ weights.T + bias`` evaluates the forms of ``quadratic_form_weights(...,
-    centre=centre)``.
+    ``features @ [weights, bias].T`` evaluates the forms of ``quadratic_form_weights(...,
+    centre=centre)`` in one product (no bias broadcast).
     """
     wide = torch.promote_types(points.dtype, torch.float64)
     centre = points.mean(0)
     xc = (points - centre).to(wide)
     dim = points.shape[-1]
     outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)
-    return centre, torch.cat([outer, xc], dim=-1)
+    return centre, torch.cat([outer, xc, xc.new_ones(xc.shape[0], 1)], dim=-1)
 
 
 def _form_tangent(
@@ -752,10 +752,14 @@ class _EMState:
         # The quadratic forms of the chunked evaluations are expanded about fixed centres
         # (the points' means), so the points' features [vec(c cᵀ), c] are formed once.
         self.centre_next, self.feats_next = _quadratic_features(x_next)
+        self.work_dtype = x.dtype  # of the per-pair log-sum-exps and responsibilities
         self.centre_f: torch.Tensor | None = None
         self.feats_f: torch.Tensor | None = None
         if f_x is not None:
             self.centre_f, self.feats_f = _quadratic_features(f_x)
+        # transposed copies for the feature sums over the pairs (the faster product on CPU)
+        self.feats_next_t = self.feats_next.T.contiguous()  # (F + 1, P)
+        self.feats_f_t = None if self.feats_f is None else self.feats_f.T.contiguous()
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -884,42 +888,38 @@ class _EMState:
         layout = self.layout
         width, m, n_members = layout.width, int(ids.numel()), layout.n_members
         wide = self.feats_next.dtype
-        n_feat = self.feats_next.shape[1]
-        # Σ_n p_nk [1, features_n] of the cost (r) and gate (g) posteriors, (L M', 1 + F)
-        sums_r = self.feats_next.new_zeros(width * m, 1 + n_feat)
+        # Σ_n p_nk [features_n, 1] of the cost (r) and gate (g) posteriors, (F + 1, L M')
+        sums_r = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
         sums_g = torch.zeros_like(sums_r)
-        gate: tuple[torch.Tensor, torch.Tensor] | None = None
-        if forms[1] is not None:
-            gate = self._padded_form(forms[1], ids)[1:]
         log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
+        gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
-        buf = self.feats_next.new_empty(self._step(width * m), width * m)
-        work = log_w.new_empty(buf.shape)
+        buf, work = self._buffers(width * m)
+        floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0
         for rows in self._rows(width * m):
             feats = self.feats_next[rows]
             c = feats.shape[0]
-            r = resp[rows].view(c, width, n_members).index_select(2, ids).view(c, -1).to(wide)
-            sums_r[:, 0] += r.sum(0)
-            sums_r[:, 1:].addmm_(r.T, feats)
+            r = resp[rows]
+            if m < n_members:
+                r = r.view(c, width, n_members).index_select(2, ids).view(c, -1)
+            sums_r.addmm_(self.feats_next_t[:, rows], r.to(wide))  # (F+1, c) @ (c, L M'): fast
             if gate is not None:
-                assert self.feats_f is not None
-                feats_f = self.feats_f[rows]
-                q = torch.addmm(gate[1], feats_f, gate[0].T, out=buf[:c])  # log Z_k(x)
-                logits = torch.add(log_w, q, out=work[:c]).view(c, width, m)
-                post = logits.sub_(logits.amax(1, keepdim=True)).exp_()
+                assert self.feats_f is not None and self.feats_f_t is not None
+                logits = self._logits(self.feats_f[rows], gate, buf, work).view(c, width, m)
+                # clamped as in _slot_logsumexp: no subnormal exponentials (slow on CPU)
+                post = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
                 post.div_(post.sum(1, keepdim=True))
                 if mask is not None:
                     post.mul_(mask[rows, None, :])
-                g = post.view(c, -1).to(wide)
-                sums_g[:, 0] += g.sum(0)
-                sums_g[:, 1:].addmm_(g.T, self.feats_f[rows])
+                sums_g.addmm_(self.feats_f_t[:, rows], post.view(c, -1).to(wide))
+        sums_r, sums_g = sums_r.T, sums_g.T  # (L M', F + 1), the count last
         d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
         d_log_w = layout.padded(d_log_within.to(wide), 0.0, ids)
-        slope = (sums_r[:, 0] - sums_g[:, 0]) * d_log_w
-        slope -= (sums_r[:, 1:] * d_cost_w).sum(-1) + sums_r[:, 0] * d_cost_b
+        slope = (sums_r[:, -1] - sums_g[:, -1]) * d_log_w
+        slope -= (sums_r[:, :-1] * d_cost_w).sum(-1) + sums_r[:, -1] * d_cost_b
         if tangents[1] is not None:
             d_z_w, d_z_b = (layout.padded(t, 0.0, ids) for t in tangents[1])
-            slope -= (sums_g[:, 1:] * d_z_w).sum(-1) + sums_g[:, 0] * d_z_b
+            slope -= (sums_g[:, :-1] * d_z_w).sum(-1) + sums_g[:, -1] * d_z_b
         return slope.view(width, m).sum(0).to(torch.float64)
 
     @staticmethod
@@ -931,10 +931,41 @@ class _EMState:
         for start in range(0, self.x.shape[0], step):
             yield slice(start, start + step)
 
-    def _padded_form(self, form: _Form, ids: torch.Tensor | None) -> _Form:
+    def _logit_weights(
+        self, form: _Form, log_w: torch.Tensor, sign: float, ids: torch.Tensor
+    ) -> torch.Tensor:
+        """``(L M', F + 1)`` weights of ``log w_k + sign · form_k`` in the points' features.
+
+        Args:
+            form: A form of :meth:`forms` (``K`` rows).
+            log_w: ``(L M',)`` padded log-weights (``-inf`` on padding).
+            sign: ``-1`` for the costs' logits, ``+1`` for the gates'.
+            ids: ``(M',)`` members.
+        """
         assert self.layout is not None
-        centre, weights, bias = form
-        return centre, self.layout.padded(weights, 0.0, ids), self.layout.padded(bias, 0.0, ids)
+        _, weights, bias = form
+        w = self.layout.padded(weights, 0.0, ids).mul_(sign)
+        b = self.layout.padded(bias, 0.0, ids).mul_(sign).add_(log_w.to(bias.dtype))
+        return torch.cat([w, b.unsqueeze(-1)], dim=-1)
+
+    def _buffers(self, cols: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Chunk buffers ``(rows, cols)``: the products (float64) and the working dtype's."""
+        wide = self.feats_next.new_empty(self._step(cols), cols)
+        same = wide.dtype == self.work_dtype
+        return wide, wide if same else torch.empty_like(wide, dtype=self.work_dtype)
+
+    @staticmethod
+    def _logits(
+        feats: torch.Tensor, weights: torch.Tensor, wide: torch.Tensor, out: torch.Tensor
+    ) -> torch.Tensor:
+        """``feats @ weights.T`` computed in ``wide``'s dtype, returned in ``out`` ``(c, cols)``.
+
+        ``out`` may be ``wide`` (same dtype) or any contiguous ``(≥ c, cols)`` buffer.
+        """
+        c = feats.shape[0]
+        if out.dtype == wide.dtype:
+            return torch.mm(feats, weights.T, out=out[:c])
+        return out[:c].copy_(torch.mm(feats, weights.T, out=wide[:c]))
 
     def member_sums(
         self,
@@ -967,19 +998,22 @@ class _EMState:
         assert self.layout is not None
         width, m = self.layout.width, int(ids.numel())
         full = m == self.layout.n_members
-        _, cost_w, cost_b = self._padded_form(forms[0], ids)
-        log_z = None if forms[1] is None else self._padded_form(forms[1], ids)
         log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
+        cost = self._logit_weights(forms[0], log_w, -1.0, ids)  # log w_k - J_k(x')
+        gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
         total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
-        wide = self.feats_next.new_empty(self._step(width * m), width * m)
-        work = log_w.new_empty(wide.shape)
-        floor = -80.0 if torch.finfo(work.dtype).bits <= 32 else -700.0  # that of logsumexp
-        valid = (self.layout.table[:, ids] < self.layout.n_comp).to(work.dtype)  # (L, M')
+        wide, work = self._buffers(width * m)
+        floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0  # of logsumexp
+        valid = self.layout.table[:, ids] < self.layout.n_comp  # (L, M')
+        padding = not bool(valid.all())
+        valid = valid.to(self.work_dtype)
         for rows in self._rows(width * m):
-            c = self.feats_next[rows].shape[0]
-            q = torch.addmm(cost_b, self.feats_next[rows], cost_w.T, out=wide[:c])  # J_k(x')
-            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)
+            feats = self.feats_next[rows]
+            c = feats.shape[0]
+            # all members: the responsibilities are computed in place in their rows of resp
+            out = resp[rows] if resp is not None and full else work
+            logits = self._logits(feats, cost, wide, out).view(c, width, m)
             if resp is None:
                 ll = _slot_logsumexp(logits)  # (c, M')
             else:
@@ -988,17 +1022,16 @@ class _EMState:
                 sums = terms.sum(1)  # (c, M')
                 ll = sums.log().add_(peak.squeeze(1))
                 terms.div_(sums.unsqueeze(1)).clamp_min_(math.exp(-80.0))
-                block = resp[rows].view(c, width, self.layout.n_members)
-                post = torch.mul(terms, valid, out=block) if full else terms.mul_(valid)
+                if padding:
+                    terms.mul_(valid)
                 if mask is not None:
-                    post.mul_(mask[rows, None, :])
+                    terms.mul_(mask[rows, None, :])
                 if not full:
-                    block.index_copy_(2, ids, post)
-            if log_z is not None:
+                    resp[rows].view(c, width, self.layout.n_members).index_copy_(2, ids, terms)
+            if gate is not None:
                 assert self.feats_f is not None
-                q = torch.addmm(log_z[2], self.feats_f[rows], log_z[1].T, out=wide[:c])  # log Z
-                gates = torch.add(log_w, q, out=work[:c]).view(c, width, m)
-                ll = ll - _slot_logsumexp(gates)
+                gates = self._logits(self.feats_f[rows], gate, wide, work).view(c, width, m)
+                ll = ll - _slot_logsumexp(gates)  # minus LSE_k(log w_k + log Z_k(x))
             if mask is not None:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)

@@ -121,11 +121,13 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
         for m in range(n_members):  # every member on its own: accept or halve
             ks = member == m
 
-            def trial(alpha, ks=ks):
-                t_mean, t_cov, t_within = mean.clone(), cov.clone(), within.clone()
-                t_mean[ks] = mean[ks] + alpha * (mean_new[ks] - mean[ks])
-                t_cov[ks] = cov[ks] + alpha * (cov_new[ks] - cov[ks])
-                t_within[ks] = within[ks] + alpha * (within_new[ks] - within[ks])
+            old = (mean, cov, within)
+            new = (mean_new, cov_new, within_new)
+
+            def trial(alpha, ks=ks, old=old, new=new):
+                t_mean, t_cov, t_within = (a.clone() for a in old)
+                for t, a, b in zip((t_mean, t_cov, t_within), old, new, strict=True):
+                    t[ks] = a[ks] + alpha * (b[ks] - a[ks])
                 t_ll = _member_ll(build(t_mean, t_cov), t_within, dyn, x, x_next, pair_member)
                 return t_mean, t_cov, t_within, t_ll
 
@@ -230,7 +232,9 @@ def test_form_tangent_equals_finite_differences_of_the_forms():
     torch.testing.assert_close(d_b, (b_hi - b_lo) / (2 * h), rtol=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize(("with_dynamics", "two_modes"), [(False, False), (True, False), (True, True)])
+@pytest.mark.parametrize(
+    ("with_dynamics", "two_modes"), [(False, False), (True, False), (True, True)]
+)
 def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
     pendulum, with_dynamics, two_modes
 ):

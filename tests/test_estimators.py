@@ -152,6 +152,74 @@ def test_passive_weighted_tends_to_maxent_as_noise_grows(pendulum_train):
     assert bool((report.effective_sample_size >= 8 - 1e-6).all())
 
 
+@pytest.mark.parametrize("two_modes", [False, True])
+def test_passive_weighted_initialisation_equals_per_leaf_brute_force(pendulum_train, two_modes):
+    """Every leaf: moments of its pairs weighted by p0^τ, weight = its passive mass share."""
+    train, params = pendulum_train
+    dyn = pendulum_dynamics(params, sigma2=0.1)
+    n_modes = 2 if two_modes else 1
+    labels = torch.arange(train.n_trajectories) % 2 if two_modes else None
+    cfg = _cfg(estimator="passive_weighted", n_modes=n_modes, reg=1e-3)
+    ens, report = EnsembleIOC(cfg).fit(train, dyn, mode_labels=labels)
+    comps = ens.components
+    assert report.passive_temperature is not None and report.effective_sample_size is not None
+    tau, ess = report.passive_temperature, report.effective_sample_size
+    assert bool((tau < 1).any())  # the tempered path is exercised
+    x, x_next = train.state_pairs()
+    log_p0 = dyn.passive_log_prob(x, x_next)
+    pair_mode = (
+        (labels.repeat_interleave(train.horizon) if two_modes else torch.zeros(x.shape[0]))
+        .long()
+        .tolist()
+    )
+    leaf, mass, offset = {}, {}, 0
+    for s, forest in enumerate(report.state_forests):
+        idx = [i for i in range(x.shape[0]) if pair_mode[i] == s]
+        leaves = (forest.train_leaves_ + forest.leaf_offsets + offset).tolist()
+        for row, i in zip(leaves, idx, strict=True):
+            for k in row:
+                leaf.setdefault(k, []).append(i)
+        offset += forest.total_leaves
+    member = comps.member_index.tolist()
+    total_pairs = x.shape[0] * cfg.state_trees
+    for k, pairs in leaf.items():
+        lp = log_p0[pairs]
+        w = torch.exp(float(tau[k]) * (lp - lp.max()))
+        mu = (w[:, None] * x_next[pairs]).sum(0) / w.sum()
+        d = x_next[pairs] - mu
+        cov = (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / w.sum()
+        torch.testing.assert_close(comps.mean[k].detach(), mu, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(
+            comps.covariance()[k].detach(), cov + 1e-3 * torch.eye(2, dtype=F64)
+        )
+        assert float(ess[k]) == pytest.approx(float(w.sum() ** 2 / (w * w).sum()), rel=1e-10)
+        mass[k] = float(torch.logsumexp(lp, 0))  # untempered passive mass
+    for k in leaf:
+        share = [j for j in leaf if member[j] == member[k]]
+        norm = torch.logsumexp(torch.tensor([mass[j] for j in share], dtype=F64), 0)
+        within = math.exp(mass[k] - float(norm))
+        n_mode = sum(1 for i in range(x.shape[0]) if pair_mode[i] == pair_mode[leaf[k][0]])
+        expected = within * n_mode / total_pairs
+        assert float(comps.log_weights()[k].detach().exp()) == pytest.approx(expected, rel=1e-10)
+
+
+def test_entry_moments_equal_weighted_moments():
+    from torch_eioc import weighted_moments
+    from torch_eioc.learn import _entry_moments
+
+    g = torch.Generator().manual_seed(2)
+    data = torch.randn(30, 3, generator=g, dtype=F64) + 5.0
+    rows = torch.randint(0, 30, (80,), generator=g)
+    cols = torch.randint(0, 6, (80,), generator=g)
+    cols[cols == 4] = 3  # component 4 stays empty
+    values = torch.rand(80, generator=g, dtype=F64)
+    dense = torch.zeros(30, 6, dtype=F64).index_put_((rows, cols), values, accumulate=True)
+    for a, b in zip(
+        _entry_moments(data, rows, cols, values, 6), weighted_moments(data, dense), strict=True
+    ):
+        torch.testing.assert_close(a, b)
+
+
 def test_exact_mstep_is_monotone_per_member(pendulum_train):
     train, params = pendulum_train
     dyn = pendulum_dynamics(params, sigma2=0.3, floor=1e-3)

@@ -75,7 +75,6 @@ from torch_eioc._validation import (
     check_float,
     check_int,
     check_tensor,
-    logsumexp,
     segment_logsumexp,
     validate_fields,
 )
@@ -344,6 +343,35 @@ class _LogPairWeights:
             self.log_r = r.log()
             self.log_p0 = log_p0[self.indices[0]]  # (E,)
 
+    @classmethod
+    def one_hot(
+        cls, log_p0: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, n_comp: int
+    ) -> _LogPairWeights:
+        """The weights of one-hot memberships (``r = 1`` on the entries ``(rows, cols)``).
+
+        As ``_LogPairWeights(log_p0, sparse one-hot)`` without forming the sparse tensor: the
+        entries need not be sorted and :attr:`indices` is not set.
+        """
+        pairs = object.__new__(cls)
+        pairs.n_comp, pairs.dense = n_comp, False
+        pairs.shape = torch.Size((log_p0.shape[0], n_comp))
+        pairs.col = cols
+        pairs.ess0 = torch.zeros(n_comp, dtype=log_p0.dtype, device=log_p0.device).index_add_(
+            0, cols, torch.ones_like(cols, dtype=log_p0.dtype)
+        )  # (Σ 1)² / Σ 1² = the count
+        pairs.log_p0 = log_p0[rows]  # (E,)
+        pairs.log_r = torch.zeros_like(pairs.log_p0)
+        return pairs
+
+    def untempered(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sparse layout: the weights at ``τ = 1`` and the per-component maxima of ``log a``."""
+        assert not self.dense
+        log_a = self.log_r + self.log_p0  # (E,)
+        top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
+        top = top.scatter_reduce(0, self.col, log_a, "amax")
+        shift = top.clamp_min(torch.finfo(log_a.dtype).min)[self.col]
+        return _exp_flushed(log_a.sub_(shift)), top
+
     def remap(self, cols: torch.Tensor) -> torch.Tensor:
         """``(K,)`` new number of every component in ``cols`` (``-1`` for the others)."""
         remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
@@ -525,11 +553,73 @@ def _passive_pair_weights(
         ess0 = pairs.ess0
         values = pairs.weights(ones)  # the untempered weights, kept for the result
         ess = pairs.ess_of(values)
+    tau, ess = _temper(pairs, log_p0, membership, values, ess, ess0, min_ess, max_ess, iters)
+    if pairs is None or pairs.dense:
+        return values, ess, tau, log_mass
+    with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
+        # The entries are those of the coalesced input, so the checks are skipped explicitly.
+        weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
+    return weights, ess, tau, None
+
+
+def _one_hot_pair_weights(
+    pairs: _LogPairWeights, min_ess: float, max_ess: float, iters: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`passive_pair_weights` of one-hot memberships given by their entries.
+
+    Args:
+        pairs: :meth:`_LogPairWeights.one_hot` of the memberships.
+        min_ess: Required fraction of the untempered ESS.
+        max_ess: Cap of the required ESS.
+        iters: Bisection steps.
+
+    Returns:
+        ``(weights (E,), ess (K,), tau (K,), log_mass (K,))`` with ``log_mass`` the untempered
+        ``log Σ_{n ∈ k} p0_n``.
+    """
+    values, top = pairs.untempered()
+    first = torch.zeros_like(top).index_add_(0, pairs.col, values)
+    log_mass = top + first.log()
+    ess = pairs.ess_of(values)
+    tau, ess = _temper(pairs, None, None, values, ess, pairs.ess0, min_ess, max_ess, iters)
+    return values, ess, tau, log_mass
+
+
+def _temper(
+    pairs: _LogPairWeights | None,
+    log_p0: torch.Tensor | None,
+    membership: torch.Tensor | None,
+    values: torch.Tensor,
+    ess: torch.Tensor,
+    ess0: torch.Tensor,
+    min_ess: float,
+    max_ess: float,
+    iters: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Temper the components whose ESS is below target, updating ``values`` in place.
+
+    Args:
+        pairs: The weights' entries, or ``None`` for dense weights (then ``log_p0`` and the
+            dense ``membership`` give those of the tempered columns).
+        log_p0: ``(P,)`` passive log-likelihoods (dense case).
+        membership: ``(P, K)`` dense memberships (dense case).
+        values: Untempered weights, in the layout of the entries (``(P, K)`` if dense).
+        ess: ``(K,)`` their effective sample sizes.
+        ess0: ``(K,)`` effective sample sizes at ``τ = 0``.
+        min_ess: Required fraction of ``ess0``.
+        max_ess: Cap of the required ESS.
+        iters: Bisection steps.
+
+    Returns:
+        ``(tau, ess)`` of every component.
+    """
+    ones = torch.ones_like(ess)
     target = (min_ess * ess0).clamp_max(max_ess)  # (K,)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
     if cols.numel() > 0:
         if pairs is None:
+            assert log_p0 is not None and membership is not None
             sub = _LogPairWeights(log_p0, membership[:, cols])
         else:
             sub = pairs.restrict(cols)
@@ -547,12 +637,44 @@ def _passive_pair_weights(
         else:
             keep = pairs.remap(cols)[pairs.col] >= 0
             values[keep] = tempered
-    if pairs is None or pairs.dense:
-        return values, ess, tau, log_mass
-    with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
-        # The entries are those of the coalesced input, so the checks are skipped explicitly.
-        weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
-    return weights, ess, tau, None
+    return tau, ess
+
+
+def _entry_moments(
+    x: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor, n_comp: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``weighted_moments(x, W)`` of sparse weights ``W[rows, cols] = values`` (no sparse tensor).
+
+    The same centred sufficient statistics ``[1, x, vec(x xᵀ)]``, summed per component with
+    one ``index_add_`` over the entries (unsorted entries are fine; duplicates add up).
+
+    Args:
+        x: ``(P, D)`` data.
+        rows: ``(E,)`` row of every entry.
+        cols: ``(E,)`` component of every entry.
+        values: ``(E,)`` non-negative weights.
+        n_comp: Number of components ``K``.
+
+    Returns:
+        ``(total (K,), mean (K, D), cov (K, D, D))``; empty components get zeros.
+    """
+    dim = x.shape[1]
+    centre = x.mean(0)
+    xc = x - centre
+    stats = torch.cat(
+        [xc.new_ones(x.shape[0], 1), xc, (xc[:, :, None] * xc[:, None, :]).reshape(-1, dim * dim)],
+        1,
+    )  # (P, 1 + D + D²)
+    sums = stats.new_zeros(n_comp, stats.shape[1])
+    sums.index_add_(0, cols, stats[rows].mul_(values.to(stats.dtype)[:, None]))
+    total = sums[:, 0]
+    safe = torch.where(total > 0, total, torch.ones_like(total))
+    mean = sums[:, 1 : 1 + dim] / safe[:, None]
+    cov = sums[:, 1 + dim :].reshape(-1, dim, dim) / safe[:, None, None]
+    cov = cov - mean[:, :, None] * mean[:, None, :]
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+    mean = torch.where(total[:, None] > 0, mean + centre, mean)
+    return total, mean, cov
 
 
 def _within_from_mass(
@@ -562,29 +684,6 @@ def _within_from_mass(
     log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
     log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
     return log_within.exp()
-
-
-def _passive_within(
-    log_p0: torch.Tensor, membership: torch.Tensor, member_index: torch.Tensor, n_members: int
-) -> torch.Tensor:
-    """Weights within each member, ``Σ_n r_nk p0_n / Σ_{k' ∈ m} Σ_n r_nk' p0_n``, shape ``(K,)``.
-
-    The mixture weights that maximise the ``p0``-weighted likelihood of a member; computed in
-    log space (``p0`` spans hundreds of nats) and floored at ``1e-30`` of the member's largest.
-    """
-    if membership.layout == torch.strided:
-        log_a = membership.clamp_min(0).log_().add_(log_p0[:, None])  # one (P, K) temporary
-        log_mass = logsumexp(log_a, dim=0, overwrite=True)
-    else:
-        coo = membership.coalesce()
-        row, col = coo.indices()
-        log_a = coo.values().clamp_min(0).log() + log_p0[row]  # (E,)
-        top = torch.full_like(log_p0[:1].expand(membership.shape[1]), -torch.inf)
-        top = top.scatter_reduce(0, col, log_a, "amax")  # (K,)
-        top = top.clamp_min(torch.finfo(log_a.dtype).min)
-        total = torch.zeros_like(top).index_add(0, col, (log_a - top[col]).exp())
-        log_mass = top + total.log()
-    return _within_from_mass(log_mass, member_index, n_members)
 
 
 def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
@@ -1212,12 +1311,13 @@ class EnsembleIOC:
                 f"{pairs_per_mode.tolist()}"
             )
 
-        # State-level forests, one per mode; leaves -> sparse (P, K) one-hot memberships.
+        # State-level forests, one per mode; leaves -> one-hot memberships as entries
+        # (pair, leaf): one per pair of the mode and tree.
         forests: list[RandomSubspaceForest] = []
         rows, cols, mode_of, member_of = [], [], [], []
         # The MaxEnt fit on all dimensions takes the leaf moments from the trees' own sums; the
-        # other fits weight the pairs within the leaves through the sparse one-hot memberships.
-        need_onehot = estimator != "maxent" or cfg.split_dims is not None
+        # other fits weight the pairs within the leaves through the memberships' entries.
+        need_entries = estimator != "maxent" or cfg.split_dims is not None
         offset = 0
         for s in range(n_modes):
             idx = pair_mode[:, s].nonzero().squeeze(-1)  # (P_s,)
@@ -1230,7 +1330,7 @@ class EnsembleIOC:
                 generator=gen,
             ).fit(x_next[idx] if cfg.split_dims is None else x_next[idx][:, list(cfg.split_dims)])
             forests.append(forest)
-            if need_onehot:
+            if need_entries:
                 leaves = forest.train_leaves_ + forest.leaf_offsets + offset  # (P_s, M_x)
                 rows.append(idx[:, None].expand_as(leaves).reshape(-1))
                 cols.append(leaves.reshape(-1))
@@ -1242,48 +1342,35 @@ class EnsembleIOC:
             offset += forest.total_leaves
         t_trees = time.perf_counter()
         n_comp = offset
-        onehot: torch.Tensor | None = None
-        if need_onehot:
-            index = torch.stack([torch.cat(rows), torch.cat(cols)])
-            # One mode lists the entries row by row, trees (hence columns) in increasing order:
-            # already the coalesced order (no duplicates), which a linear check confirms; other
-            # layouts are sorted once (every consumer needs a coalesced tensor).
-            linear = index[0] * n_comp + index[1]
-            ordered = bool((linear[1:] > linear[:-1]).all())
-            with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
-                # Indices are built in range above, so the invariant checks are skipped.
-                onehot = torch.sparse_coo_tensor(
-                    index,
-                    torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
-                    (x.shape[0], n_comp),
-                    is_coalesced=ordered,
-                )
-            if not ordered:
-                onehot = onehot.coalesce()
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
         ]  # (P, M)
         em = _EMState(x, x_next, pair_member, dyn)
-        if cfg.split_dims is None:  # the leaves' moments from the trees' sums (same pairs)
+        entry_rows = torch.cat(rows) if need_entries else None
+        entry_cols = torch.cat(cols) if need_entries else None
+        if cfg.split_dims is None and estimator == "maxent":
+            # the leaves' moments from the trees' sums (same pairs)
             leaf_moments = [forest.train_leaf_moments() for forest in forests]
             count, mean, cov = (torch.cat(parts) for parts in zip(*leaf_moments, strict=True))
+        elif estimator == "maxent":
+            assert entry_rows is not None and entry_cols is not None
+            ones = torch.ones(entry_rows.shape[0], dtype=x.dtype, device=x.device)
+            count, mean, cov = _entry_moments(x_next, entry_rows, entry_cols, ones, n_comp)
+        if estimator == "maxent":
+            ess, tau = count, torch.zeros_like(count)
+            weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
         else:
-            assert onehot is not None
-            count, mean, cov = weighted_moments(x_next, onehot)
-        ess, tau = count, torch.zeros_like(count)
-        if estimator != "maxent":
-            assert em.log_p0 is not None and onehot is not None
-            pair_weights, ess, tau = passive_pair_weights(
-                em.log_p0, onehot, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+            # Passive-weighted fit of the leaves; weighted-likelihood weights: the passive mass
+            # of each leaf within its member, times the member's share |D_s| / (|D| M) of
+            # eq. (10).
+            assert em.log_p0 is not None and entry_rows is not None and entry_cols is not None
+            pairs = _LogPairWeights.one_hot(em.log_p0, entry_rows, entry_cols, n_comp)
+            values, ess, tau, log_mass = _one_hot_pair_weights(
+                pairs, cfg.passive_ess, float(cfg.min_leaf), 12
             )
-            _, mean, cov = weighted_moments(x_next, pair_weights)
-        weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
-        if estimator != "maxent":
-            # Weighted-likelihood weights: the passive mass of each leaf within its member,
-            # times the member's share |D_s| / (|D| M) of eq. (10).
-            assert em.log_p0 is not None and onehot is not None
-            within = _passive_within(em.log_p0, onehot, member_index, cfg.state_trees * n_modes)
+            _, mean, cov = _entry_moments(x_next, entry_rows, entry_cols, values, n_comp)
+            within = _within_from_mass(log_mass, member_index, cfg.state_trees * n_modes)
             weights = (
                 within
                 * pairs_per_mode[mode_index].to(x.dtype)

@@ -29,6 +29,8 @@ from torch_eioc import (
 )
 from torch_eioc.cost import quadratic_form_weights
 from torch_eioc.learn import (
+    _dense_untempered,
+    _dense_untempered_shifted,
     _EMState,
     _exp_flushed,
     _form_tangent,
@@ -267,7 +269,13 @@ def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
     ids = torch.tensor([2, 0]) if n_members > 2 else torch.arange(n_members)
     forms = em.forms(mean, chol)
     resp = x.new_empty(x.shape[0], em.layout.width * n_members)
-    em.member_sums(forms, within.log(), torch.arange(n_members), resp)  # the E-step
+    shift = None if dyn is None else x.new_empty(resp.shape[1])
+    em.member_sums(forms, within.log(), torch.arange(n_members), resp, shift)  # the E-step
+    if shift is not None:  # bounds of max_n log r_nk + log p0_n, at most log L above
+        top = (resp.log() + dyn.passive_log_prob(x, x_next)[:, None]).amax(0)
+        valid = (em.layout.table < member.numel()).reshape(-1)
+        assert bool((shift[valid] >= top[valid] - 1e-9).all())
+        assert bool((shift[valid] <= top[valid] + math.log(em.layout.width) + 1e-9).all())
     slopes = em.member_slopes(
         forms,
         within.log(),
@@ -372,3 +380,20 @@ def test_dense_passive_weights_chunked_path_equals_autograd_path():
     assert bool((fast[2] < 1).any())  # some column is tempered
     for a, b in zip(fast, slow, strict=True):
         torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-300)
+
+
+def test_shifted_passive_weights_equal_the_two_pass_weights_up_to_scale():
+    """One pass from shifts above the column maxima: the same weights up to a per-column scale."""
+    gen = torch.Generator().manual_seed(6)
+    log_p0 = -300.0 * torch.rand(500, generator=gen, dtype=F64)
+    r = (torch.rand(500, 9, generator=gen, dtype=F64) ** 6).clamp_min(math.exp(-80.0))
+    r[:40, 2] = 0.0  # pairs outside a component's mode
+    values, ess, ess0, top, first = _dense_untempered(log_p0, r)
+    values = values.clone()
+    shift = top + 2.0 * torch.rand(9, generator=gen, dtype=F64)  # log r + log p0 <= shift
+    out = torch.empty_like(r)
+    s_values, s_ess, s_ess0, s_top, s_first = _dense_untempered_shifted(log_p0, r, shift, out)
+    torch.testing.assert_close(s_values, values * torch.exp(top - shift), rtol=1e-12, atol=1e-300)
+    torch.testing.assert_close(s_ess, ess, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(s_ess0, ess0, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(s_top + s_first.log(), top + first.log(), rtol=1e-12, atol=1e-12)

@@ -519,6 +519,40 @@ def _dense_untempered(
     return values, _ess(first, second), _ess(first0, second0), top, first
 
 
+def _dense_untempered_shifted(
+    log_p0: torch.Tensor, membership: torch.Tensor, shift: torch.Tensor, out: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_dense_untempered` in one pass, given per-component shifts (EM's E-step).
+
+    ``a = r · exp(log p0 - shift)`` for a ``shift`` ``(K,)`` with ``log r_nk + log p0_n <=
+    shift_k`` and ``log r_nk >= floor`` where ``r_nk > 0`` (the responsibilities' clamp); the
+    shift differs from the column maxima ``top`` by a few nats at most, so the weights equal
+    those of :func:`_dense_untempered` times ``exp(top - shift)`` per component (the moments,
+    ESS and ``shift + log Σ_n a`` do not depend on it) and no ``log`` is taken.
+
+    Returns:
+        ``(values, ess, ess0, shift, first)`` as :func:`_dense_untempered` (``shift`` in place
+        of ``top``).
+    """
+    n, k = membership.shape
+    floor = math.log(torch.finfo(out.dtype).tiny) + 0.5  # that of _exp_flushed
+    first0, second0 = membership.new_zeros(k), membership.new_zeros(k)
+    first, second = membership.new_zeros(k), membership.new_zeros(k)
+    step = max(64, _CHUNK_ELEMS // max(k, 1))
+    for i in range(0, n, step):
+        rows = slice(i, i + step)
+        r = membership[rows]
+        first0 += r.sum(0)
+        second0 += r.square().sum(0)
+        # log p0 - shift <= -log r <= -floor on the entries with r > 0
+        block = torch.sub(log_p0[rows, None], shift, out=out[rows]).clamp_(floor, -floor)
+        block.exp_().mul_(r)
+        torch.threshold_(block, 1.001 * math.exp(floor), 0.0)
+        first += block.sum(0)
+        second += block.square().sum(0)
+    return out, _ess(first, second), _ess(first0, second0), shift, first
+
+
 def _passive_pair_weights(
     log_p0: torch.Tensor,
     membership: torch.Tensor,
@@ -526,6 +560,7 @@ def _passive_pair_weights(
     max_ess: float,
     iters: int,
     out: torch.Tensor | None = None,
+    shift: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """:func:`passive_pair_weights` (validated input), with the untempered log passive mass.
 
@@ -536,6 +571,8 @@ def _passive_pair_weights(
         max_ess: Cap of the required ESS.
         iters: Bisection steps.
         out: ``(P, K)`` buffer for the dense weights (``None``: a new tensor).
+        shift: ``(K,)`` upper bounds of ``log r + log p0`` per component, within a few nats
+            (dense memberships with ``out``; see :func:`_dense_untempered_shifted`).
 
     Returns:
         ``(weights, ess, tau, log_mass)``; ``log_mass`` ``(K,)`` is ``log Σ_n r_nk p0_n``
@@ -546,7 +583,12 @@ def _passive_pair_weights(
     grad = torch.is_grad_enabled() and (membership.requires_grad or log_p0.requires_grad)
     if membership.layout == torch.strided and not grad:
         pairs: _LogPairWeights | None = None
-        values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
+        if shift is not None and out is not None:
+            values, ess, ess0, top, first = _dense_untempered_shifted(
+                log_p0, membership, shift, out
+            )
+        else:
+            values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
         log_mass = top + first.log()
     else:
         pairs = _LogPairWeights(log_p0, membership)
@@ -1072,6 +1114,7 @@ class _EMState:
         log_within: torch.Tensor,
         ids: torch.Tensor,
         resp: torch.Tensor | None = None,
+        shift: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Exact log-likelihood of the members ``ids`` summed over their pairs, in row chunks.
 
@@ -1090,6 +1133,9 @@ class _EMState:
             ids: ``(M',)`` members to evaluate.
             resp: ``(P, L M)`` buffer of responsibilities in slot layout (padding: 0); the
                 columns of the members ``ids`` are overwritten. ``None``: not computed.
+            shift: With ``resp``, an ``(L M,)`` buffer for upper bounds of
+                ``max_n log r_nk + log p0_n`` (at most ``log L`` above it), the shifts of
+                :func:`_dense_untempered_shifted`; the members ``ids`` are overwritten.
 
         Returns:
             ``(M',)`` float64 log-likelihoods.
@@ -1107,6 +1153,7 @@ class _EMState:
         valid = self.layout.table[:, ids] < self.layout.n_comp  # (L, M')
         padding = not bool(valid.all())
         valid = valid.to(self.work_dtype)
+        top: torch.Tensor | None = None  # (L, M') running bound of the shifts
         for rows in self._rows(width * m):
             feats = self.feats_next[rows]
             c = feats.shape[0]
@@ -1117,7 +1164,15 @@ class _EMState:
                 ll = _slot_logsumexp(logits)  # (c, M')
             else:
                 peak = logits.amax(1, keepdim=True)
-                terms = logits.sub_(peak).clamp_(min=floor).exp_()
+                terms = logits.sub_(peak).clamp_(min=floor)  # log of the terms, <= 0
+                if shift is not None:
+                    # log r <= max(log term, -80) (the sum is >= 1; r's clamp): a bound
+                    assert self.log_p0 is not None
+                    bound = torch.clamp(terms, min=-80.0).add_(self.log_p0[rows, None, None])
+                    if mask is not None:
+                        bound.masked_fill_(~mask[rows, None, :], -math.inf)
+                    top = torch.maximum(top, bound.amax(0)) if top is not None else bound.amax(0)
+                terms.exp_()
                 sums = terms.sum(1)  # (c, M')
                 ll = sums.log().add_(peak.squeeze(1))
                 terms.div_(sums.unsqueeze(1)).clamp_min_(math.exp(-80.0))
@@ -1134,6 +1189,8 @@ class _EMState:
             if mask is not None:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)
+        if shift is not None and top is not None:
+            shift.view(width, self.layout.n_members)[:, ids] = top
         return total + self.passive[ids].to(torch.float64)
 
 
@@ -1455,13 +1512,19 @@ class EnsembleIOC:
         slot_member = everyone.repeat(layout.width)  # (L M,) member of every slot
         resp: torch.Tensor | None = None
         resp_trial: torch.Tensor | None = None
+        # with the passive weights, the E-step also bounds log r + log p0 per component
+        shift: torch.Tensor | None = None
+        shift_trial: torch.Tensor | None = None
         if cfg.em_iters > 0:
             resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
             resp_trial = torch.empty_like(resp)
+            if estimator != "maxent":
+                shift = resp.new_empty(resp.shape[1])
+                shift_trial = torch.empty_like(shift)
         forms = em.forms(mean, chol)
         # The evaluation of the current parameters also gives their E-step: I_k ∝ w_k e^{-J_k(x')}
         # within each member, on the member's pairs (eq. 12), (P, L M) in slot layout.
-        ll = em.member_sums(forms, within.log(), everyone, resp)  # (M,)
+        ll = em.member_sums(forms, within.log(), everyone, resp, shift)  # (M,)
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
         weights_buf: torch.Tensor | None = None
@@ -1470,6 +1533,7 @@ class EnsembleIOC:
             assert resp is not None and resp_trial is not None
             # The trial steps write their E-steps (for the next iteration) into resp_trial.
             out = resp_trial if n_iter < cfg.em_iters else None
+            out_shift = shift_trial if out is not None else None
             pos = layout.position  # (K,) slot of every component
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
@@ -1482,7 +1546,7 @@ class EnsembleIOC:
                 if weights_buf is None:
                     weights_buf = torch.empty_like(resp)
                 pair_weights, ess, tau, log_mass = _passive_pair_weights(
-                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf
+                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf, shift
                 )
                 _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights, check=False)
                 mean_new, cov_new = mean_new[pos], cov_new[pos]
@@ -1509,7 +1573,7 @@ class EnsembleIOC:
                     trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
                 ).scale_tril()
                 t_forms = em.forms(trial_mean, trial_chol)
-                t_ll = em.member_sums(t_forms, trial_within.log(), ids, out)  # (M',)
+                t_ll = em.member_sums(t_forms, trial_within.log(), ids, out, out_shift)
                 slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
                 ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
                 if bool(ok.any()):
@@ -1548,7 +1612,11 @@ class EnsembleIOC:
                     view = (t.view(t.shape[0], layout.width, n_members) for t in (out, resp))
                     new_view, old_view = view
                     new_view.index_copy_(2, kept, old_view.index_select(2, kept))
+                    if shift is not None and out_shift is not None:
+                        new_s, old_s = (t.view(layout.width, n_members) for t in (out_shift, shift))
+                        new_s[:, kept] = old_s[:, kept]
                 resp, resp_trial = out, resp
+                shift, shift_trial = out_shift, shift
             backtracks.append(halved)
             history.append(em.mean(ll))
             if history[-1] - history[-2] < cfg.tol:

@@ -324,10 +324,12 @@ class _LogPairWeights:
         self.shape = membership.shape
         self.dense = membership.layout == torch.strided
         if self.dense:
-            r = membership.clamp_min(0)  # (P, K)
-            self.ess0 = _ess(r.sum(0), r.square().sum(0))  # ESS at τ = 0 (scale-free)
+            # held transposed, (K, P): the per-component reductions run along memory (on CPU
+            # ~10x faster than over the rows of a (P, K) block with few columns)
+            r = membership.T.clamp_min(0).contiguous()  # (K, P)
+            self.ess0 = _ess(r.sum(1), r.square().sum(1))  # ESS at τ = 0 (scale-free)
             self.log_r = r.log_()  # -inf off the component
-            self.log_p0 = log_p0[:, None]  # (P, 1)
+            self.log_p0 = log_p0[None, :]  # (1, P)
         else:
             coo = (
                 membership.coalesce()
@@ -383,7 +385,7 @@ class _LogPairWeights:
         sub = object.__new__(_LogPairWeights)
         sub.n_comp, sub.dense = int(cols.numel()), self.dense
         if self.dense:
-            sub.log_r, sub.log_p0 = self.log_r[:, cols], self.log_p0
+            sub.log_r, sub.log_p0 = self.log_r[cols], self.log_p0
         else:
             remap = self.remap(cols)
             keep = remap[self.col] >= 0
@@ -394,10 +396,10 @@ class _LogPairWeights:
     def weights(self, tau: torch.Tensor) -> torch.Tensor:
         """Weights ``a`` scaled to a maximum of one per component (layout of the entries)."""
         if self.dense:
-            # one (P, K) allocation, updated in place (fresh large tensors cost a pass each)
-            log_a = torch.addcmul(self.log_r, self.log_p0, tau)  # (P, K)
-            top = log_a.amax(0)
-            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)))
+            # one (K, P) allocation, updated in place (fresh large tensors cost a pass each)
+            log_a = torch.addcmul(self.log_r, tau[:, None], self.log_p0)  # (K, P)
+            top = log_a.amax(1, keepdim=True)
+            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min))).T
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
@@ -1029,9 +1031,9 @@ class _EMState:
         layout = self.layout
         width, m, n_members = layout.width, int(ids.numel()), layout.n_members
         wide = self.feats_next.dtype
-        # Σ_n p_nk [features_n, 1] of the cost (r) and gate (g) posteriors, (F + 1, L M')
-        sums_r = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
-        sums_g = torch.zeros_like(sums_r)
+        # Σ_n p_nk [features_n, 1] of the cost (r, all members) and gate (g) posteriors
+        sums_r = self.feats_next.new_zeros(self.feats_next.shape[1], width * n_members)
+        sums_g = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
         log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
         gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
@@ -1040,10 +1042,8 @@ class _EMState:
         for rows in self._rows(width * m):
             feats = self.feats_next[rows]
             c = feats.shape[0]
-            r = resp[rows]
-            if m < n_members:
-                r = r.view(c, width, n_members).index_select(2, ids).view(c, -1)
-            sums_r.addmm_(self.feats_next_t[:, rows], r.to(wide))  # (F+1, c) @ (c, L M'): fast
+            # all members' columns (cheaper than gathering some), (F+1, c) @ (c, L M): fast
+            sums_r.addmm_(self.feats_next_t[:, rows], resp[rows].to(wide))
             if gate is not None:
                 assert self.feats_f is not None and self.feats_f_t is not None
                 logits = self._logits(self.feats_f[rows], gate, buf, work).view(c, width, m)
@@ -1053,6 +1053,7 @@ class _EMState:
                 if mask is not None:
                     post.mul_(mask[rows, None, :])
                 sums_g.addmm_(self.feats_f_t[:, rows], post.view(c, -1).to(wide))
+        sums_r = sums_r.view(-1, width, n_members)[:, :, ids].reshape(-1, width * m)
         sums_r, sums_g = sums_r.T, sums_g.T  # (L M', F + 1), the count last
         d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
         d_log_w = layout.padded(d_log_within.to(wide), 0.0, ids)
@@ -1607,14 +1608,11 @@ class EnsembleIOC:
                 alpha *= 0.5
             if out is not None:
                 # members that kept their parameters keep their responsibilities
-                kept = (~accepted).nonzero().squeeze(-1)
-                if kept.numel() > 0:
-                    view = (t.view(t.shape[0], layout.width, n_members) for t in (out, resp))
-                    new_view, old_view = view
-                    new_view.index_copy_(2, kept, old_view.index_select(2, kept))
+                if not bool(accepted.all()):
+                    kept = (~accepted)[slot_member]  # (L M,) columns of the kept members
+                    torch.where(kept, resp, out, out=out)
                     if shift is not None and out_shift is not None:
-                        new_s, old_s = (t.view(layout.width, n_members) for t in (out_shift, shift))
-                        new_s[:, kept] = old_s[:, kept]
+                        torch.where(kept, shift, out_shift, out=out_shift)
                 resp, resp_trial = out, resp
                 shift, shift_trial = out_shift, shift
             backtracks.append(halved)

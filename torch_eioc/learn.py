@@ -1037,22 +1037,28 @@ class _EMState:
         log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
         gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
+        # all members' columns (cheaper than gathering some), (F+1, c) @ (c, L M): fast
+        full = self.feats_next.new_empty(self._step(resp.shape[1]), resp.shape[1])
+        for rows in self._rows(resp.shape[1]):
+            block = resp[rows]
+            if block.dtype != wide:
+                block = full[: block.shape[0]].copy_(block)
+            sums_r.addmm_(self.feats_next_t[:, rows], block)
         buf, work = self._buffers(width * m)
         floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0
-        for rows in self._rows(width * m):
-            feats = self.feats_next[rows]
-            c = feats.shape[0]
-            # all members' columns (cheaper than gathering some), (F+1, c) @ (c, L M): fast
-            sums_r.addmm_(self.feats_next_t[:, rows], resp[rows].to(wide))
-            if gate is not None:
-                assert self.feats_f is not None and self.feats_f_t is not None
-                logits = self._logits(self.feats_f[rows], gate, buf, work).view(c, width, m)
-                # clamped as in _slot_logsumexp: no subnormal exponentials (slow on CPU)
-                post = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
-                post.div_(post.sum(1, keepdim=True))
-                if mask is not None:
-                    post.mul_(mask[rows, None, :])
-                sums_g.addmm_(self.feats_f_t[:, rows], post.view(c, -1).to(wide))
+        for rows in self._rows(width * m) if gate is not None else ():
+            assert gate is not None and self.feats_f is not None and self.feats_f_t is not None
+            c = self.feats_f[rows].shape[0]
+            logits = self._logits(self.feats_f[rows], gate, buf, work).view(c, width, m)
+            # clamped as in _slot_logsumexp: no subnormal exponentials (slow on CPU)
+            post = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
+            post.div_(post.sum(1, keepdim=True))
+            if mask is not None:
+                post.mul_(mask[rows, None, :])
+            g = post.view(c, -1)
+            if g.dtype != wide:
+                g = buf[:c].copy_(g)
+            sums_g.addmm_(self.feats_f_t[:, rows], g)
         sums_r = sums_r.view(-1, width, n_members)[:, :, ids].reshape(-1, width * m)
         sums_r, sums_g = sums_r.T, sums_g.T  # (L M', F + 1), the count last
         d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])

@@ -24,19 +24,24 @@ Algorithm 2, as implemented here:
    ``x``, the M-step has no closed form: the weighted MaxEnt fit the paper uses (means,
    covariances + ``reg·I`` **and** weights) is the *proposal*, and the step is a *generalised*
    EM step — it is accepted for a member only if that member's exact log-likelihood does not
-   decrease; otherwise it is halved towards the old parameters (convex combinations of means,
-   covariances and weights) up to ``max_backtracks`` times, and the member keeps its old
-   parameters if no step is accepted. The mean exact log-likelihood is therefore
-   non-decreasing. Without dynamics (the MaxEnt, "MEIOC", variant) the proposal is the exact
-   GMM EM step and is always accepted. EM stops when the mean log-likelihood improves by less
-   than ``tol``. *Implementation*: no ``(P, K)`` cost or log-partition matrix is formed. The
-   components sit in a padded slot table, member ``m`` in column ``m``, so that every per-pair
-   quantity is a ``(rows, L, M)`` block reduced over the ``L`` slots of each member; the exact
-   log-likelihoods of the trial steps (only of the members still pending) and the E-step run in
-   row chunks of a few MiB on the quadratic features of the points, formed once; the only
-   ``(P, L M)`` tensors are the responsibilities and the passive pair weights, one buffer each
-   for all iterations. The result equals the dense computation up to rounding (see
-   ``tests/test_em_reference.py``).
+   decrease; otherwise, if that likelihood increases along the step at ``α = 0`` (its
+   directional derivative is positive), the step is halved towards the old parameters (convex
+   combinations of means, covariances and weights) up to ``max_backtracks`` times, and the
+   member keeps its old parameters if no step is accepted (at once if the derivative is not
+   positive: a step that is not an ascent direction is not searched). The mean exact
+   log-likelihood is therefore non-decreasing. Without dynamics (the MaxEnt, "MEIOC",
+   variant) the proposal is the exact GMM EM step and is always accepted. EM stops when the
+   mean log-likelihood improves by less than ``tol``. *Implementation*: no ``(P, K)`` cost or
+   log-partition matrix is formed. The components sit in a padded slot table, member ``m`` in
+   column ``m``, so that every per-pair quantity is a ``(rows, L, M)`` block reduced over the
+   ``L`` slots of each member; the exact log-likelihoods of the trial steps (only of the
+   members still pending) run in row chunks of a few MiB on the quadratic features of the
+   points, formed once, and the same pass writes the E-step of the trial parameters (the
+   next iteration's responsibilities: no separate E-step pass); the derivatives along the
+   step come from the posterior-weighted feature sums and the derivatives of the quadratic
+   forms. The only ``(P, L M)`` tensors are the responsibilities (current and trial) and the
+   passive pair weights, buffers kept for all iterations. The result equals the dense
+   computation up to rounding (see ``tests/test_em_reference.py``).
 **Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
 ``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
 estimator: the leaf fits and every M-step weight each pair by its passive likelihood,
@@ -132,7 +137,8 @@ class EIOCConfig:
         reg: Ridge added to every covariance (positive).
         em_iters: Maximum EM iterations (0: tree initialisation only).
         tol: EM stops when the mean log-likelihood improves by less than this.
-        max_backtracks: Step halvings of the generalised EM step.
+        max_backtracks: Step halvings of the generalised EM step (only of members whose
+            likelihood increases along the step).
         estimator: How the local models are estimated from their pairs (see the module docs):
             ``"maxent"`` (the weighted Gaussian fit; with dynamics, EM steps are accepted by the
             exact likelihood), ``"passive_weighted"`` (every pair weighted by its passive
@@ -257,7 +263,8 @@ class FitReport:
             after the initialisation and after every EM iteration.
         n_iter: EM iterations run.
         converged: Whether EM stopped on ``tol`` (rather than ``em_iters``).
-        backtracks: Per EM iteration, the number of members whose step was halved at least once.
+        backtracks: Per EM iteration, the number of members whose step was halved at least once
+            (full step rejected, likelihood increasing along it).
         components_per_mode: Number of local models of every mode.
         mode_membership: ``(N, S)`` bool, which modes each demonstration belongs to.
         timings: Seconds spent in ``"modes"``, ``"trees"``, ``"init"``, ``"em"``, ``"total"``.

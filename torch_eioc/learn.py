@@ -321,10 +321,13 @@ def _progress(iterable: range, enabled: bool, desc: str) -> Iterator[int]:
 class _LogPairWeights:
     """``log a_nk = log r_nk + τ_k log p0_n`` over the stored entries of a membership matrix.
 
-    Dense memberships keep their ``(P, K)`` layout; sparse ones are held as entries
-    ``(row, col, value)``. :meth:`restrict` gives the same object over a subset of columns, so
-    that the bisection of :func:`passive_pair_weights` touches only the components it tempers.
+    Dense memberships are held transposed, ``(K, P)`` (the weights come back as ``(P, K)``
+    views); sparse ones as entries ``(row, col, value)``. :meth:`restrict` gives the same object
+    over a subset of columns, so that the bisection of :func:`passive_pair_weights` touches only
+    the components it tempers (for entries, :attr:`entries` are the ones kept).
     """
+
+    entries: torch.Tensor
 
     def __init__(self, log_p0: torch.Tensor, membership: torch.Tensor) -> None:
         self.n_comp = int(membership.shape[1])
@@ -395,9 +398,10 @@ class _LogPairWeights:
             sub.log_r, sub.log_p0 = self.log_r[cols], self.log_p0
         else:
             remap = self.remap(cols)
-            keep = remap[self.col] >= 0
-            sub.col = remap[self.col[keep]]
-            sub.log_r, sub.log_p0 = self.log_r[keep], self.log_p0[keep]
+            col = remap[self.col]  # (E,) new number, -1 off the columns
+            sub.entries = (col >= 0).nonzero().squeeze(-1)  # (E',) entries kept, in order
+            sub.col = col[sub.entries]
+            sub.log_r, sub.log_p0 = self.log_r[sub.entries], self.log_p0[sub.entries]
         return sub
 
     def weights(self, tau: torch.Tensor) -> torch.Tensor:
@@ -686,8 +690,7 @@ def _temper(
         if pairs is None or pairs.dense:
             values[:, cols] = tempered
         else:
-            keep = pairs.remap(cols)[pairs.col] >= 0
-            values[keep] = tempered
+            values[sub.entries] = tempered
     return tau, ess
 
 
@@ -696,8 +699,9 @@ def _entry_moments(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``weighted_moments(x, W)`` of sparse weights ``W[rows, cols] = values`` (no sparse tensor).
 
-    The same centred sufficient statistics ``[1, x, vec(x xᵀ)]``, summed per component with
-    one ``index_add_`` over the entries (unsorted entries are fine; duplicates add up).
+    The entries are added into a dense ``(P, K)`` block (duplicates add up, any order), whose
+    moments are one dense product: several times faster on CPU than a sparse product or a
+    per-entry scatter of the statistics.
 
     Args:
         x: ``(P, D)`` data.
@@ -709,23 +713,11 @@ def _entry_moments(
     Returns:
         ``(total (K,), mean (K, D), cov (K, D, D))``; empty components get zeros.
     """
-    dim = x.shape[1]
-    centre = x.mean(0)
-    xc = x - centre
-    stats = torch.cat(
-        [xc.new_ones(x.shape[0], 1), xc, (xc[:, :, None] * xc[:, None, :]).reshape(-1, dim * dim)],
-        1,
-    )  # (P, 1 + D + D²)
-    sums = stats.new_zeros(n_comp, stats.shape[1])
-    sums.index_add_(0, cols, stats[rows].mul_(values.to(stats.dtype)[:, None]))
-    total = sums[:, 0]
-    safe = torch.where(total > 0, total, torch.ones_like(total))
-    mean = sums[:, 1 : 1 + dim] / safe[:, None]
-    cov = sums[:, 1 + dim :].reshape(-1, dim, dim) / safe[:, None, None]
-    cov = cov - mean[:, :, None] * mean[:, None, :]
-    cov = 0.5 * (cov + cov.transpose(-1, -2))
-    mean = torch.where(total[:, None] > 0, mean + centre, mean)
-    return total, mean, cov
+    dense = x.new_zeros(x.shape[0], n_comp)
+    dense.view(-1).index_add_(0, rows * n_comp + cols, values.to(x.dtype))
+    total, mean, cov = weighted_moments(x, dense, check=False)
+    # the dense product leaves them transposed in memory: parameters must be contiguous
+    return total.contiguous(), mean.contiguous(), cov.contiguous()
 
 
 def _within_from_mass(

@@ -204,16 +204,18 @@ def _weighted_centre(z: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return (weight[:, None] * z).sum(0) / weight.sum()
 
 
-def _moment_features(z: torch.Tensor, weight: torch.Tensor, layout: _GroupLayout) -> torch.Tensor:
+def _moment_features(
+    z: torch.Tensor, weight: torch.Tensor, layout: _GroupLayout, centre: torch.Tensor | None = None
+) -> torch.Tensor:
     """Weighted per-sample moment features, shape ``(N, P)`` with ``P = 2 + F + G * S(S+1)/2``.
 
     Columns: ``w``, ``w · zc`` ``(F)``, the upper triangle of ``w · zc_g zc_gᵀ`` per group
     ``(G * S(S+1)/2)``, and the unweighted indicator ``w > 0`` (for sample counts); ``zc`` is
-    ``z`` centred at its weighted mean (the moments are translation invariant, centring limits
-    round-off).
+    ``z`` centred at its weighted mean ``centre`` (:func:`_weighted_centre`, computed if
+    ``None``; the moments are translation invariant, centring limits round-off).
     """
     n = z.shape[0]
-    zc = z - _weighted_centre(z, weight)  # (N, F)
+    zc = z - (_weighted_centre(z, weight) if centre is None else centre)  # (N, F)
     zg = zc[:, layout.feature_index] * layout.mask  # (N, G, S)
     iu, ju = torch.triu_indices(layout.size, layout.size, device=z.device)
     outer = zg[:, :, iu] * zg[:, :, ju]  # (N, G, S(S+1)/2)
@@ -1120,7 +1122,8 @@ class RandomSubspaceForest(ValidatedModule):
         weight = _check_sample_weight(sample_weight, z)
         positive = weight > 0  # (N,)
         layout = _group_layout(groups, n_features, device)
-        phi = _moment_features(z, weight, layout)  # (N, P)
+        centre = _weighted_centre(z, weight)  # (F,), kept with the leaves' sums
+        phi = _moment_features(z, weight, layout, centre)  # (N, P)
         zt = z.T.contiguous()  # (F, N)
 
         n_trees, n_cand, v = self.n_trees, self.n_candidates, self.n_nodes_max
@@ -1197,7 +1200,7 @@ class RandomSubspaceForest(ValidatedModule):
         self.leaf_id = leaf_id
         self.n_leaves = is_leaf.sum(1)
         self.train_leaves_ = _leaf_of(leaf_id, node)
-        self._train_sums = (node_sums[is_leaf], _weighted_centre(z, weight))
+        self._train_sums = (node_sums[is_leaf], centre)
         self.n_features_ = torch.tensor(n_features, dtype=torch.long, device=device)
         self.feature_groups = self.feature_groups.to(device)
         return self

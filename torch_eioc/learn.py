@@ -24,19 +24,24 @@ Algorithm 2, as implemented here:
    ``x``, the M-step has no closed form: the weighted MaxEnt fit the paper uses (means,
    covariances + ``reg·I`` **and** weights) is the *proposal*, and the step is a *generalised*
    EM step — it is accepted for a member only if that member's exact log-likelihood does not
-   decrease; otherwise it is halved towards the old parameters (convex combinations of means,
-   covariances and weights) up to ``max_backtracks`` times, and the member keeps its old
-   parameters if no step is accepted. The mean exact log-likelihood is therefore
-   non-decreasing. Without dynamics (the MaxEnt, "MEIOC", variant) the proposal is the exact
-   GMM EM step and is always accepted. EM stops when the mean log-likelihood improves by less
-   than ``tol``. *Implementation*: no ``(P, K)`` cost or log-partition matrix is formed. The
-   components sit in a padded slot table, member ``m`` in column ``m``, so that every per-pair
-   quantity is a ``(rows, L, M)`` block reduced over the ``L`` slots of each member; the exact
-   log-likelihoods of the trial steps (only of the members still pending) and the E-step run in
-   row chunks of a few MiB on the quadratic features of the points, formed once; the only
-   ``(P, L M)`` tensors are the responsibilities and the passive pair weights, one buffer each
-   for all iterations. The result equals the dense computation up to rounding (see
-   ``tests/test_em_reference.py``).
+   decrease; otherwise, if that likelihood increases along the step at ``α = 0`` (its
+   directional derivative is positive), the step is halved towards the old parameters (convex
+   combinations of means, covariances and weights) up to ``max_backtracks`` times, and the
+   member keeps its old parameters if no step is accepted (at once if the derivative is not
+   positive: a step that is not an ascent direction is not searched). The mean exact
+   log-likelihood is therefore non-decreasing. Without dynamics (the MaxEnt, "MEIOC",
+   variant) the proposal is the exact GMM EM step and is always accepted. EM stops when the
+   mean log-likelihood improves by less than ``tol``. *Implementation*: no ``(P, K)`` cost or
+   log-partition matrix is formed. The components sit in a padded slot table, member ``m`` in
+   column ``m``, so that every per-pair quantity is a ``(rows, L, M)`` block reduced over the
+   ``L`` slots of each member; the exact log-likelihoods of the trial steps (only of the
+   members still pending) run in row chunks of a few MiB on the quadratic features of the
+   points, formed once, and the same pass writes the E-step of the trial parameters (the
+   next iteration's responsibilities: no separate E-step pass); the derivatives along the
+   step come from the posterior-weighted feature sums and the derivatives of the quadratic
+   forms. The only ``(P, L M)`` tensors are the responsibilities (current and trial) and the
+   passive pair weights, buffers kept for all iterations. The result equals the dense
+   computation up to rounding (see ``tests/test_em_reference.py``).
 **Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
 ``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
 estimator: the leaf fits and every M-step weight each pair by its passive likelihood,
@@ -76,7 +81,6 @@ from torch_eioc._validation import (
     check_float,
     check_int,
     check_tensor,
-    logsumexp,
     segment_logsumexp,
     validate_fields,
 )
@@ -133,7 +137,8 @@ class EIOCConfig:
         reg: Ridge added to every covariance (positive).
         em_iters: Maximum EM iterations (0: tree initialisation only).
         tol: EM stops when the mean log-likelihood improves by less than this.
-        max_backtracks: Step halvings of the generalised EM step.
+        max_backtracks: Step halvings of the generalised EM step (only of members whose
+            likelihood increases along the step).
         estimator: How the local models are estimated from their pairs (see the module docs):
             ``"maxent"`` (the weighted Gaussian fit; with dynamics, EM steps are accepted by the
             exact likelihood), ``"passive_weighted"`` (every pair weighted by its passive
@@ -258,7 +263,8 @@ class FitReport:
             after the initialisation and after every EM iteration.
         n_iter: EM iterations run.
         converged: Whether EM stopped on ``tol`` (rather than ``em_iters``).
-        backtracks: Per EM iteration, the number of members whose step was halved at least once.
+        backtracks: Per EM iteration, the number of members whose step was halved at least once
+            (full step rejected, likelihood increasing along it).
         components_per_mode: Number of local models of every mode.
         mode_membership: ``(N, S)`` bool, which modes each demonstration belongs to.
         timings: Seconds spent in ``"modes"``, ``"trees"``, ``"init"``, ``"em"``, ``"total"``.
@@ -315,20 +321,25 @@ def _progress(iterable: range, enabled: bool, desc: str) -> Iterator[int]:
 class _LogPairWeights:
     """``log a_nk = log r_nk + τ_k log p0_n`` over the stored entries of a membership matrix.
 
-    Dense memberships keep their ``(P, K)`` layout; sparse ones are held as entries
-    ``(row, col, value)``. :meth:`restrict` gives the same object over a subset of columns, so
-    that the bisection of :func:`passive_pair_weights` touches only the components it tempers.
+    Dense memberships are held transposed, ``(K, P)`` (the weights come back as ``(P, K)``
+    views); sparse ones as entries ``(row, col, value)``. :meth:`restrict` gives the same object
+    over a subset of columns, so that the bisection of :func:`passive_pair_weights` touches only
+    the components it tempers (for entries, :attr:`entries` are the ones kept).
     """
+
+    entries: torch.Tensor
 
     def __init__(self, log_p0: torch.Tensor, membership: torch.Tensor) -> None:
         self.n_comp = int(membership.shape[1])
         self.shape = membership.shape
         self.dense = membership.layout == torch.strided
         if self.dense:
-            r = membership.clamp_min(0)  # (P, K)
-            self.ess0 = _ess(r.sum(0), r.square().sum(0))  # ESS at τ = 0 (scale-free)
+            # held transposed, (K, P): the per-component reductions run along memory (on CPU
+            # ~10x faster than over the rows of a (P, K) block with few columns)
+            r = membership.T.clamp_min(0).contiguous()  # (K, P)
+            self.ess0 = _ess(r.sum(1), r.square().sum(1))  # ESS at τ = 0 (scale-free)
             self.log_r = r.log_()  # -inf off the component
-            self.log_p0 = log_p0[:, None]  # (P, 1)
+            self.log_p0 = log_p0[None, :]  # (1, P)
         else:
             coo = (
                 membership.coalesce()
@@ -344,6 +355,35 @@ class _LogPairWeights:
             self.log_r = r.log()
             self.log_p0 = log_p0[self.indices[0]]  # (E,)
 
+    @classmethod
+    def one_hot(
+        cls, log_p0: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, n_comp: int
+    ) -> _LogPairWeights:
+        """The weights of one-hot memberships (``r = 1`` on the entries ``(rows, cols)``).
+
+        As ``_LogPairWeights(log_p0, sparse one-hot)`` without forming the sparse tensor: the
+        entries need not be sorted and :attr:`indices` is not set.
+        """
+        pairs = object.__new__(cls)
+        pairs.n_comp, pairs.dense = n_comp, False
+        pairs.shape = torch.Size((log_p0.shape[0], n_comp))
+        pairs.col = cols
+        pairs.ess0 = torch.zeros(n_comp, dtype=log_p0.dtype, device=log_p0.device).index_add_(
+            0, cols, torch.ones_like(cols, dtype=log_p0.dtype)
+        )  # (Σ 1)² / Σ 1² = the count
+        pairs.log_p0 = log_p0[rows]  # (E,)
+        pairs.log_r = torch.zeros_like(pairs.log_p0)
+        return pairs
+
+    def untempered(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sparse layout: the weights at ``τ = 1`` and the per-component maxima of ``log a``."""
+        assert not self.dense
+        log_a = self.log_r + self.log_p0  # (E,)
+        top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
+        top = top.scatter_reduce(0, self.col, log_a, "amax")
+        shift = top.clamp_min(torch.finfo(log_a.dtype).min)[self.col]
+        return _exp_flushed(log_a.sub_(shift)), top
+
     def remap(self, cols: torch.Tensor) -> torch.Tensor:
         """``(K,)`` new number of every component in ``cols`` (``-1`` for the others)."""
         remap = torch.full((self.n_comp,), -1, dtype=torch.long, device=cols.device)
@@ -355,21 +395,22 @@ class _LogPairWeights:
         sub = object.__new__(_LogPairWeights)
         sub.n_comp, sub.dense = int(cols.numel()), self.dense
         if self.dense:
-            sub.log_r, sub.log_p0 = self.log_r[:, cols], self.log_p0
+            sub.log_r, sub.log_p0 = self.log_r[cols], self.log_p0
         else:
             remap = self.remap(cols)
-            keep = remap[self.col] >= 0
-            sub.col = remap[self.col[keep]]
-            sub.log_r, sub.log_p0 = self.log_r[keep], self.log_p0[keep]
+            col = remap[self.col]  # (E,) new number, -1 off the columns
+            sub.entries = (col >= 0).nonzero().squeeze(-1)  # (E',) entries kept, in order
+            sub.col = col[sub.entries]
+            sub.log_r, sub.log_p0 = self.log_r[sub.entries], self.log_p0[sub.entries]
         return sub
 
     def weights(self, tau: torch.Tensor) -> torch.Tensor:
         """Weights ``a`` scaled to a maximum of one per component (layout of the entries)."""
         if self.dense:
-            # one (P, K) allocation, updated in place (fresh large tensors cost a pass each)
-            log_a = torch.addcmul(self.log_r, self.log_p0, tau)  # (P, K)
-            top = log_a.amax(0)
-            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)))
+            # one (K, P) allocation, updated in place (fresh large tensors cost a pass each)
+            log_a = torch.addcmul(self.log_r, tau[:, None], self.log_p0)  # (K, P)
+            top = log_a.amax(1, keepdim=True)
+            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min))).T
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
@@ -491,6 +532,40 @@ def _dense_untempered(
     return values, _ess(first, second), _ess(first0, second0), top, first
 
 
+def _dense_untempered_shifted(
+    log_p0: torch.Tensor, membership: torch.Tensor, shift: torch.Tensor, out: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_dense_untempered` in one pass, given per-component shifts (EM's E-step).
+
+    ``a = r · exp(log p0 - shift)`` for a ``shift`` ``(K,)`` with ``log r_nk + log p0_n <=
+    shift_k`` and ``log r_nk >= floor`` where ``r_nk > 0`` (the responsibilities' clamp); the
+    shift differs from the column maxima ``top`` by a few nats at most, so the weights equal
+    those of :func:`_dense_untempered` times ``exp(top - shift)`` per component (the moments,
+    ESS and ``shift + log Σ_n a`` do not depend on it) and no ``log`` is taken.
+
+    Returns:
+        ``(values, ess, ess0, shift, first)`` as :func:`_dense_untempered` (``shift`` in place
+        of ``top``).
+    """
+    n, k = membership.shape
+    floor = math.log(torch.finfo(out.dtype).tiny) + 0.5  # that of _exp_flushed
+    first0, second0 = membership.new_zeros(k), membership.new_zeros(k)
+    first, second = membership.new_zeros(k), membership.new_zeros(k)
+    step = max(64, _CHUNK_ELEMS // max(k, 1))
+    for i in range(0, n, step):
+        rows = slice(i, i + step)
+        r = membership[rows]
+        first0 += r.sum(0)
+        second0 += r.square().sum(0)
+        # log p0 - shift <= -log r <= -floor on the entries with r > 0
+        block = torch.sub(log_p0[rows, None], shift, out=out[rows]).clamp_(floor, -floor)
+        block.exp_().mul_(r)
+        torch.threshold_(block, 1.001 * math.exp(floor), 0.0)
+        first += block.sum(0)
+        second += block.square().sum(0)
+    return out, _ess(first, second), _ess(first0, second0), shift, first
+
+
 def _passive_pair_weights(
     log_p0: torch.Tensor,
     membership: torch.Tensor,
@@ -498,6 +573,7 @@ def _passive_pair_weights(
     max_ess: float,
     iters: int,
     out: torch.Tensor | None = None,
+    shift: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """:func:`passive_pair_weights` (validated input), with the untempered log passive mass.
 
@@ -508,6 +584,8 @@ def _passive_pair_weights(
         max_ess: Cap of the required ESS.
         iters: Bisection steps.
         out: ``(P, K)`` buffer for the dense weights (``None``: a new tensor).
+        shift: ``(K,)`` upper bounds of ``log r + log p0`` per component, within a few nats
+            (dense memberships with ``out``; see :func:`_dense_untempered_shifted`).
 
     Returns:
         ``(weights, ess, tau, log_mass)``; ``log_mass`` ``(K,)`` is ``log Σ_n r_nk p0_n``
@@ -518,18 +596,85 @@ def _passive_pair_weights(
     grad = torch.is_grad_enabled() and (membership.requires_grad or log_p0.requires_grad)
     if membership.layout == torch.strided and not grad:
         pairs: _LogPairWeights | None = None
-        values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
+        if shift is not None and out is not None:
+            values, ess, ess0, top, first = _dense_untempered_shifted(
+                log_p0, membership, shift, out
+            )
+        else:
+            values, ess, ess0, top, first = _dense_untempered(log_p0, membership, out)
         log_mass = top + first.log()
     else:
         pairs = _LogPairWeights(log_p0, membership)
         ess0 = pairs.ess0
         values = pairs.weights(ones)  # the untempered weights, kept for the result
         ess = pairs.ess_of(values)
+    tau, ess = _temper(pairs, log_p0, membership, values, ess, ess0, min_ess, max_ess, iters)
+    if pairs is None or pairs.dense:
+        return values, ess, tau, log_mass
+    with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
+        # The entries are those of the coalesced input, so the checks are skipped explicitly.
+        weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
+    return weights, ess, tau, None
+
+
+def _one_hot_pair_weights(
+    pairs: _LogPairWeights, min_ess: float, max_ess: float, iters: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`passive_pair_weights` of one-hot memberships given by their entries.
+
+    Args:
+        pairs: :meth:`_LogPairWeights.one_hot` of the memberships.
+        min_ess: Required fraction of the untempered ESS.
+        max_ess: Cap of the required ESS.
+        iters: Bisection steps.
+
+    Returns:
+        ``(weights (E,), ess (K,), tau (K,), log_mass (K,))`` with ``log_mass`` the untempered
+        ``log Σ_{n ∈ k} p0_n``.
+    """
+    values, top = pairs.untempered()
+    first = torch.zeros_like(top).index_add_(0, pairs.col, values)
+    log_mass = top + first.log()
+    ess = pairs.ess_of(values)
+    tau, ess = _temper(pairs, None, None, values, ess, pairs.ess0, min_ess, max_ess, iters)
+    return values, ess, tau, log_mass
+
+
+def _temper(
+    pairs: _LogPairWeights | None,
+    log_p0: torch.Tensor | None,
+    membership: torch.Tensor | None,
+    values: torch.Tensor,
+    ess: torch.Tensor,
+    ess0: torch.Tensor,
+    min_ess: float,
+    max_ess: float,
+    iters: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Temper the components whose ESS is below target, updating ``values`` in place.
+
+    Args:
+        pairs: The weights' entries, or ``None`` for dense weights (then ``log_p0`` and the
+            dense ``membership`` give those of the tempered columns).
+        log_p0: ``(P,)`` passive log-likelihoods (dense case).
+        membership: ``(P, K)`` dense memberships (dense case).
+        values: Untempered weights, in the layout of the entries (``(P, K)`` if dense).
+        ess: ``(K,)`` their effective sample sizes.
+        ess0: ``(K,)`` effective sample sizes at ``τ = 0``.
+        min_ess: Required fraction of ``ess0``.
+        max_ess: Cap of the required ESS.
+        iters: Bisection steps.
+
+    Returns:
+        ``(tau, ess)`` of every component.
+    """
+    ones = torch.ones_like(ess)
     target = (min_ess * ess0).clamp_max(max_ess)  # (K,)
     tau = ones
     cols = (ess < target).nonzero().squeeze(-1)  # (K',) components to temper
     if cols.numel() > 0:
         if pairs is None:
+            assert log_p0 is not None and membership is not None
             sub = _LogPairWeights(log_p0, membership[:, cols])
         else:
             sub = pairs.restrict(cols)
@@ -545,14 +690,34 @@ def _passive_pair_weights(
         if pairs is None or pairs.dense:
             values[:, cols] = tempered
         else:
-            keep = pairs.remap(cols)[pairs.col] >= 0
-            values[keep] = tempered
-    if pairs is None or pairs.dense:
-        return values, ess, tau, log_mass
-    with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
-        # The entries are those of the coalesced input, so the checks are skipped explicitly.
-        weights = torch.sparse_coo_tensor(pairs.indices, values, pairs.shape, is_coalesced=True)
-    return weights, ess, tau, None
+            values[sub.entries] = tempered
+    return tau, ess
+
+
+def _entry_moments(
+    x: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor, n_comp: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``weighted_moments(x, W)`` of sparse weights ``W[rows, cols] = values`` (no sparse tensor).
+
+    The entries are added into a dense ``(P, K)`` block (duplicates add up, any order), whose
+    moments are one dense product: several times faster on CPU than a sparse product or a
+    per-entry scatter of the statistics.
+
+    Args:
+        x: ``(P, D)`` data.
+        rows: ``(E,)`` row of every entry.
+        cols: ``(E,)`` component of every entry.
+        values: ``(E,)`` non-negative weights.
+        n_comp: Number of components ``K``.
+
+    Returns:
+        ``(total (K,), mean (K, D), cov (K, D, D))``; empty components get zeros.
+    """
+    dense = x.new_zeros(x.shape[0], n_comp)
+    dense.view(-1).index_add_(0, rows * n_comp + cols, values.to(x.dtype))
+    total, mean, cov = weighted_moments(x, dense, check=False)
+    # the dense product leaves them transposed in memory: parameters must be contiguous
+    return total.contiguous(), mean.contiguous(), cov.contiguous()
 
 
 def _within_from_mass(
@@ -562,29 +727,6 @@ def _within_from_mass(
     log_norm = segment_logsumexp(log_mass, member_index, n_members)  # (M,)
     log_within = (log_mass - log_norm[member_index]).clamp_min(math.log(1e-30))
     return log_within.exp()
-
-
-def _passive_within(
-    log_p0: torch.Tensor, membership: torch.Tensor, member_index: torch.Tensor, n_members: int
-) -> torch.Tensor:
-    """Weights within each member, ``Σ_n r_nk p0_n / Σ_{k' ∈ m} Σ_n r_nk' p0_n``, shape ``(K,)``.
-
-    The mixture weights that maximise the ``p0``-weighted likelihood of a member; computed in
-    log space (``p0`` spans hundreds of nats) and floored at ``1e-30`` of the member's largest.
-    """
-    if membership.layout == torch.strided:
-        log_a = membership.clamp_min(0).log_().add_(log_p0[:, None])  # one (P, K) temporary
-        log_mass = logsumexp(log_a, dim=0, overwrite=True)
-    else:
-        coo = membership.coalesce()
-        row, col = coo.indices()
-        log_a = coo.values().clamp_min(0).log() + log_p0[row]  # (E,)
-        top = torch.full_like(log_p0[:1].expand(membership.shape[1]), -torch.inf)
-        top = top.scatter_reduce(0, col, log_a, "amax")  # (K,)
-        top = top.clamp_min(torch.finfo(log_a.dtype).min)
-        total = torch.zeros_like(top).index_add(0, col, (log_a - top[col]).exp())
-        log_mass = top + total.log()
-    return _within_from_mass(log_mass, member_index, n_members)
 
 
 def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
@@ -602,18 +744,60 @@ def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
 
 
 def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c]`` ``(P, D² + D)``.
+    """Centre ``(D,)`` (the points' mean) and features ``[vec(c cᵀ), c, 1]`` ``(P, D² + D + 1)``.
 
     ``c = x - centre`` in float64 (or wider), as in :func:`apply_quadratic_form`, so that
-    ``features @ weights.T + bias`` evaluates the forms of ``quadratic_form_weights(...,
-    centre=centre)``.
+    ``features @ [weights, bias].T`` evaluates the forms of ``quadratic_form_weights(...,
+    centre=centre)`` in one product (no bias broadcast).
     """
     wide = torch.promote_types(points.dtype, torch.float64)
     centre = points.mean(0)
     xc = (points - centre).to(wide)
     dim = points.shape[-1]
     outer = (xc.unsqueeze(-1) * xc.unsqueeze(-2)).reshape(-1, dim * dim)
-    return centre, torch.cat([outer, xc], dim=-1)
+    return centre, torch.cat([outer, xc, xc.new_ones(xc.shape[0], 1)], dim=-1)
+
+
+def _form_tangent(
+    mean: torch.Tensor,
+    prec: torch.Tensor,
+    d_mean: torch.Tensor,
+    d_cov: torch.Tensor,
+    centre: torch.Tensor,
+    scale: float,
+    logdet: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Derivative of the forms of ``quadratic_form_weights`` along a step of the moments.
+
+    The form ``scale (x - μ)ᵀ Λ (x - μ) + logdet · log det S`` (``Λ = S⁻¹``) in the features
+    ``[vec(c cᵀ), c]`` of ``c = x - centre`` has weights ``scale [vec Λ, -2 Λ (μ - centre)]``
+    and bias ``scale (μ - centre)ᵀ Λ (μ - centre) + logdet · log det S``; with ``dΛ = -Λ dS Λ``
+    their derivatives along ``(dμ, dS)`` are linear in the step.
+
+    Args:
+        mean: ``(K, D)`` means.
+        prec: ``(K, D, D)`` precisions ``Λ`` (of the covariance whose log-determinant counts).
+        d_mean: ``(K, D)`` direction of the means.
+        d_cov: ``(K, D, D)`` direction of the covariances (symmetric).
+        centre: ``(D,)`` expansion point.
+        scale: Factor of the squared distance.
+        logdet: Factor of ``log det S`` in the bias.
+
+    Returns:
+        ``(d_weights (K, D² + D), d_bias (K,))`` in float64 (or wider).
+    """
+    wide = torch.promote_types(prec.dtype, torch.float64)
+    prec = prec.to(wide)
+    mc, dm, ds = (mean - centre).to(wide), d_mean.to(wide), d_cov.to(wide)
+    d_prec = -(prec @ ds @ prec)  # (K, D, D)
+    pm = (prec @ mc.unsqueeze(-1)).squeeze(-1)  # (K, D)
+    d_pm = (d_prec @ mc.unsqueeze(-1)).squeeze(-1) + (prec @ dm.unsqueeze(-1)).squeeze(-1)
+    dim = mean.shape[-1]
+    d_weights = scale * torch.cat([d_prec.reshape(-1, dim * dim), -2.0 * d_pm], dim=-1)
+    quad = (mc.unsqueeze(-2) @ d_prec @ mc.unsqueeze(-1)).reshape(-1)  # (K,)
+    trace = (prec * ds).sum((-2, -1))  # tr(Λ dS), both symmetric
+    d_bias = scale * (2.0 * (pm * dm).sum(-1) + quad) + logdet * trace
+    return d_weights, d_bias
 
 
 class _SlotLayout:
@@ -661,6 +845,21 @@ class _SlotLayout:
 
 
 _Form = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+_Tangent = tuple[torch.Tensor, torch.Tensor]
+
+
+def _merge_forms(
+    take: torch.Tensor, new: tuple[_Form, _Form | None], old: tuple[_Form, _Form | None]
+) -> tuple[_Form, _Form | None]:
+    """The forms of ``new`` on the components ``take`` ``(K,)`` and of ``old`` elsewhere."""
+
+    def merge(a: _Form, b: _Form) -> _Form:
+        return a[0], torch.where(take[:, None], a[1], b[1]), torch.where(take, a[2], b[2])
+
+    cost = merge(new[0], old[0])
+    if new[1] is None or old[1] is None:
+        return cost, None
+    return cost, merge(new[1], old[1])
 
 
 class _EMState:
@@ -695,10 +894,14 @@ class _EMState:
         # The quadratic forms of the chunked evaluations are expanded about fixed centres
         # (the points' means), so the points' features [vec(c cᵀ), c] are formed once.
         self.centre_next, self.feats_next = _quadratic_features(x_next)
+        self.work_dtype = x.dtype  # of the per-pair log-sum-exps and responsibilities
         self.centre_f: torch.Tensor | None = None
         self.feats_f: torch.Tensor | None = None
         if f_x is not None:
             self.centre_f, self.feats_f = _quadratic_features(f_x)
+        # transposed copies for the feature sums over the pairs (the faster product on CPU)
+        self.feats_next_t = self.feats_next.T.contiguous()  # (F + 1, P)
+        self.feats_f_t = None if self.feats_f is None else self.feats_f.T.contiguous()
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -769,6 +972,103 @@ class _EMState:
         )
         return cost, log_z
 
+    def tangents(
+        self, mean: torch.Tensor, chol: torch.Tensor, d_mean: torch.Tensor, d_cov: torch.Tensor
+    ) -> tuple[_Tangent, _Tangent | None]:
+        """Derivatives of the :meth:`forms` along a step ``(d_mean, d_cov)`` of the moments.
+
+        Args:
+            mean: ``(K, D)`` means.
+            chol: ``(K, D, D)`` Cholesky factors of the covariances ``S_k``.
+            d_mean: ``(K, D)`` direction of the means.
+            d_cov: ``(K, D, D)`` direction of the covariances (symmetric).
+
+        Returns:
+            ``(d_weights, d_bias)`` of the costs and of the log-partitions (``None`` without
+            dynamics), float64.
+        """
+        wide = torch.promote_types(chol.dtype, torch.float64)
+        prec = torch.cholesky_inverse(chol.to(wide))
+        cost = _form_tangent(mean, prec, d_mean, d_cov, self.centre_next, 0.5, 0.5)
+        if self.dynamics is None:
+            return cost, None
+        assert self.centre_f is not None
+        total = self.dynamics.noise_cov.to(wide) + chol.to(wide) @ chol.to(wide).mT
+        prec_t = torch.cholesky_inverse(torch.linalg.cholesky(total))
+        return cost, _form_tangent(mean, prec_t, d_mean, d_cov, self.centre_f, -0.5, -0.5)
+
+    def member_slopes(
+        self,
+        forms: tuple[_Form, _Form | None],
+        log_within: torch.Tensor,
+        resp: torch.Tensor,
+        tangents: tuple[_Tangent, _Tangent | None],
+        d_log_within: torch.Tensor,
+        ids: torch.Tensor,
+    ) -> torch.Tensor:
+        """Derivative of the members' exact log-likelihoods along a step, in row chunks.
+
+        Per pair, ``d/dα [LSE_k(log w_k - J_k(x')) - LSE_k(log w_k + log Z_k(x))]`` is
+        ``Σ_k r_k (d log w_k - dJ_k(x')) - Σ_k g_k (d log w_k + d log Z_k(x))`` with the
+        posteriors ``r`` of the costs (the E-step's responsibilities) and ``g`` of the gates
+        within the member. ``dJ`` and ``d log Z`` are linear in the points' features (the
+        :meth:`tangents` forms), so only the posterior-weighted sums of the features are
+        accumulated over the pairs.
+
+        Args:
+            forms: :meth:`forms` of every component at the current parameters.
+            log_within: ``(K,)`` current log-weights normalised within each member.
+            resp: ``(P, L M)`` responsibilities at the current parameters (slot layout).
+            tangents: :meth:`tangents` of the step.
+            d_log_within: ``(K,)`` derivative of ``log_within`` along the step.
+            ids: ``(M',)`` members to evaluate.
+
+        Returns:
+            ``(M',)`` float64 slopes, summed over each member's pairs.
+        """
+        assert self.layout is not None
+        layout = self.layout
+        width, m, n_members = layout.width, int(ids.numel()), layout.n_members
+        wide = self.feats_next.dtype
+        # Σ_n p_nk [features_n, 1] of the cost (r, all members) and gate (g) posteriors
+        sums_r = self.feats_next.new_zeros(self.feats_next.shape[1], width * n_members)
+        sums_g = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
+        log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
+        gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
+        mask = None if self.everywhere else self.pair_member[:, ids]
+        # all members' columns (cheaper than gathering some), (F+1, c) @ (c, L M): fast
+        full = self.feats_next.new_empty(self._step(resp.shape[1]), resp.shape[1])
+        for rows in self._rows(resp.shape[1]):
+            block = resp[rows]
+            if block.dtype != wide:
+                block = full[: block.shape[0]].copy_(block)
+            sums_r.addmm_(self.feats_next_t[:, rows], block)
+        buf, work = self._buffers(width * m)
+        floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0
+        for rows in self._rows(width * m) if gate is not None else ():
+            assert gate is not None and self.feats_f is not None and self.feats_f_t is not None
+            c = self.feats_f[rows].shape[0]
+            logits = self._logits(self.feats_f[rows], gate, buf, work).view(c, width, m)
+            # clamped as in _slot_logsumexp: no subnormal exponentials (slow on CPU)
+            post = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
+            post.div_(post.sum(1, keepdim=True))
+            if mask is not None:
+                post.mul_(mask[rows, None, :])
+            g = post.view(c, -1)
+            if g.dtype != wide:
+                g = buf[:c].copy_(g)
+            sums_g.addmm_(self.feats_f_t[:, rows], g)
+        sums_r = sums_r.view(-1, width, n_members)[:, :, ids].reshape(-1, width * m)
+        sums_r, sums_g = sums_r.T, sums_g.T  # (L M', F + 1), the count last
+        d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
+        d_log_w = layout.padded(d_log_within.to(wide), 0.0, ids)
+        slope = (sums_r[:, -1] - sums_g[:, -1]) * d_log_w
+        slope -= (sums_r[:, :-1] * d_cost_w).sum(-1) + sums_r[:, -1] * d_cost_b
+        if tangents[1] is not None:
+            d_z_w, d_z_b = (layout.padded(t, 0.0, ids) for t in tangents[1])
+            slope -= (sums_g[:, :-1] * d_z_w).sum(-1) + sums_g[:, -1] * d_z_b
+        return slope.view(width, m).sum(0).to(torch.float64)
+
     @staticmethod
     def _step(width: int) -> int:
         return max(64, _CHUNK_ELEMS // max(width, 1))
@@ -778,91 +1078,126 @@ class _EMState:
         for start in range(0, self.x.shape[0], step):
             yield slice(start, start + step)
 
-    def _padded_form(self, form: _Form, ids: torch.Tensor | None) -> _Form:
+    def _logit_weights(
+        self, form: _Form, log_w: torch.Tensor, sign: float, ids: torch.Tensor
+    ) -> torch.Tensor:
+        """``(L M', F + 1)`` weights of ``log w_k + sign · form_k`` in the points' features.
+
+        Args:
+            form: A form of :meth:`forms` (``K`` rows).
+            log_w: ``(L M',)`` padded log-weights (``-inf`` on padding).
+            sign: ``-1`` for the costs' logits, ``+1`` for the gates'.
+            ids: ``(M',)`` members.
+        """
         assert self.layout is not None
-        centre, weights, bias = form
-        return centre, self.layout.padded(weights, 0.0, ids), self.layout.padded(bias, 0.0, ids)
+        _, weights, bias = form
+        w = self.layout.padded(weights, 0.0, ids).mul_(sign)
+        b = self.layout.padded(bias, 0.0, ids).mul_(sign).add_(log_w.to(bias.dtype))
+        return torch.cat([w, b.unsqueeze(-1)], dim=-1)
+
+    def _buffers(self, cols: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Chunk buffers ``(rows, cols)``: the products (float64) and the working dtype's."""
+        wide = self.feats_next.new_empty(self._step(cols), cols)
+        same = wide.dtype == self.work_dtype
+        return wide, wide if same else torch.empty_like(wide, dtype=self.work_dtype)
+
+    @staticmethod
+    def _logits(
+        feats: torch.Tensor, weights: torch.Tensor, wide: torch.Tensor, out: torch.Tensor
+    ) -> torch.Tensor:
+        """``feats @ weights.T`` computed in ``wide``'s dtype, returned in ``out`` ``(c, cols)``.
+
+        ``out`` may be ``wide`` (same dtype) or any contiguous ``(≥ c, cols)`` buffer.
+        """
+        c = feats.shape[0]
+        if out.dtype == wide.dtype:
+            return torch.mm(feats, weights.T, out=out[:c])
+        return out[:c].copy_(torch.mm(feats, weights.T, out=wide[:c]))
 
     def member_sums(
         self,
         forms: tuple[_Form, _Form | None],
         log_within: torch.Tensor,
         ids: torch.Tensor,
+        resp: torch.Tensor | None = None,
+        shift: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Exact log-likelihood of the members ``ids`` summed over their pairs, in row chunks.
 
         The value of :meth:`member_log_likelihood` (``LSE_k(log w_k - J_k(x')) -
         LSE_k(log w_k + log Z_k(x))`` per pair, plus ``log P0``) without any ``(P, K)`` tensor:
         the members' components are laid out ``(rows, L, M')`` and reduced over the slots.
+        With ``resp`` the same pass also writes the E-step of eq. (12) at these parameters,
+        ``I_k ∝ w_k e^{-J_k(x')}`` within each member, as the dense computation
+        ``exp(max(logits - LSE_member(logits), -80))`` (zero on pairs outside the member's
+        mode), from the exponentials of the log-sum-exp: ``max(exp(logits - peak) /
+        Σ exp(logits - peak), e^-80)``.
 
         Args:
             forms: :meth:`forms` of every component (``K`` rows).
             log_within: ``(K,)`` log-weights normalised within each member.
             ids: ``(M',)`` members to evaluate.
+            resp: ``(P, L M)`` buffer of responsibilities in slot layout (padding: 0); the
+                columns of the members ``ids`` are overwritten. ``None``: not computed.
+            shift: With ``resp``, an ``(L M,)`` buffer for upper bounds of
+                ``max_n log r_nk + log p0_n`` (at most ``log L`` above it), the shifts of
+                :func:`_dense_untempered_shifted`; the members ``ids`` are overwritten.
 
         Returns:
             ``(M',)`` float64 log-likelihoods.
         """
         assert self.layout is not None
         width, m = self.layout.width, int(ids.numel())
-        _, cost_w, cost_b = self._padded_form(forms[0], ids)
-        log_z = None if forms[1] is None else self._padded_form(forms[1], ids)
+        full = m == self.layout.n_members
         log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
+        cost = self._logit_weights(forms[0], log_w, -1.0, ids)  # log w_k - J_k(x')
+        gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
         total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
-        wide = self.feats_next.new_empty(self._step(width * m), width * m)
-        work = log_w.new_empty(wide.shape)
+        wide, work = self._buffers(width * m)
+        floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0  # of logsumexp
+        valid = self.layout.table[:, ids] < self.layout.n_comp  # (L, M')
+        padding = not bool(valid.all())
+        valid = valid.to(self.work_dtype)
+        top: torch.Tensor | None = None  # (L, M') running bound of the shifts
         for rows in self._rows(width * m):
-            c = self.feats_next[rows].shape[0]
-            q = torch.addmm(cost_b, self.feats_next[rows], cost_w.T, out=wide[:c])  # J_k(x')
-            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)
-            ll = _slot_logsumexp(logits)  # (c, M')
-            if log_z is not None:
+            feats = self.feats_next[rows]
+            c = feats.shape[0]
+            # all members: the responsibilities are computed in place in their rows of resp
+            out = resp[rows] if resp is not None and full else work
+            logits = self._logits(feats, cost, wide, out).view(c, width, m)
+            if resp is None:
+                ll = _slot_logsumexp(logits)  # (c, M')
+            else:
+                peak = logits.amax(1, keepdim=True)
+                terms = logits.sub_(peak).clamp_(min=floor)  # log of the terms, <= 0
+                if shift is not None:
+                    # log r <= max(log term, -80) (the sum is >= 1; r's clamp): a bound
+                    assert self.log_p0 is not None
+                    bound = torch.clamp(terms, min=-80.0).add_(self.log_p0[rows, None, None])
+                    if mask is not None:
+                        bound.masked_fill_(~mask[rows, None, :], -math.inf)
+                    top = torch.maximum(top, bound.amax(0)) if top is not None else bound.amax(0)
+                terms.exp_()
+                sums = terms.sum(1)  # (c, M')
+                ll = sums.log().add_(peak.squeeze(1))
+                terms.div_(sums.unsqueeze(1)).clamp_min_(math.exp(-80.0))
+                if padding:
+                    terms.mul_(valid)
+                if mask is not None:
+                    terms.mul_(mask[rows, None, :])
+                if not full:
+                    resp[rows].view(c, width, self.layout.n_members).index_copy_(2, ids, terms)
+            if gate is not None:
                 assert self.feats_f is not None
-                q = torch.addmm(log_z[2], self.feats_f[rows], log_z[1].T, out=wide[:c])  # log Z
-                gates = torch.add(log_w, q, out=work[:c]).view(c, width, m)
-                ll = ll - _slot_logsumexp(gates)
+                gates = self._logits(self.feats_f[rows], gate, wide, work).view(c, width, m)
+                ll = ll - _slot_logsumexp(gates)  # minus LSE_k(log w_k + log Z_k(x))
             if mask is not None:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)
+        if shift is not None and top is not None:
+            shift.view(width, self.layout.n_members)[:, ids] = top
         return total + self.passive[ids].to(torch.float64)
-
-    def responsibilities(
-        self, cost: _Form, log_within: torch.Tensor, out: torch.Tensor
-    ) -> torch.Tensor:
-        """E-step of eq. (12), ``I_k ∝ w_k e^{-J_k(x')}`` within each member, in row chunks.
-
-        As the dense computation ``exp(max(logits - LSE_member(logits), -80))`` (zero on pairs
-        outside the member's mode), with one exponential per entry:
-        ``max(exp(logits - peak) / Σ exp(logits - peak), e^-80)``.
-
-        Args:
-            cost: The cost form of :meth:`forms`.
-            log_within: ``(K,)`` log-weights normalised within each member.
-            out: ``(P, L M)`` buffer for the responsibilities in slot layout (padding: 0).
-
-        Returns:
-            ``out``.
-        """
-        assert self.layout is not None
-        width, m = self.layout.width, self.layout.n_members
-        form = self._padded_form(cost, None)
-        log_w = self.layout.padded(log_within, -math.inf)  # (L M,)
-        valid = (self.layout.table < self.layout.n_comp).to(out.dtype)  # (L, M)
-        floor = -80.0 if torch.finfo(out.dtype).bits <= 32 else -700.0  # that of logsumexp
-        wide = self.feats_next.new_empty(self._step(width * m), width * m)
-        work = log_w.new_empty(wide.shape)
-        for rows in self._rows(width * m):
-            c = self.feats_next[rows].shape[0]
-            q = torch.addmm(form[2], self.feats_next[rows], form[1].T, out=wide[:c])
-            logits = torch.sub(log_w, q, out=work[:c]).view(c, width, m)  # (c, L, M)
-            terms = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
-            terms.div_(terms.sum(1, keepdim=True)).clamp_min_(math.exp(-80.0))
-            block = out[rows].view(-1, width, m)
-            torch.mul(terms, valid, out=block)
-            if not self.everywhere:
-                block.mul_(self.pair_member[rows, None, :])
-        return out
 
 
 class EnsembleIOC:
@@ -1039,12 +1374,13 @@ class EnsembleIOC:
                 f"{pairs_per_mode.tolist()}"
             )
 
-        # State-level forests, one per mode; leaves -> sparse (P, K) one-hot memberships.
+        # State-level forests, one per mode; leaves -> one-hot memberships as entries
+        # (pair, leaf): one per pair of the mode and tree.
         forests: list[RandomSubspaceForest] = []
         rows, cols, mode_of, member_of = [], [], [], []
         # The MaxEnt fit on all dimensions takes the leaf moments from the trees' own sums; the
-        # other fits weight the pairs within the leaves through the sparse one-hot memberships.
-        need_onehot = estimator != "maxent" or cfg.split_dims is not None
+        # other fits weight the pairs within the leaves through the memberships' entries.
+        need_entries = estimator != "maxent" or cfg.split_dims is not None
         offset = 0
         for s in range(n_modes):
             idx = pair_mode[:, s].nonzero().squeeze(-1)  # (P_s,)
@@ -1057,7 +1393,7 @@ class EnsembleIOC:
                 generator=gen,
             ).fit(x_next[idx] if cfg.split_dims is None else x_next[idx][:, list(cfg.split_dims)])
             forests.append(forest)
-            if need_onehot:
+            if need_entries:
                 leaves = forest.train_leaves_ + forest.leaf_offsets + offset  # (P_s, M_x)
                 rows.append(idx[:, None].expand_as(leaves).reshape(-1))
                 cols.append(leaves.reshape(-1))
@@ -1069,48 +1405,35 @@ class EnsembleIOC:
             offset += forest.total_leaves
         t_trees = time.perf_counter()
         n_comp = offset
-        onehot: torch.Tensor | None = None
-        if need_onehot:
-            index = torch.stack([torch.cat(rows), torch.cat(cols)])
-            # One mode lists the entries row by row, trees (hence columns) in increasing order:
-            # already the coalesced order (no duplicates), which a linear check confirms; other
-            # layouts are sorted once (every consumer needs a coalesced tensor).
-            linear = index[0] * n_comp + index[1]
-            ordered = bool((linear[1:] > linear[:-1]).all())
-            with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
-                # Indices are built in range above, so the invariant checks are skipped.
-                onehot = torch.sparse_coo_tensor(
-                    index,
-                    torch.ones(index.shape[1], dtype=x.dtype, device=x.device),
-                    (x.shape[0], n_comp),
-                    is_coalesced=ordered,
-                )
-            if not ordered:
-                onehot = onehot.coalesce()
         mode_index, member_index = torch.cat(mode_of), torch.cat(member_of)
         pair_member = pair_mode[
             :, mode_index.new_tensor(range(n_modes)).repeat_interleave(cfg.state_trees)
         ]  # (P, M)
         em = _EMState(x, x_next, pair_member, dyn)
-        if cfg.split_dims is None:  # the leaves' moments from the trees' sums (same pairs)
+        entry_rows = torch.cat(rows) if need_entries else None
+        entry_cols = torch.cat(cols) if need_entries else None
+        if cfg.split_dims is None and estimator == "maxent":
+            # the leaves' moments from the trees' sums (same pairs)
             leaf_moments = [forest.train_leaf_moments() for forest in forests]
             count, mean, cov = (torch.cat(parts) for parts in zip(*leaf_moments, strict=True))
+        elif estimator == "maxent":
+            assert entry_rows is not None and entry_cols is not None
+            ones = torch.ones(entry_rows.shape[0], dtype=x.dtype, device=x.device)
+            count, mean, cov = _entry_moments(x_next, entry_rows, entry_cols, ones, n_comp)
+        if estimator == "maxent":
+            ess, tau = count, torch.zeros_like(count)
+            weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
         else:
-            assert onehot is not None
-            count, mean, cov = weighted_moments(x_next, onehot)
-        ess, tau = count, torch.zeros_like(count)
-        if estimator != "maxent":
-            assert em.log_p0 is not None and onehot is not None
-            pair_weights, ess, tau = passive_pair_weights(
-                em.log_p0, onehot, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
+            # Passive-weighted fit of the leaves; weighted-likelihood weights: the passive mass
+            # of each leaf within its member, times the member's share |D_s| / (|D| M) of
+            # eq. (10).
+            assert em.log_p0 is not None and entry_rows is not None and entry_cols is not None
+            pairs = _LogPairWeights.one_hot(em.log_p0, entry_rows, entry_cols, n_comp)
+            values, ess, tau, log_mass = _one_hot_pair_weights(
+                pairs, cfg.passive_ess, float(cfg.min_leaf), 12
             )
-            _, mean, cov = weighted_moments(x_next, pair_weights)
-        weights = count / (cfg.state_trees * pairs_per_mode.sum().to(x.dtype))
-        if estimator != "maxent":
-            # Weighted-likelihood weights: the passive mass of each leaf within its member,
-            # times the member's share |D_s| / (|D| M) of eq. (10).
-            assert em.log_p0 is not None and onehot is not None
-            within = _passive_within(em.log_p0, onehot, member_index, cfg.state_trees * n_modes)
+            _, mean, cov = _entry_moments(x_next, entry_rows, entry_cols, values, n_comp)
+            within = _within_from_mass(log_mass, member_index, cfg.state_trees * n_modes)
             weights = (
                 within
                 * pairs_per_mode[mode_index].to(x.dtype)
@@ -1186,23 +1509,37 @@ class EnsembleIOC:
         mean, cov = comps.mean.detach(), comps.covariance().detach()
         chol = comps.scale_tril().detach()
         within = (comps.log_weights() - log_member[member_index]).exp().detach()  # (K,)
+        cov_mask = comps.tril_mask | comps.tril_mask.T  # (D, D) the covariances' free entries
         # Every evaluation below runs in row chunks over the members' components laid out
-        # (rows, L, M): no (P, K) tensor is formed but the responsibilities (one buffer).
+        # (rows, L, M): no (P, K) tensor is formed but the responsibilities (two buffers:
+        # the current ones and those of the trial steps).
         em.layout = layout = _SlotLayout(member_index, n_members)
         everyone = torch.arange(n_members, device=member_index.device)
         slot_member = everyone.repeat(layout.width)  # (L M,) member of every slot
+        resp: torch.Tensor | None = None
+        resp_trial: torch.Tensor | None = None
+        # with the passive weights, the E-step also bounds log r + log p0 per component
+        shift: torch.Tensor | None = None
+        shift_trial: torch.Tensor | None = None
+        if cfg.em_iters > 0:
+            resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
+            resp_trial = torch.empty_like(resp)
+            if estimator != "maxent":
+                shift = resp.new_empty(resp.shape[1])
+                shift_trial = torch.empty_like(shift)
         forms = em.forms(mean, chol)
-        ll = em.member_sums(forms, within.log(), everyone)  # (M,)
+        # The evaluation of the current parameters also gives their E-step: I_k ∝ w_k e^{-J_k(x')}
+        # within each member, on the member's pairs (eq. 12), (P, L M) in slot layout.
+        ll = em.member_sums(forms, within.log(), everyone, resp, shift)  # (M,)
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
-        resp: torch.Tensor | None = None
         weights_buf: torch.Tensor | None = None
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
-            # E-step: I_k ∝ w_k e^{-J_k(x')} within each member, on the member's pairs (eq. 12).
-            if resp is None:
-                resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
-            em.responsibilities(forms[0], within.log(), resp)  # (P, L M), slot layout
+            assert resp is not None and resp_trial is not None
+            # The trial steps write their E-steps (for the next iteration) into resp_trial.
+            out = resp_trial if n_iter < cfg.em_iters else None
+            out_shift = shift_trial if out is not None else None
             pos = layout.position  # (K,) slot of every component
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
@@ -1215,7 +1552,7 @@ class EnsembleIOC:
                 if weights_buf is None:
                     weights_buf = torch.empty_like(resp)
                 pair_weights, ess, tau, log_mass = _passive_pair_weights(
-                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf
+                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf, shift
                 )
                 _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights, check=False)
                 mean_new, cov_new = mean_new[pos], cov_new[pos]
@@ -1229,7 +1566,9 @@ class EnsembleIOC:
             # otherwise halve the step towards the old parameters (only pending members are
             # re-evaluated).
             pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
+            accepted = torch.zeros_like(pending)
             alpha, halved = 1.0, 0
+            sym = torch.where(cov_mask, 0.5 * (cov_new + cov_new.mT), torch.zeros_like(cov_new))
             for attempt in range(cfg.max_backtracks + 1):
                 ids = pending.nonzero().squeeze(-1)  # (M',)
                 sel = pending[member_index]  # (K,)
@@ -1240,7 +1579,7 @@ class EnsembleIOC:
                     trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
                 ).scale_tril()
                 t_forms = em.forms(trial_mean, trial_chol)
-                t_ll = em.member_sums(t_forms, trial_within.log(), ids)  # (M',)
+                t_ll = em.member_sums(t_forms, trial_within.log(), ids, out, out_shift)
                 slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
                 ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
                 if bool(ok.any()):
@@ -1251,14 +1590,36 @@ class EnsembleIOC:
                     cov = torch.where(take[:, None, None], trial_cov, cov)
                     chol = torch.where(take[:, None, None], trial_chol, chol)
                     within = torch.where(take, trial_within, within)
+                    forms = _merge_forms(take, t_forms, forms)
                     ll[ids[ok]] = t_ll[ok]
                     pending[ids[ok]] = False
+                    accepted[ids[ok]] = True
                 if not bool(pending.any()):
                     break
+                if attempt == 0 and cfg.max_backtracks > 0:
+                    # Any schedule keeps the step a GEM step (a member is only ever replaced by
+                    # a trial that does not lower its likelihood): a member whose likelihood
+                    # does not increase along the step at α = 0 is not halved at all.
+                    ids = pending.nonzero().squeeze(-1)
+                    tangents = em.tangents(mean, chol, mean_new - mean, sym - cov)
+                    slope = em.member_slopes(
+                        forms, within.log(), resp, tangents, (within_new - within) / within, ids
+                    )
+                    pending[ids[slope <= 0]] = False
+                    if not bool(pending.any()):
+                        break
                 if attempt == 0:
                     halved = int(pending.sum())
                 alpha *= 0.5
-            forms = em.forms(mean, chol)
+            if out is not None:
+                # members that kept their parameters keep their responsibilities
+                if not bool(accepted.all()):
+                    kept = (~accepted)[slot_member]  # (L M,) columns of the kept members
+                    torch.where(kept, resp, out, out=out)
+                    if shift is not None and out_shift is not None:
+                        torch.where(kept, shift, out_shift, out=out_shift)
+                resp, resp_trial = out, resp
+                shift, shift_trial = out_shift, shift
             backtracks.append(halved)
             history.append(em.mean(ll))
             if history[-1] - history[-2] < cfg.tol:

@@ -188,3 +188,50 @@ def test_forest_affinity_clusters_stroke_direction_better_than_kmeans(n_styles: 
     assert ari_forest >= ari_kmeans
     # our k-means reaches an optimum as good as scikit-learn's (up to local optima)
     assert float(km.inertia) <= 1.01 * float(ref.inertia_)
+
+
+def _one_group_modes(
+    seed: int, n_per: int = 8, n_noise: int = 60
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Three modes that differ only in three of ``n_noise + 3`` one-feature groups: the distance
+    to landmark ``k`` at the goal is ~0.005 for mode ``k`` and in ``[0.1, 0.4]`` for the others;
+    the other features are independent uniform nuisance in ``[0, 0.5]``."""
+    g = torch.Generator().manual_seed(seed)
+    n = 3 * n_per
+    y = torch.arange(n) % 3
+    far = 0.1 + 0.3 * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    near = 0.01 * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    goal = torch.where(torch.nn.functional.one_hot(y, 3).bool(), near, far)
+    noise = 0.5 * torch.rand(n, n_noise, generator=g, dtype=torch.float64)
+    return torch.cat([noise, goal], 1), y
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_subspace_gain_finds_modes_that_differ_in_few_groups(seed: int) -> None:
+    z, y = _one_group_modes(seed)
+    groups = torch.arange(z.shape[1])  # one group per feature: diagonal entropies
+
+    def ari(subspace_gain: bool) -> float:
+        forest = RandomSubspaceForest(
+            n_trees=100,
+            n_candidates=30,
+            min_leaf=3,
+            max_depth=3,
+            reg=1e-6,
+            feature_groups=groups,
+            subspace_gain=subspace_gain,
+            generator=torch.Generator().manual_seed(0),
+        ).fit(z)
+        labels = spectral_clustering(
+            forest.affinity(z), 3, generator=torch.Generator().manual_seed(0)
+        )
+        return adjusted_rand_index(labels, y)
+
+    # the summed gain of eq. (9) over all groups prefers nuisance splits (many small gains of
+    # 24-sample entropies outvote the one large gain of the separating group); scoring a
+    # candidate by its own group's gain finds the modes
+    subspace, summed = ari(True), ari(False)
+    km = kmeans(z, 3, n_init=50, generator=torch.Generator().manual_seed(0))
+    assert subspace >= 0.95
+    assert summed < subspace - 0.3
+    assert adjusted_rand_index(km.labels, y) < 0.3

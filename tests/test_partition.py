@@ -46,7 +46,10 @@ def _brute_force_gains(
     reg: float,
     groups: np.ndarray | None,
     min_leaf: int,
+    subspace: bool = False,
 ) -> np.ndarray:
+    """Eq. (9) candidate by candidate; ``subspace``: the entropy of the candidate feature's
+    group only."""
     n_trees, n_nodes, n_cand = feature.shape
     out = np.full((n_trees, n_nodes, n_cand), -np.inf)
     for t in range(n_trees):
@@ -55,13 +58,18 @@ def _brute_force_gains(
             if not members.any():
                 continue
             zn, wn = z[members], w[members]
-            h_parent = _np_fit_entropy(zn, wn, reg, groups)
             for c in range(n_cand):
-                right = zn[:, feature[t, l, c]] >= threshold[t, l, c]
+                j = feature[t, l, c]
+                right = zn[:, j] >= threshold[t, l, c]
                 if right.sum() < min_leaf or (~right).sum() < min_leaf:
                     continue
-                h_r = _np_fit_entropy(zn[right], wn[right], reg, groups)
-                h_l = _np_fit_entropy(zn[~right], wn[~right], reg, groups)
+                cols = np.arange(z.shape[1])
+                if subspace:  # the columns of feature j's group (all of them for one group)
+                    cols = cols if groups is None else cols[groups == groups[j]]
+                sub = None if subspace or groups is None else groups
+                h_parent = _np_fit_entropy(zn[:, cols], wn, reg, sub)
+                h_r = _np_fit_entropy(zn[right][:, cols], wn[right], reg, sub)
+                h_l = _np_fit_entropy(zn[~right][:, cols], wn[~right], reg, sub)
                 frac = wn[right].sum() / wn.sum()
                 out[t, l, c] = h_parent - ((1 - frac) * h_l + frac * h_r)
     return out
@@ -135,10 +143,12 @@ def _set_accumulation(accumulation: str, monkeypatch: pytest.MonkeyPatch) -> Non
         monkeypatch.setattr(partition, "_DENSE_MOMENTS", 1)
 
 
-@pytest.mark.parametrize("grouped", [False, True])
+@pytest.mark.parametrize(
+    ("grouped", "subspace"), [(False, False), (True, False), (True, True), (False, True)]
+)
 @pytest.mark.parametrize("accumulation", _ACCUMULATIONS)
 def test_candidate_gains_match_brute_force(
-    grouped: bool, accumulation: str, monkeypatch: pytest.MonkeyPatch
+    grouped: bool, subspace: bool, accumulation: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     _set_accumulation(accumulation, monkeypatch)
     g = torch.Generator().manual_seed(4)
@@ -165,6 +175,7 @@ def test_candidate_gains_match_brute_force(
         reg=reg,
         feature_groups=groups,
         min_leaf=min_leaf,
+        subspace_gain=subspace,
     )
     ref = _brute_force_gains(
         z.numpy(),
@@ -175,6 +186,7 @@ def test_candidate_gains_match_brute_force(
         reg,
         None if groups is None else groups.numpy(),
         min_leaf,
+        subspace,
     )
     ref_t = torch.from_numpy(ref)
     assert torch.equal(torch.isinf(scores.gain), torch.isinf(ref_t))
@@ -225,6 +237,8 @@ def test_candidate_gains_bad_input() -> None:
     thr = torch.zeros(1, 1, 2, dtype=torch.float64)
     with pytest.raises(ValueError, match="node must"):
         candidate_gains(z, node[:, :5], feat, thr)
+    with pytest.raises(TypeError, match="subspace_gain must be a bool"):
+        candidate_gains(z, node, feat, thr, subspace_gain="yes")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="feature must have values"):
         candidate_gains(z, node, feat + 2, thr)
     with pytest.raises(ValueError, match="threshold must have the shape"):
@@ -480,6 +494,8 @@ def test_forest_bad_arguments() -> None:
         RandomSubspaceForest(n_trees=2, feature_groups=torch.tensor([0.0, 1.0]))
     with pytest.raises(TypeError, match="generator"):
         RandomSubspaceForest(n_trees=2, generator=0)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="subspace_gain must be a bool"):
+        RandomSubspaceForest(n_trees=2, subspace_gain=1)  # type: ignore[arg-type]
     forest = RandomSubspaceForest(n_trees=2, feature_groups=torch.tensor([0, 1]))
     z = torch.randn(20, 3, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="not fitted"):
@@ -583,6 +599,7 @@ def _reference_forest(
     reg: float,
     groups: np.ndarray | None,
     seed: int,
+    subspace: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Algorithm 1 node by node, with the documented draw order; returns feature, threshold
     and the final node of each sample, shapes (T, V), (T, V), (T, N)."""
@@ -611,7 +628,7 @@ def _reference_forest(
                     lo, hi = min(a, b), max(a, b)
                     thr[t, l, c] = lo + u[t, l, c, 2] * (hi - lo)
         local = np.where(node >= first, node - first, -1)
-        gains = _brute_force_gains(zn, local, feat, thr, wn, reg, groups, min_leaf)
+        gains = _brute_force_gains(zn, local, feat, thr, wn, reg, groups, min_leaf, subspace)
         for t in range(n_trees):
             for l in range(n_nodes):  # noqa: E741
                 if not np.isfinite(gains[t, l]).any():
@@ -625,13 +642,15 @@ def _reference_forest(
 
 
 @pytest.mark.parametrize(
-    ("n_cand", "max_depth", "weighted", "grouped", "accumulation"),
+    ("n_cand", "max_depth", "weighted", "grouped", "accumulation", "subspace"),
     [
-        (1, 3, False, False, "one_chunk"),
-        (3, 6, True, False, "one_chunk"),
-        (4, 3, True, True, "one_chunk"),
-        (4, 3, True, True, "dense"),
-        (10, 3, False, False, "one_chunk"),  # two pattern groups
+        (1, 3, False, False, "one_chunk", False),
+        (3, 6, True, False, "one_chunk", False),
+        (4, 3, True, True, "one_chunk", False),
+        (4, 3, True, True, "dense", False),
+        (10, 3, False, False, "one_chunk", False),  # two pattern groups
+        (6, 3, True, True, "one_chunk", True),
+        (6, 3, False, True, "dense", True),
     ],
 )
 def test_forest_matches_loop_reference(
@@ -640,6 +659,7 @@ def test_forest_matches_loop_reference(
     weighted: bool,
     grouped: bool,
     accumulation: str,
+    subspace: bool,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     _set_accumulation(accumulation, monkeypatch)
@@ -661,6 +681,7 @@ def test_forest_matches_loop_reference(
         reg=1e-2,
         groups=None if groups is None else groups.numpy(),
         seed=8,
+        subspace=subspace,
     )
     forest = RandomSubspaceForest(
         n_trees=3,
@@ -669,6 +690,7 @@ def test_forest_matches_loop_reference(
         max_depth=max_depth,
         reg=1e-2,
         feature_groups=groups,
+        subspace_gain=subspace,
         generator=torch.Generator().manual_seed(8),
     ).fit(z, sample_weight=w)
     assert (feature >= 0).sum() > 6  # the reference does split

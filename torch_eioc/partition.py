@@ -199,6 +199,21 @@ def _group_layout(
     return _GroupLayout(index, mask)
 
 
+def _feature_group(
+    feature_groups: torch.Tensor | None, n_features: int, device: torch.device
+) -> torch.Tensor:
+    """Group of every feature in the numbering of :func:`_group_layout`, shape ``(F,)`` long."""
+    if feature_groups is None or feature_groups.numel() == 0:
+        return torch.zeros(n_features, dtype=torch.long, device=device)
+    return torch.unique(feature_groups.to(device), return_inverse=True)[1]
+
+
+def _check_bool(name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+    return value
+
+
 def _weighted_centre(z: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """Weighted mean of the features, shape ``(F,)`` (the centre of :func:`_moment_features`)."""
     return (weight[:, None] * z).sum(0) / weight.sum()
@@ -223,7 +238,12 @@ def _moment_features(z: torch.Tensor, weight: torch.Tensor, layout: _GroupLayout
 
 
 def _entropy_from_sums(
-    sums: torch.Tensor, layout: _GroupLayout, n_features: int, reg: float
+    sums: torch.Tensor,
+    layout: _GroupLayout,
+    n_features: int,
+    reg: float,
+    *,
+    per_group: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Grouped Gaussian entropy of the MaxEnt fit of weighted moment sums.
 
@@ -232,9 +252,12 @@ def _entropy_from_sums(
         layout: Group layout.
         n_features: ``F``.
         reg: Ridge added to every group covariance.
+        per_group: Return the entropy and flag of every group, shape ``(..., G)``, instead of
+            their sum and conjunction.
 
     Returns:
-        Entropy ``(...)`` and a positive-definiteness flag ``(...)`` (bool).
+        Entropy ``(...)`` and a positive-definiteness flag ``(...)`` (bool); ``(..., G)`` each
+        with ``per_group``.
     """
     g, s = layout.n_groups, layout.size
     count = sums[..., 0].clamp_min(torch.finfo(sums.dtype).tiny)  # (...)
@@ -252,7 +275,12 @@ def _entropy_from_sums(
     cov = cov + torch.diag_embed(diag)
     chol, info = torch.linalg.cholesky_ex(cov)
     diag_l = torch.diagonal(chol, dim1=-2, dim2=-1).clamp_min(torch.finfo(sums.dtype).tiny)
-    logdet = 2.0 * torch.log(diag_l).sum(-1)
+    logdet = 2.0 * torch.log(diag_l).sum(-1)  # (..., G)
+    if per_group:
+        ok_g = info == 0  # (..., G)
+        sizes = layout.mask.sum(-1).to(sums.dtype)  # (G,)
+        entropy_g = 0.5 * (logdet + sizes * _LOG_2PIE)
+        return torch.where(ok_g, entropy_g, torch.zeros_like(entropy_g)), ok_g
     ok = (info == 0).all(-1)  # (...)
     entropy = 0.5 * (logdet.sum(-1) + n_features * _LOG_2PIE)
     return torch.where(ok, entropy, torch.zeros_like(entropy)), ok
@@ -740,6 +768,7 @@ def _score(
     reg: float,
     min_leaf: int,
     patterns: list[torch.Tensor] | None = None,
+    feature_group: torch.Tensor | None = None,
 ) -> tuple[SplitScores, torch.Tensor, torch.Tensor]:
     """Batched scoring of candidate splits of all nodes of all trees at one depth.
 
@@ -754,6 +783,9 @@ def _score(
         reg: Covariance ridge.
         min_leaf: Minimum child size.
         patterns: Passed to :func:`_split_sums`.
+        feature_group: Layout group of every feature, shape ``(F,)`` long: score a candidate
+            by the entropy gain of its own feature's group only (``subspace_gain``); ``None``:
+            by the gain summed over all groups.
 
     Returns:
         The scores, shape ``(T, L, C)``, and the moment sums of the left and right children,
@@ -764,19 +796,27 @@ def _score(
     parent, left, right = (t.to(z.dtype) for t in sums)
     count_right = right[..., -1].round().long()  # (T, L, C)
     count_left = left[..., -1].round().long()
-    h_parent, ok_parent = _entropy_from_sums(parent, layout, n_features, reg)  # (T, L)
-    h_right, ok_right = _entropy_from_sums(right, layout, n_features, reg)  # (T, L, C)
-    h_left, ok_left = _entropy_from_sums(left, layout, n_features, reg)  # (T, L, C)
+    if feature_group is None:
+        h_parent, ok_parent = _entropy_from_sums(parent, layout, n_features, reg)  # (T, L)
+        h_parent, ok_parent = h_parent[..., None], ok_parent[..., None]  # (T, L, 1)
+        h_right, ok_right = _entropy_from_sums(right, layout, n_features, reg)  # (T, L, C)
+        h_left, ok_left = _entropy_from_sums(left, layout, n_features, reg)  # (T, L, C)
+    else:  # the entropies of each candidate's own group only
+        group = feature_group[feature]  # (T, L, C)
+
+        def own(sums_: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            h, ok = _entropy_from_sums(sums_, layout, n_features, reg, per_group=True)
+            if h.dim() == group.dim():  # the parents (T, L, G)
+                return h.gather(-1, group), ok.gather(-1, group)
+            return h.gather(-1, group[..., None])[..., 0], ok.gather(-1, group[..., None])[..., 0]
+
+        h_parent, ok_parent = own(parent)  # (T, L, C)
+        h_right, ok_right = own(right)
+        h_left, ok_left = own(left)
     n_parent = parent[..., 0].clamp_min(torch.finfo(z.dtype).tiny)[..., None]  # (T, L, 1)
     frac_right = (right[..., 0] / n_parent).clamp(0.0, 1.0)  # (T, L, C)
-    gain = h_parent[..., None] - ((1.0 - frac_right) * h_left + frac_right * h_right)
-    valid = (
-        (count_left >= min_leaf)
-        & (count_right >= min_leaf)
-        & ok_parent[..., None]
-        & ok_left
-        & ok_right
-    )
+    gain = h_parent - ((1.0 - frac_right) * h_left + frac_right * h_right)
+    valid = (count_left >= min_leaf) & (count_right >= min_leaf) & ok_parent & ok_left & ok_right
     gain = torch.where(valid, gain, torch.full_like(gain, -math.inf))
     return SplitScores(gain, count_left, count_right), sums[1], sums[2]
 
@@ -791,6 +831,7 @@ def candidate_gains(
     reg: float = 1e-3,
     feature_groups: torch.Tensor | None = None,
     min_leaf: int = 1,
+    subspace_gain: bool = False,
 ) -> SplitScores:
     """Score candidate axis-aligned splits of many nodes of many trees at once.
 
@@ -818,6 +859,9 @@ def candidate_gains(
         reg: Ridge ``reg > 0`` added to every covariance.
         feature_groups: Group index of each feature, shape ``(F,)``; ``None`` for one group.
         min_leaf: Minimum number of positive-weight samples in each child.
+        subspace_gain: Score a candidate by the gain of the entropy of its own feature's group
+            only (``H`` restricted to the random subspace the candidate was drawn from) instead
+            of the sum over all groups; then only candidates of the same group tie exactly.
 
     Returns:
         :class:`SplitScores` with tensors of shape ``(T, L, C)``.
@@ -855,6 +899,7 @@ def candidate_gains(
     reg = _check_reg(reg)
     min_leaf = check_int("min_leaf", min_leaf, 1)
     groups = None if feature_groups is None else _check_feature_groups(feature_groups, n_features)
+    subspace_gain = _check_bool("subspace_gain", subspace_gain)
     weight = _check_sample_weight(sample_weight, z)
     layout = _group_layout(groups, n_features, z.device)
     phi = _moment_features(z, weight, layout)
@@ -868,6 +913,7 @@ def candidate_gains(
         layout,
         reg,
         min_leaf,
+        feature_group=_feature_group(groups, n_features, z.device) if subspace_gain else None,
     )
     return scores
 
@@ -967,6 +1013,12 @@ class RandomSubspaceForest(ValidatedModule):
     ``max_depth``, the node becomes a leaf. A split is made whenever it is valid, whatever the
     sign of its gain, as in Algorithm 1. ``n_candidates=1`` gives totally random trees.
 
+    With ``subspace_gain=True`` a candidate on feature ``j`` is scored by the entropy gain of
+    ``j``'s feature group alone (the random subspace the test was drawn from, Algorithm 1's
+    ``ΔH(D, {ζ_{t,l}}, η)``) rather than of all groups: with many groups, a large gain of one
+    group that separates modes is then not outvoted by many small gains of groups that only
+    reflect the sample's spread (with one group both scores agree).
+
     Per depth, :meth:`fit` draws from ``generator`` first the candidate features
     (``randint(F, (T, L, C))``) and then the uniforms (``rand(T, L, C, 3)``, in ``z``'s dtype:
     two member picks ``floor(u * count)`` into the node's members in index order, and ``u``).
@@ -996,6 +1048,8 @@ class RandomSubspaceForest(ValidatedModule):
         feature_groups: Group index of each feature, shape ``(F,)``; the entropy is the sum of
             per-group Gaussian entropies (block-diagonal covariance). ``None``: one group (full
             covariance).
+        subspace_gain: Score a candidate by the entropy gain of its own feature's group only
+            (see above; :func:`candidate_gains`).
         generator: Random generator consumed by :meth:`fit`; ``None`` uses the global RNG.
 
     Raises:
@@ -1022,6 +1076,7 @@ class RandomSubspaceForest(ValidatedModule):
         max_depth: int = 3,
         reg: float = 1e-3,
         feature_groups: torch.Tensor | None = None,
+        subspace_gain: bool = False,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -1030,6 +1085,7 @@ class RandomSubspaceForest(ValidatedModule):
         self.min_leaf = check_int("min_leaf", min_leaf, 1)
         self.max_depth = check_int("max_depth", max_depth, 0, _MAX_DEPTH_LIMIT)
         self.reg = _check_reg(reg)
+        self.subspace_gain = _check_bool("subspace_gain", subspace_gain)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(
                 f"generator must be a torch.Generator or None, got {type(generator).__name__}"
@@ -1079,6 +1135,7 @@ class RandomSubspaceForest(ValidatedModule):
         return (
             f"n_trees={self.n_trees}, n_candidates={self.n_candidates}, "
             f"min_leaf={self.min_leaf}, max_depth={self.max_depth}, reg={self.reg}"
+            + (", subspace_gain=True" if self.subspace_gain else "")
         )
 
     # ------------------------------------------------------------------ fitting
@@ -1120,6 +1177,7 @@ class RandomSubspaceForest(ValidatedModule):
         weight = _check_sample_weight(sample_weight, z)
         positive = weight > 0  # (N,)
         layout = _group_layout(groups, n_features, device)
+        feature_group = _feature_group(groups, n_features, device) if self.subspace_gain else None
         phi = _moment_features(z, weight, layout)  # (N, P)
         zt = z.T.contiguous()  # (F, N)
 
@@ -1153,6 +1211,7 @@ class RandomSubspaceForest(ValidatedModule):
                 self.reg,
                 self.min_leaf,
                 patterns,
+                feature_group,
             )
             best_gain, best = scores.gain.max(dim=-1)  # (T, L)
             split = torch.isfinite(best_gain)  # (T, L)

@@ -205,7 +205,7 @@ def _feature_group(
     """Group of every feature in the numbering of :func:`_group_layout`, shape ``(F,)`` long."""
     if feature_groups is None or feature_groups.numel() == 0:
         return torch.zeros(n_features, dtype=torch.long, device=device)
-    _, inverse = torch.unique(feature_groups.to(device), return_inverse=True)
+    inverse: torch.Tensor = torch.unique(feature_groups.to(device), return_inverse=True)[1]
     return inverse
 
 

@@ -16,8 +16,13 @@ Pipeline (everything seeded by ``cfg.seed``):
    plus the phase.
 2. **Clustering (Fig. 18).** k-means on the flattened features (best of ``kmeans_inits``
    k-means++ restarts) and spectral clustering of the random-trees embedding
-   (:class:`~torch_eioc.partition.RandomSubspaceForest`, entropy per phase and frame), scored
-   by the adjusted Rand index against the demonstrated modes.
+   (:class:`~torch_eioc.partition.RandomSubspaceForest`), scored by the adjusted Rand index
+   against the demonstrated modes. The trees split on the tool's distance to every landmark at
+   every ``cluster_stride``-th phase (the norm of its frame coordinates) and score a test by
+   the entropy gain of the tested feature alone (``subspace_gain``; ``cluster_features`` and
+   ``cluster_subspace_gain`` select the positions per (phase, frame) and the gain summed over
+   all of them instead). ``--cluster-panel`` repeats the clustering on datasets recorded with
+   other seeds (``cluster_panel.md``).
 3. **Methods.** *EIOC* (the proposed policy): per mode an ensemble of ``members`` local
    models (random-subspace trees over the phase, passive-weighted estimator, block-diagonal
    per-frame precisions shrunk towards isotropy), task-parameterised inference
@@ -103,9 +108,11 @@ __all__ = [
     "MailRecipeConfig",
     "MailReport",
     "add_peers",
+    "cluster_panel",
     "load_report",
     "main",
     "quick_config",
+    "render_panel",
     "render_table",
     "rerun_clustering",
     "rerun_eioc",
@@ -118,6 +125,7 @@ N_FRAMES = md.N_LANDMARKS
 #: The paper's latent transition (section 6.2.2).
 PAPER_T = ((1.0, 0.0, 0.0), (0.0, 0.8, 0.2), (0.0, 0.2, 0.8))
 _PEERS = ("act", "diffusion")
+_CLUSTER_FEATURES = ("distance", "position")
 #: Trees of the clustering forest fitted at once (the affinity is averaged over the chunks).
 _TREE_CHUNK = 50
 
@@ -164,6 +172,11 @@ class MailRecipeConfig:
         cluster_min_leaf: Minimum demonstrations per leaf.
         cluster_depth: Depth of the clustering trees.
         cluster_stride: Phase subsampling of the clustering features.
+        cluster_features: Features of the clustering trees: ``"distance"`` (the tool's
+            distance to each landmark per phase, one entropy group each) or ``"position"``
+            (its coordinates in each landmark frame, one 3-d group per (phase, frame)).
+        cluster_subspace_gain: Score a clustering split by the entropy gain of the tested
+            feature's group only (``True``) or of all groups (``False``, eq. (9) summed).
         kmeans_inits: k-means restarts.
         peers: LeRobot peers (``"act"``, ``"diffusion"``).
         act_steps: Training steps of ACT.
@@ -209,11 +222,13 @@ class MailRecipeConfig:
     tempered_row: float | None = 1.0
     own_clustering_row: bool = True
     cluster_trees: int = 1000
-    cluster_trees_large: int = 300
+    cluster_trees_large: int = 1000
     cluster_candidates: int = 100
     cluster_min_leaf: int = 4
     cluster_depth: int = 3
     cluster_stride: int = 4
+    cluster_features: str = "distance"
+    cluster_subspace_gain: bool = True
     kmeans_inits: int = 500
     peers: tuple[str, ...] = _PEERS
     act_steps: int = 2000
@@ -239,6 +254,11 @@ class MailRecipeConfig:
             raise ValueError(
                 f"horizon must be >= 12 and episode_steps >= horizon, got {self.horizon} and "
                 f"{self.episode_steps}"
+            )
+        if self.cluster_features not in _CLUSTER_FEATURES:
+            raise ValueError(
+                f"cluster_features must be one of {_CLUSTER_FEATURES}, got "
+                f"{self.cluster_features!r}"
             )
         unknown = sorted(set(self.peers) - set(_PEERS))
         if unknown:
@@ -295,6 +315,8 @@ class ClusterRow:
         ari_kmeans: ARI of k-means on the flattened features.
         trees: Trees of the embedding.
         seconds: Time of the embedding and its clustering.
+        ari_kmeans_trees: ARI of k-means on the trees' features (``None``: not measured).
+        seed: Seed of the recorded dataset (``None``: not recorded).
     """
 
     n_demos: int
@@ -302,6 +324,8 @@ class ClusterRow:
     ari_kmeans: float
     trees: int
     seconds: float
+    ari_kmeans_trees: float | None = None
+    seed: int | None = None
 
 
 @dataclass
@@ -373,6 +397,15 @@ def _demonstrator(cfg: MailRecipeConfig) -> md.DemonstratorConfig:
     return md.DemonstratorConfig(horizon=cfg.horizon, fps=cfg.fps)
 
 
+def _record(cfg: MailRecipeConfig, arm: KinematicArm, per_mode: int, seed: int) -> md.MailRecording:
+    """``3 * per_mode`` demonstrations (modes ``0, 1, 2, 0, ...``), each in its own layout."""
+    gen = torch.Generator().manual_seed(seed)
+    n = md.N_MODES * per_mode
+    layouts = md.sample_layouts(n, generator=gen)
+    modes = torch.arange(n) % md.N_MODES
+    return md.record_demonstrations(arm, layouts, modes, config=_demonstrator(cfg), generator=gen)
+
+
 def _dataset(
     cfg: MailRecipeConfig, arm: KinematicArm, per_mode: int, seed: int, out: Path, name: str
 ) -> _Data:
@@ -382,11 +415,8 @@ def _dataset(
     equal to float32 storage precision) is kept, so that a peer training on it in another
     process (``--train-peer``) is not disturbed.
     """
-    gen = torch.Generator().manual_seed(seed)
     n = md.N_MODES * per_mode
-    layouts = md.sample_layouts(n, generator=gen)
-    modes = torch.arange(n) % md.N_MODES
-    rec = md.record_demonstrations(arm, layouts, modes, config=_demonstrator(cfg), generator=gen)
+    rec = _record(cfg, arm, per_mode, seed)
     root = out / "work" / "datasets" / name
     repo_id = f"local/{name}"
 
@@ -431,15 +461,26 @@ def _dataset(
 
 
 # ---------------------------------------------------------------------------- clustering
-def _clustering(
-    cfg: MailRecipeConfig, data: _Data, trees: int
-) -> tuple[ClusterRow, torch.Tensor, torch.Tensor]:
-    """ARIs of the random-trees embedding and of k-means; their labels."""
-    x = data.features[:, :: cfg.cluster_stride]  # (N, P, 18)
+def _cluster_features(
+    cfg: MailRecipeConfig, features: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The clustering trees' features ``(N, F)`` and their entropy groups ``(F,)``."""
+    x = features[:, :: cfg.cluster_stride]  # (N, P, 18)
     n, phases, dim = x.shape
-    z = x.reshape(n, -1)
+    if cfg.cluster_features == "distance":  # distance to every landmark, one group each
+        z = x.reshape(n, phases, N_FRAMES, 3).norm(dim=-1).reshape(n, -1)
+        return z, torch.arange(z.shape[1])
     # one entropy group per (phase, frame): the block-diagonal structure of eq. (15)
     groups = (torch.arange(phases)[:, None] * N_FRAMES + torch.arange(dim)[None] // 3).reshape(-1)
+    return x.reshape(n, -1), groups
+
+
+def _cluster(
+    cfg: MailRecipeConfig, features: torch.Tensor, modes: torch.Tensor, trees: int
+) -> tuple[ClusterRow, torch.Tensor, torch.Tensor]:
+    """ARIs of the random-trees embedding and of k-means of ``features (N, T+1, 18)``."""
+    n = features.shape[0]
+    z, groups = _cluster_features(cfg, features)
     t0 = time.perf_counter()
     # the trees in chunks (memory), one generator: the affinity is the mean over all trees
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -453,6 +494,7 @@ def _clustering(
             max_depth=cfg.cluster_depth,
             reg=1e-6,
             feature_groups=groups,
+            subspace_gain=cfg.cluster_subspace_gain,
             generator=gen,
         ).fit(z)
         affinity += forest.affinity(z).to(z.dtype) * (chunk / trees)
@@ -460,20 +502,35 @@ def _clustering(
         affinity, md.N_MODES, generator=torch.Generator().manual_seed(cfg.seed)
     )
     seconds = time.perf_counter() - t0
-    km = kmeans(
-        data.features.reshape(n, -1),
-        md.N_MODES,
-        n_init=cfg.kmeans_inits,
-        generator=torch.Generator().manual_seed(cfg.seed),
-    )
+
+    def kmeans_ari(x: torch.Tensor) -> tuple[float, torch.Tensor]:
+        km = kmeans(
+            x,
+            md.N_MODES,
+            n_init=cfg.kmeans_inits,
+            generator=torch.Generator().manual_seed(cfg.seed),
+        )
+        return adjusted_rand_index(km.labels, modes), km.labels
+
+    ari_km, km_labels = kmeans_ari(features.reshape(n, -1))
     row = ClusterRow(
         n,
-        adjusted_rand_index(forest_labels, data.modes),
-        adjusted_rand_index(km.labels, data.modes),
+        adjusted_rand_index(forest_labels, modes),
+        ari_km,
         trees,
         seconds,
+        ari_kmeans_trees=kmeans_ari(z)[0],
     )
-    return row, forest_labels, km.labels
+    return row, forest_labels, km_labels
+
+
+def _clustering(
+    cfg: MailRecipeConfig, data: _Data, trees: int, seed: int
+) -> tuple[ClusterRow, torch.Tensor, torch.Tensor]:
+    """ARIs of the random-trees embedding and of k-means on ``data``; their labels."""
+    row, forest_labels, km_labels = _cluster(cfg, data.features, data.modes, trees)
+    row.seed = seed
+    return row, forest_labels, km_labels
 
 
 def _match_labels(labels: torch.Tensor, modes: torch.Tensor) -> torch.Tensor:
@@ -1152,7 +1209,8 @@ def main(cfg: MailRecipeConfig) -> MailReport:
     labels: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for data in datasets:
         trees = cfg.cluster_trees if data is small else cfg.cluster_trees_large
-        row, forest_labels, km_labels = _clustering(cfg, data, trees)
+        seed = cfg.seed if data is small else cfg.seed + 1
+        row, forest_labels, km_labels = _clustering(cfg, data, trees, seed)
         report.clustering.append(row)
         labels[data.name] = (forest_labels, km_labels)
     report.timings["clustering"] = time.perf_counter() - t0
@@ -1249,11 +1307,14 @@ def render_table(report: MailReport) -> str:
         "### Trajectory clustering (Fig. 18; adjusted Rand index vs the demonstrated modes)",
         "",
         "| demonstrations | random-trees embedding | k-means (flattened, best of "
-        f"{cfg.kmeans_inits}) | trees |",
-        "| --- | --- | --- | --- |",
+        f"{cfg.kmeans_inits}) | k-means (trees' features) | trees |",
+        "| --- | --- | --- | --- | --- |",
     ]
     for c in report.clustering:
-        lines.append(f"| {c.n_demos} | {c.ari_forest:.3f} | {c.ari_kmeans:.3f} | {c.trees} |")
+        km = "-" if c.ari_kmeans_trees is None else f"{c.ari_kmeans_trees:.3f}"
+        lines.append(
+            f"| {c.n_demos} | {c.ari_forest:.3f} | {c.ari_kmeans:.3f} | {km} | {c.trees} |"
+        )
     lo, hi = cfg.move_magnitude
     lines += [
         "",
@@ -1573,7 +1634,7 @@ def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
     for i, (per_mode, seed) in enumerate(per_modes):
         data = _dataset(old, arm, per_mode, seed, out, f"mail_{md.N_MODES * per_mode}")
         trees = cfg.cluster_trees if i == 0 else cfg.cluster_trees_large
-        row, forest_labels, km_labels = _clustering(report.config, data, trees)
+        row, forest_labels, km_labels = _clustering(report.config, data, trees, seed)
         report.clustering.append(row)
         if i == 0:
             _plot_clustering(data, (forest_labels, km_labels), out)
@@ -1584,6 +1645,92 @@ def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
     )
     _write(report, out)
     return report
+
+
+def cluster_panel(
+    cfg: MailRecipeConfig, small_seeds: Sequence[int], large_seeds: Sequence[int]
+) -> list[ClusterRow]:
+    """The clustering of Fig. 18 on datasets recorded with other seeds (robustness).
+
+    Every seed records ``3 * n_per_mode`` (``small_seeds``) or ``3 * large_per_mode``
+    (``large_seeds``) demonstrations as :func:`main` does (seed ``cfg.seed`` and
+    ``cfg.seed + 1`` are the report's datasets), in memory: the joints and the layout are
+    rounded to float32 as the LeRobot dataset stores them, not written. The rows go to
+    ``cluster_panel.json`` and ``cluster_panel.md`` in ``cfg.out_dir``.
+
+    Args:
+        cfg: Settings (the clustering fields, ``n_per_mode``, ``large_per_mode``).
+        small_seeds: Seeds of the main-size datasets.
+        large_seeds: Seeds of the large datasets (ignored if ``large_per_mode`` is 0).
+
+    Returns:
+        One :class:`ClusterRow` per dataset.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    arm = _arm(cfg)
+    sets = [(cfg.n_per_mode, list(small_seeds), cfg.cluster_trees)]
+    if cfg.large_per_mode > 0:
+        sets.append((cfg.large_per_mode, list(large_seeds), cfg.cluster_trees_large))
+    rows: list[ClusterRow] = []
+    for per_mode, seeds, trees in sets:
+        for seed in seeds:
+            rec = _record(cfg, arm, per_mode, seed)
+            layouts = rec.layouts.to(torch.float32).to(F64)
+            tool = arm.fk(rec.joints.to(torch.float32).to(F64))
+            features = frame_coordinates(tool, layouts.unsqueeze(1))
+            row, _, _ = _cluster(cfg, features, rec.modes, trees)
+            row.seed = seed
+            rows.append(row)
+    settings = {k: getattr(cfg, k) for k in asdict(cfg) if k.startswith(("cluster", "kmeans"))}
+    (out / "cluster_panel.json").write_text(
+        json.dumps({"config": settings, "rows": [asdict(r) for r in rows]}, indent=1) + "\n"
+    )
+    (out / "cluster_panel.md").write_text(render_panel(rows, cfg))
+    return rows
+
+
+def render_panel(rows: Sequence[ClusterRow], cfg: MailRecipeConfig) -> str:
+    """The panel of :func:`cluster_panel` as markdown: every dataset, then mean and min ARI.
+
+    Args:
+        rows: Rows of :func:`cluster_panel`.
+        cfg: Its settings.
+
+    Returns:
+        Markdown text.
+    """
+    lines = [
+        "### Trajectory clustering on datasets of other seeds (adjusted Rand index)",
+        "",
+        f"Trees on the {cfg.cluster_features} features (stride {cfg.cluster_stride}), "
+        f"subspace gain {cfg.cluster_subspace_gain}, {cfg.cluster_candidates} candidates, "
+        f"min leaf {cfg.cluster_min_leaf}, depth {cfg.cluster_depth}; k-means best of "
+        f"{cfg.kmeans_inits}.",
+        "",
+        "| demonstrations | seed | random-trees embedding | k-means (flattened) | "
+        "k-means (trees' features) | trees | seconds |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        km = "-" if r.ari_kmeans_trees is None else f"{r.ari_kmeans_trees:.3f}"
+        lines.append(
+            f"| {r.n_demos} | {r.seed} | {r.ari_forest:.3f} | {r.ari_kmeans:.3f} | {km} | "
+            f"{r.trees} | {r.seconds:.0f} |"
+        )
+    lines += ["", "| demonstrations | datasets | embedding mean (min) | k-means mean (max) |"]
+    lines.append("| --- | --- | --- | --- |")
+    for n in sorted({r.n_demos for r in rows}):
+        sel = [r for r in rows if r.n_demos == n]
+        forest = [r.ari_forest for r in sel]
+        km = [r.ari_kmeans for r in sel]
+        lines.append(
+            f"| {n} | {len(sel)} | {sum(forest) / len(sel):.3f} ({min(forest):.3f}) | "
+            f"{sum(km) / len(sel):.3f} ({max(km):.3f}) |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def add_tempered(cfg: MailRecipeConfig) -> MailReport:
@@ -1755,6 +1902,13 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         help="redo only the clustering rows of the report in --out-dir",
     )
     parser.add_argument(
+        "--cluster-panel",
+        default=None,
+        metavar="SMALL:LARGE",
+        help="only cluster datasets of SMALL seeds (seed, seed + 1, ...) of the main size and "
+        "LARGE seeds (seed + 1, ...) of the large size; writes cluster_panel.md to --out-dir",
+    )
+    parser.add_argument(
         "--train-peer",
         default=None,
         metavar="PEER[:large]",
@@ -1776,7 +1930,9 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
     if args.contiguous_seeds:
         changes["contiguous_seeds"] = True
     only = (
-        "clustering"
+        f"panel:{args.cluster_panel}"
+        if args.cluster_panel is not None
+        else "clustering"
         if args.clustering_only
         else "peers"
         if args.peers_only
@@ -1791,7 +1947,15 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
 
 if __name__ == "__main__":
     config, only_peer = _parse()
-    if only_peer == "clustering":
+    if only_peer is not None and only_peer.startswith("panel:"):
+        small, _, large = only_peer.removeprefix("panel:").partition(":")
+        panel = cluster_panel(
+            config,
+            range(config.seed, config.seed + int(small)),
+            range(config.seed + 1, config.seed + 1 + int(large or 0)),
+        )
+        print(render_panel(panel, config))
+    elif only_peer == "clustering":
         print(render_table(rerun_clustering(config)))
     elif only_peer == "peers":
         print(render_table(add_peers(config)))

@@ -15,12 +15,17 @@ import numpy as np
 
 from recipes.mail_delivery import (
     MailRecipeConfig,
+    _arm,
+    _clustering,
+    _dataset,
     _parse,
     _Rollout,
+    cluster_panel,
     diagnose_failures,
     load_report,
     main,
     quick_config,
+    render_panel,
     render_table,
     rerun_eioc,
     transition_per_step,
@@ -83,6 +88,8 @@ def test_config_rejects_bad_fields():
         MailRecipeConfig(transition=((1.0, 0.0, 0.0), (0.0, 0.5, 0.6), (0.0, 0.2, 0.8)))
     with pytest.raises(ValueError, match="episode_steps"):
         MailRecipeConfig(episode_steps=10)
+    with pytest.raises(ValueError, match="cluster_features"):
+        MailRecipeConfig(cluster_features="velocity")
 
 
 def test_cli_flags_reach_the_config():
@@ -94,6 +101,29 @@ def test_cli_flags_reach_the_config():
     assert _parse(["--peers-only"])[1] == "peers"
     assert _parse(["--tempered-only"])[1] == "tempered"
     assert _parse(["--eioc-only"])[1] == "eioc"
+    assert _parse(["--cluster-panel", "3:2"])[1] == "panel:3:2"
+
+
+def test_cluster_panel_rows_and_files(tmp_path):
+    cfg = quick_config(out_dir=str(tmp_path), cluster_trees=10, large_per_mode=2)
+    rows = cluster_panel(cfg, [0, 5], [1])
+    assert [(r.n_demos, r.seed, r.trees) for r in rows] == [(12, 0, 10), (12, 5, 10), (6, 1, 20)]
+    for r in rows:
+        assert -0.5 <= r.ari_forest <= 1.0 and -0.5 <= r.ari_kmeans <= 1.0
+        assert r.ari_kmeans_trees is not None and -0.5 <= r.ari_kmeans_trees <= 1.0
+    saved = json.loads((tmp_path / "cluster_panel.json").read_text())
+    assert [row["seed"] for row in saved["rows"]] == [0, 5, 1]
+    assert saved["config"]["cluster_features"] == "distance"
+    text = (tmp_path / "cluster_panel.md").read_text()
+    assert text == render_panel(rows, cfg)
+    mean = (rows[0].ari_forest + rows[1].ari_forest) / 2
+    low = min(rows[0].ari_forest, rows[1].ari_forest)
+    assert f"| 12 | 2 | {mean:.3f} ({low:.3f}) |" in text
+    # the panel's seed-0 dataset is the report's (recorded the same way, not written to disk)
+    data = _dataset(cfg, _arm(cfg), cfg.n_per_mode, 0, tmp_path, "mail_12")
+    main_row = _clustering(cfg, data, 10, 0)[0]
+    assert (main_row.ari_forest, main_row.ari_kmeans) == (rows[0].ari_forest, rows[0].ari_kmeans)
+    assert main_row.ari_kmeans_trees == rows[0].ari_kmeans_trees and main_row.seed == 0
 
 
 def _scripted_rollout() -> _Rollout:

@@ -1901,6 +1901,15 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         action="store_true",
         help="redo only the clustering rows of the report in --out-dir",
     )
+    parser.add_argument("--cluster-trees", type=int, default=None, help="trees, both datasets")
+    parser.add_argument("--cluster-candidates", type=int, default=None)
+    parser.add_argument("--cluster-features", choices=_CLUSTER_FEATURES, default=None)
+    parser.add_argument(
+        "--cluster-gain",
+        choices=("subspace", "summed"),
+        default=None,
+        help="score a clustering split by the tested group's gain or the sum over all groups",
+    )
     parser.add_argument(
         "--cluster-panel",
         default=None,
@@ -1925,6 +1934,14 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         value = getattr(args, key)
         if value is not None:
             changes[key] = value
+    if args.cluster_trees is not None:
+        changes["cluster_trees"] = changes["cluster_trees_large"] = args.cluster_trees
+    if args.cluster_candidates is not None:
+        changes["cluster_candidates"] = args.cluster_candidates
+    if args.cluster_features is not None:
+        changes["cluster_features"] = args.cluster_features
+    if args.cluster_gain is not None:
+        changes["cluster_subspace_gain"] = args.cluster_gain == "subspace"
     if args.reuse_peers:
         changes["reuse_peers"] = True
     if args.contiguous_seeds:

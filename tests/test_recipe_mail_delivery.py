@@ -102,6 +102,11 @@ def test_cli_flags_reach_the_config():
     assert _parse(["--tempered-only"])[1] == "tempered"
     assert _parse(["--eioc-only"])[1] == "eioc"
     assert _parse(["--cluster-panel", "3:2"])[1] == "panel:3:2"
+    cfg = _parse(["--cluster-trees", "7", "--cluster-features", "position", "--cluster-gain",
+                  "summed", "--cluster-candidates", "9"])[0]  # fmt: skip
+    assert (cfg.cluster_trees, cfg.cluster_trees_large, cfg.cluster_candidates) == (7, 7, 9)
+    assert cfg.cluster_features == "position" and not cfg.cluster_subspace_gain
+    assert MailRecipeConfig().cluster_subspace_gain and _parse([])[0].cluster_subspace_gain
 
 
 def test_cluster_panel_rows_and_files(tmp_path):

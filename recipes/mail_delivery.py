@@ -1639,10 +1639,9 @@ def rerun_clustering(cfg: MailRecipeConfig) -> MailReport:
         if i == 0:
             _plot_clustering(data, (forest_labels, km_labels), out)
     report.timings["clustering"] = time.perf_counter() - t0
-    report.notes.append(
-        "clustering rows redone by --clustering-only with "
-        + ", ".join(f"{k}={v}" for k, v in changed.items())
-    )
+    redone = "clustering rows redone by --clustering-only with "
+    report.notes = [note for note in report.notes if not note.startswith(redone)]  # the last
+    report.notes.append(redone + ", ".join(f"{k}={v}" for k, v in changed.items()))
     _write(report, out)
     return report
 

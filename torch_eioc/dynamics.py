@@ -24,12 +24,12 @@ With the ensemble ``J* = -log Σ_k w_k e^{-J_k}`` eq. (3) becomes a mixture of e
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 
 import torch
 from torch import nn
 
+from torch_eioc._math import LOG_2PI
 from torch_eioc._validation import (
     ValidatedModule,
     check_choice,
@@ -44,7 +44,7 @@ from torch_eioc._validation import (
     segment_logsumexp,
 )
 from torch_eioc.cost import QuadraticCostToGo, mahalanobis
-from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.ensemble import CostToGoEnsemble, cost_components
 
 __all__ = [
     "LinearDynamics",
@@ -56,7 +56,6 @@ __all__ = [
     "transition_moments",
 ]
 
-_LOG_2PI = math.log(2.0 * math.pi)
 _REDUCTIONS = ("components", "global", "member", "mode")
 
 
@@ -357,29 +356,36 @@ def _gaussian_log_prob(diff: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
         chol, diff.unsqueeze(-1), upper=False
     ).squeeze(-1)
     half_logdet = torch.diagonal(chol).log().sum()
-    return -0.5 * white.square().sum(-1) - half_logdet - 0.5 * diff.shape[-1] * _LOG_2PI
+    return -0.5 * white.square().sum(-1) - half_logdet - 0.5 * diff.shape[-1] * LOG_2PI
 
 
-def _components(cost: QuadraticCostToGo | CostToGoEnsemble) -> QuadraticCostToGo:
-    if isinstance(cost, CostToGoEnsemble):
-        return cost.components
-    if isinstance(cost, QuadraticCostToGo):
-        return cost
-    raise TypeError(
-        f"cost must be a QuadraticCostToGo or CostToGoEnsemble, got {type(cost).__name__}"
-    )
+def check_dynamics(
+    comps: QuadraticCostToGo, dynamics: object, cost: str = "cost"
+) -> PassiveDynamics:
+    """Check that ``dynamics`` is passive dynamics over the states of ``comps``, in its dtype.
 
+    Args:
+        comps: The cost's components (dimension ``D``).
+        dynamics: The object to check.
+        cost: How the messages name the cost (``"cost"``, ``"ensemble"``).
 
-def _check_dynamics(comps: QuadraticCostToGo, dynamics: object) -> PassiveDynamics:
+    Returns:
+        ``dynamics``.
+
+    Raises:
+        TypeError: If ``dynamics`` is not a :class:`PassiveDynamics` or not in the cost's dtype.
+        ValueError: If its ``state_dim`` is not ``D``.
+    """
     if not isinstance(dynamics, PassiveDynamics):
         raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
     if dynamics.state_dim != comps.dim:
         raise ValueError(
-            f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension ({comps.dim})"
+            f"dynamics.state_dim ({dynamics.state_dim}) must equal the {cost} dimension "
+            f"({comps.dim})"
         )
     if dynamics.dtype != comps.mean.dtype:
         raise TypeError(
-            f"dynamics must have the cost's dtype {comps.mean.dtype}, got {dynamics.dtype}; "
+            f"dynamics must have the {cost}'s dtype {comps.mean.dtype}, got {dynamics.dtype}; "
             "convert one of them with .to(dtype)"
         )
     return dynamics
@@ -389,7 +395,7 @@ def _check_pair(
     comps: QuadraticCostToGo, dynamics: object, x: object, x_next: object | None
 ) -> tuple[PassiveDynamics, torch.Tensor, torch.Tensor | None, torch.dtype]:
     """Validated dynamics, ``x`` and ``x_next`` in the cost's dtype, and the result dtype."""
-    dyn = _check_dynamics(comps, dynamics)
+    dyn = check_dynamics(comps, dynamics)
     value, out = comps._input(x, "x")
     if x_next is None:
         return dyn, value, None, out
@@ -417,7 +423,7 @@ def log_partition(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions or non-finite states.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
     return check_overflow("x", _log_partition(comps, dyn, xs).to(out), comps.n_components)
 
@@ -431,7 +437,7 @@ def _log_partition(
     chol = torch.linalg.cholesky(total)  # (K, D, D)
     half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
     out = mahalanobis(
-        f, comps.mean, chol, scale=-0.5, offset=-half_logdet - 0.5 * comps.dim * _LOG_2PI
+        f, comps.mean, chol, scale=-0.5, offset=-half_logdet - 0.5 * comps.dim * LOG_2PI
     )
     return out.reshape(*x.shape[:-1], comps.n_components)  # (..., K)
 
@@ -494,7 +500,7 @@ def transition_log_likelihood(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions, non-finite states or an unknown ``reduction``.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     check_choice("reduction", reduction, _REDUCTIONS)
     dyn, xs, nxt, out = _check_pair(comps, dynamics, x, x_next)
     assert nxt is not None
@@ -524,7 +530,7 @@ def transition_moments(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions or non-finite states.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     dyn, xs, _, out = _check_pair(comps, dynamics, x, None)
     sigma0 = dyn.noise_cov  # (D, D)
     chol = torch.linalg.cholesky(sigma0 + comps.covariance())  # (K, D, D)
@@ -553,7 +559,7 @@ def maxent_log_likelihood(
         TypeError: If an argument has the wrong type.
         ValueError: On a wrong shape, non-finite states or an unknown ``reduction``.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     check_choice("reduction", reduction, _REDUCTIONS)
     nxt, out = comps._input(x_next, "x_next")
     return _reduce(comps, -comps.forward(nxt), None, reduction).to(out)
@@ -584,7 +590,7 @@ def maxent_lower_bound(
         TypeError: If an argument has the wrong type, or the dynamics' dtype is not the cost's.
         ValueError: On mismatched dimensions or non-finite states.
     """
-    comps = _components(cost)
+    comps = cost_components(cost)
     dyn, xs, nxt, out = _check_pair(comps, dynamics, x, x_next)
     assert nxt is not None
     diff = nxt - dyn._f_of(xs)

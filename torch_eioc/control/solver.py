@@ -82,6 +82,7 @@ from typing import NamedTuple
 import torch
 from torch.nn import functional as F
 
+from torch_eioc._math import LOG_2PI
 from torch_eioc._validation import (
     all_finite,
     check_bool,
@@ -95,8 +96,8 @@ from torch_eioc._validation import (
 )
 from torch_eioc.belief import filter_update
 from torch_eioc.cost import QuadraticCostToGo
-from torch_eioc.dynamics import LinearDynamics, PassiveDynamics
-from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, check_dynamics
+from torch_eioc.ensemble import CostToGoEnsemble, cost_components
 
 __all__ = [
     "DECISIONS",
@@ -112,7 +113,6 @@ __all__ = [
 
 DECISIONS = ("control", "next_state")
 METHODS = ("newton", "mean_shift")
-_LOG_2PI = math.log(2.0 * math.pi)
 _ARMIJO = 1e-4
 _BACKTRACK = (0.5, 0.25, 0.125)
 _FAST_ERROR = 1e-3  # the largest admitted bound on the rounding error of an expanded cost
@@ -768,6 +768,16 @@ def _neg_lse(z: torch.Tensor) -> torch.Tensor:
     return torch.log_softmax(z, dim=-1).amax(-1).sub_(z.amax(-1))
 
 
+def _clamped_neg_lse(z: torch.Tensor) -> torch.Tensor:
+    """``-logsumexp`` over the last axis: few operations when small, clamped when large.
+
+    Large tensors go through :func:`_softmax_lse` (no subnormal exponentials).
+    """
+    if z.numel() <= _SMALL:
+        return torch.logsumexp(z, -1).neg_()
+    return _softmax_lse(z)[1]
+
+
 def _eval_kept(
     z0: torch.Tensor, a: torch.Tensor, mp: torch.Tensor, v: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -1005,26 +1015,8 @@ class MixtureSolver:
         expanded: bool = True,
         validate_args: bool = True,
     ) -> None:
-        if isinstance(cost, CostToGoEnsemble):
-            comps = cost.components
-        elif isinstance(cost, QuadraticCostToGo):
-            comps = cost
-        else:
-            raise TypeError(
-                f"cost must be a CostToGoEnsemble or QuadraticCostToGo, got {type(cost).__name__}"
-            )
-        if not isinstance(dynamics, PassiveDynamics):
-            raise TypeError(f"dynamics must be a PassiveDynamics, got {type(dynamics).__name__}")
-        if dynamics.state_dim != comps.dim:
-            raise ValueError(
-                f"dynamics.state_dim ({dynamics.state_dim}) must equal the cost dimension "
-                f"({comps.dim})"
-            )
-        if dynamics.dtype != comps.mean.dtype:
-            raise TypeError(
-                f"dynamics must have the ensemble's dtype {comps.mean.dtype}, got "
-                f"{dynamics.dtype}; convert one of them with .to(dtype)"
-            )
+        comps = cost_components(cost)
+        dynamics = check_dynamics(comps, dynamics, "ensemble")
         check_choice("decision", decision, DECISIONS)
         check_bool("expanded", expanded)
         check_bool("validate_args", validate_args)
@@ -1085,7 +1077,7 @@ class MixtureSolver:
         chol = torch.cat([chol, eye.unsqueeze(0)])  # the padding component: identity
         mean = F.pad(comps.mean, (0, 0, 0, 1))
         precision = _sym(torch.cholesky_inverse(chol))
-        log_norm = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * _LOG_2PI
+        log_norm = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) + 0.5 * dim * LOG_2PI
         log_w = comps.log_weights()
         mode_index = comps.mode_index
         mode_norm = segment_logsumexp(log_w, mode_index, comps.n_modes)  # (S,)
@@ -1357,28 +1349,7 @@ class MixtureSolver:
             ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
                 cost's device.
         """
-        x, out_dtype = self.check_state(x)
-        batch = x.shape[:-1]
-        flat = x if x.dim() == 2 else x.reshape(-1, self.dim)
-        if not (torch.is_grad_enabled() and self._needs_grad(flat)):
-            c = self._compile()
-            feats = self._features(c, flat)
-            if feats is not None:
-                e, _, phi = feats
-                logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
-                logits = logits.view(-1, e.n_modes, logits.shape[-1] // e.n_modes)
-                if logits.numel() <= _SMALL:  # -LSE within each mode, (N, S)
-                    out = torch.logsumexp(logits, -1).neg_()
-                else:  # (clamped: no subnormal exponentials)
-                    out = _softmax_lse(logits)[1]
-                if out.dtype != out_dtype:
-                    out = out.to(out_dtype)
-                return out if len(batch) == 1 else out.reshape(*batch, self.n_modes)
-        comps = self.components
-        log_w, mode_index, n_modes = comps.log_weights(), comps.mode_index, comps.n_modes
-        log_w_mode = log_w - segment_logsumexp(log_w, mode_index, n_modes)[mode_index]
-        out = -segment_logsumexp(log_w_mode - comps(flat), mode_index, n_modes)
-        return out.reshape(*batch, n_modes).to(out_dtype)
+        return self._evidence(x, _clamped_neg_lse).costs
 
     def evidence(self, x: torch.Tensor) -> ModeEvidence:
         """The mode costs ``J_s(x)`` with the component costs a following solve reuses.
@@ -1398,22 +1369,32 @@ class MixtureSolver:
             ValueError: If ``x`` does not have shape ``(..., D)``, is not finite or not on the
                 cost's device.
         """
+        return self._evidence(x, _neg_lse)
+
+    def _evidence(
+        self, x: torch.Tensor, neg_lse: Callable[[torch.Tensor], torch.Tensor]
+    ) -> ModeEvidence:
+        """:meth:`evidence`, the expanded logits ``(N, S, Kp)`` reduced by ``neg_lse``."""
         x, out_dtype = self.check_state(x)
         batch = tuple(x.shape[:-1])
         flat = x if x.dim() == 2 else x.reshape(-1, self.dim)
+        feats = None
         if self.expanded and not (torch.is_grad_enabled() and self._needs_grad(flat)):
-            c = self._compile()
-            feats = self._features(c, flat)
-            if feats is not None:
-                e, x1, phi = feats
-                logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
-                out = _neg_lse(logits.view(-1, e.n_modes, logits.shape[-1] // e.n_modes))
-                if out.dtype != out_dtype:
-                    out = out.to(out_dtype)
-                costs = out if len(batch) == 1 else out.reshape(*batch, self.n_modes)
-                return ModeEvidence(costs, flat, batch, out_dtype, logits, x1, phi)
-        costs = self.mode_costs(x)
-        return ModeEvidence(costs, flat, batch, out_dtype, None, None, None)
+            feats = self._features(self._compile(), flat)
+        if feats is None:  # the exact, differentiable mode costs
+            comps = self.components
+            log_w, mode_index, n_modes = comps.log_weights(), comps.mode_index, comps.n_modes
+            log_w_mode = log_w - segment_logsumexp(log_w, mode_index, n_modes)[mode_index]
+            out = -segment_logsumexp(log_w_mode - comps(flat), mode_index, n_modes)
+            costs = out.reshape(*batch, n_modes).to(out_dtype)
+            return ModeEvidence(costs, flat, batch, out_dtype, None, None, None)
+        e, x1, phi = feats
+        logits = torch.addmm(e.bias_ev, phi, e.w_ev)  # (N, S Kp): lw_k - J_k
+        out = neg_lse(logits.view(flat.shape[0], self.n_modes, -1))  # (N, S)
+        if out.dtype != out_dtype:
+            out = out.to(out_dtype)
+        costs = out if len(batch) == 1 else out.reshape(*batch, self.n_modes)
+        return ModeEvidence(costs, flat, batch, out_dtype, logits, x1, phi)
 
     def solve_modes(
         self,

@@ -1719,15 +1719,21 @@ def render_panel(rows: Sequence[ClusterRow], cfg: MailRecipeConfig) -> str:
             f"| {r.n_demos} | {r.seed} | {r.ari_forest:.3f} | {r.ari_kmeans:.3f} | {km} | "
             f"{r.trees} | {r.seconds:.0f} |"
         )
-    lines += ["", "| demonstrations | datasets | embedding mean (min) | k-means mean (max) |"]
-    lines.append("| --- | --- | --- | --- |")
+    lines += [
+        "",
+        "| demonstrations | datasets | embedding mean (min) | k-means (flattened) mean (max) | "
+        "k-means (trees' features) mean (max) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for n in sorted({r.n_demos for r in rows}):
         sel = [r for r in rows if r.n_demos == n]
         forest = [r.ari_forest for r in sel]
-        km = [r.ari_kmeans for r in sel]
+        flat = [r.ari_kmeans for r in sel]
+        same = [r.ari_kmeans_trees for r in sel if r.ari_kmeans_trees is not None]
+        same_text = f"{sum(same) / len(same):.3f} ({max(same):.3f})" if same else "-"
         lines.append(
             f"| {n} | {len(sel)} | {sum(forest) / len(sel):.3f} ({min(forest):.3f}) | "
-            f"{sum(km) / len(sel):.3f} ({max(km):.3f}) |"
+            f"{sum(flat) / len(sel):.3f} ({max(flat):.3f}) | {same_text} |"
         )
     return "\n".join(lines) + "\n"
 

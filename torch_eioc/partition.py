@@ -6,7 +6,8 @@ keeps the one with the largest Gaussian entropy gain (eq. (9), size-weighted), s
 minimum leaf size ``N_D^min`` (``min_leaf``). With ``n_candidates=1`` the trees are totally
 random (Geurts et al. 2006). At the trajectory level a trajectory's feature vector is its
 flattened ``(T+1) * D`` states and ``feature_groups`` assigns each feature to its phase index, so
-that the entropy is the sum of per-phase Gaussian entropies (block-diagonal covariance).
+that the entropy is the sum of per-phase Gaussian entropies (block-diagonal covariance);
+``subspace_gain=True`` scores a test by the entropy gain of its own feature's group alone.
 
 All candidates of all nodes of all trees at one depth are scored in one batched pass over the
 samples, in time and memory linear in ``trees × samples × candidates``: for every (tree, sample)

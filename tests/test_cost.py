@@ -239,3 +239,27 @@ def test_cached_form_follows_parameter_updates(gen):
         other(x)
         other.load_state_dict(comps.state_dict())
         torch.testing.assert_close(other(x), shrunk, rtol=0, atol=1e-12)
+
+
+def test_non_contiguous_inputs_give_contiguous_parameters(gen):
+    """A transposed mean is stored contiguously, so L-BFGS (which flattens by ``view``) works."""
+    mean = torch.randn(3, 4, generator=gen, dtype=torch.float64).T  # (K=4, D=3), strided
+    assert not mean.is_contiguous()
+    tril = torch.eye(3, dtype=torch.float64).expand(4, 3, 3)
+    comps = QuadraticCostToGo(mean, tril)
+    assert comps.mean.is_contiguous() and comps.raw_scale_tril.is_contiguous()
+    torch.testing.assert_close(comps.mean.detach(), mean, rtol=0, atol=0)
+    x = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    opt = torch.optim.LBFGS([comps.mean], max_iter=3)
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        loss = comps(x).sum()
+        loss.backward()
+        return loss
+
+    with torch.no_grad():
+        before = float(comps(x).sum())
+    opt.step(closure)
+    with torch.no_grad():
+        assert float(comps(x).sum()) < before

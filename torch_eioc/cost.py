@@ -349,8 +349,10 @@ class QuadraticCostToGo(ValidatedModule):
             )
         raw = torch.where(mask, torch.tril(scale_tril, -1), torch.zeros_like(scale_tril))
         raw = raw + torch.diag_embed(_inverse_softplus(diag - scale_floor))
-        self.mean = nn.Parameter(mean.detach().clone())
-        self.raw_scale_tril = nn.Parameter(raw.detach().clone())
+        self.mean = nn.Parameter(mean.detach().clone(memory_format=torch.contiguous_format))
+        self.raw_scale_tril = nn.Parameter(
+            raw.detach().clone(memory_format=torch.contiguous_format)
+        )
 
         if log_weights is None:
             log_weights = torch.zeros(n_comp, dtype=mean.dtype, device=mean.device)

@@ -1871,6 +1871,20 @@ def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, flo
     return _train_peer(replace(cfg, reuse_peers=False), peer, data, out)
 
 
+def _panel_sizes(text: str) -> str:
+    """``--cluster-panel``'s ``SMALL[:LARGE]``: non-negative dataset counts."""
+    small, _, large = text.partition(":")
+    try:
+        counts = [int(small), int(large or 0)]
+    except ValueError:
+        counts = [-1]
+    if min(counts) < 0:
+        raise argparse.ArgumentTypeError(
+            f"must be SMALL:LARGE, two non-negative integers (e.g. 20:5), got {text!r}"
+        )
+    return f"{counts[0]}:{counts[1]}"
+
+
 def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | None]:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n", 1)[0])
     parser.add_argument("--quick", action="store_true", help="CI-sized run (no peers)")
@@ -1920,6 +1934,7 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
     parser.add_argument(
         "--cluster-panel",
         default=None,
+        type=_panel_sizes,
         metavar="SMALL:LARGE",
         help="only cluster datasets of SMALL seeds (seed, seed + 1, ...) of the main size and "
         "LARGE seeds (seed + 1, ...) of the large size; writes cluster_panel.md to --out-dir",
@@ -1931,6 +1946,19 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         help="only train a peer (act or diffusion) on the main (or :large) dataset, then exit",
     )
     args = parser.parse_args(argv)
+    stages = [
+        args.clustering_only,
+        args.peers_only,
+        args.tempered_only,
+        args.eioc_only,
+        args.cluster_panel is not None,
+        args.train_peer is not None,
+    ]
+    if sum(stages) > 1:
+        parser.error(
+            "choose at most one of --clustering-only, --peers-only, --tempered-only, "
+            "--eioc-only, --cluster-panel, --train-peer"
+        )
     cfg = quick_config() if args.quick else MailRecipeConfig()
     changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
     if args.out_dir is not None:

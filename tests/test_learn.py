@@ -253,3 +253,22 @@ def test_phase_augmented_dynamics():
         aug.step(z, u), torch.cat([base.step(z[:, :2], u), z[:, 2:] + 0.1], -1)
     )
     assert aug.noise_cov[2, 2].item() == 1e-4 and aug.noise_cov[:2, 2].abs().sum() == 0
+
+
+def test_passive_pair_weights_are_a_contiguous_normalised_block():
+    """The public weights are a contiguous ``(P, K)`` tensor with a maximum of one per column."""
+    from torch_eioc.learn import passive_pair_weights
+
+    gen = torch.Generator().manual_seed(0)
+    log_p0 = -50.0 * torch.rand(40, generator=gen, dtype=torch.float64)
+    membership = torch.rand(40, 3, generator=gen, dtype=torch.float64)
+    for grad in (False, True):  # the autograd path forms the block another way
+        out = passive_pair_weights(log_p0.requires_grad_(grad), membership.requires_grad_(grad))
+        assert out[0].shape == (40, 3) and out[0].is_contiguous()
+    weights, ess, tau = (t.detach() for t in out)
+    log_p0, membership = log_p0.detach(), membership.detach()
+    assert ess.shape == (3,) and tau.shape == (3,)
+    # untempered columns: a_nk = r_nk p0_n / max_n (r_nk p0_n), by hand
+    raw = membership * (log_p0 - log_p0.max()).exp()[:, None] ** tau[None, :]
+    torch.testing.assert_close(weights, raw / raw.max(0).values, rtol=1e-12, atol=1e-300)
+    weights.view(-1)  # flattenable (L-BFGS's view), as the fit's own parameters

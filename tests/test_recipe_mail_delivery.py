@@ -102,6 +102,14 @@ def test_cli_flags_reach_the_config():
     assert _parse(["--tempered-only"])[1] == "tempered"
     assert _parse(["--eioc-only"])[1] == "eioc"
     assert _parse(["--cluster-panel", "3:2"])[1] == "panel:3:2"
+    assert _parse(["--cluster-panel", "4"])[1] == "panel:4:0"
+    for bad in (
+        ["--cluster-panel", "abc"],
+        ["--cluster-panel", "3:-1"],
+        ["--eioc-only", "--peers-only"],
+    ):
+        with pytest.raises(SystemExit):
+            _parse(bad)
     cfg = _parse(["--cluster-trees", "7", "--cluster-features", "position", "--cluster-gain",
                   "summed", "--cluster-candidates", "9"])[0]  # fmt: skip
     assert (cfg.cluster_trees, cfg.cluster_trees_large, cfg.cluster_candidates) == (7, 7, 9)

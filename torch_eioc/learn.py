@@ -264,7 +264,8 @@ class FitReport:
         n_iter: EM iterations run.
         converged: Whether EM stopped on ``tol`` (rather than ``em_iters``).
         backtracks: Per EM iteration, the number of members whose step was halved at least once
-            (full step rejected, likelihood increasing along it).
+            (full step rejected, likelihood increasing along it; with ``max_backtracks = 0``,
+            every member whose full step was rejected).
         components_per_mode: Number of local models of every mode.
         mode_membership: ``(N, S)`` bool, which modes each demonstration belongs to.
         timings: Seconds spent in ``"modes"``, ``"trees"``, ``"init"``, ``"em"``, ``"total"``.
@@ -495,7 +496,7 @@ def passive_pair_weights(
     if not 0.0 <= min_ess <= 1.0 or not max_ess > 0:
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
     weights, ess, tau, _ = _passive_pair_weights(log_p0, membership, min_ess, max_ess, iters)
-    return weights, ess, tau
+    return weights.contiguous(), ess, tau
 
 
 def _dense_untempered(

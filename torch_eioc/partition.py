@@ -37,6 +37,7 @@ from torch import nn
 
 from torch_eioc._validation import (
     ValidatedModule,
+    check_bool,
     check_int,
     check_loaded_tensor,
     float_data,
@@ -208,12 +209,6 @@ def _feature_group(
         return torch.zeros(n_features, dtype=torch.long, device=device)
     inverse: torch.Tensor = torch.unique(feature_groups.to(device), return_inverse=True)[1]
     return inverse
-
-
-def _check_bool(name: str, value: object) -> bool:
-    if not isinstance(value, bool):
-        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
-    return value
 
 
 def _weighted_centre(z: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -903,7 +898,7 @@ def candidate_gains(
     reg = _check_reg(reg)
     min_leaf = check_int("min_leaf", min_leaf, 1)
     groups = None if feature_groups is None else _check_feature_groups(feature_groups, n_features)
-    subspace_gain = _check_bool("subspace_gain", subspace_gain)
+    subspace_gain = check_bool("subspace_gain", subspace_gain)
     weight = _check_sample_weight(sample_weight, z)
     layout = _group_layout(groups, n_features, z.device)
     phi = _moment_features(z, weight, layout)
@@ -1089,7 +1084,7 @@ class RandomSubspaceForest(ValidatedModule):
         self.min_leaf = check_int("min_leaf", min_leaf, 1)
         self.max_depth = check_int("max_depth", max_depth, 0, _MAX_DEPTH_LIMIT)
         self.reg = _check_reg(reg)
-        self.subspace_gain = _check_bool("subspace_gain", subspace_gain)
+        self.subspace_gain = check_bool("subspace_gain", subspace_gain)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(
                 f"generator must be a torch.Generator or None, got {type(generator).__name__}"

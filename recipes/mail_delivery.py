@@ -1685,10 +1685,14 @@ def cluster_panel(
             row, _, _ = _cluster(cfg, features, rec.modes, trees)
             row.seed = seed
             rows.append(row)
-    settings = {k: getattr(cfg, k) for k in asdict(cfg) if k.startswith(("cluster", "kmeans"))}
-    (out / "cluster_panel.json").write_text(
-        json.dumps({"config": settings, "rows": [asdict(r) for r in rows]}, indent=1) + "\n"
-    )
+    # the whole configuration and the seeds: the panel is reproducible from the file alone
+    saved = {
+        "config": jsonable(asdict(cfg)),
+        "small_seeds": list(small_seeds),
+        "large_seeds": list(large_seeds) if cfg.large_per_mode > 0 else [],
+        "rows": [asdict(r) for r in rows],
+    }
+    (out / "cluster_panel.json").write_text(json.dumps(saved, indent=1) + "\n")
     (out / "cluster_panel.md").write_text(render_panel(rows, cfg))
     return rows
 

@@ -127,6 +127,8 @@ def test_cluster_panel_rows_and_files(tmp_path):
     saved = json.loads((tmp_path / "cluster_panel.json").read_text())
     assert [row["seed"] for row in saved["rows"]] == [0, 5, 1]
     assert saved["config"]["cluster_features"] == "distance"
+    assert saved["config"]["n_per_mode"] == cfg.n_per_mode and saved["config"]["seed"] == cfg.seed
+    assert saved["small_seeds"] == [0, 5] and saved["large_seeds"] == [1]
     text = (tmp_path / "cluster_panel.md").read_text()
     assert text == render_panel(rows, cfg)
     mean = (rows[0].ari_forest + rows[1].ari_forest) / 2

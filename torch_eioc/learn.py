@@ -496,7 +496,9 @@ def passive_pair_weights(
     if not 0.0 <= min_ess <= 1.0 or not max_ess > 0:
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
     weights, ess, tau, _ = _passive_pair_weights(log_p0, membership, min_ess, max_ess, iters)
-    return weights.contiguous(), ess, tau
+    if weights.layout == torch.strided:  # a dense block comes back flattenable (L-BFGS)
+        weights = weights.contiguous()
+    return weights, ess, tau
 
 
 def _dense_untempered(

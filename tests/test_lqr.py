@@ -742,6 +742,11 @@ def test_bounded_bad_inputs() -> None:
         solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], **dict(kw, S=pr["S"][..., :1]))
     with pytest.raises(ValueError, match="max_iter"):
         solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], max_iter=0, **kw)
+    with pytest.raises(ValueError, match="tol must be"):
+        solve_lqr(pr["A"], pr["B"], pr["Q"], pr["R"], tol=-1e-3, **kw)
+    with pytest.raises(ValueError, match="tol must be"):
+        box_qp(_spd(gen, 2, 2), torch.zeros(2, dtype=DT), -torch.ones(2, dtype=DT),
+               torch.ones(2, dtype=DT), tol=float("nan"))  # fmt: skip
     with pytest.raises(ValueError, match="lower"):
         box_qp(_spd(gen, 2, 2), torch.zeros(2, dtype=DT), torch.ones(2, dtype=DT),
                torch.zeros(2, dtype=DT))  # fmt: skip

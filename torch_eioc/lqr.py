@@ -31,7 +31,7 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from torch_eioc._validation import check_choice, check_int, float_data
+from torch_eioc._validation import check_choice, check_float, check_int, float_data
 
 __all__ = [
     "BoxDDPBackward",
@@ -857,7 +857,7 @@ def box_qp(
     Raises:
         TypeError: If an argument is not a floating tensor of ``H``'s dtype and device.
         ValueError: If the shapes disagree, ``lower > upper`` somewhere, ``H`` is not
-            positive definite or ``max_iter < 1``.
+            positive definite, ``max_iter < 1`` or ``tol < 0``.
     """
     if not isinstance(H, torch.Tensor) or not H.is_floating_point():
         raise TypeError(f"H must be a floating-point torch.Tensor, got {type(H).__name__}")
@@ -869,6 +869,8 @@ def box_qp(
             _check_tensor(name, value, H)
             _check_event(name, value, (m,), f"(..., {m})")
     check_int("max_iter", max_iter, 1)
+    if tol is not None:
+        check_float("tol", tol, low=0)
     batch = torch.broadcast_shapes(  # type: ignore[no-untyped-call]
         H.shape[:-2], g.shape[:-1], lower.shape[:-1], upper.shape[:-1]
     )
@@ -1083,7 +1085,8 @@ def solve_lqr(
             ``A``'s device (the message names it), a shape is wrong, the horizons or batch
             shapes disagree, ``R`` is not positive definite, ``R + Bᵀ P B`` loses positive
             definiteness during the recursion (an indefinite cost), ``backward`` is unknown,
-            bounds are given without ``x0`` or with ``u_lower > u_upper``, or ``max_iter < 1``.
+            bounds are given without ``x0`` or with ``u_lower > u_upper``, ``max_iter < 1`` or
+            ``tol < 0``.
 
     Warns:
         RuntimeWarning: If the bounded iteration did not converge within ``max_iter``.
@@ -1127,6 +1130,8 @@ def solve_lqr(
         _check_tensor("u_init", u_init, A)
         _check_event("u_init", u_init, (m,), f"(..., T, {m})")
     check_int("max_iter", max_iter, 1)
+    if tol is not None:
+        check_float("tol", tol, low=0)
     bounded = u_lower is not None or u_upper is not None
     if bounded:
         if x0 is None:

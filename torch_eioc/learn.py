@@ -1040,10 +1040,14 @@ class _EMState:
         gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
         # all members' columns (cheaper than gathering some), (F+1, c) @ (c, L M): fast
-        full = self.feats_next.new_empty(self._step(resp.shape[1]), resp.shape[1])
+        full = (  # a widening buffer, only if the responsibilities are narrower
+            None
+            if resp.dtype == wide
+            else self.feats_next.new_empty(self._step(resp.shape[1]), resp.shape[1])
+        )
         for rows in self._rows(resp.shape[1]):
             block = resp[rows]
-            if block.dtype != wide:
+            if full is not None:
                 block = full[: block.shape[0]].copy_(block)
             sums_r.addmm_(self.feats_next_t[:, rows], block)
         buf, work = self._buffers(width * m)

@@ -168,10 +168,15 @@ def _check_feature_groups(feature_groups: object, n_features: int | None) -> tor
 
 
 class _GroupLayout(NamedTuple):
-    """Padded layout of feature groups: ``feature_index (G, S)`` feature ids, ``mask (G, S)``."""
+    """Padded layout of feature groups.
+
+    ``feature_index (G, S)`` feature ids, ``mask (G, S)`` their validity and ``group (F,)`` the
+    group of every feature (all ``0`` without groups).
+    """
 
     feature_index: torch.Tensor
     mask: torch.Tensor
+    group: torch.Tensor
 
     @property
     def n_groups(self) -> int:
@@ -187,7 +192,9 @@ def _group_layout(
 ) -> _GroupLayout:
     if feature_groups is None or feature_groups.numel() == 0:
         index = torch.arange(n_features, device=device)[None]  # (1, F)
-        return _GroupLayout(index, torch.ones_like(index, dtype=torch.bool))
+        return _GroupLayout(
+            index, torch.ones_like(index, dtype=torch.bool), torch.zeros_like(index[0])
+        )
     groups = feature_groups.to(device)
     _, inverse = torch.unique(groups, return_inverse=True)  # (F,)
     n_groups = int(inverse.max()) + 1
@@ -198,17 +205,7 @@ def _group_layout(
     mask = torch.zeros(n_groups, size, dtype=torch.bool, device=device)
     index[inverse, position] = torch.arange(n_features, device=device)
     mask[inverse, position] = True
-    return _GroupLayout(index, mask)
-
-
-def _feature_group(
-    feature_groups: torch.Tensor | None, n_features: int, device: torch.device
-) -> torch.Tensor:
-    """Group of every feature in the numbering of :func:`_group_layout`, shape ``(F,)`` long."""
-    if feature_groups is None or feature_groups.numel() == 0:
-        return torch.zeros(n_features, dtype=torch.long, device=device)
-    inverse: torch.Tensor = torch.unique(feature_groups.to(device), return_inverse=True)[1]
-    return inverse
+    return _GroupLayout(index, mask, inverse)
 
 
 def _weighted_centre(z: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -912,7 +909,7 @@ def candidate_gains(
         layout,
         reg,
         min_leaf,
-        feature_group=_feature_group(groups, n_features, z.device) if subspace_gain else None,
+        feature_group=layout.group if subspace_gain else None,
     )
     return scores
 
@@ -1176,7 +1173,7 @@ class RandomSubspaceForest(ValidatedModule):
         weight = _check_sample_weight(sample_weight, z)
         positive = weight > 0  # (N,)
         layout = _group_layout(groups, n_features, device)
-        feature_group = _feature_group(groups, n_features, device) if self.subspace_gain else None
+        feature_group = layout.group if self.subspace_gain else None
         centre = _weighted_centre(z, weight)  # (F,), kept with the leaves' sums
         phi = _moment_features(z, weight, layout, centre)  # (N, P)
         zt = z.T.contiguous()  # (F, N)

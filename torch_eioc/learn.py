@@ -39,8 +39,9 @@ Algorithm 2, as implemented here:
    points, formed once, and the same pass writes the E-step of the trial parameters (the
    next iteration's responsibilities: no separate E-step pass); the derivatives along the
    step come from the posterior-weighted feature sums and the derivatives of the quadratic
-   forms. The only ``(P, L M)`` tensors are the responsibilities (current and trial) and the
-   passive pair weights, buffers kept for all iterations. The result equals the dense
+   forms. The only ``(P, L M)`` tensors are the responsibilities (current and trial), buffers
+   kept for all iterations; the passive pair weights live in the trial buffer until the
+   evaluation of the trial steps overwrites it. The result equals the dense
    computation up to rounding (see ``tests/test_em_reference.py``).
 **Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
 ``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
@@ -115,6 +116,10 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: Entries of the float64 ``(rows, L M)`` block one chunk of the EM evaluations computes at a
 #: time: small enough (4 MiB) for the allocator to reuse it rather than map fresh pages.
 _CHUNK_ELEMS = 2**19
+#: ``log2 e`` and ``ln 2``: the chunked evaluations exponentiate in base 2 (``exp2`` is about
+#: twice as fast as ``exp`` on CPU); their logits are in bits, ``x / ln 2``.
+_LOG2E = 1.0 / math.log(2.0)
+_LN2 = math.log(2.0)
 #: The local-model estimators of :attr:`EIOCConfig.estimator`.
 ESTIMATORS = ("maxent", "passive_weighted", "exact")
 
@@ -322,6 +327,9 @@ def _progress(iterable: range, enabled: bool, desc: str) -> Iterator[int]:
 class _LogPairWeights:
     """``log a_nk = log r_nk + τ_k log p0_n`` over the stored entries of a membership matrix.
 
+    Dense memberships hold the logs in bits (``log2``, exponentiated by ``exp2``), entries in
+    nats; :meth:`weights` is the same in both.
+
     Dense memberships are held transposed, ``(K, P)`` (the weights come back as ``(P, K)``
     views); sparse ones as entries ``(row, col, value)``. :meth:`restrict` gives the same object
     over a subset of columns, so that the bisection of :func:`passive_pair_weights` touches only
@@ -329,6 +337,7 @@ class _LogPairWeights:
     """
 
     entries: torch.Tensor
+    _buf: torch.Tensor | None = None  # the dense weights' buffer of :meth:`ess`
 
     def __init__(self, log_p0: torch.Tensor, membership: torch.Tensor) -> None:
         self.n_comp = int(membership.shape[1])
@@ -339,8 +348,9 @@ class _LogPairWeights:
             # ~10x faster than over the rows of a (P, K) block with few columns)
             r = membership.T.clamp_min(0).contiguous()  # (K, P)
             self.ess0 = _ess(r.sum(1), r.square().sum(1))  # ESS at τ = 0 (scale-free)
-            self.log_r = r.log_()  # -inf off the component
-            self.log_p0 = log_p0[None, :]  # (1, P)
+            # dense: in bits, for exp2 (see _LOG2E)
+            self.log_r = r.log2_()  # -inf off the component
+            self.log_p0 = (log_p0 * _LOG2E)[None, :]  # (1, P)
         else:
             coo = (
                 membership.coalesce()
@@ -409,9 +419,10 @@ class _LogPairWeights:
         """Weights ``a`` scaled to a maximum of one per component (layout of the entries)."""
         if self.dense:
             # one (K, P) allocation, updated in place (fresh large tensors cost a pass each)
-            log_a = torch.addcmul(self.log_r, tau[:, None], self.log_p0)  # (K, P)
+            log_a = torch.addcmul(self.log_r, tau[:, None], self.log_p0)  # (K, P), bits
             top = log_a.amax(1, keepdim=True)
-            return _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min))).T
+            shifted = log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min))
+            return _exp_flushed(shifted, base2=True).T
         else:
             log_a = self.log_r + tau[self.col] * self.log_p0  # (E,)
             top = torch.full((self.n_comp,), -torch.inf, dtype=log_a.dtype, device=log_a.device)
@@ -420,7 +431,18 @@ class _LogPairWeights:
 
     def ess(self, tau: torch.Tensor) -> torch.Tensor:
         """Effective sample sizes ``(Σ_n a_nk)² / Σ_n a_nk²`` of shape ``(K,)``."""
-        return self.ess_of(self.weights(tau))
+        grad = torch.is_grad_enabled() and (self.log_r.requires_grad or self.log_p0.requires_grad)
+        if not self.dense or grad:
+            return self.ess_of(self.weights(tau))
+        # the weights of :meth:`weights` in one (K, P) buffer reused by every call (the
+        # bisection evaluates a dozen temperatures; fresh MiB-sized tensors cost page faults)
+        if self._buf is None:
+            self._buf = torch.empty_like(self.log_r)
+        log_a = torch.addcmul(self.log_r, tau[:, None], self.log_p0, out=self._buf)  # bits
+        top = log_a.amax(1, keepdim=True)
+        a = _exp_flushed(log_a.sub_(top.clamp_min(torch.finfo(log_a.dtype).min)), base2=True)
+        first = a.sum(1)
+        return _ess(first, a.square_().sum(1))
 
     def ess_of(self, a: torch.Tensor) -> torch.Tensor:
         """Effective sample sizes ``(K,)`` of weights ``a`` in the layout of the entries."""
@@ -432,8 +454,8 @@ class _LogPairWeights:
         return _ess(first, second)
 
 
-def _exp_flushed(x: torch.Tensor) -> torch.Tensor:
-    """``exp(x)`` in place, with results below the smallest normal number flushed to zero.
+def _exp_flushed(x: torch.Tensor, base2: bool = False) -> torch.Tensor:
+    """``exp(x)`` (``2^x`` with ``base2``) in place, results below the smallest normal zeroed.
 
     The weights ``exp(log a - top)`` span hundreds of nats, and on CPU the exponential of an
     argument whose result is subnormal or zero is ~10x slower than a normal one; clamping the
@@ -442,7 +464,11 @@ def _exp_flushed(x: torch.Tensor) -> torch.Tensor:
     """
     floor = math.log(torch.finfo(x.dtype).tiny) + 0.5
     # clamped entries come out at e^floor (<= 2 tiny); one in-place pass zeroes them
-    return torch.threshold_(x.clamp_(min=floor).exp_(), 1.001 * math.exp(floor), 0.0)
+    if base2:
+        x = x.clamp_(min=floor * _LOG2E).exp2_()
+    else:
+        x = x.clamp_(min=floor).exp_()
+    return torch.threshold_(x, 1.001 * math.exp(floor), 0.0)
 
 
 def _ess(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
@@ -555,14 +581,16 @@ def _dense_untempered_shifted(
     first0, second0 = membership.new_zeros(k), membership.new_zeros(k)
     first, second = membership.new_zeros(k), membership.new_zeros(k)
     step = max(64, _CHUNK_ELEMS // max(k, 1))
+    # in bits, for exp2 (see _LOG2E)
+    lp0_bits, shift_bits, floor_bits = log_p0 * _LOG2E, shift * _LOG2E, floor * _LOG2E
     for i in range(0, n, step):
         rows = slice(i, i + step)
         r = membership[rows]
         first0 += r.sum(0)
         second0 += r.square().sum(0)
         # log p0 - shift <= -log r <= -floor on the entries with r > 0
-        block = torch.sub(log_p0[rows, None], shift, out=out[rows]).clamp_(floor, -floor)
-        block.exp_().mul_(r)
+        block = torch.sub(lp0_bits[rows, None], shift_bits, out=out[rows])
+        block.clamp_(floor_bits, -floor_bits).exp2_().mul_(r)
         torch.threshold_(block, 1.001 * math.exp(floor), 0.0)
         first += block.sum(0)
         second += block.square().sum(0)
@@ -732,18 +760,22 @@ def _within_from_mass(
     return log_within.exp()
 
 
-def _slot_logsumexp(values: torch.Tensor) -> torch.Tensor:
-    """``logsumexp`` of ``(c, L, M)`` over the slots, in place, for rows with a finite peak.
+def _slot_floor(dtype: torch.dtype) -> float:
+    """Clamp of the log-terms below the peak, in bits: 80 nats (float32) or 700 (float64)."""
+    return (-80.0 if torch.finfo(dtype).bits <= 32 else -700.0) * _LOG2E
 
-    ``torch_eioc._validation.logsumexp(values, 1, overwrite=True)`` (terms more than 80 nats,
-    float32, or 700, float64, below the peak clamped there) without its guards for all-``-inf``
-    rows: every member has a component of finite weight, and a non-finite cost gives a
-    non-finite member log-likelihood, which the callers reject or report.
+
+def _slot_logsumexp2(values: torch.Tensor) -> torch.Tensor:
+    """``log2 Σ 2^v`` of ``(c, L, M)`` bits over the slots, in place, for finite peaks.
+
+    ``torch_eioc._validation.logsumexp(values · ln 2, 1, overwrite=True) / ln 2`` (terms more
+    than 80 nats, float32, or 700, float64, below the peak clamped there) without its guards
+    for all-``-inf`` rows: every member has a component of finite weight, and a non-finite cost
+    gives a non-finite member log-likelihood, which the callers reject or report.
     """
-    floor = -80.0 if torch.finfo(values.dtype).bits <= 32 else -700.0
     peak = values.amax(1, keepdim=True)
-    total = values.sub_(peak).clamp_(min=floor).exp_().sum(1)
-    return total.log_().add_(peak.squeeze(1))
+    total = values.sub_(peak).clamp_(min=_slot_floor(values.dtype)).exp2_().sum(1)
+    return total.log2_().add_(peak.squeeze(1))
 
 
 def _quadratic_features(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -905,6 +937,7 @@ class _EMState:
         # transposed copies for the feature sums over the pairs (the faster product on CPU)
         self.feats_next_t = self.feats_next.T.contiguous()  # (F + 1, P)
         self.feats_f_t = None if self.feats_f is None else self.feats_f.T.contiguous()
+        self._flat: tuple[torch.Tensor, torch.Tensor] | None = None  # see _buffers
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -1033,31 +1066,34 @@ class _EMState:
         layout = self.layout
         width, m, n_members = layout.width, int(ids.numel()), layout.n_members
         wide = self.feats_next.dtype
-        # Σ_n p_nk [features_n, 1] of the cost (r, all members) and gate (g) posteriors
-        sums_r = self.feats_next.new_zeros(self.feats_next.shape[1], width * n_members)
+        # Σ_n p_nk [features_n, 1] of the cost (r) and gate (g) posteriors of the members ids
+        sums_r = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
         sums_g = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
         log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
         gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
         mask = None if self.everywhere else self.pair_member[:, ids]
-        # all members' columns (cheaper than gathering some), (F+1, c) @ (c, L M): fast
-        full = (  # a widening buffer, only if the responsibilities are narrower
-            None
-            if resp.dtype == wide
-            else self.feats_next.new_empty(self._step(resp.shape[1]), resp.shape[1])
-        )
-        for rows in self._rows(resp.shape[1]):
+        # only the members' columns l M + m of the responsibilities, gathered chunk by chunk
+        # into a float64 buffer (a few members: far less than a product over all columns)
+        cols = (torch.arange(width, device=ids.device)[:, None] * n_members + ids[None, :]).reshape(
+            -1
+        )  # (L M',)
+        gathered = self.feats_next.new_empty(self._step(width * m), width * m)
+        for rows in self._rows(width * m):
             block = resp[rows]
-            if full is not None:
-                block = full[: block.shape[0]].copy_(block)
-            sums_r.addmm_(self.feats_next_t[:, rows], block)
+            c = block.shape[0]
+            if block.dtype == wide:
+                torch.index_select(block, 1, cols, out=gathered[:c])
+            else:
+                gathered[:c].copy_(block.index_select(1, cols))
+            sums_r.addmm_(self.feats_next_t[:, rows], gathered[:c])
         buf, work = self._buffers(width * m)
-        floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0
+        floor = _slot_floor(self.work_dtype)
         for rows in self._rows(width * m) if gate is not None else ():
             assert gate is not None and self.feats_f is not None and self.feats_f_t is not None
             c = self.feats_f[rows].shape[0]
             logits = self._logits(self.feats_f[rows], gate, buf, work).view(c, width, m)
-            # clamped as in _slot_logsumexp: no subnormal exponentials (slow on CPU)
-            post = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp_()
+            # clamped as in _slot_logsumexp2: no subnormal exponentials (slow on CPU); bits
+            post = logits.sub_(logits.amax(1, keepdim=True)).clamp_(min=floor).exp2_()
             post.div_(post.sum(1, keepdim=True))
             if mask is not None:
                 post.mul_(mask[rows, None, :])
@@ -1065,7 +1101,6 @@ class _EMState:
             if g.dtype != wide:
                 g = buf[:c].copy_(g)
             sums_g.addmm_(self.feats_f_t[:, rows], g)
-        sums_r = sums_r.view(-1, width, n_members)[:, :, ids].reshape(-1, width * m)
         sums_r, sums_g = sums_r.T, sums_g.T  # (L M', F + 1), the count last
         d_cost_w, d_cost_b = (layout.padded(t, 0.0, ids) for t in tangents[0])
         d_log_w = layout.padded(d_log_within.to(wide), 0.0, ids)
@@ -1088,7 +1123,9 @@ class _EMState:
     def _logit_weights(
         self, form: _Form, log_w: torch.Tensor, sign: float, ids: torch.Tensor
     ) -> torch.Tensor:
-        """``(L M', F + 1)`` weights of ``log w_k + sign · form_k`` in the points' features.
+        """``(L M', F + 1)`` weights of ``(log w_k + sign · form_k) / ln 2`` in the features.
+
+        The logits come out in bits, for ``exp2`` (see ``_LOG2E``).
 
         Args:
             form: A form of :meth:`forms` (``K`` rows).
@@ -1100,13 +1137,22 @@ class _EMState:
         _, weights, bias = form
         w = self.layout.padded(weights, 0.0, ids).mul_(sign)
         b = self.layout.padded(bias, 0.0, ids).mul_(sign).add_(log_w.to(bias.dtype))
-        return torch.cat([w, b.unsqueeze(-1)], dim=-1)
+        return torch.cat([w, b.unsqueeze(-1)], dim=-1).mul_(_LOG2E)
 
     def _buffers(self, cols: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Chunk buffers ``(rows, cols)``: the products (float64) and the working dtype's."""
-        wide = self.feats_next.new_empty(self._step(cols), cols)
-        same = wide.dtype == self.work_dtype
-        return wide, wide if same else torch.empty_like(wide, dtype=self.work_dtype)
+        """Chunk buffers ``(rows, cols)``: the products (float64) and the working dtype's.
+
+        Views of two flat buffers kept for the whole fit (fresh MiB-sized tensors cost a page
+        fault per page on CPU, each evaluation would pay it again).
+        """
+        size = self._step(cols) * cols
+        if self._flat is None or self._flat[0].numel() < size:
+            wide = self.feats_next.new_empty(size)
+            same = wide.dtype == self.work_dtype
+            self._flat = (wide, wide if same else torch.empty_like(wide, dtype=self.work_dtype))
+        flat_wide, flat_work = self._flat
+        shape = (self._step(cols), cols)
+        return flat_wide[:size].view(shape), flat_work[:size].view(shape)
 
     @staticmethod
     def _logits(
@@ -1162,7 +1208,10 @@ class _EMState:
         mask = None if self.everywhere else self.pair_member[:, ids]
         total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
         wide, work = self._buffers(width * m)
-        floor = -80.0 if torch.finfo(self.work_dtype).bits <= 32 else -700.0  # of logsumexp
+        floor = _slot_floor(self.work_dtype)  # bits, as _slot_logsumexp2
+        # log r >= -80 nats (the clamp of the responsibilities), in bits
+        r_floor = -80.0 * _LOG2E
+        lp0_bits = None if self.log_p0 is None else self.log_p0.to(self.work_dtype) * _LOG2E
         valid = self.layout.table[:, ids] < self.layout.n_comp  # (L, M')
         padding = not bool(valid.all())
         valid = valid.to(self.work_dtype)
@@ -1173,21 +1222,22 @@ class _EMState:
             # all members: the responsibilities are computed in place in their rows of resp
             out = resp[rows] if resp is not None and full else work
             logits = self._logits(feats, cost, wide, out).view(c, width, m)
+            # logits and log-sum-exps in bits (exp2), the likelihood back in nats at the end
             if resp is None:
-                ll = _slot_logsumexp(logits)  # (c, M')
+                ll = _slot_logsumexp2(logits)  # (c, M')
             else:
                 peak = logits.amax(1, keepdim=True)
-                terms = logits.sub_(peak).clamp_(min=floor)  # log of the terms, <= 0
+                terms = logits.sub_(peak).clamp_(min=floor)  # log2 of the terms, <= 0
                 if shift is not None:
-                    # log r <= max(log term, -80) (the sum is >= 1; r's clamp): a bound
-                    assert self.log_p0 is not None
-                    bound = torch.clamp(terms, min=-80.0).add_(self.log_p0[rows, None, None])
+                    # log r <= max(log term, -80 nats) (the sum is >= 1; r's clamp): a bound
+                    assert lp0_bits is not None
+                    bound = torch.clamp(terms, min=r_floor).add_(lp0_bits[rows, None, None])
                     if mask is not None:
                         bound.masked_fill_(~mask[rows, None, :], -math.inf)
                     top = torch.maximum(top, bound.amax(0)) if top is not None else bound.amax(0)
-                terms.exp_()
+                terms.exp2_()
                 sums = terms.sum(1)  # (c, M')
-                ll = sums.log().add_(peak.squeeze(1))
+                ll = sums.log2().add_(peak.squeeze(1))
                 terms.div_(sums.unsqueeze(1)).clamp_min_(math.exp(-80.0))
                 if padding:
                     terms.mul_(valid)
@@ -1198,13 +1248,13 @@ class _EMState:
             if gate is not None:
                 assert self.feats_f is not None
                 gates = self._logits(self.feats_f[rows], gate, wide, work).view(c, width, m)
-                ll = ll - _slot_logsumexp(gates)  # minus LSE_k(log w_k + log Z_k(x))
+                ll = ll - _slot_logsumexp2(gates)  # minus LSE_k(log w_k + log Z_k(x))
             if mask is not None:
                 ll = torch.where(mask[rows], ll, torch.zeros_like(ll))
             total += ll.sum(0, dtype=torch.float64)
         if shift is not None and top is not None:
-            shift.view(width, self.layout.n_members)[:, ids] = top
-        return total + self.passive[ids].to(torch.float64)
+            shift.view(width, self.layout.n_members)[:, ids] = top * _LN2  # nats
+        return total * _LN2 + self.passive[ids].to(torch.float64)
 
 
 class EnsembleIOC:
@@ -1540,7 +1590,6 @@ class EnsembleIOC:
         ll = em.member_sums(forms, within.log(), everyone, resp, shift)  # (M,)
         history, backtracks = [em.mean(ll)], []
         converged, n_iter = False, 0
-        weights_buf: torch.Tensor | None = None
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
             assert resp is not None and resp_trial is not None
@@ -1556,10 +1605,9 @@ class EnsembleIOC:
                 within_new = total / em.count[member_index]  # (K,)
             else:
                 assert em.log_p0 is not None
-                if weights_buf is None:
-                    weights_buf = torch.empty_like(resp)
+                # the weights live in the trial buffer until the trial steps overwrite it
                 pair_weights, ess, tau, log_mass = _passive_pair_weights(
-                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, weights_buf, shift
+                    em.log_p0, resp, cfg.passive_ess, float(cfg.min_leaf), 12, resp_trial, shift
                 )
                 _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights, check=False)
                 mean_new, cov_new = mean_new[pos], cov_new[pos]

@@ -58,6 +58,8 @@ _LOG_2PIE = math.log(2.0 * math.pi * math.e)
 #: :data:`_CHUNK_ELEMENTS_ACCELERATOR`.
 _CHUNK_ELEMENTS = 1 << 19
 _CHUNK_ELEMENTS_ACCELERATOR = 1 << 26
+#: Elements of the two long buffers of the descent by patterns (1 MiB each, reused).
+_DESCENT_ELEMENTS = 1 << 17
 
 #: Most candidates packed into one bit pattern (``2 ** bits`` bins per node and pattern group).
 _MAX_PATTERN_BITS = 8
@@ -708,32 +710,52 @@ def _descend(
 
 
 def _descend_by_pattern(
-    node: torch.Tensor, first: int, pattern: torch.Tensor, best: torch.Tensor, step: torch.Tensor
+    node: torch.Tensor,
+    first: int,
+    pattern: torch.Tensor,
+    best: torch.Tensor,
+    step: torch.Tensor,
+    n_cand: int,
 ) -> None:
     """One level of descent by the recorded outcomes of the candidates' tests, in place.
 
     Same moves as :func:`_descend` with the chosen candidates' features and thresholds: the
     outcomes were computed by the same comparisons when the candidates were scored
-    (:func:`_pattern_sums`), so one table lookup per (tree, sample) replaces the feature lookup.
+    (:func:`_pattern_sums`), so one table lookup per (tree, sample) replaces the feature lookup:
+    the move of a sample at node ``first + l`` with pattern ``p`` is ``step[:, l] + bit
+    best[:, l] of p``, tabulated for the ``2 ** n_cand`` patterns of every node.
 
     Args:
         node: Node id of each sample, shape ``(T, N)``, long; updated in place.
         first: Id of the first node of the tables.
         pattern: Bit patterns of the candidates' outcomes at each sample's node, shape
-            ``(T, N)``, uint8 (bit ``c`` for candidate ``c < 8``).
+            ``(T, N)``, uint8 (bit ``c`` for candidate ``c < n_cand``).
         best: Chosen candidate per node, shape ``(T, L)``, long; ``-1`` where not split.
         step: ``left child − node`` per split node, ``0`` elsewhere, shape ``(T, L)``, long.
+        n_cand: Number of candidates ``C <= 8`` (the patterns are below ``2 ** C``).
     """
     n_trees = node.shape[0]
-    # code = step · 256 + (bit mask of the chosen candidate); column 0: samples at other depths.
-    mask = torch.where(best >= 0, torch.ones_like(best) << best.clamp_min(0), 0)  # (T, L)
-    code = torch.cat([step.new_zeros(n_trees, 1), (step << 8) + mask], 1)  # (T, L + 1)
-    for s, e in _chunks(node.shape[1], n_trees, 1, node.device):
+    codes = 1 << n_cand
+    values = torch.arange(codes, device=node.device)  # (2^C,)
+    # moves (T, L, 2^C): bit best of every pattern (none where best = -1), plus the step
+    bit = (values[None, None, :] >> best.clamp_min(0)[..., None]) & 1
+    moves = torch.where(best[..., None] >= 0, bit, 0) + step[..., None]
+    # row 0 of the table: samples at other depths (no move)
+    table = torch.cat([moves.new_zeros(n_trees, 1, codes), moves], 1).reshape(n_trees, -1)
+    # small chunks and two buffers for all of them: fresh MiB-sized temporaries cost a page
+    # fault per page on CPU (more than the arithmetic)
+    n = node.shape[1]
+    width = max(1, _DESCENT_ELEMENTS // n_trees) if node.device.type == "cpu" else n
+    chunks = [(s, min(n, s + width)) for s in range(0, n, width)]
+    size = n_trees * min(width, n)
+    index_buf, move_buf = node.new_empty(size), node.new_empty(size)
+    for s, e in chunks:
         current = node[:, s:e]  # a view: updated in place
-        local = (current - (first - 1)).clamp_min_(0)  # (T, m)
-        move = code.gather(1, local)
-        current += move >> 8
-        current += (pattern[:, s:e].long() & move) != 0
+        index = index_buf[: n_trees * (e - s)].view(n_trees, e - s)
+        torch.sub(current, first - 1, out=index).clamp_min_(0).mul_(codes)
+        index += pattern[:, s:e]
+        move = move_buf[: n_trees * (e - s)].view(n_trees, e - s)
+        current += torch.gather(table, 1, index, out=move)
 
 
 def _leaf_of(leaf_id: torch.Tensor, node: torch.Tensor) -> torch.Tensor:
@@ -1232,7 +1254,9 @@ class RandomSubspaceForest(ValidatedModule):
             )  # children of node first + l: 2 (first + l) + 1 and + 2
             step = torch.where(split, global_id + 1, 0)  # left child 2 i + 1 = i + (i + 1)
             if patterns:  # the scores' own test outcomes send the samples down
-                _descend_by_pattern(node, first, patterns[0], torch.where(split, best, -1), step)
+                _descend_by_pattern(
+                    node, first, patterns[0], torch.where(split, best, -1), step, n_cand
+                )
             else:
                 inf = torch.full_like(best_threshold, math.inf)
                 _descend(

@@ -322,21 +322,90 @@ def test_slot_layout_places_every_component_once_in_its_member():
     torch.testing.assert_close(sub, padded.reshape(4, 4)[:, ids])
 
 
+@pytest.mark.parametrize("base2", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-def test_exp_flushed_is_exp_down_to_the_smallest_normal(dtype):
+def test_exp_flushed_is_exp_down_to_the_smallest_normal(dtype, base2):
     tiny = torch.finfo(dtype).tiny
+    log_tiny = math.log2(tiny) if base2 else math.log(tiny)
     x = torch.cat(
         [
             torch.linspace(-2000.0, 5.0, 4001, dtype=dtype),
-            torch.tensor([-math.inf, math.log(tiny) + 0.4, math.log(tiny) + 0.6], dtype=dtype),
+            torch.tensor([-math.inf, log_tiny + 0.4, log_tiny + 0.6], dtype=dtype),
         ]
     )
-    out = _exp_flushed(x.clone())
-    ref = torch.exp(x)
-    assert bool(((out - ref).abs() <= 2 * tiny).all())
+    out = _exp_flushed(x.clone(), base2=base2)
+    if base2:  # reference in float64: 2^x = 2^floor(x) e^(frac(x) ln 2), exact scaling
+        wide = x.to(F64).clamp_min(-1e4)  # (-inf: 2^-10000 = 0)
+        whole = wide.floor()
+        ref = torch.ldexp(torch.exp((wide - whole) * math.log(2.0)), whole.long())
+    else:
+        ref = torch.exp(x.to(F64))
     big = ref >= 2.1 * tiny
-    torch.testing.assert_close(out[big], ref[big], rtol=4 * torch.finfo(dtype).eps, atol=0.0)
-    assert bool((out[x < math.log(tiny)] == 0).all())
+    assert bool(((out.to(F64) - ref)[~big].abs() <= 2 * tiny).all())  # flushed: within 2 tiny
+    torch.testing.assert_close(
+        out[big].to(F64), ref[big], rtol=4 * torch.finfo(dtype).eps, atol=0.0
+    )
+    assert bool((out[x < log_tiny] == 0).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_tempering_finds_the_largest_grid_temperature_by_brute_force(dtype):
+    """τ_k is the largest multiple of 2^-12 whose ESS of r p0^τ meets the target (a scan)."""
+    gen = torch.Generator().manual_seed(8)
+    log_p0 = -200.0 * torch.rand(300, generator=gen, dtype=F64)
+    r = (torch.rand(300, 6, generator=gen, dtype=F64) ** 4).clamp_min(math.exp(-80.0))
+    log_p0[:10] = -1.0
+    r[10:, 5] = 0.0  # a component on pairs of equal p0: never tempered
+    min_ess, max_ess = 0.5, 40.0
+    _, ess, tau = passive_pair_weights(
+        log_p0.to(dtype), r.to(dtype), min_ess=min_ess, max_ess=max_ess
+    )
+    grid = torch.arange(4097, dtype=F64) / 4096  # (G,)
+    log_a = r.log().T[:, None, :] + grid[None, :, None] * log_p0[None, None, :]  # (K, G, P)
+    a = (log_a - log_a.amax(-1, keepdim=True)).exp()
+    scan = a.sum(-1) ** 2 / a.square().sum(-1)  # (K, G) ESS at every grid temperature
+    ess0 = r.sum(0) ** 2 / r.square().sum(0)
+    target = (min_ess * ess0).clamp_max(max_ess)
+    tempered = scan[:, -1] < target
+    assert 0 < int(tempered.sum()) < 6  # both kinds of column
+    assert bool((tau[~tempered] == 1).all())
+    # a tempered τ is a grid point that meets the target, the next one does not (bisection
+    # to 2^-12 from below), and the reported ESS is the scan's there
+    index = (tau.to(F64) * 4096).round().long()
+    torch.testing.assert_close(tau.to(F64), index.to(F64) / 4096, rtol=0.0, atol=1e-9)
+    cols = tempered.nonzero().squeeze(-1)
+    at, after = scan[cols, index[cols]], scan[cols, index[cols] + 1]
+    slack = 1e-4 if dtype == torch.float32 else 1e-9  # float32 ESS near the crossing
+    assert bool((at >= target[cols] * (1 - slack)).all())
+    assert bool((after < target[cols] * (1 + slack)).all())
+    torch.testing.assert_close(ess.to(F64)[cols], at, rtol=100 * slack, atol=0.0)
+
+
+@pytest.mark.parametrize(
+    ("estimator", "with_dynamics"),
+    [("maxent", False), ("maxent", True), ("passive_weighted", True)],
+)
+def test_float32_chunked_likelihood_equals_dense_float64_likelihood(
+    pendulum, estimator, with_dynamics
+):
+    """The float32 fit (base-2 log-sum-exps in chunks) reports the dense float64 likelihood."""
+    train, dyn = pendulum
+    dyn = dyn if with_dynamics else None
+    cfg = EIOCConfig(
+        state_trees=4, n_candidates=2, min_leaf=5, max_depth=3, dtype="float32", tol=0.0,
+        em_iters=3, estimator=estimator,
+    )  # fmt: skip
+    fitted, report = EnsembleIOC(cfg).fit(train, dyn)
+    comps = fitted.components.double()
+    member = comps.member_index
+    weights = comps.log_weights().detach().exp()
+    within = weights / torch.zeros(comps.n_members, dtype=F64).index_add(0, member, weights)[member]
+    x, x_next = (t.to(F64) for t in train.state_pairs())
+    pair_member = torch.ones(x.shape[0], comps.n_members, dtype=torch.bool)
+    with torch.no_grad():
+        dense = _member_ll(comps, within, dyn, x, x_next, pair_member).sum() / pair_member.sum()
+    # float32 rounding of the per-pair terms (the passive part is ~ -350 nats per pair)
+    assert report.log_likelihood[-1] == pytest.approx(float(dense), rel=1e-6, abs=1e-6)
 
 
 def test_weighted_moments_unchecked_equals_checked():

@@ -938,6 +938,7 @@ class _EMState:
         self.feats_next_t = self.feats_next.T.contiguous()  # (F + 1, P)
         self.feats_f_t = None if self.feats_f is None else self.feats_f.T.contiguous()
         self._flat: tuple[torch.Tensor, torch.Tensor] | None = None  # see _buffers
+        self._flat_spare: torch.Tensor | None = None  # see _spare
 
     def terms(self, comps: QuadraticCostToGo) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``J_k(x'_n)`` and ``log Z_k(x_n)`` (``None`` without dynamics), each ``(P, K)``."""
@@ -1154,6 +1155,13 @@ class _EMState:
         shape = (self._step(cols), cols)
         return flat_wide[:size].view(shape), flat_work[:size].view(shape)
 
+    def _spare(self, cols: int) -> torch.Tensor:
+        """A third chunk buffer ``(rows, cols)`` of the working dtype, kept for the fit."""
+        size = self._step(cols) * cols
+        if self._flat_spare is None or self._flat_spare.numel() < size:
+            self._flat_spare = self.x.new_empty(size, dtype=self.work_dtype)
+        return self._flat_spare[:size].view(self._step(cols), cols)
+
     @staticmethod
     def _logits(
         feats: torch.Tensor, weights: torch.Tensor, wide: torch.Tensor, out: torch.Tensor
@@ -1212,6 +1220,7 @@ class _EMState:
         # log r >= -80 nats (the clamp of the responsibilities), in bits
         r_floor = -80.0 * _LOG2E
         lp0_bits = None if self.log_p0 is None else self.log_p0.to(self.work_dtype) * _LOG2E
+        spare = self._spare(width * m) if shift is not None else work
         valid = self.layout.table[:, ids] < self.layout.n_comp  # (L, M')
         padding = not bool(valid.all())
         valid = valid.to(self.work_dtype)
@@ -1231,7 +1240,12 @@ class _EMState:
                 if shift is not None:
                     # log r <= max(log term, -80 nats) (the sum is >= 1; r's clamp): a bound
                     assert lp0_bits is not None
-                    bound = torch.clamp(terms, min=r_floor).add_(lp0_bits[rows, None, None])
+                    # (float32: the terms' clamp is r's, one pass)
+                    bound = (
+                        torch.add(terms, lp0_bits[rows, None, None], out=spare[:c].view_as(terms))
+                        if floor >= r_floor
+                        else torch.clamp(terms, min=r_floor).add_(lp0_bits[rows, None, None])
+                    )
                     if mask is not None:
                         bound.masked_fill_(~mask[rows, None, :], -math.inf)
                     top = torch.maximum(top, bound.amax(0)) if top is not None else bound.amax(0)

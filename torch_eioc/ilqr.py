@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import torch
 
+from torch_eioc._math import matvec, sym, time_major
 from torch_eioc._validation import check_int
 from torch_eioc.lqr import box_ddp_backward, solve_lqr
 
@@ -66,14 +67,6 @@ class ILQRSolution(NamedTuple):
     cost: torch.Tensor
     iterations: int
     converged: torch.Tensor
-
-
-def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
-
-
-def _sym(M: torch.Tensor) -> torch.Tensor:
-    return 0.5 * (M + M.transpose(-1, -2))
 
 
 def linearize(
@@ -116,19 +109,10 @@ def linearize(
             rows_b.append(torch.zeros_like(ug) if gb is None else gb)
     A = torch.stack(rows_a, dim=1)  # (N, n, n)
     B = torch.stack(rows_b, dim=1)  # (N, n, m)
-    c = y - _mv(A, xg.detach()) - _mv(B, ug.detach())
+    c = y - matvec(A, xg.detach()) - matvec(B, ug.detach())
     if not create_graph:
         A, B, c = A.detach(), B.detach(), c.detach()
     return A, B, c
-
-
-def _time_major(
-    t: torch.Tensor, batch: tuple[int, ...], T: int, event: tuple[int, ...]
-) -> torch.Tensor:
-    if t.ndim == len(event):
-        t = t.expand(T, *event)
-    t = t.expand(*batch, T, *event).reshape(math.prod(batch), T, *event)
-    return t.transpose(0, 1).contiguous()
 
 
 def ilqr(
@@ -241,10 +225,10 @@ def ilqr(
         raise ValueError("u_lower must not exceed u_upper")
 
     def tm(t: torch.Tensor | None, event: tuple[int, ...], default: torch.Tensor) -> torch.Tensor:
-        return _time_major((default if t is None else t).detach(), batch, T, event)
+        return time_major((default if t is None else t).detach(), batch, T, event)
 
     with torch.no_grad():
-        Qt, Rt = tm(_sym(Q), (n, n), Q), tm(_sym(R), (m, m), R)
+        Qt, Rt = tm(sym(Q), (n, n), Q), tm(sym(R), (m, m), R)
         if bool((torch.linalg.cholesky_ex(Rt).info > 0).any()):
             raise ValueError("R must be positive definite")
         St = tm(S, (m, n), x0.new_zeros(m, n))
@@ -252,15 +236,15 @@ def ilqr(
         const = x0.new_zeros(b)  # ½ rᵀ Q r + ½ r_Tᵀ Q_T r_T, so that the cost is the objective
         if r is not None:
             rt = tm(r, (n,), zeros_n)
-            qt = qt - _mv(Qt, rt)
-            const = const + 0.5 * (rt * _mv(Qt, rt)).sum((0, 2))
-        QTt = (x0.new_zeros(n, n) if Q_T is None else _sym(Q_T.detach())).expand(*batch, n, n)
+            qt = qt - matvec(Qt, rt)
+            const = const + 0.5 * (rt * matvec(Qt, rt)).sum((0, 2))
+        QTt = (x0.new_zeros(n, n) if Q_T is None else sym(Q_T.detach())).expand(*batch, n, n)
         QTt = QTt.reshape(b, n, n)
         qTt = (zeros_n if q_T is None else q_T.detach()).expand(*batch, n).reshape(b, n)
         if r_T is not None:
             rTt = r_T.detach().expand(*batch, n).reshape(b, n)
-            qTt = qTt - _mv(QTt, rTt)
-            const = const + 0.5 * (rTt * _mv(QTt, rTt)).sum(-1)
+            qTt = qTt - matvec(QTt, rTt)
+            const = const + 0.5 * (rTt * matvec(QTt, rTt)).sum(-1)
         lo, hi = tm(lo_arg, (m,), zeros_m), tm(hi_arg, (m,), zeros_m)
         x_start = x0.detach().expand(*batch, n).reshape(b, n)
 
@@ -276,7 +260,7 @@ def ilqr(
             for t in range(T):
                 u = u_nom[t]
                 if K is not None and x_nom is not None and k is not None:
-                    u = u + alpha * k[t] + _mv(K[t], x - x_nom[t])
+                    u = u + alpha * k[t] + matvec(K[t], x - x_nom[t])
                 u = torch.maximum(torch.minimum(u, hi[t]), lo[t])
                 x = dynamics(x, u)
                 if not isinstance(x, torch.Tensor) or x.shape != x_start.shape:
@@ -291,10 +275,10 @@ def ilqr(
 
         def objective(xs: torch.Tensor, us: torch.Tensor) -> torch.Tensor:
             xx = xs[:-1]
-            val = 0.5 * (xx * _mv(Qt, xx)).sum(-1) + 0.5 * (us * _mv(Rt, us)).sum(-1)
-            val = val + (us * _mv(St, xx)).sum(-1) + (st * us).sum(-1) + (qt * xx).sum(-1)
+            val = 0.5 * (xx * matvec(Qt, xx)).sum(-1) + 0.5 * (us * matvec(Rt, us)).sum(-1)
+            val = val + (us * matvec(St, xx)).sum(-1) + (st * us).sum(-1) + (qt * xx).sum(-1)
             xT = xs[-1]
-            val = val.sum(0) + 0.5 * (xT * _mv(QTt, xT)).sum(-1) + (qTt * xT).sum(-1)
+            val = val.sum(0) + 0.5 * (xT * matvec(QTt, xT)).sum(-1) + (qTt * xT).sum(-1)
             return val + const
 
         u_nom = tm(u_init, (m,), zeros_m)
@@ -334,7 +318,7 @@ def ilqr(
                 break
         assert bw is not None
         K_abs = bw.K
-        k_abs = u_nom + bw.k - _mv(bw.K, x_nom[:-1])
+        k_abs = u_nom + bw.k - matvec(bw.K, x_nom[:-1])
 
     def out(t: torch.Tensor, event: tuple[int, ...]) -> torch.Tensor:
         return t.transpose(0, 1).reshape(*batch, *event)

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from torch_eioc._math import matvec, sym
 from torch_eioc._validation import check_choice, check_float, check_int, float_data
 
 __all__ = [
@@ -73,16 +74,6 @@ class LQRSolution(NamedTuple):
     x: torch.Tensor | None
     u: torch.Tensor | None
     cost: torch.Tensor | None = None
-
-
-def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Batched matrix-vector product ``(..., a, b) x (..., b) -> (..., a)``."""
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
-
-
-def _sym(M: torch.Tensor) -> torch.Tensor:
-    """Symmetric part ``½ (M + Mᵀ)`` of ``(..., a, a)`` (one fused kernel)."""
-    return torch.lerp(M, M.transpose(-1, -2), 0.5)
 
 
 def _check_tensor(name: str, value: object, ref: torch.Tensor) -> torch.Tensor:
@@ -286,7 +277,7 @@ def _riccati(
     if _shared(R):
         C0[..., :m, :m] = R
     if _shared(Q):
-        C0[..., m:, m : m + n] = _sym(Q)
+        C0[..., m:, m : m + n] = sym(Q)
     if q is not None and _shared(q):
         C0[..., m:, -1] = q
     FxuT = F[..., :n, : m + n].transpose(-1, -2)  # [B A]ᵀ, (T|1, bp|1, m+n, n)
@@ -632,12 +623,12 @@ def _solve_affine(
         t = _compact(t, e)
         return t if t.ndim > e else t.unsqueeze(-e - 1)
 
-    Rs = _sym(timeline(R, 2))  # (..., T|1, m, m)
+    Rs = sym(timeline(R, 2))  # (..., T|1, m, m)
     if bool((torch.linalg.cholesky_ex(Rs.detach()).info > 0).any()):
         raise ValueError("R must be positive definite (its Cholesky factorisation failed)")
     At, Bt, Qc = timeline(A, 2), timeline(B, 2), timeline(Q, 2)
     rt, ct, qt = timeline(r_, 1), timeline(c_, 1), timeline(q_, 1)
-    QTs, rTc, qTc = _sym(_compact(QT, 2)), _compact(rT, 1), _compact(qT, 1)
+    QTs, rTc, qTc = sym(_compact(QT, 2)), _compact(rT, 1), _compact(qT, 1)
     pbatch = _broadcast_batch(
         {
             "A": At.shape[:-3],
@@ -674,7 +665,7 @@ def _solve_affine(
     F = torch.cat(  # [[B A c], [0 0 1]], time-major and contiguous, (T|1, bp|1, n+1, m+n+1)
         [torch.cat([Bb, Ab, cb], dim=-1), e_row.expand(*Bb.shape[:-2], 1, m + n + 1)], dim=-2
     )
-    pT = -_mv(QTs, rTc) if q_T is None else qTc - _mv(QTs, rTc)
+    pT = -matvec(QTs, rTc) if q_T is None else qTc - matvec(QTs, rTc)
     PT = torch.cat(lead(QTs, pT.unsqueeze(-1), event=2), dim=-1)  # (..., n, n+1)
     PT = PT.expand(*bmap.pbatch, n, n + 1).reshape(bmap.bp, n, n + 1)
     Rf, Qf = flat(Rs, 2).contiguous(), flat(Qc, 2).contiguous()
@@ -781,7 +772,7 @@ def _box_qp(
     eps = floor
     for it in range(1, max_iter + 1):
         iterations = it
-        grad = _mv(Hd, x) + gd
+        grad = matvec(Hd, x) + gd
         pg = x - torch.maximum(torch.minimum(x - grad, hi), lo)  # projected gradient step
         pg_norm = pg.abs().amax(-1, keepdim=True)
         converged = pg_norm.squeeze(-1) <= tol * scale
@@ -793,13 +784,13 @@ def _box_qp(
         free = ~(at_lo | at_hi)
         step = torch.linalg.solve(_masked_hessian(Hd, free), (grad * free).unsqueeze(-1))
         d = -step.squeeze(-1)  # zero on the ε-active coordinates
-        value = 0.5 * (x * _mv(Hd, x)).sum(-1) + (gd * x).sum(-1)
+        value = 0.5 * (x * matvec(Hd, x)).sum(-1) + (gd * x).sum(-1)
         alpha = torch.ones(batch, dtype=x.dtype, device=x.device)
         done = converged.clone()
         new_x = x
         for _ in range(10):  # Armijo along the projection arc
             cand = torch.maximum(torch.minimum(x + alpha.unsqueeze(-1) * d, hi), lo)
-            cand_value = 0.5 * (cand * _mv(Hd, cand)).sum(-1) + (gd * cand).sum(-1)
+            cand_value = 0.5 * (cand * matvec(Hd, cand)).sum(-1) + (gd * cand).sum(-1)
             ok = cand_value <= value + 1e-4 * (grad * (cand - x)).sum(-1)
             new_x = torch.where((ok & ~done).unsqueeze(-1), cand, new_x)
             done = done | ok
@@ -810,7 +801,7 @@ def _box_qp(
             cand = torch.maximum(torch.minimum(x - grad / lipschitz, hi), lo)
             new_x = torch.where(done.unsqueeze(-1), new_x, cand)
         x = new_x
-    grad = _mv(Hd, x) + gd
+    grad = matvec(Hd, x) + gd
     at_lo, at_hi = _clamped_set(x, grad, lo, hi, eps)
     x = torch.where(at_lo, lo, torch.where(at_hi, hi, x))
     return x, at_lo, at_hi, iterations, converged
@@ -874,7 +865,7 @@ def box_qp(
     batch = torch.broadcast_shapes(  # type: ignore[no-untyped-call]
         H.shape[:-2], g.shape[:-1], lower.shape[:-1], upper.shape[:-1]
     )
-    H = _sym(H).expand(*batch, m, m)
+    H = sym(H).expand(*batch, m, m)
     g, lower, upper = (t.expand(*batch, m) for t in (g, lower, upper))
     if bool((lower > upper).any()):
         raise ValueError("lower must not exceed upper")
@@ -893,25 +884,48 @@ def box_qp(
     # implicit gradient with the active set fixed: x_f = -H_ff⁻¹ (g_f + H_fc x_c)
     at_bound = torch.where(at_lo, lower, upper)
     fixed = torch.where(free, torch.zeros_like(at_bound), at_bound)  # x_c, zeros elsewhere
-    rhs = (g + _mv(H, fixed)) * free
+    rhs = (g + matvec(H, fixed)) * free
     x_free = -torch.linalg.solve(_masked_hessian(H, free), rhs.unsqueeze(-1)).squeeze(-1)
     return BoxQPSolution(torch.where(free, x_free, fixed), free, iterations, converged)
 
 
-def _stage_cost(
-    x: torch.Tensor,
-    u: torch.Tensor,
-    Q: torch.Tensor,
-    R: torch.Tensor,
-    r: torch.Tensor | None,
-    S: torch.Tensor | None,
-    s: torch.Tensor | None,
-    q: torch.Tensor | None,
-    Q_T: torch.Tensor | None,
-    r_T: torch.Tensor | None,
-    q_T: torch.Tensor | None,
-) -> torch.Tensor:
-    """The objective of :func:`solve_lqr` ``(B...)`` at ``x (B..., T+1, n)``, ``u (B..., T, m)``."""
+class _LQProblem(NamedTuple):
+    """The checked arguments of :func:`solve_lqr` that define its LQ problem (bounds aside)."""
+
+    A: torch.Tensor
+    B: torch.Tensor
+    Q: torch.Tensor
+    R: torch.Tensor
+    r: torch.Tensor | None
+    c: torch.Tensor | None
+    Q_T: torch.Tensor | None
+    r_T: torch.Tensor | None
+    x0: torch.Tensor | None
+    horizon: int | None
+    S: torch.Tensor | None
+    s: torch.Tensor | None
+    q: torch.Tensor | None
+    q_T: torch.Tensor | None
+
+    def detached(self) -> _LQProblem:
+        """The same problem with every tensor detached from the graph."""
+
+        def det(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.detach()
+
+        A, B, Q, R, r, c, Q_T, r_T, x0, horizon, S, s, q, q_T = self
+        return _LQProblem(
+            A.detach(), B.detach(), Q.detach(), R.detach(), det(r), det(c), det(Q_T), det(r_T),
+            det(x0), horizon, det(S), det(s), det(q), det(q_T),
+        )  # fmt: skip
+
+
+def _stage_cost(x: torch.Tensor, u: torch.Tensor, p: _LQProblem) -> torch.Tensor:
+    """The objective of :func:`solve_lqr` ``(B...)`` at ``x (B..., T+1, n)``, ``u (B..., T, m)``.
+
+    The quadratic forms need no symmetrised ``Q``, ``R``, ``Q_T``: ``vᵀ M v = vᵀ sym(M) v``.
+    """
+    Q, R, r, S, s, q, Q_T, r_T, q_T = p.Q, p.R, p.r, p.S, p.s, p.q, p.Q_T, p.r_T, p.q_T
     xs, xT = x[..., :-1, :], x[..., -1, :]
     dx = xs if r is None else xs - r
     cost = 0.5 * (dx.unsqueeze(-2) @ Q @ dx.unsqueeze(-1)).squeeze(-1).squeeze(-1)
@@ -1132,65 +1146,46 @@ def solve_lqr(
     check_int("max_iter", max_iter, 1)
     if tol is not None:
         check_float("tol", tol, low=0)
-    bounded = u_lower is not None or u_upper is not None
-    if bounded:
+    problem = _LQProblem(A, B, Q, R, r, c, Q_T, r_T, x0, horizon, S, s, q, q_T)
+    if u_lower is not None or u_upper is not None:
         if x0 is None:
             raise ValueError("control bounds need x0 (the constrained problem has no closed form)")
-        return _solve_bounded(
-            A, B, Q, R, r, c, Q_T, r_T, x0, horizon, backward, S, s, q, q_T,
-            u_lower, u_upper, u_init, max_iter, tol,
-        )  # fmt: skip
-    sol = _solve_unbounded(A, B, Q, R, r, c, Q_T, r_T, x0, horizon, backward, S, s, q, q_T)
+        return _solve_bounded(problem, backward, u_lower, u_upper, u_init, max_iter, tol)
+    sol = _solve_unbounded(problem, backward)
     if sol.x is None or sol.u is None:
         return sol
-    cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
-    return sol._replace(cost=cost.expand(sol.x.shape[:-2]))
+    return sol._replace(cost=_stage_cost(sol.x, sol.u, problem).expand(sol.x.shape[:-2]))
 
 
-def _solve_unbounded(
-    A: torch.Tensor,
-    B: torch.Tensor,
-    Q: torch.Tensor,
-    R: torch.Tensor,
-    r: torch.Tensor | None,
-    c: torch.Tensor | None,
-    Q_T: torch.Tensor | None,
-    r_T: torch.Tensor | None,
-    x0: torch.Tensor | None,
-    horizon: int | None,
-    backward: Backward,
-    S: torch.Tensor | None,
-    s: torch.Tensor | None,
-    q: torch.Tensor | None,
-    q_T: torch.Tensor | None,
-) -> LQRSolution:
+def _solve_unbounded(p: _LQProblem, backward: Backward) -> LQRSolution:
     """:func:`solve_lqr` without bounds, of checked arguments; the solution without its cost.
 
     The cross terms are eliminated, ``u = ũ - L x - l`` with ``L = R⁻¹ S``, ``l = R⁻¹ s``, and
     the problem in ``ũ`` is solved by :func:`_solve_affine`.
     """
+    A, B, Q, R, r, c, Q_T, r_T, x0, horizon, S, s, q, q_T = p
     if S is None and s is None:
         return _solve_affine(
             A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
             backward=backward, q=q, q_T=q_T,
         )  # fmt: skip
     m, n = B.shape[-1], A.shape[-1]
-    Rs = _sym(R)
+    Rs = sym(R)
     L = torch.linalg.solve(Rs, S) if S is not None else None  # (..., T|, m, n)
     l_ = torch.linalg.solve(Rs, s.unsqueeze(-1)).squeeze(-1) if s is not None else None
     A2, c2, Q2 = A, c, Q
     q2 = q
     if r is not None:  # the tracking term becomes linear: Q stays for the quadratic part
-        qr = -_mv(_sym(Q), r)
+        qr = -matvec(sym(Q), r)
         q2 = qr if q2 is None else q2 + qr
     if L is not None:
         A2 = A - B @ L
-        Q2 = Q - _sym(S.transpose(-1, -2) @ L)  # type: ignore[union-attr]
+        Q2 = Q - sym(S.transpose(-1, -2) @ L)  # type: ignore[union-attr]
     if l_ is not None:
-        shift = -_mv(B, l_)
+        shift = -matvec(B, l_)
         c2 = shift if c is None else c + shift
         if S is not None:
-            lin = -_mv(S.transpose(-1, -2), l_)
+            lin = -matvec(S.transpose(-1, -2), l_)
             q2 = lin if q2 is None else q2 + lin
     sol = _solve_affine(
         A2, B, Q2, R, c=c2, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
@@ -1205,20 +1200,10 @@ def _solve_unbounded(
     u = sol.u
     if u is not None and sol.x is not None:
         if L is not None:
-            u = u - _mv(L, sol.x[..., :-1, :])
+            u = u - matvec(L, sol.x[..., :-1, :])
         if l_ is not None:
             u = u - l_
     return LQRSolution(K, k, sol.P, sol.p, sol.x, u)
-
-
-def _time_major(
-    t: torch.Tensor, batch: tuple[int, ...], T: int, event: tuple[int, ...]
-) -> torch.Tensor:
-    """An argument as a contiguous time-major ``(T, b, *event)`` tensor (``b`` the batch size)."""
-    if t.ndim == len(event):  # time-invariant
-        t = t.expand(T, *event)
-    t = t.expand(*batch, T, *event).reshape(math.prod(batch), T, *event)
-    return t.transpose(0, 1).contiguous()
 
 
 class BoxDDPBackward(NamedTuple):
@@ -1273,16 +1258,16 @@ def box_ddp_backward(
     """
     tol = torch.finfo(A.dtype).eps ** 0.5
     T = A.shape[0]
-    P, p = _sym(Q_T), q_T
+    P, p = sym(Q_T), q_T
     Ks, ks, frees = [], [], []
     expected = q_T.new_zeros(q_T.shape[0])
     for t in reversed(range(T)):
         At, Bt = A[t], B[t]
         PB = P @ Bt  # (b, n, m)
-        H = _sym(R[t] + Bt.mT @ PB)
+        H = sym(R[t] + Bt.mT @ PB)
         G = S[t] + PB.mT @ At
-        h = _mv(P, c[t]) + p  # (b, n)
-        g = _mv(H, u_nom[t]) + _mv(G, x_nom[t]) + _mv(Bt.mT, h) + s[t]
+        h = matvec(P, c[t]) + p  # (b, n)
+        g = matvec(H, u_nom[t]) + matvec(G, x_nom[t]) + matvec(Bt.mT, h) + s[t]
         if lower is None or upper is None:
             chol, info = torch.linalg.cholesky_ex(H)
             if bool((info > 0).any()):
@@ -1298,11 +1283,17 @@ def box_ddp_backward(
             free = ~(at_lo | at_hi)
             K = -torch.linalg.solve(_masked_hessian(H, free), G * free.unsqueeze(-1))
         # V_t(x) = Q(x, u(x)) with u(x) = K x + k', k' = ū + k - K x̄ (absolute coordinates)
-        kk = u_nom[t] + k - _mv(K, x_nom[t])
+        kk = u_nom[t] + k - matvec(K, x_nom[t])
         KtH = K.mT @ H
-        P = _sym(Q[t] + At.mT @ P @ At + KtH @ K + K.mT @ G + G.mT @ K)
-        p = q[t] + _mv(At.mT, h) + _mv(KtH, kk) + _mv(G.mT, kk) + _mv(K.mT, _mv(Bt.mT, h) + s[t])
-        expected = expected + (g * k).sum(-1) + 0.5 * (k * _mv(H, k)).sum(-1)
+        P = sym(Q[t] + At.mT @ P @ At + KtH @ K + K.mT @ G + G.mT @ K)
+        p = (
+            q[t]
+            + matvec(At.mT, h)
+            + matvec(KtH, kk)
+            + matvec(G.mT, kk)
+            + matvec(K.mT, matvec(Bt.mT, h) + s[t])
+        )
+        expected = expected + (g * k).sum(-1) + 0.5 * (k * matvec(H, k)).sum(-1)
         Ks.append(K)
         ks.append(k)
         frees.append(free)
@@ -1312,22 +1303,7 @@ def box_ddp_backward(
 
 
 def _masked_lqr(
-    A: torch.Tensor,
-    B: torch.Tensor,
-    Q: torch.Tensor,
-    R: torch.Tensor,
-    r: torch.Tensor | None,
-    c: torch.Tensor | None,
-    Q_T: torch.Tensor | None,
-    r_T: torch.Tensor | None,
-    x0: torch.Tensor,
-    S: torch.Tensor | None,
-    s: torch.Tensor | None,
-    q: torch.Tensor | None,
-    q_T: torch.Tensor | None,
-    active: torch.Tensor,
-    fixed: torch.Tensor,
-    backward: Backward,
+    p: _LQProblem, active: torch.Tensor, fixed: torch.Tensor, backward: Backward
 ) -> LQRSolution:
     """The LQR with the controls ``active`` ``(B..., T, m)`` held at ``fixed`` (zeros elsewhere).
 
@@ -1336,22 +1312,24 @@ def _masked_lqr(
     active columns / rows and ``R`` becomes the identity there, so ``v`` is zero on them. Returns
     the solution in ``u`` (gains with zero rows on the active coordinates).
     """
+    A, B, R, c, S, s, q = p.A, p.B, p.R, p.c, p.S, p.s, p.q
     T, m = active.shape[-2], active.shape[-1]
     freef = (~active).to(A.dtype)
     w = fixed * (1.0 - freef)
     eye = torch.eye(m, dtype=A.dtype, device=A.device)
-    Rs = _sym(R)
+    Rs = sym(R)
     R_b = Rs * (freef.unsqueeze(-1) * freef.unsqueeze(-2)) + eye * (1.0 - freef).unsqueeze(-1)
     B_b = B * freef.unsqueeze(-2)
-    off_c = _mv(B, w)  # (B..., T, n)
+    off_c = matvec(B, w)  # (B..., T, n)
     c_b = off_c if c is None else c + off_c
-    s_b = (_mv(Rs, w) if s is None else s + _mv(Rs, w)) * freef
+    s_b = (matvec(Rs, w) if s is None else s + matvec(Rs, w)) * freef
     q_b, S_b = q, None
     if S is not None:
         S_b = S * freef.unsqueeze(-1)
-        lin = _mv(S.transpose(-1, -2), w)
+        lin = matvec(S.transpose(-1, -2), w)
         q_b = lin if q_b is None else q_b + lin
-    sol = _solve_unbounded(A, B_b, Q, R_b, r, c_b, Q_T, r_T, x0, T, backward, S_b, s_b, q_b, q_T)
+    masked = p._replace(B=B_b, R=R_b, c=c_b, horizon=T, S=S_b, s=s_b, q=q_b)
+    sol = _solve_unbounded(masked, backward)
     assert sol.x is not None and sol.u is not None
     return LQRSolution(
         sol.K * freef.unsqueeze(-1), sol.k * freef + w, sol.P, sol.p, sol.x, sol.u * freef + w
@@ -1359,21 +1337,8 @@ def _masked_lqr(
 
 
 def _solve_bounded(
-    A: torch.Tensor,
-    B: torch.Tensor,
-    Q: torch.Tensor,
-    R: torch.Tensor,
-    r: torch.Tensor | None,
-    c: torch.Tensor | None,
-    Q_T: torch.Tensor | None,
-    r_T: torch.Tensor | None,
-    x0: torch.Tensor,
-    horizon: int | None,
+    p: _LQProblem,
     backward: Backward,
-    S: torch.Tensor | None,
-    s: torch.Tensor | None,
-    q: torch.Tensor | None,
-    q_T: torch.Tensor | None,
     u_lower: torch.Tensor | None,
     u_upper: torch.Tensor | None,
     u_init: torch.Tensor | None,
@@ -1391,11 +1356,11 @@ def _solve_bounded(
     solution is then the LQR with the final active set held at the bounds (differentiable).
     """
     with torch.no_grad():  # the unconstrained solution (the default start)
-        probe = _solve_unbounded(A, B, Q, R, r, c, Q_T, r_T, x0, horizon, "autograd", S, s, q, q_T)
+        probe = _solve_unbounded(p, "autograd")
     assert probe.x is not None and probe.u is not None
     T, m = probe.u.shape[-2], probe.u.shape[-1]
     batch = tuple(probe.u.shape[:-2])
-    dt, dev = A.dtype, A.device
+    dt, dev = p.A.dtype, p.A.device
     inf = torch.tensor(float("inf"), dtype=dt, device=dev)
     lo_arg = -inf.expand(m) if u_lower is None else u_lower
     hi_arg = inf.expand(m) if u_upper is None else u_upper
@@ -1406,12 +1371,9 @@ def _solve_bounded(
     if tol is None:
         tol = torch.finfo(dt).eps ** 0.5
 
-    def det(t: torch.Tensor | None) -> torch.Tensor | None:
-        return None if t is None else t.detach()
-
-    dA, dB, dQ, dR, dx0 = A.detach(), B.detach(), Q.detach(), R.detach(), x0.detach()
-    dr, dc, dQT, drT, dS, ds, dq, dqT = (det(t) for t in (r, c, Q_T, r_T, S, s, q, q_T))
-    Qs, Rs, QTs = _sym(dQ), _sym(dR), None if dQT is None else _sym(dQT)
+    fixed_p = p.detached()  # the iteration runs without a graph
+    dA, dB, dc, dx0 = fixed_p.A, fixed_p.B, fixed_p.c, fixed_p.x0
+    assert dx0 is not None
 
     def rollout(u: torch.Tensor) -> torch.Tensor:
         x = dx0.expand(*batch, dx0.shape[-1])
@@ -1419,14 +1381,14 @@ def _solve_bounded(
         for t in range(T):
             At = dA[..., t, :, :] if dA.ndim > 2 else dA
             Bt = dB[..., t, :, :] if dB.ndim > 2 else dB
-            x = _mv(At, x) + _mv(Bt, u[..., t, :])
+            x = matvec(At, x) + matvec(Bt, u[..., t, :])
             if dc is not None:
                 x = x + (dc[..., t, :] if dc.ndim > 1 else dc)
             xs.append(x)
         return torch.stack(xs, dim=-2)
 
     def objective(u: torch.Tensor) -> torch.Tensor:
-        return _stage_cost(rollout(u), u, Qs, Rs, dr, dS, ds, dq, QTs, drT, dqT)
+        return _stage_cost(rollout(u), u, fixed_p)
 
     def value_and_grad(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.enable_grad():
@@ -1456,10 +1418,7 @@ def _solve_bounded(
             target = torch.where(at_lo, lo, torch.where(at_hi, hi, u))
             fixed = at_lo | at_hi
             for _ in range(2):  # fix the controls the Newton step drives past a bound, once
-                newton = _masked_lqr(
-                    dA, dB, dQ, dR, dr, dc, dQT, drT, dx0, dS, ds, dq, dqT, fixed, target,
-                    "autograd",
-                ).u  # fmt: skip
+                newton = _masked_lqr(fixed_p, fixed, target, "autograd").u
                 assert newton is not None
                 past = ~fixed & ((newton < lo) | (newton > hi))
                 if not bool(past.any()):
@@ -1495,10 +1454,9 @@ def _solve_bounded(
     # the equality-constrained LQR with the active set held at the bounds (differentiable)
     bound = torch.where(at_hi, hi_arg.expand(*batch, T, m), lo_arg.expand(*batch, T, m))
     bound = torch.where(at_lo | at_hi, bound, torch.zeros_like(u))
-    sol = _masked_lqr(A, B, Q, R, r, c, Q_T, r_T, x0, S, s, q, q_T, at_lo | at_hi, bound, backward)
+    sol = _masked_lqr(p, at_lo | at_hi, bound, backward)
     assert sol.x is not None and sol.u is not None
-    cost = _stage_cost(sol.x, sol.u, _sym(Q), _sym(R), r, S, s, q, Q_T, r_T, q_T)
-    return sol._replace(cost=cost)
+    return sol._replace(cost=_stage_cost(sol.x, sol.u, p))
 
 
 class FiniteHorizonLQR(nn.Module):

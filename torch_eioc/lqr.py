@@ -557,29 +557,16 @@ def _kkt_backward(
     return grads
 
 
-def _solve_affine(
-    A: torch.Tensor,
-    B: torch.Tensor,
-    Q: torch.Tensor,
-    R: torch.Tensor,
-    *,
-    r: torch.Tensor | None = None,
-    c: torch.Tensor | None = None,
-    Q_T: torch.Tensor | None = None,
-    r_T: torch.Tensor | None = None,
-    x0: torch.Tensor | None = None,
-    horizon: int | None = None,
-    backward: Backward = "analytic",
-    q: torch.Tensor | None = None,
-    q_T: torch.Tensor | None = None,
-) -> LQRSolution:
-    """The Riccati solve of :func:`solve_lqr` without cross terms or bounds.
+def _solve_affine(problem: _LQProblem, backward: Backward) -> LQRSolution:
+    """The Riccati solve of :func:`solve_lqr` for a problem without cross terms (``S``, ``s``).
 
     ``q`` ``(..., T, n)`` / ``(n,)`` and ``q_T`` ``(..., n)`` are linear state costs added to
-    ``-Q r`` and ``-Q_T r_T``; the other arguments are those of :func:`solve_lqr`, whose types,
-    dtypes and trailing shapes it has checked; the horizon, the batch
-    shapes and ``R`` are checked here. Returns the solution without its cost.
+    ``-Q r`` and ``-Q_T r_T``; :func:`solve_lqr` has checked the types, dtypes and trailing
+    shapes, the horizon, the batch shapes and ``R`` are checked here. Returns the solution
+    without its cost.
     """
+    A, B, Q, R, r, c, Q_T, r_T, x0, horizon, S, s, q, q_T = problem
+    assert S is None and s is None, "cross terms are eliminated by _solve_unbounded"
     # ---- horizon and batch shape ------------------------------------------------------------
     n, m = A.shape[-1], B.shape[-1]
     zeros_n = A.new_zeros(n)
@@ -1163,12 +1150,9 @@ def _solve_unbounded(p: _LQProblem, backward: Backward) -> LQRSolution:
     The cross terms are eliminated, ``u = ũ - L x - l`` with ``L = R⁻¹ S``, ``l = R⁻¹ s``, and
     the problem in ``ũ`` is solved by :func:`_solve_affine`.
     """
-    A, B, Q, R, r, c, Q_T, r_T, x0, horizon, S, s, q, q_T = p
+    A, B, Q, R, r, c, S, s, q = p.A, p.B, p.Q, p.R, p.r, p.c, p.S, p.s, p.q
     if S is None and s is None:
-        return _solve_affine(
-            A, B, Q, R, r=r, c=c, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
-            backward=backward, q=q, q_T=q_T,
-        )  # fmt: skip
+        return _solve_affine(p, backward)
     m, n = B.shape[-1], A.shape[-1]
     Rs = sym(R)
     L = torch.linalg.solve(Rs, S) if S is not None else None  # (..., T|, m, n)
@@ -1187,10 +1171,7 @@ def _solve_unbounded(p: _LQProblem, backward: Backward) -> LQRSolution:
         if S is not None:
             lin = -matvec(S.transpose(-1, -2), l_)
             q2 = lin if q2 is None else q2 + lin
-    sol = _solve_affine(
-        A2, B, Q2, R, c=c2, Q_T=Q_T, r_T=r_T, x0=x0, horizon=horizon,
-        backward=backward, q=q2, q_T=q_T,
-    )  # fmt: skip
+    sol = _solve_affine(p._replace(A=A2, Q=Q2, r=None, c=c2, S=None, s=None, q=q2), backward)
     T = sol.k.shape[-2]
     K, k = sol.K, sol.k
     if L is not None:

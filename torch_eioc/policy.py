@@ -334,17 +334,77 @@ class EIOCPolicy(ValidatedModule):
         """One step; on any error the episode state (belief, batch shape) is left as it was."""
         episode = self.episode_state()
         try:
-            u = self._act_unchecked(obs)
-            if not bool(torch.isfinite(u).all()):
-                raise FloatingPointError(
-                    "the controller produced a non-finite action for finite observations; the "
-                    "belief was left unchanged"
-                )
+            u = self._compiled_act(obs)
+            if u is None:
+                u = self._act_unchecked(obs)
+                if not bool(torch.isfinite(u).all()):
+                    raise FloatingPointError(
+                        "the controller produced a non-finite action for finite observations; "
+                        "the belief was left unchanged"
+                    )
         except BaseException:
             self.set_episode_state(episode)
             raise
         floating = isinstance(obs, torch.Tensor) and obs.is_floating_point()
-        return u.to(obs.dtype) if floating else u
+        return u.to(obs.dtype) if floating and u.dtype != obs.dtype else u
+
+    def _fusable(self) -> bool:
+        """Whether this step may run as the compiled graph (options and episode state)."""
+        return (
+            self.compile_step
+            and self._started
+            and not torch.is_grad_enabled()  # select_action: the belief needs no history
+            and self.controller == "belief"
+            and self.evidence == "state"
+            and not self.belief_weighted
+            and self.action_map is None
+        )
+
+    def _compiled_act(self, obs: object) -> torch.Tensor | None:
+        """The compiled step without a feature map, its checks in the graph; else ``None``.
+
+        Only an observation that is already a tensor ``(B, D)`` / ``(D,)`` of the ensemble's
+        dtype and device with the episode's batch shape is taken; anything else, and every
+        state the graph flags (non-finite, far, re-solve failed), goes to the general path,
+        which computes the step again with its checks and error messages.
+        """
+        if (
+            self.feature_map_module is not None
+            or self._feature_fn is not None
+            or not isinstance(obs, torch.Tensor)
+            or not self._fusable()
+        ):
+            return None
+        ref = self.ensemble.components.mean
+        dim, n_modes = self.ensemble.dim, self.n_modes
+        if (
+            obs.dtype != ref.dtype
+            or obs.device != ref.device
+            or obs.dim() not in (1, 2)
+            or obs.shape[-1] != dim
+            or obs.shape[:-1] != self.log_belief.shape[:-1]
+            or obs.numel() > _COMPILE_MAX_BATCH * dim
+            or self.belief_filter.prior_logits.dtype != obs.dtype
+        ):
+            return None
+        bf = self.belief_filter
+        step = self.solver.belief_step(
+            obs if obs.dim() == 2 else obs.unsqueeze(0),
+            self.log_belief if obs.dim() == 2 else self.log_belief.unsqueeze(0),
+            bf.log_transition(),
+            tempering=bf.tempering,
+            max_iter=self.max_iter,
+            tol=self.tol,
+            n_starts=self.n_starts,
+            compile=True,
+        )
+        if step is None:
+            return None
+        if obs.dim() == 1:
+            self.log_belief = step.log_belief.view(n_modes)
+            return step.u.view(-1)
+        self.log_belief = step.log_belief
+        return step.u
 
     def _act_unchecked(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.features(obs)
@@ -360,15 +420,9 @@ class EIOCPolicy(ValidatedModule):
             )
         solver = self.solver
         fused = (
-            self.compile_step
-            and self._started
-            and not torch.is_grad_enabled()  # select_action: the belief needs no history
+            self._fusable()
             and x.numel() <= _COMPILE_MAX_BATCH * x.shape[-1]
             and self.belief_filter.prior_logits.dtype == x.dtype
-            and self.controller == "belief"
-            and self.evidence == "state"
-            and not self.belief_weighted
-            and self.action_map is None
         )
         if fused:  # evidence, belief and control as one compiled graph
             step = solver.belief_step(

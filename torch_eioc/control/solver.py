@@ -268,17 +268,16 @@ class _Expansion(NamedTuple):
 
 
 class _StepData(NamedTuple):
-    """Parameter-only data of :meth:`MixtureSolver.solve_modes`, every mode in the slot layout.
+    """Parameter-only data of :meth:`MixtureSolver.belief_step`, every mode in the slot layout.
 
-    ``S Kp`` components (mode ``s`` in the slots ``s Kp ... s Kp + Kp - 1``, padding with
-    ``-inf`` log-weight); the expanded weights are those of :class:`_Group`.
+    ``S`` modes of ``Kp`` slots (mode ``s`` in the slots ``s Kp ... s Kp + Kp - 1``, padding
+    with ``-inf`` log-weight and zero ``a_k``), the component index last, so that the fused
+    graph's per-state loops run over contiguous components.
     """
 
-    w_s: torch.Tensor  # (F, S Kp): lw_k - (single-component bound) with bias_s
-    bias_s: torch.Tensor  # (S Kp,)
-    g1: torch.Tensor  # (S Kp, n, D+1): a_k = g1_k x1 (zero for padding)
-    mp: torch.Tensor  # (S Kp, n, n): M'_k = M_k + P
-    h_inv: torch.Tensor  # (S Kp, n, n): (M'_k)⁻¹
+    ga: torch.Tensor  # (S, D+1, n, Kp): a_k = Σ_d ga[s, d, :, k] x1_d (zero for padding)
+    mp: torch.Tensor  # (S, n, n, Kp): M'_k = M_k + P
+    h_inv: torch.Tensor  # (S, n, n, Kp): (M'_k)⁻¹
     width: int  # Kp
 
 
@@ -783,17 +782,18 @@ def _eval_kept(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Value ``(N,)``, gradient ``(N, n)`` and Hessian ``(N, n, n)`` of ``F`` (one group).
 
-    ``z0`` ``(N, m)`` (``lw_k - q_k``), ``a`` ``(N, m, n)`` and ``M'_k`` ``(N, m, n, n)`` hold
-    each state's own ``m`` components; ``v`` ``(N, n)``. The formulas of :func:`_evaluate`,
-    written as broadcast products and sums (``torch.compile`` fuses them into a few loops).
+    ``z0`` ``(N, m)`` (``lw_k - q_k``), ``a`` ``(N, n, m)`` and ``M'_k`` ``(N, n, n, m)`` hold
+    each state's own ``m`` components, last; ``v`` ``(N, n)``. The formulas of
+    :func:`_evaluate`, written as broadcast products and sums (``torch.compile`` fuses them into
+    a few loops over the contiguous components).
     """
-    h = a + (mp * v[:, None, None, :]).sum(-1)  # (N, m, n), a_k + M'_k v
-    z = z0 - 0.5 * ((h + a) * v[:, None, :]).sum(-1)  # (N, m)
+    h = a + (mp * v[:, None, :, None]).sum(2)  # (N, n, m), a_k + M'_k v
+    z = z0 - 0.5 * ((h + a) * v[:, :, None]).sum(1)  # (N, m)
     r = torch.softmax(z, dim=-1)
     value = r.amax(-1).log() - z.amax(-1)  # -LSE(z)
-    hr = h * r[..., None]
-    grad = hr.sum(1)  # (N, n)
-    hess = (r[..., None, None] * mp).sum(1) - (hr[..., :, None] * h[..., None, :]).sum(1)
+    hr = h * r[:, None]
+    grad = hr.sum(-1)  # (N, n)
+    hess = (mp * r[:, None, None]).sum(-1) - (hr[:, :, None] * h[:, None]).sum(-1)
     return value, grad, hess + grad[:, :, None] * grad[:, None, :]
 
 
@@ -839,12 +839,9 @@ def _unrolled_newton(hess: torch.Tensor, grad: torch.Tensor) -> tuple[torch.Tens
 
 def _fast_core(
     x1: torch.Tensor,
-    phi: torch.Tensor,
     z0_all: torch.Tensor,
     mode: torch.Tensor,
-    w_s: torch.Tensor,
-    bias_s: torch.Tensor,
-    g1: torch.Tensor,
+    ga: torch.Tensor,
     mp_all: torch.Tensor,
     h_inv_all: torch.Tensor,
     *,
@@ -853,15 +850,16 @@ def _fast_core(
     tol: float,
     iters: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The fused per-state Newton solve of :meth:`MixtureSolver.solve_modes` (a fixed graph).
+    """The fused per-state Newton solve of :meth:`MixtureSolver.belief_step` (a fixed graph).
 
-    Gathers each state's mode block (``width`` slots) of the logits ``z0_all`` ``(N, S Kp)``,
-    of the single-component bounds ``phi @ w_s + bias_s`` and of the per-component ``a_k``
-    (``g1``), ``M'_k`` and ``(M'_k)⁻¹`` ``(S Kp, n, ...)``, starts from the best (lowest
-    ``F``) of ``v = 0`` and the optima of the ``n_starts`` best-bounded components and runs
+    Gathers each state's mode block (``width`` slots) of the logits ``z0_all`` ``(N, S Kp)``
+    and of the per-component ``a_k`` (``ga``), ``M'_k`` and ``(M'_k)⁻¹`` (``(S, ..., Kp)``,
+    components last), computes every component's optimum ``v_k = -(M'_k)⁻¹ a_k`` and bound,
+    starts as :func:`_start` (the best, lowest ``F``, of ``v = 0`` and the optima of the
+    ``n_starts`` best-bounded components; the best optimum alone for ``n_starts = 1``) and runs
     exactly ``iters`` Newton steps of :func:`_minimise` (the direction by an unrolled Cholesky
-    factorisation). A state whose step meets the tolerance takes it and is frozen, as in
-    :func:`_minimise`. No data-dependent branch and no synchronisation, so that
+    factorisation when compiling). A state whose step meets the tolerance takes it and is
+    frozen, as in :func:`_minimise`. No data-dependent branch and no synchronisation, so that
     ``torch.compile`` turns it into one fixed graph.
 
     Returns:
@@ -870,26 +868,21 @@ def _fast_core(
         test) or that did not converge within ``iters`` steps.
     """
     n_batch = x1.shape[0]
-    n = mp_all.shape[-1]
-    score_all = torch.addmm(bias_s, phi, w_s)  # (N, S Kp): lw_k - bound_k
+    n = mp_all.shape[1]
     block = (mode * width).unsqueeze(-1) + torch.arange(width, device=mode.device)  # (N, Kp)
-    z0 = z0_all.gather(1, block)
-    score = score_all.gather(1, block)
-    flat = block.reshape(-1)
-    dim1 = x1.shape[-1]
-    a = (g1.index_select(0, flat).view(n_batch, width, n, dim1) * x1[:, None, None, :]).sum(-1)
-    mp = mp_all.index_select(0, flat).view(n_batch, width, n, n)  # (N, Kp, n, n)
-    ns = min(n_starts, width)
-    top = block.gather(1, score.topk(ns, dim=-1).indices)  # (N, ns) slots, best bounds first
-    top_flat = top.reshape(-1)
-    a_top = (g1.index_select(0, top_flat).view(n_batch, ns, n, dim1) * x1[:, None, None, :]).sum(-1)
-    h_inv = h_inv_all.index_select(0, top_flat).view(n_batch, ns, n, n)
-    optima = -(h_inv * a_top[..., None, :]).sum(-1)  # (N, ns, n): v_k = -(M'_k)⁻¹ a_k
-    cand = torch.cat([optima, optima.new_zeros(n_batch, 1, n)], dim=1)  # and v = 0
+    z0 = z0_all.gather(1, block)  # (N, Kp)
+    a = (ga[mode] * x1[:, :, None, None]).sum(1)  # (N, n, Kp)
+    mp = mp_all[mode]  # (N, n, n, Kp)
+    optima = -(h_inv_all[mode] * a[:, None]).sum(2)  # (N, n, Kp): v_k = -(M'_k)⁻¹ a_k
+    score = z0 - 0.5 * (a * optima).sum(1)  # -(q_k + ½ a_kᵀ v_k), -inf for padding
+    top = score.topk(min(n_starts, width), dim=-1).indices  # (N, ns), best bounds first
+    cand = optima.gather(2, top.unsqueeze(1).expand(n_batch, n, top.shape[1])).mT  # (N, ns, n)
+    if n_starts > 1:  # and v = 0
+        cand = torch.cat([cand, cand.new_zeros(n_batch, 1, n)], dim=1)
     # F at every candidate: z_k = z0_k - a_kᵀ v - ½ vᵀ M'_k v, per state
-    c4 = cand[:, :, None, :]  # (N, C, 1, n)
-    lin = (c4 * a[:, None]).sum(-1)  # (N, C, Kp)
-    quad = ((mp[:, None] * c4[..., None, :]).sum(-1) * c4).sum(-1)  # (N, C, Kp)
+    c4 = cand[:, :, :, None]  # (N, C, n, 1)
+    lin = (c4 * a[:, None]).sum(2)  # (N, C, Kp)
+    quad = ((mp[:, None] * cand[:, :, None, :, None]).sum(3) * c4).sum(2)  # (N, C, Kp)
     best = _neg_lse(z0[:, None] - lin - 0.5 * quad).argmin(-1)  # (N,)
     v = cand.gather(1, best.view(n_batch, 1, 1).expand(n_batch, 1, n)).view(n_batch, n)
     value, grad, hess = _eval_kept(z0, a, mp, v)
@@ -924,9 +917,7 @@ def _fused_step(
     tri1: torch.Tensor,
     w_ev: torch.Tensor,
     bias_ev: torch.Tensor,
-    w_s: torch.Tensor,
-    bias_s: torch.Tensor,
-    g1: torch.Tensor,
+    ga: torch.Tensor,
     mp: torch.Tensor,
     h_inv: torch.Tensor,
     log_belief: torch.Tensor,
@@ -938,12 +929,18 @@ def _fused_step(
     n_starts: int,
     tol: float,
     iters: int,
+    radius2: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The graph of :meth:`MixtureSolver.belief_step` (no branch, no synchronisation).
 
+    The checks are part of the graph, so that the caller synchronises once: ``status`` is
+    ``1`` where the general path must run instead (a state or a mode cost not finite, a state
+    outside the expansion's accurate radius, ``‖x1‖² > radius2``, or a non-finite control of a
+    state that is not re-solved), else ``2`` where some states are to be re-solved, else ``0``.
+
     Returns:
         Mode costs ``(N, S)``, the new log-belief ``(N, S)``, ``v (N, n)``, ``redo (N,)`` and
-        the largest ``‖x1‖²`` ``()`` (for the accuracy test of the expansion).
+        ``status`` ``()`` (int64).
     """
     x1 = torch.constant_pad_nd(x - center, (0, 1), 1.0)  # (N, D+1)
     phi = x1.index_select(-1, tri0) * x1.index_select(-1, tri1)  # (N, F)
@@ -952,10 +949,13 @@ def _fused_step(
     log_belief = filter_update(log_belief, costs, log_transition, tempering=tempering)
     mode = log_belief.argmax(-1)
     v, redo = _fast_core(
-        x1, phi, logits, mode, w_s, bias_s, g1, mp, h_inv,
-        width=width, n_starts=n_starts, tol=tol, iters=iters,
-    )  # fmt: skip
-    return costs, log_belief, v, redo, x1.square().sum(-1).amax()
+        x1, logits, mode, ga, mp, h_inv, width=width, n_starts=n_starts, tol=tol, iters=iters
+    )
+    finite = torch.isfinite(x).all(-1) & torch.isfinite(costs).all(-1)  # (N,)
+    accurate = x1.square().sum(-1) <= radius2  # False for NaN
+    general = ~(finite & accurate & (torch.isfinite(v).all(-1) | redo)).all()
+    status = torch.where(general, 1, torch.where(redo.any(), 2, 0))
+    return costs, log_belief, v, redo, status
 
 
 _StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
@@ -1331,6 +1331,18 @@ class MixtureSolver:
             neg_score = neg_score + F.pad(log_beta, (0, 1))
         return _Terms(qs[:, :kk], av[:, : kk * n], beta, neg_score, av[:, kk * n :])
 
+    def _reused_terms(self, g: _Group, x1: torch.Tensor, z0: torch.Tensor) -> _Terms:
+        """:class:`_Terms` of one group from given logits ``z0`` ``(N, K')`` (one product)."""
+        assert g.w_av is not None
+        kk, n = g.idx.shape[0], g.mp_t.shape[0]
+        n_batch = x1.shape[0]
+        av = x1 @ g.w_av  # (N, 2 K' n + n): [a (n, K') | v_k (K', n) | 0]
+        a, optima = av[:, : kk * n], av[:, kk * n :]
+        # -(the bound q_k + ½ a_kᵀ v_k), as _exact_terms; +inf for v = 0 (always tried)
+        half = (a.view(n_batch, n, kk) * optima[:, : kk * n].view(n_batch, kk, n).mT).sum(1)
+        neg_score = F.pad(z0 - 0.5 * half, (0, 1), value=float("inf"))
+        return _Terms(z0, a, None, neg_score, optima)
+
     # ------------------------------------------------------------------ public API
     def mode_costs(self, x: torch.Tensor) -> torch.Tensor:
         """Per-mode costs ``J_s(x)`` (the belief filter's evidence, eq. 13).
@@ -1444,8 +1456,9 @@ class MixtureSolver:
                 feats = (self._expansion(c, evidence.x1.dtype), evidence.x1, evidence.phi)
                 choice = self._mode_tensor(mode.reshape(-1), x)
                 v = self._iterate(
-                    c, x, choice, None, "newton", max_iter, tol_, n_starts, None, feats
-                )[0]
+                    c, x, choice, None, "newton", max_iter, tol_, n_starts, None, feats,
+                    evidence.logits,
+                )[0]  # fmt: skip
         if v is None:
             xb = x.reshape(*batch, self.dim)
             v = self.solve(
@@ -1489,7 +1502,7 @@ class MixtureSolver:
         eagerly, with a warning.
 
         Args:
-            x: States ``(N, D)`` in the cost's dtype, finite (not checked).
+            x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).
             log_belief: The current normalised log-belief ``(N, S)``.
             log_transition: The filter's ``log T`` ``(S, S)``.
             tempering: The filter's ``τ`` (``None``: the plain update).
@@ -1501,9 +1514,10 @@ class MixtureSolver:
         Returns:
             A :class:`BeliefStep` (``costs``, ``log_belief``, ``u``), or ``None`` where the
             fused step does not apply: under autograd, for ``decision="next_state"``, a
-            non-identity passive map, ``n_starts = 0``, or states where the expanded
-            quadratics are not accurate in ``x``'s dtype (the caller then takes the general
-            path: :meth:`evidence`, its update, :meth:`solve_modes`).
+            non-identity passive map, ``n_starts = 0``, states where the expanded
+            quadratics are not accurate in ``x``'s dtype, non-finite states, mode costs or
+            controls (the caller then takes the general path, with its checks:
+            :meth:`evidence`, its update, :meth:`solve_modes`). The results are finite.
 
         Raises:
             ValueError: If an option is out of range, ``x`` is not ``(N, D)``, ``log_belief`` not
@@ -1538,8 +1552,8 @@ class MixtureSolver:
         if e.radius2 < 0:
             return None
         sd = self._step_data(c, x.dtype)
-        args: tuple[torch.Tensor, ...] = (x, e.center, *e.tri, e.w_ev, e.bias_ev, sd.w_s)
-        args += (sd.bias_s, sd.g1, sd.mp, sd.h_inv, log_belief, log_transition)
+        args: tuple[torch.Tensor, ...] = (x, e.center, *e.tri, e.w_ev, e.bias_ev, sd.ga)
+        args += (sd.mp, sd.h_inv, log_belief, log_transition)
         iters = min(max_iter, _FUSED_ITERS)
         out = None
         with torch.no_grad():
@@ -1548,7 +1562,7 @@ class MixtureSolver:
                     fn = _compiled_step()
                     out = fn(
                         *args, tempering=tempering, n_modes=self.n_modes, width=sd.width,
-                        n_starts=n_starts, tol=tol_, iters=iters,
+                        n_starts=n_starts, tol=tol_, iters=iters, radius2=e.radius2,
                     )  # fmt: skip
                 except Exception as err:  # any compiler failure: run eagerly
                     _COMPILE_FAILED.append(True)
@@ -1562,19 +1576,22 @@ class MixtureSolver:
                 out = _fused_step(
                     *args,
                     tempering=tempering, n_modes=self.n_modes, width=sd.width,
-                    n_starts=n_starts, tol=tol_, iters=iters,
+                    n_starts=n_starts, tol=tol_, iters=iters, radius2=e.radius2,
                 )  # fmt: skip
-            costs, new_belief, v, redo, radius2 = out
-            if e.radius2 != float("inf") and float(radius2) > e.radius2:
-                return None  # far states: the general path (float64 or exact terms)
-            if bool(redo.any()):  # the states where solve() branches or needs more steps
+            costs, new_belief, v, redo, status = out
+            code = int(status)  # the one synchronisation of the step
+            if code == 1:  # non-finite or far states: the general path (its checks)
+                return None
+            if code == 2:  # the states where solve() branches or needs more steps
                 rows = redo.nonzero().squeeze(-1)
                 sub = self.solve(
                     x[rows], mode=new_belief[rows].argmax(-1), max_iter=max_iter, tol=tol_,
                     n_starts=n_starts,
                 )  # fmt: skip
+                if not all_finite(sub.v):
+                    return None
                 v = v.index_put((rows,), sub.v.to(v.dtype))
-        return BeliefStep(costs, new_belief, self.check_result(v, x))
+        return BeliefStep(costs, new_belief, v)  # finite: checked in the graph
 
     def _step_data(self, c: _Compiled, dtype: torch.dtype) -> _StepData:
         """The cached :class:`_StepData` in ``dtype`` (built in float64 off MPS)."""
@@ -1585,17 +1602,18 @@ class MixtureSolver:
         work = dtype if (dev.type == "mps" or dtype == torch.float64) else torch.float64
         p = _Params(*(t.to(work) for t in c.params))
         g = self._group(p, c.slots.reshape(-1), self.n_modes, "belief")
-        w_f, bias_f, w_av = self._expanded_weights(p, g)
+        w_av = self._expanded_weights(p, g)[2]
         kk, n = g.idx.shape[0], p.P.shape[0]
         dim1 = w_av.shape[0]
-        g1 = w_av[:, : n * kk].reshape(dim1, n, kk).permute(2, 1, 0)  # (S Kp, n, D+1)
+        s, width = self.n_modes, c.slots.shape[1]
+        ga = w_av[:, : n * kk].reshape(dim1, n, s, width).permute(2, 0, 1, 3)  # (S, D+1, n, Kp)
+        mp = g.mp_flat.reshape(s, width, n, n).permute(0, 2, 3, 1)  # (S, n, n, Kp)
+        h_inv = g.h_inv.reshape(s, width, n, n).permute(0, 2, 3, 1)
         sd = _StepData(
-            w_f[:, kk : 2 * kk].to(dtype).contiguous(),
-            bias_f[kk : 2 * kk].to(dtype).contiguous(),
-            g1.to(dtype).contiguous(),
-            g.mp_flat.reshape(kk, n, n).to(dtype).contiguous(),
-            g.h_inv.to(dtype).contiguous(),
-            c.slots.shape[1],
+            ga.to(dtype).contiguous(),
+            mp.to(dtype).contiguous(),
+            h_inv.to(dtype).contiguous(),
+            width,
         )
         c.steps[dtype] = sd
         return sd
@@ -1965,10 +1983,13 @@ class MixtureSolver:
         n_starts: int,
         v0: torch.Tensor | None,
         feats: tuple[_Expansion, torch.Tensor, torch.Tensor] | None = None,
+        logits: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, int, torch.dtype | None]:
         """The iteration without autograd: ``v (N, n)``, converged ``(N,)``, iterations.
 
-        ``feats``: the expanded features of ``f`` if already computed (else from ``f``).
+        ``feats``: the expanded features of ``f`` if already computed (else from ``f``);
+        ``logits``: with them, the evidence's component logits ``(N, S Kp)`` at ``f`` (the
+        ``z0`` of every mode layout, see :meth:`_problem`).
         """
         n_batch = f.shape[0]
         n = self.decision_dim
@@ -1982,7 +2003,7 @@ class MixtureSolver:
             parts = self._split(c, choice, beta_d, n_batch, f.device)
             if len(parts) == 1:
                 _, layout, b = parts[0]
-                g, t = self._problem(c, layout, wd, feats, f, None, b)
+                g, t = self._problem(c, layout, wd, feats, f, None, b, logits)
                 w0 = None if v0 is None else v0.to(wd)
                 v, conv, its = _minimise(
                     g, t, method=method, max_iter=max_iter, tol=tol, n_starts=n_starts, v0=w0
@@ -1993,7 +2014,7 @@ class MixtureSolver:
             iterations = 0
             for rows, layout, b in parts:
                 assert rows is not None
-                g, t = self._problem(c, layout, wd, feats, f, rows, b)
+                g, t = self._problem(c, layout, wd, feats, f, rows, b, logits)
                 w0 = None if v0 is None else v0[rows].to(wd)
                 v_s, c_s, its = _minimise(
                     g, t, method=method, max_iter=max_iter, tol=tol, n_starts=n_starts, v0=w0
@@ -2012,8 +2033,14 @@ class MixtureSolver:
         f: torch.Tensor,
         rows: torch.Tensor | None,
         beta: torch.Tensor | None,
+        logits: torch.Tensor | None = None,
     ) -> tuple[_Group, _Terms]:
-        """The detached layout and per-state terms of the states ``rows`` in dtype ``wd``."""
+        """The detached layout and per-state terms of the states ``rows`` in dtype ``wd``.
+
+        ``logits`` (the evidence's ``lw_k - J_k`` ``(N, S Kp)`` at ``f``, in ``wd``): for a
+        ``"mode"`` layout its block is ``z0`` and the start scores follow from ``a_k`` and the
+        optima, so only ``[a | v_k] = x1 @ w_av`` is computed.
+        """
         g = self._cached_group(c, layout, wd, feats is not None)
         if beta is not None:
             beta = beta.to(wd)
@@ -2021,6 +2048,11 @@ class MixtureSolver:
             x1, phi = feats[1], feats[2]
             if rows is not None:
                 x1, phi = x1[rows], phi[rows]
+            if logits is not None and layout[0] == "mode" and logits.dtype == wd:
+                kk, width = g.idx.shape[0], c.slots.shape[1]
+                z = logits if rows is None else logits[rows]
+                z0 = z[:, layout[1] * width : layout[1] * width + kk]  # the mode's real slots
+                return g, self._reused_terms(g, x1, z0)
             return g, self._fast_terms(g, x1, phi, beta)
         fr = f if rows is None else f[rows]
         p = _Params(*(t.to(wd) for t in c.params))

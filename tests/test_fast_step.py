@@ -212,3 +212,68 @@ def test_policy_compiled_step_equals_eager(dtype):
     with torch.no_grad():
         out = _rollout(policy, x)
     torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_belief_step_one_start_matches_reference(dtype):
+    """``n_starts=1`` starts from the best-bounded optimum alone, as solve() does."""
+    ens, dyn, filt, x, log_belief = _problem(10, dtype, n=7)
+    kw = {"max_iter": 50, "tol": 1e-10 if dtype == F64 else None, "n_starts": 1}
+    with torch.no_grad():
+        step = MixtureSolver(ens, dyn).belief_step(
+            x, log_belief, filt.log_transition(), tempering=filt.tempering, **kw
+        )
+        _, belief, u = _reference(ens, dyn, filt, x, log_belief, **kw)
+    assert step is not None
+    tol = TOL[dtype]
+    torch.testing.assert_close(step.log_belief, belief, rtol=tol, atol=tol)
+    torch.testing.assert_close(step.u, u, rtol=10 * tol, atol=10 * tol)
+
+
+def test_belief_step_takes_transition_logits_and_flags_non_finite_states():
+    """The graph normalises the transition rows and checks the states itself."""
+    ens, dyn, filt, x, log_belief = _problem(11, F64)
+    solver = MixtureSolver(ens, dyn)
+    with torch.no_grad():
+        ref = solver.belief_step(x, log_belief, filt.log_transition(), tempering=1.0)
+        raw = solver.belief_step(x, log_belief, filt.transition_logits, tempering=1.0)
+        assert ref is not None and raw is not None
+        torch.testing.assert_close(raw.log_belief, ref.log_belief, rtol=0, atol=1e-14)
+        torch.testing.assert_close(raw.u, ref.u, rtol=0, atol=1e-12)
+        for bad in (float("nan"), float("inf")):
+            x_bad = x.clone()
+            x_bad[3, 1] = bad
+            assert solver.belief_step(x_bad, log_belief, filt.log_transition()) is None
+
+
+def test_policy_compiled_path_checks_in_the_graph(monkeypatch):
+    """The compiled policy step (here its graph run eagerly) keeps the policy's NaN policy."""
+    calls = []
+
+    def graph(*args, **kwargs):
+        calls.append(args[0].shape)
+        return solver_module._fused_step(*args, **kwargs)
+
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: graph)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    policy, x = _policy(12, F64)
+    ref = _rollout(policy, x)
+    policy.compile_step = True
+    torch.testing.assert_close(_rollout(policy, x), ref, rtol=0, atol=1e-9)
+    assert calls == [x.shape, x.shape]  # every started step ran the graph
+    before = policy.log_belief.clone()
+    bad = x.clone()
+    bad[2, 0] = float("nan")
+    with pytest.raises(ValueError, match="obs"):
+        policy.select_action(bad)
+    torch.testing.assert_close(policy.log_belief, before, rtol=0, atol=0)  # unchanged
+    # one unbatched environment: the same actions as the eager policy
+    eager = EIOCPolicy(policy.ensemble, policy.dynamics)
+    for p in (policy, eager):
+        p.reset()
+    calls.clear()
+    outs = [
+        torch.stack([p.select_action(x[0] + 0.2 * t) for t in range(3)]) for p in (policy, eager)
+    ]
+    assert outs[0].shape == (3, DU) and calls == [(1, DIM), (1, DIM)]
+    torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=1e-9)

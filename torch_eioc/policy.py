@@ -391,7 +391,7 @@ class EIOCPolicy(ValidatedModule):
         step = self.solver.belief_step(
             obs if obs.dim() == 2 else obs.unsqueeze(0),
             self.log_belief if obs.dim() == 2 else self.log_belief.unsqueeze(0),
-            bf.log_transition(),
+            bf.transition_logits,  # normalised in the graph
             tempering=bf.tempering,
             max_iter=self.max_iter,
             tol=self.tol,

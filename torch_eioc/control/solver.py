@@ -755,7 +755,7 @@ def _minimise_one(
 
 
 # ---------------------------------------------------------------------- the fast step
-_FUSED_ITERS = 4  # Newton steps of the fused step (states still moving are re-solved)
+_FUSED_ITERS = 3  # Newton steps of the fused step (states still moving are re-solved)
 
 
 def _neg_lse(z: torch.Tensor) -> torch.Tensor:
@@ -942,6 +942,7 @@ def _fused_step(
         Mode costs ``(N, S)``, the new log-belief ``(N, S)``, ``v (N, n)``, ``redo (N,)`` and
         ``status`` ``()`` (int64).
     """
+    log_transition = torch.log_softmax(log_transition, dim=-1)  # logits or log T: log T
     x1 = torch.constant_pad_nd(x - center, (0, 1), 1.0)  # (N, D+1)
     phi = x1.index_select(-1, tri0) * x1.index_select(-1, tri1)  # (N, F)
     logits = torch.addmm(bias_ev, phi, w_ev)  # (N, S Kp): lw_k - J_k(x)
@@ -1490,7 +1491,7 @@ class MixtureSolver:
         expanded quadratics: the component costs ``J_k(x)`` are computed once for both (the
         passive map must be the identity), every state's mode block is gathered (no loop over
         the modes), the best of ``v = 0`` and the ``n_starts`` single-component optima starts
-        exactly ``min(max_iter, 4)`` Newton steps of :meth:`solve`'s iteration, with no
+        exactly ``min(max_iter, 3)`` Newton steps of :meth:`solve`'s iteration, with no
         data-dependent branch and no synchronisation.
         Then, eagerly, the states where :meth:`solve` would branch (an indefinite Hessian, a
         failed Armijo test) or that have not converged are re-solved by :meth:`solve`, so the
@@ -1504,7 +1505,9 @@ class MixtureSolver:
         Args:
             x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).
             log_belief: The current normalised log-belief ``(N, S)``.
-            log_transition: The filter's ``log T`` ``(S, S)``.
+            log_transition: The filter's ``log T`` ``(S, S)``, or its transition logits (the
+                rows are normalised by ``log_softmax`` in the graph, which leaves ``log T``
+                as it is).
             tempering: The filter's ``τ`` (``None``: the plain update).
             max_iter: See :meth:`solve`.
             tol: See :meth:`solve`.

@@ -634,7 +634,7 @@ def bench_policy(cfg: BenchmarkConfig) -> list[Row]:
                 p99 = _p99(timing)
                 # a TorchFunctionMode sees inside no compiled graph (and makes dynamo re-trace)
                 calls = (
-                    "one compiled graph + checks"
+                    "one compiled graph (its checks inside) + 1 synchronisation"
                     if compiled
                     else f"{torch_calls(fn):.0f} torch calls"
                 )

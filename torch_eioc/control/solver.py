@@ -2045,7 +2045,8 @@ class MixtureSolver:
 
         ``logits`` (the evidence's ``lw_k - J_k`` ``(N, S Kp)`` at ``f``, in ``wd``): for a
         ``"mode"`` layout its block is ``z0`` and the start scores follow from ``a_k`` and the
-        optima, so only ``[a | v_k] = x1 @ w_av`` is computed.
+        optima, so only ``[a | v_k] = x1 @ w_av`` is computed (for more than ``_SMALL``
+        state-component pairs; fewer take the extra product, which needs fewer operations).
         """
         g = self._cached_group(c, layout, wd, feats is not None)
         if beta is not None:
@@ -2054,8 +2055,13 @@ class MixtureSolver:
             x1, phi = feats[1], feats[2]
             if rows is not None:
                 x1, phi = x1[rows], phi[rows]
-            if logits is not None and layout[0] == "mode" and logits.dtype == wd:
-                kk, width = g.idx.shape[0], c.slots.shape[1]
+            kk, width = g.idx.shape[0], c.slots.shape[1]
+            if (
+                logits is not None
+                and layout[0] == "mode"
+                and logits.dtype == wd
+                and x1.shape[0] * kk > _SMALL  # small: the product is cheaper than the ops
+            ):
                 z = logits if rows is None else logits[rows]
                 z0 = z[:, layout[1] * width : layout[1] * width + kk]  # the mode's real slots
                 return g, self._reused_terms(g, x1, z0)

@@ -277,26 +277,3 @@ def test_policy_compiled_path_checks_in_the_graph(monkeypatch):
     ]
     assert outs[0].shape == (3, DU) and calls == [(1, DIM), (1, DIM)]
     torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=1e-9)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, F64])
-def test_solve_modes_reusing_the_evidence_logits_is_solve(dtype, monkeypatch):
-    """Above ``_SMALL`` pairs the mode blocks of the evidence's logits are the ``z0``."""
-    monkeypatch.setattr(solver_module, "_SMALL", 0)
-    reused = []
-    original = MixtureSolver._reused_terms
-
-    def spy(self, g, x1, z0):
-        reused.append(z0.shape)
-        return original(self, g, x1, z0)
-
-    monkeypatch.setattr(MixtureSolver, "_reused_terms", spy)
-    ens, dyn, _, x, _ = _problem(13, dtype, n=12)
-    mode = torch.randint(0, S, (12,), generator=torch.Generator().manual_seed(13))
-    kw = {"max_iter": 50, "tol": 1e-10 if dtype == F64 else None}
-    with torch.no_grad():
-        u = MixtureSolver(ens, dyn).solve_modes(MixtureSolver(ens, dyn).evidence(x), mode, **kw)
-        ref = MixtureSolver(ens, dyn, expanded=False).solve(x, mode=mode, **kw).u
-    assert len(reused) == len(torch.unique(mode))  # one block per mode present
-    tol = 10 * TOL[dtype]
-    torch.testing.assert_close(u, ref, rtol=tol, atol=tol)

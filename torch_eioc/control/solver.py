@@ -1335,18 +1335,6 @@ class MixtureSolver:
             neg_score = neg_score + F.pad(log_beta, (0, 1))
         return _Terms(qs[:, :kk], av[:, : kk * n], beta, neg_score, av[:, kk * n :])
 
-    def _reused_terms(self, g: _Group, x1: torch.Tensor, z0: torch.Tensor) -> _Terms:
-        """:class:`_Terms` of one group from given logits ``z0`` ``(N, K')`` (one product)."""
-        assert g.w_av is not None
-        kk, n = g.idx.shape[0], g.mp_t.shape[0]
-        n_batch = x1.shape[0]
-        av = x1 @ g.w_av  # (N, 2 K' n + n): [a (n, K') | v_k (K', n) | 0]
-        a, optima = av[:, : kk * n], av[:, kk * n :]
-        # -(the bound q_k + ½ a_kᵀ v_k), as _exact_terms; +inf for v = 0 (always tried)
-        half = (a.view(n_batch, n, kk) * optima[:, : kk * n].view(n_batch, kk, n).mT).sum(1)
-        neg_score = F.pad(z0 - 0.5 * half, (0, 1), value=float("inf"))
-        return _Terms(z0, a, None, neg_score, optima)
-
     # ------------------------------------------------------------------ public API
     def mode_costs(self, x: torch.Tensor) -> torch.Tensor:
         """Per-mode costs ``J_s(x)`` (the belief filter's evidence, eq. 13).
@@ -1460,9 +1448,8 @@ class MixtureSolver:
                 feats = (self._expansion(c, evidence.x1.dtype), evidence.x1, evidence.phi)
                 choice = self._mode_tensor(mode.reshape(-1), x)
                 v = self._iterate(
-                    c, x, choice, None, "newton", max_iter, tol_, n_starts, None, feats,
-                    evidence.logits,
-                )[0]  # fmt: skip
+                    c, x, choice, None, "newton", max_iter, tol_, n_starts, None, feats
+                )[0]
         if v is None:
             xb = x.reshape(*batch, self.dim)
             v = self.solve(
@@ -1989,13 +1976,10 @@ class MixtureSolver:
         n_starts: int,
         v0: torch.Tensor | None,
         feats: tuple[_Expansion, torch.Tensor, torch.Tensor] | None = None,
-        logits: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, int, torch.dtype | None]:
         """The iteration without autograd: ``v (N, n)``, converged ``(N,)``, iterations.
 
-        ``feats``: the expanded features of ``f`` if already computed (else from ``f``);
-        ``logits``: with them, the evidence's component logits ``(N, S Kp)`` at ``f`` (the
-        ``z0`` of every mode layout, see :meth:`_problem`).
+        ``feats``: the expanded features of ``f`` if already computed (else from ``f``).
         """
         n_batch = f.shape[0]
         n = self.decision_dim
@@ -2009,7 +1993,7 @@ class MixtureSolver:
             parts = self._split(c, choice, beta_d, n_batch, f.device)
             if len(parts) == 1:
                 _, layout, b = parts[0]
-                g, t = self._problem(c, layout, wd, feats, f, None, b, logits)
+                g, t = self._problem(c, layout, wd, feats, f, None, b)
                 w0 = None if v0 is None else v0.to(wd)
                 v, conv, its = _minimise(
                     g, t, method=method, max_iter=max_iter, tol=tol, n_starts=n_starts, v0=w0
@@ -2020,7 +2004,7 @@ class MixtureSolver:
             iterations = 0
             for rows, layout, b in parts:
                 assert rows is not None
-                g, t = self._problem(c, layout, wd, feats, f, rows, b, logits)
+                g, t = self._problem(c, layout, wd, feats, f, rows, b)
                 w0 = None if v0 is None else v0[rows].to(wd)
                 v_s, c_s, its = _minimise(
                     g, t, method=method, max_iter=max_iter, tol=tol, n_starts=n_starts, v0=w0
@@ -2039,15 +2023,8 @@ class MixtureSolver:
         f: torch.Tensor,
         rows: torch.Tensor | None,
         beta: torch.Tensor | None,
-        logits: torch.Tensor | None = None,
     ) -> tuple[_Group, _Terms]:
-        """The detached layout and per-state terms of the states ``rows`` in dtype ``wd``.
-
-        ``logits`` (the evidence's ``lw_k - J_k`` ``(N, S Kp)`` at ``f``, in ``wd``): for a
-        ``"mode"`` layout its block is ``z0`` and the start scores follow from ``a_k`` and the
-        optima, so only ``[a | v_k] = x1 @ w_av`` is computed (for more than ``_SMALL``
-        state-component pairs; fewer take the extra product, which needs fewer operations).
-        """
+        """The detached layout and per-state terms of the states ``rows`` in dtype ``wd``."""
         g = self._cached_group(c, layout, wd, feats is not None)
         if beta is not None:
             beta = beta.to(wd)
@@ -2055,16 +2032,6 @@ class MixtureSolver:
             x1, phi = feats[1], feats[2]
             if rows is not None:
                 x1, phi = x1[rows], phi[rows]
-            kk, width = g.idx.shape[0], c.slots.shape[1]
-            if (
-                logits is not None
-                and layout[0] == "mode"
-                and logits.dtype == wd
-                and x1.shape[0] * kk > _SMALL  # small: the product is cheaper than the ops
-            ):
-                z = logits if rows is None else logits[rows]
-                z0 = z[:, layout[1] * width : layout[1] * width + kk]  # the mode's real slots
-                return g, self._reused_terms(g, x1, z0)
             return g, self._fast_terms(g, x1, phi, beta)
         fr = f if rows is None else f[rows]
         p = _Params(*(t.to(wd) for t in c.params))

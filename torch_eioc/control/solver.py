@@ -971,7 +971,10 @@ def _compiled_step() -> _StepFn:
     each) takes about a tenth off a one-state step.
     """
     if not _COMPILED_STEP:
-        options = {"cpp_wrapper": True, "memory_planning": True}
+        options: dict[str, str | int | bool | Callable[..., object]] = {
+            "cpp_wrapper": True,
+            "memory_planning": True,
+        }
         fn = torch.compile(_fused_step, fullgraph=True, dynamic=False, options=options)
         _COMPILED_STEP.append(fn)
     return _COMPILED_STEP[0]

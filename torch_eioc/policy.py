@@ -96,7 +96,7 @@ class EIOCPolicy(ValidatedModule):
     (not belief-weighted, no action map, at most 16 environments, after the first step of an
     episode) as one graph compiled by ``torch.compile``,
     :meth:`~torch_eioc.control.MixtureSolver.belief_step`: the first such call per batch size
-    compiles (20–70 s on a 2-core machine), later calls are about 3x faster than the eager
+    compiles (20–70 s on a 2-core machine), later calls are about 2.5x faster than the eager
     step for one environment. Without a feature map, an observation that is already a tensor
     of the ensemble's dtype and device goes to the graph unchecked: the graph checks it (and
     the mode costs and the control) itself, so a step synchronises once; a flagged step is

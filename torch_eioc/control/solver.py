@@ -265,6 +265,7 @@ class _Expansion(NamedTuple):
     bias_ev: torch.Tensor  # (S Kp,), -inf for padding
     n_modes: int
     radius2: float  # the largest admitted ‖x1‖² (negative: never accurate)
+    radius2_t: torch.Tensor  # () the same, a tensor (a graph input: no recompile per value)
 
 
 class _StepData(NamedTuple):
@@ -922,6 +923,7 @@ def _fused_step(
     h_inv: torch.Tensor,
     log_belief: torch.Tensor,
     log_transition: torch.Tensor,
+    radius2: torch.Tensor,
     *,
     tempering: float | None,
     n_modes: int,
@@ -929,13 +931,13 @@ def _fused_step(
     n_starts: int,
     tol: float,
     iters: int,
-    radius2: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The graph of :meth:`MixtureSolver.belief_step` (no branch, no synchronisation).
 
     The checks are part of the graph, so that the caller synchronises once: ``status`` is
     ``1`` where the general path must run instead (a state or a mode cost not finite, a state
-    outside the expansion's accurate radius, ``‖x1‖² > radius2``, or a non-finite control of a
+    outside the expansion's accurate radius, ``‖x1‖² > radius2`` (a 0-d tensor, so that a new
+    value after a parameter change does not recompile), or a non-finite control of a
     state that is not re-solved), else ``2`` where some states are to be re-solved, else ``0``.
 
     Returns:
@@ -1273,6 +1275,7 @@ class MixtureSolver:
             bias.to(dtype),
             self.n_modes,
             radius2,
+            torch.tensor(radius2, dtype=dtype, device=dev),
         )
         c.expansions[dtype] = e
         return e
@@ -1549,7 +1552,7 @@ class MixtureSolver:
             return None
         sd = self._step_data(c, x.dtype)
         args: tuple[torch.Tensor, ...] = (x, e.center, *e.tri, e.w_ev, e.bias_ev, sd.ga)
-        args += (sd.mp, sd.h_inv, log_belief, log_transition)
+        args += (sd.mp, sd.h_inv, log_belief, log_transition, e.radius2_t)
         iters = min(max_iter, _FUSED_ITERS)
         out = None
         with torch.no_grad():
@@ -1558,7 +1561,7 @@ class MixtureSolver:
                     fn = _compiled_step()
                     out = fn(
                         *args, tempering=tempering, n_modes=self.n_modes, width=sd.width,
-                        n_starts=n_starts, tol=tol_, iters=iters, radius2=e.radius2,
+                        n_starts=n_starts, tol=tol_, iters=iters,
                     )  # fmt: skip
                 except Exception as err:  # any compiler failure: run eagerly
                     _COMPILE_FAILED.append(True)
@@ -1572,7 +1575,7 @@ class MixtureSolver:
                 out = _fused_step(
                     *args,
                     tempering=tempering, n_modes=self.n_modes, width=sd.width,
-                    n_starts=n_starts, tol=tol_, iters=iters, radius2=e.radius2,
+                    n_starts=n_starts, tol=tol_, iters=iters,
                 )  # fmt: skip
             costs, new_belief, v, redo, status = out
             code = int(status)  # the one synchronisation of the step

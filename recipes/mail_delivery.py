@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -90,6 +91,7 @@ from torch_eioc import (
     kmeans,
     spectral_clustering,
 )
+from torch_eioc.belief import mode_log_partition
 from torch_eioc.data.lerobot import load_demonstrations
 from torch_eioc.features import (
     FrameToJointAction,
@@ -105,15 +107,22 @@ from torch_eioc.sim.mail_delivery_env import MailDeliveryEnv
 from torch_eioc.sim.metrics import SuccessRate, success_rate
 
 __all__ = [
+    "DEV_SEEDS",
+    "VARIANTS",
+    "EvidenceVariant",
     "MailRecipeConfig",
     "MailReport",
+    "VariantRow",
     "add_peers",
     "cluster_panel",
+    "demo_cost_ceiling",
+    "evidence_variants",
     "load_report",
     "main",
     "quick_config",
     "render_panel",
     "render_table",
+    "render_variants",
     "rerun_clustering",
     "rerun_eioc",
     "train_peer",
@@ -556,6 +565,7 @@ class _Method:
     notes: str = ""
     tempering: float | None = None  # the belief filter's tempered evidence (None: eq. 13)
     evidence: str = "state"  # the filter's evidence: "state" (eq. 13) or "transition"
+    variant: EvidenceVariant | None = None  # a development-seed evidence variant (None: none)
 
 
 def transition_per_step(transition: torch.Tensor, dt: float, period: float) -> torch.Tensor:
@@ -697,6 +707,117 @@ def _tempered(cfg: MailRecipeConfig, eioc: _Method) -> _Method:
     )
 
 
+# ---------------------------------------------------------------------------- evidence variants
+@dataclass(frozen=True)
+class EvidenceVariant:
+    """A change of the belief filter's evidence, tried on development seeds.
+
+    The filter sees per-mode costs ``c_s`` (eq. 13's ``J_s(x')`` of the observed state) and
+    uses instead:
+
+    * ``"outlier"``: ``-log(e^{-c_s} + e^{-θ})`` (``param = θ``: a state no mode explains has
+      the same likelihood ``e^{-θ}`` under every mode);
+    * ``"mixture"``: ``-log((1 - ε) e^{-c_s} + ε / S Σ_s' e^{-c_s'})`` (``param = ε``: with
+      probability ``ε`` the state comes from a human pushing towards some mode);
+    * ``"transition"``: ``c_s + log Z_s(x)`` of the previous state ``x`` (the transition
+      likelihood of eq. 3, :func:`~torch_eioc.belief.transition_mode_costs`) with the passive
+      noise ``Σ0`` of ``σ² = param`` for the evidence only (the control keeps the fit's);
+    * ``"oracle"``: eq. 13, but the belief is left as it was at the observations produced by
+      a pushed step and ``param`` steps after (the env's push step: a perfect push detector).
+
+    Attributes:
+        kind: ``"outlier"``, ``"mixture"``, ``"transition"`` or ``"oracle"``.
+        param: ``θ``, ``ε``, ``σ²`` or the extra frozen steps.
+    """
+
+    kind: str
+    param: float
+
+
+_VARIANT_KINDS = ("outlier", "mixture", "transition", "oracle")
+
+
+class _VariantFilter(ModeBeliefFilter):
+    """:class:`ModeBeliefFilter` with an :class:`EvidenceVariant`'s evidence.
+
+    The rollout sets :attr:`x` (the features of the observation) before every step for
+    ``"transition"`` and :attr:`frozen` (``(B,)`` bool) for ``"oracle"``.
+    """
+
+    def __init__(
+        self, n_modes: int, variant: EvidenceVariant, model: tuple[Any, Any], **kw: Any
+    ) -> None:
+        super().__init__(n_modes, **kw)
+        if variant.kind not in _VARIANT_KINDS:
+            raise ValueError(f"variant.kind must be one of {_VARIANT_KINDS}, got {variant.kind!r}")
+        self.variant = variant
+        self.model = model  # (ensemble, evidence dynamics)
+        self.x: torch.Tensor | None = None
+        self.frozen: torch.Tensor | None = None
+        self._log_z: torch.Tensor | None = None
+
+    def _evidence(self, costs: torch.Tensor) -> torch.Tensor:
+        kind, param = self.variant.kind, self.variant.param
+        if kind == "outlier":
+            return -torch.logaddexp(-costs, torch.full_like(costs, -param))
+        if kind == "mixture":
+            any_mode = torch.logsumexp(-costs, -1, keepdim=True) + math.log(param / self.n_modes)
+            return -torch.logaddexp(math.log1p(-param) - costs, any_mode)
+        if kind == "transition":
+            if self.x is None:
+                raise RuntimeError("the transition variant needs the rollout to set x")
+            out = costs if self._log_z is None else costs + self._log_z.to(costs)
+            self._log_z = mode_log_partition(self.model[0], self.model[1], self.x)
+            return out
+        return costs
+
+    def _hold(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        if self.variant.kind != "oracle" or self.frozen is None:
+            return after
+        return torch.where(self.frozen.unsqueeze(-1), before.to(after), after)
+
+    def update(
+        self, log_belief: torch.Tensor, mode_costs: torch.Tensor, *, predict: bool = True
+    ) -> torch.Tensor:
+        """:meth:`ModeBeliefFilter.update` with the variant's evidence."""
+        out = super().update(log_belief, self._evidence(mode_costs), predict=predict)
+        return self._hold(log_belief, out) if predict else out
+
+    def step(self, log_belief: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
+        """:meth:`ModeBeliefFilter.step` with the variant's evidence."""
+        return self._hold(log_belief, super().step(log_belief, self._evidence(mode_costs)))
+
+    def correct(self, log_predicted: torch.Tensor, mode_costs: torch.Tensor) -> torch.Tensor:
+        """:meth:`ModeBeliefFilter.correct` with the variant's evidence."""
+        return super().correct(log_predicted, self._evidence(mode_costs))
+
+
+def _evidence_dynamics(cfg: MailRecipeConfig, sigma2: float) -> Any:
+    """The phase-augmented frame dynamics of the fit with ``Σ0`` of ``σ² = sigma2``."""
+    from torch_eioc.features import phase_augmented_dynamics
+
+    dyn = frame_dynamics(N_FRAMES, cfg.dt, control_weight=cfg.control_weight, sigma2=sigma2)
+    return phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=EIOCConfig().phase_noise)
+
+
+def demo_cost_ceiling(method: Any, data: Any) -> float:
+    """The largest cost of a demonstration state under its own mode (eq. 13's ``J_s``).
+
+    Args:
+        method: The EIOC method (its task-parameterised ensemble scores 19 features).
+        data: The dataset it was fitted on.
+
+    Returns:
+        ``max_{n, t} J_{mode(n)}(x_{n, t})``.
+    """
+    phase = torch.linspace(0.0, 1.0, data.features.shape[1], dtype=F64)
+    x = torch.cat([data.features, phase.expand(data.features.shape[0], -1).unsqueeze(-1)], -1)
+    with torch.no_grad():
+        costs = method.ensemble.mode_costs(x)  # (N, T+1, S)
+    own = costs.gather(-1, data.modes.view(-1, 1, 1).expand(-1, costs.shape[1], 1))
+    return float(own.max())
+
+
 # ---------------------------------------------------------------------------- trials
 def _env_kwargs(cfg: MailRecipeConfig, table: int) -> dict[str, Any]:
     """Arguments of :class:`MailDeliveryEnv` for Table 2 or 3 (and, by name, of the config)."""
@@ -777,8 +898,16 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
     prior = torch.zeros(md.N_MODES, dtype=F64)
     prior[mode] = 1.0
     transition: torch.Tensor | str = "uniform" if method.transition is None else method.transition
-    belief = ModeBeliefFilter(
-        md.N_MODES, transition=transition, prior=prior, learnable=False, tempering=method.tempering
+    kw: dict[str, Any] = {
+        "transition": transition,
+        "prior": prior,
+        "learnable": False,
+        "tempering": method.tempering,
+    }
+    belief = (
+        ModeBeliefFilter(md.N_MODES, **kw)
+        if method.variant is None
+        else _VariantFilter(md.N_MODES, method.variant, _variant_model(cfg, method), **kw)
     )
     n = arm.n_joints
     features = TaskFrameFeatures(arm, N_FRAMES, frames_at=n + 3, phase_at=n + 3 + 3 * N_FRAMES)
@@ -792,6 +921,13 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
         action_map=action,
         evidence=method.evidence,
     )
+
+
+def _variant_model(cfg: MailRecipeConfig, method: _Method) -> tuple[Any, Any]:
+    variant = method.variant
+    if variant is not None and variant.kind == "transition":
+        return method.ensemble, _evidence_dynamics(cfg, variant.param)
+    return method.ensemble, method.dynamics
 
 
 def _rollout(
@@ -828,6 +964,12 @@ def _rollout(
                     ]
                 )
             )
+            bf = policy.belief_filter
+            if isinstance(bf, _VariantFilter):
+                bf.x = policy.features(o)
+                bf.frozen = torch.tensor(
+                    [_in_push(envs[i], envs[i].step_count, bf.variant) for i in idx]
+                )
             action = policy.select_action(o).numpy()
             belief = policy.belief.numpy()
             with torch.no_grad():
@@ -853,6 +995,14 @@ def _rollout(
         torch.tensor([env._push_step for env in envs]),
         torch.tensor([env._moved_step for env in envs]),
     )
+
+
+def _in_push(env: MailDeliveryEnv, step: int, variant: EvidenceVariant) -> bool:
+    """The observation after ``step`` steps comes from a pushed step (or ``param`` after)."""
+    p = env._push_step
+    if variant.kind != "oracle" or p < 0:
+        return False
+    return p + 1 <= step <= env._push_end + int(variant.param)
 
 
 def _cells(
@@ -1875,6 +2025,196 @@ def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, flo
     return _train_peer(replace(cfg, reuse_peers=False), peer, data, out)
 
 
+# ------------------------------------------------------------------------ evidence-variant stage
+#: Seeds of the development trials of :func:`evidence_variants` (offsets from ``cfg.seed``),
+#: disjoint from the report's (Table 2 from ``+20_000``, Table 3 from ``+30_000``).
+DEV_SEEDS = {2: 92_000, 3: 93_000}
+#: The variants of :func:`evidence_variants`, in order (see :func:`_variant_rows`).
+VARIANTS = (
+    "eq13",
+    "eq13-tempered",
+    "transition",
+    "transition-tempered",
+    "transition-0.03",
+    "transition-0.003",
+    "outlier",
+    "outlier-61",
+    "mixture-0.01",
+    "mixture-0.1",
+    "oracle",
+    "oracle-10",
+    "corrective",
+    "corrective-tempered",
+)
+
+
+@dataclass
+class VariantRow:
+    """One variant of :func:`evidence_variants` on the development seeds.
+
+    Attributes:
+        key: Its key in :data:`VARIANTS`.
+        name: What it changes.
+        table3: Table 3 on the development seeds.
+        table2: Table 2 on the development seeds (``None``: not run, e.g. the same as eq. 13
+            without a push).
+    """
+
+    key: str
+    name: str
+    table3: TableRow
+    table2: TableRow | None
+
+
+def _variant_rows(
+    cfg: MailRecipeConfig, base: _Method, ceiling: float
+) -> dict[str, tuple[str, _Method, bool, dict[str, Any]]]:
+    """Every variant: (name, method, run Table 2, Table 3 env overrides)."""
+    tr = replace(base, evidence="transition")
+    correct = {"human_protocol": "correct"}
+
+    def var(kind: str, param: float) -> _Method:
+        return replace(base, variant=EvidenceVariant(kind, param))
+
+    return {
+        "eq13": ("eq. 13, `J_s(x')` (recipe as is)", base, True, {}),
+        "eq13-tempered": ("eq. 13 tempered, tau = 1 (the tempered row)",
+                          replace(base, tempering=1.0), True, {}),
+        "transition": ("transition likelihood `p(x' | x, s)` of eq. 3 "
+                       "(`EIOCPolicy(evidence=\"transition\")`), the fit's `Σ0` (`σ² = 1`)",
+                       tr, True, {}),
+        "transition-tempered": ("the same, tempered, tau = 1", replace(tr, tempering=1.0),
+                                True, {}),
+        "transition-0.03": ("the transition likelihood with `Σ0` of `σ² = 0.03` for the "
+                            "evidence only", var("transition", 0.03), True, {}),
+        "transition-0.003": ("the same, `σ² = 0.003` (towards the cost change "
+                             "`J_s(x') - J_s(x)`)", var("transition", 0.003), True, {}),
+        "outlier": (f"outlier level, `p(x | s) ∝ e^{{-J_s(x)}} + e^{{-θ}}`, `θ = {ceiling:.1f}` "
+                    "(the largest demonstration-state cost of its own mode)",
+                    var("outlier", ceiling), True, {}),
+        "outlier-61": ("the same, `θ = 61`", var("outlier", 61.0), False, {}),
+        "mixture-0.01": ("intervention towards any mode, `p(x | s) = (1 - ε) e^{-J_s} + "
+                         "ε/3 Σ_s' e^{-J_s'}`, `ε = 0.01`", var("mixture", 0.01), True, {}),
+        "mixture-0.1": ("the same, `ε = 0.1`", var("mixture", 0.1), False, {}),
+        "oracle": ("diagnostic: an oracle push detector (the env's push step) freezes the "
+                   "belief during the push", var("oracle", 0.0), False, {}),
+        "oracle-10": ("the same, frozen for 10 more steps", var("oracle", 10.0), False, {}),
+        "corrective": ("trial protocol: a corrective human (impulses while the robot does not "
+                       "head to the human's mailbox; `human_protocol=\"correct\"`), eq. 13",
+                       base, False, correct),
+        "corrective-tempered": ("the same protocol, tempered, tau = 1",
+                                replace(base, tempering=1.0), False, correct),
+    }  # fmt: skip
+
+
+def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> list[VariantRow]:
+    """Run the belief-evidence and trial-protocol variants on development seeds.
+
+    The EIOC (proposed) fit of :func:`main` (the same data, settings and seed), then every
+    variant on ``cfg.table3_trials`` Table 3 trials per cell from seed ``cfg.seed + 93_000``
+    and, where it differs from eq. 13 without a push, ``cfg.table2_layouts`` Table 2 layouts
+    per mode from ``cfg.seed + 92_000`` (exactly the first seeds of every cell; disjoint from
+    the report's). Writes ``evidence_variants.md`` and ``evidence_variants.json`` to
+    ``cfg.out_dir``.
+
+    Args:
+        cfg: Settings.
+        keys: Variants to run, among :data:`VARIANTS`.
+
+    Returns:
+        One row per variant, in the order of ``keys``.
+
+    Raises:
+        ValueError: If a key is unknown.
+    """
+    unknown = sorted(set(keys) - set(VARIANTS))
+    if unknown:
+        raise ValueError(f"keys must be among {VARIANTS}, got {unknown}")
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    cfg = replace(cfg, contiguous_seeds=False)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    arm = _arm(cfg)
+    small = _dataset(cfg, arm, cfg.n_per_mode, cfg.seed, out, f"mail_{md.N_MODES * cfg.n_per_mode}")
+    base = _proposed(cfg, small)
+    table = _variant_rows(cfg, base, demo_cost_ceiling(base, small))
+    seeds2, _ = _trial_seeds(cfg, 2, cfg.seed + DEV_SEEDS[2], cfg.table2_layouts)
+    seeds3, _ = _trial_seeds(cfg, 3, cfg.seed + DEV_SEEDS[3], cfg.table3_trials)
+    rows: list[VariantRow] = []
+    for key in keys:
+        name, method, with2, env3 = table[key]
+        t0 = time.perf_counter()
+        roll = _rollout(cfg, method, {**_env_kwargs(cfg, 3), **env3}, seeds3)
+        row3 = _table_row(name, roll.success, roll.robot, roll.human, via="env loop",
+                          seconds=time.perf_counter() - t0)  # fmt: skip
+        row2 = None
+        if with2:
+            t0 = time.perf_counter()
+            roll2 = _rollout(cfg, method, _env_kwargs(cfg, 2), seeds2)
+            row2 = _table_row(name, roll2.success, roll2.robot, via="env loop",
+                              seconds=time.perf_counter() - t0)  # fmt: skip
+        rows.append(VariantRow(key, name, row3, row2))
+        (out / "evidence_variants.md").write_text(render_variants(rows, cfg))
+        (out / "evidence_variants.json").write_text(
+            json.dumps(
+                {"config": jsonable(asdict(cfg)), "dev_seeds": DEV_SEEDS,
+                 "rows": [jsonable(asdict(r)) for r in rows]},
+                indent=2,
+            )
+        )  # fmt: skip
+    return rows
+
+
+def render_variants(rows: Sequence[VariantRow], cfg: MailRecipeConfig) -> str:
+    """The rows of :func:`evidence_variants` as a markdown table.
+
+    Args:
+        rows: Rows of :func:`evidence_variants`.
+        cfg: Its settings.
+
+    Returns:
+        Markdown text.
+    """
+    cells = [(r, h) for r in range(md.N_MODES) for h in range(md.N_MODES)]
+    shown = ((1, 0), (2, 0), (2, 1), (1, 2))
+    lines = [
+        "### Belief evidence and trial protocol variants on development seeds",
+        "",
+        f"Table 3: the first {cfg.table3_trials} trials per cell from seed "
+        f"{cfg.seed + DEV_SEEDS[3]}; Table 2: the first {cfg.table2_layouts} layouts per mode "
+        f"from seed {cfg.seed + DEV_SEEDS[2]} (the report's are from {cfg.seed + 30_000} and "
+        f"{cfg.seed + 20_000}). The same EIOC fit, `T` per {cfg.transition_period:g} s.",
+        "",
+        "| variant (development seeds) | Table 3 all | "
+        + " | ".join(f"R{r} H{h}" for r, h in shown)
+        + " | other cells below all | Table 2 (modes 0, 1, 2) |",
+        "| --- | --- | " + " | ".join("---" for _ in shown) + " | --- | --- |",
+    ]
+    for row in rows:
+        t3 = row.table3
+        by = dict(zip(cells, t3.cells, strict=True))
+        other = [
+            f"R{r} H{h} {by[(r, h)].successes}"
+            for r, h in cells
+            if (r, h) not in shown and by[(r, h)].successes < by[(r, h)].trials
+        ]
+        t2 = row.table2
+        t2_text = (
+            "not run"
+            if t2 is None
+            else f"{t2.overall.successes}/{t2.overall.trials} ("
+            + ", ".join(str(c.successes) for c in t2.cells)
+            + ")"
+        )
+        lines.append(
+            f"| {row.name} | {t3.overall.successes}/{t3.overall.trials} | "
+            + " | ".join(f"{by[c].successes}/{by[c].trials}" for c in shown)
+            + f" | {', '.join(other) or '-'} | {t2_text} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _panel_sizes(text: str) -> str:
     """``--cluster-panel``'s ``SMALL[:LARGE]``: non-negative dataset counts."""
     small, _, large = text.partition(":")
@@ -1926,6 +2266,12 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         action="store_true",
         help="redo only the clustering rows of the report in --out-dir",
     )
+    parser.add_argument(
+        "--evidence-variants",
+        action="store_true",
+        help="only run the belief-evidence and trial-protocol variants on development seeds "
+        "(evidence_variants.md in --out-dir)",
+    )
     parser.add_argument("--cluster-trees", type=int, default=None, help="trees, both datasets")
     parser.add_argument("--cluster-candidates", type=int, default=None)
     parser.add_argument("--cluster-features", choices=_CLUSTER_FEATURES, default=None)
@@ -1955,13 +2301,14 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         args.peers_only,
         args.tempered_only,
         args.eioc_only,
+        args.evidence_variants,
         args.cluster_panel is not None,
         args.train_peer is not None,
     ]
     if sum(stages) > 1:
         parser.error(
             "choose at most one of --clustering-only, --peers-only, --tempered-only, "
-            "--eioc-only, --cluster-panel, --train-peer"
+            "--eioc-only, --evidence-variants, --cluster-panel, --train-peer"
         )
     cfg = quick_config() if args.quick else MailRecipeConfig()
     changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
@@ -1996,6 +2343,8 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         if args.tempered_only
         else "eioc"
         if args.eioc_only
+        else "variants"
+        if args.evidence_variants
         else None
     )
     return replace(cfg, **changes), only or args.train_peer
@@ -2019,6 +2368,8 @@ if __name__ == "__main__":
         print(render_table(add_tempered(config)))
     elif only_peer == "eioc":
         print(render_table(rerun_eioc(config)))
+    elif only_peer == "variants":
+        print(render_variants(evidence_variants(config), config))
     elif only_peer is not None:
         name, _, which = only_peer.partition(":")
         ckpt, secs = train_peer(config, name, which == "large")

@@ -21,7 +21,19 @@ phase is ``min(t / horizon, 1)`` after ``t`` steps.
   human guides the tool (a displacement :class:`~torch_eioc.sim.arm.Intervention`, the robot's
   command overridden) horizontally towards the human's target mailbox, by a fraction drawn
   from ``push_fraction`` of the horizontal distance, over ``push_duration`` steps. The
-  direction is taken from the tool at the push's first step.
+  direction is taken from the tool at the push's first step (``human_protocol="guide"``, the
+  default).
+* **Corrective human** (``human_protocol="correct"``, our reading of Table 3's protocol: the
+  human "intervenes by physically moving the robot motion if he/she thinks that the robot is
+  not following the correct task mode", with "an impulsive correction", Fig. 22): from the
+  same drawn step, once the tool has visited a via area and left both via regions, the human
+  watches the tool. Whenever it has moved at least
+  ``min_heading_speed`` m per step over the last ``reaction_steps`` steps and that horizontal
+  motion points closer (in angle) to another mailbox than to the human's, the human gives an
+  impulse: a displacement of ``impulse_size`` m horizontally towards the human's mailbox over
+  ``impulse_steps`` steps. The human then waits ``reaction_steps`` steps before judging again,
+  at most ``max_impulses`` times per episode; a robot heading to the human's mailbox is left
+  alone (the human releases). ``info["push_end"]`` is the step after the last pushed one.
 
 The episode terminates at the delivery — the first mailbox region the tool enters after the
 mail's (:func:`~torch_eioc.sim.mail_delivery.advance_route`) — and ``is_success`` is true if
@@ -73,6 +85,7 @@ __all__ = ["GYM_ID", "MailDeliveryEnv", "register"]
 GYM_ID = "torch_eioc/MailDelivery-v0"
 
 _F64 = torch.float64
+_PROTOCOLS = ("guide", "correct")
 _COLOURS = (
     (150, 110, 60),
     (0, 190, 200),
@@ -129,6 +142,12 @@ class MailDeliveryEnv(ArmEnv):
         push_fraction: Sequence[float] = (0.6, 0.8),
         push_duration: int = 8,
         move_duration: int = 10,
+        human_protocol: str = "guide",
+        impulse_size: float = 0.05,
+        impulse_steps: int = 2,
+        reaction_steps: int = 3,
+        max_impulses: int = 3,
+        min_heading_speed: float = 0.003,
         dt: float = 0.1,
         **kwargs: Any,
     ) -> None:
@@ -150,6 +169,16 @@ class MailDeliveryEnv(ArmEnv):
             push_duration: Steps of the push (``>= 1``).
             move_duration: Steps over which the mailbox slides to its new place (``>= 1``;
                 ``1``: a jump), along a minimum-jerk profile.
+            human_protocol: ``"guide"`` (one push of ``push_fraction`` over
+                ``push_duration`` steps) or ``"correct"`` (impulses while the robot does not
+                head to the human's mailbox, see the module docs).
+            impulse_size: Displacement (m) of one corrective impulse (``> 0``).
+            impulse_steps: Steps of one impulse (``>= 1``).
+            reaction_steps: Steps the corrective human waits after an impulse, and over which
+                the robot's heading is judged (``>= 1``).
+            max_impulses: Largest number of impulses per episode (``>= 1``).
+            min_heading_speed: Least mean tool speed (m per step) at which the corrective
+                human judges the heading (``>= 0``).
             dt: Control period (s).
             **kwargs: Further arguments of :class:`~torch_eioc.sim.arm_env.ArmEnv`.
 
@@ -165,9 +194,27 @@ class MailDeliveryEnv(ArmEnv):
         self.move_phase = _range("move_phase", move_phase, 0.0, math.inf)
         self.push_phase = _range("push_phase", push_phase, 0.0, math.inf)
         self.push_fraction = _range("push_fraction", push_fraction, 0.0, 1.0)
-        for name, value in (("push_duration", push_duration), ("move_duration", move_duration)):
+        if human_protocol not in _PROTOCOLS:
+            raise ValueError(f"human_protocol must be one of {_PROTOCOLS}, got {human_protocol!r}")
+        for name, value in (
+            ("push_duration", push_duration),
+            ("move_duration", move_duration),
+            ("impulse_steps", impulse_steps),
+            ("reaction_steps", reaction_steps),
+            ("max_impulses", max_impulses),
+        ):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not (math.isfinite(impulse_size) and impulse_size > 0):
+            raise ValueError(f"impulse_size must be a positive float, got {impulse_size!r}")
+        if not (math.isfinite(min_heading_speed) and min_heading_speed >= 0):
+            raise ValueError(f"min_heading_speed must be a float >= 0, got {min_heading_speed!r}")
+        self.human_protocol = human_protocol
+        self.impulse_size = float(impulse_size)
+        self.impulse_steps = impulse_steps
+        self.reaction_steps = reaction_steps
+        self.max_impulses = max_impulses
+        self.min_heading_speed = float(min_heading_speed)
         super().__init__(dt=dt, **kwargs)
         self.horizon = horizon
         self.push_duration = push_duration
@@ -185,6 +232,9 @@ class MailDeliveryEnv(ArmEnv):
         self._moved_step = -1
         self._push_plan: tuple[int, float] | None = None  # first step, fraction
         self._push_step = -1
+        self._push_end = -1
+        self._impulses = 0
+        self._next_judge = 0
 
     # ------------------------------------------------------------------ task hooks
     def task_option_keys(self) -> tuple[str, ...]:
@@ -239,6 +289,9 @@ class MailDeliveryEnv(ArmEnv):
         )
         self._moved_step = -1
         self._push_step = -1
+        self._push_end = -1
+        self._impulses = 0
+        self._next_judge = push_start
         self._route = initial_route(1)
 
     def task_state(self) -> npt.NDArray[np.float64]:
@@ -300,6 +353,7 @@ class MailDeliveryEnv(ArmEnv):
             delivered=self.delivered,
             moved_step=self._moved_step,
             push_step=self._push_step,
+            push_end=self._push_end,
         )
         return info
 
@@ -322,26 +376,86 @@ class MailDeliveryEnv(ArmEnv):
             blend = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))  # minimum jerk
             self.layout[box] = old + blend * (new - old)
             self._moved_step = first
-        if self._push_plan is not None and t == self._push_plan[0] and self.human_mode is not None:
-            target = self.layout[MODE_ROUTES[self.human_mode][2], :2]
-            offset = target - self.tool_position[:2]
-            distance = float(np.linalg.norm(offset))
-            if distance > 0:
-                push = Intervention(
-                    direction=(float(offset[0]), float(offset[1]), 0.0),
-                    magnitude=self._push_plan[1] * distance,
-                    start_step=t,
-                    duration=self.push_duration,
-                )
-                self._episode_push = push
-                self._push_batch = InterventionBatch.stack([push], dtype=_F64)
-                self._push_step = t
+        if self._push_plan is not None and self.human_mode is not None:
+            if self.human_protocol == "guide":
+                self._guide(t)
+            else:
+                self._correct(t)
         obs, _, _, truncated, info = super().step(action)
         self._update_route()
         delivered = self.delivered >= 0
         success = self.is_success()
         info["is_success"] = success
         return obs, float(success), delivered, truncated, self._mail_info(info)
+
+    def _start_push(self, t: int, magnitude: float, duration: int) -> bool:
+        """Push the tool horizontally towards the human's mailbox from step ``t``."""
+        if self.human_mode is None:
+            return False
+        target = self.layout[MODE_ROUTES[self.human_mode][2], :2]
+        offset = target - self.tool_position[:2]
+        if float(np.linalg.norm(offset)) == 0:
+            return False
+        push = Intervention(
+            direction=(float(offset[0]), float(offset[1]), 0.0),
+            magnitude=magnitude,
+            start_step=t,
+            duration=duration,
+        )
+        self._episode_push = push
+        self._push_batch = InterventionBatch.stack([push], dtype=_F64)
+        if self._push_step < 0:
+            self._push_step = t
+        self._push_end = t + duration
+        return True
+
+    def _guide(self, t: int) -> None:
+        """``"guide"``: one push of the drawn fraction of the distance, at the drawn step."""
+        if self._push_plan is None or t != self._push_plan[0] or self.human_mode is None:
+            return
+        target = self.layout[MODE_ROUTES[self.human_mode][2], :2]
+        distance = float(np.linalg.norm(target - self.tool_position[:2]))
+        self._start_push(t, self._push_plan[1] * distance, self.push_duration)
+
+    def heading_mailbox(self) -> int:
+        """The mailbox the tool's recent horizontal motion points to (``-1``: too slow).
+
+        The motion is the tool's displacement over the last ``reaction_steps`` steps; the
+        mailbox is the one whose direction from the tool makes the smallest angle with it.
+        """
+        k = self.reaction_steps
+        if len(self._trail) <= k:
+            return -1
+        now = self._trail[-1][:2]
+        motion = now - self._trail[-1 - k][:2]
+        speed = float(np.linalg.norm(motion))
+        if speed < self.min_heading_speed * k:
+            return -1
+        boxes = self.layout[[MODE_ROUTES[m][2] for m in range(N_MODES)], :2] - now  # (3, 2)
+        cos = boxes @ motion / (np.linalg.norm(boxes, axis=-1) * speed).clip(1e-12)
+        return int(np.argmax(cos))
+
+    def _past_via(self) -> bool:
+        """The tool has visited a via area (after the mail) and is outside both via regions."""
+        if not bool(self._route.via[0].any()):
+            return False
+        gap = np.linalg.norm(self.layout[1:3] - self.tool_position, axis=-1)  # (2,)
+        return bool((gap > self.regions.via).all())
+
+    def _correct(self, t: int) -> None:
+        """``"correct"``: an impulse whenever the robot does not head to the human's mailbox."""
+        if self.human_mode is None or t < self._next_judge or self._impulses >= self.max_impulses:
+            return
+        if not self._past_via():
+            self._next_judge = t + 1
+            return
+        heading = self.heading_mailbox()
+        if heading < 0 or heading == self.human_mode:
+            self._next_judge = t + 1
+            return
+        if self._start_push(t, self.impulse_size, self.impulse_steps):
+            self._impulses += 1
+        self._next_judge = t + self.impulse_steps + self.reaction_steps
 
 
 def register() -> None:

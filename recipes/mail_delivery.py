@@ -1080,6 +1080,47 @@ def diagnose_failures(roll: _Rollout, push_duration: int) -> list[dict[str, Any]
     return [out[k] for k in sorted(out)]
 
 
+def push_aim(roll: _Rollout) -> list[dict[str, Any]]:
+    """Where the pushes to mailbox 0 of an orange-mode robot were aimed, per cell.
+
+    At the push's first step the human's direction (tool to the human's mailbox,
+    horizontally) makes an angle with the direction to every mailbox; a push is *aimed nearer
+    the other* orange mailbox when that angle is smaller for the other orange mailbox than for
+    the robot's own, i.e. the push looks more like "go to the other orange mailbox" (a
+    compatible switch) than like "keep going" (a push to mailbox 0 after the orange area
+    is one the demonstrations never show).
+
+    Args:
+        roll: Table 3 rollouts.
+
+    Returns:
+        One dict per cell ``(1, 0)``, ``(2, 0)`` with a pushed trial: ``robot``,
+        ``human``, ``trials`` (pushed), ``aimed_other``, ``failed_aimed_other`` and
+        ``failed_rest`` (failures among the others).
+    """
+    out: dict[tuple[int, int], dict[str, Any]] = {}
+    for i in range(len(roll.success)):
+        r, h, p = int(roll.robot[i]), int(roll.human[i]), int(roll.push_step[i])
+        if r not in (1, 2) or h != 0 or p < 0:
+            continue
+        tool = roll.tool[i][p, :2]
+        boxes = roll.layouts[i][min(p, len(roll.layouts[i]) - 1), 3:, :2] - tool  # (3, 2)
+        unit = boxes / np.linalg.norm(boxes, axis=-1, keepdims=True).clip(1e-12)
+        cos = unit @ unit[h]  # (3,) cosine of the angle to the human's direction
+        aimed = bool(cos[3 - r] > cos[r])
+        cell = out.setdefault(
+            (r, h),
+            {"robot": r, "human": h, "trials": 0, "aimed_other": 0, "failed_aimed_other": 0,
+             "failed_rest": 0},
+        )  # fmt: skip
+        cell["trials"] += 1
+        cell["aimed_other"] += int(aimed)
+        failed = not bool(roll.success[i])
+        cell["failed_aimed_other"] += int(failed and aimed)
+        cell["failed_rest"] += int(failed and not aimed)
+    return [out[k] for k in sorted(out)]
+
+
 def _table_rows(
     cfg: MailRecipeConfig,
     method: _Method,
@@ -2045,6 +2086,7 @@ VARIANTS = (
     "oracle-10",
     "corrective",
     "corrective-tempered",
+    "corrective-0.08",
 )
 
 
@@ -2058,12 +2100,14 @@ class VariantRow:
         table3: Table 3 on the development seeds.
         table2: Table 2 on the development seeds (``None``: not run, e.g. the same as eq. 13
             without a push).
+        aim: :func:`push_aim` of its Table 3 trials.
     """
 
     key: str
     name: str
     table3: TableRow
     table2: TableRow | None
+    aim: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _variant_rows(
@@ -2104,6 +2148,8 @@ def _variant_rows(
                        base, False, correct),
         "corrective-tempered": ("the same protocol, tempered, tau = 1",
                                 replace(base, tempering=1.0), False, correct),
+        "corrective-0.08": ("the same protocol with 8 cm impulses (5 cm above), eq. 13", base,
+                            False, {**correct, "impulse_size": 0.08}),
     }  # fmt: skip
 
 
@@ -2154,7 +2200,7 @@ def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> 
             roll2 = _rollout(cfg, method, _env_kwargs(cfg, 2), seeds2)
             row2 = _table_row(name, roll2.success, roll2.robot, via="env loop",
                               seconds=time.perf_counter() - t0)  # fmt: skip
-        rows.append(VariantRow(key, name, row3, row2))
+        rows.append(VariantRow(key, name, row3, row2, push_aim(roll)))
         (out / "evidence_variants.md").write_text(render_variants(rows, cfg))
         (out / "evidence_variants.json").write_text(
             json.dumps(
@@ -2207,11 +2253,30 @@ def render_variants(rows: Sequence[VariantRow], cfg: MailRecipeConfig) -> str:
             + ", ".join(str(c.successes) for c in t2.cells)
             + ")"
         )
+        name = row.name.replace("|", "\\|")  # a table cell
         lines.append(
-            f"| {row.name} | {t3.overall.successes}/{t3.overall.trials} | "
+            f"| {name} | {t3.overall.successes}/{t3.overall.trials} | "
             + " | ".join(f"{by[c].successes}/{by[c].trials}" for c in shown)
             + f" | {', '.join(other) or '-'} | {t2_text} |"
         )
+    lines += [
+        "",
+        "Where the pushes of an orange-mode robot towards mailbox 0 were aimed "
+        "(`push_aim`: at the push's first step, the human's direction makes a smaller angle "
+        "with the other orange mailbox than with the robot's own):",
+        "",
+        "| variant | cell | pushed | aimed nearer the other | failed, of those | "
+        "failed, of the rest |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        for c in row.aim:
+            rest = c["trials"] - c["aimed_other"]
+            lines.append(
+                f"| {row.key} | R{c['robot']} H{c['human']} | {c['trials']} | "
+                f"{c['aimed_other']} | {c['failed_aimed_other']}/{c['aimed_other']} | "
+                f"{c['failed_rest']}/{rest} |"
+            )
     return "\n".join(lines) + "\n"
 
 

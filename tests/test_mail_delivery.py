@@ -283,3 +283,89 @@ def test_lerobot_env_config_builds_the_env() -> None:
     _, info = env.reset(seed=1)
     assert info["robot_mode"] == 2 and info["human_mode"] == 0 and info["expected_mode"] == 2
     assert env.unwrapped.move_magnitude == (0.05, 0.07)
+
+
+def _corrective_env(**kw: object) -> tuple[MailDeliveryEnv, np.ndarray]:
+    """A corrective human (mode 0) watching from step 0; mailboxes 30 cm from the tool.
+
+    Mailbox 0 lies along +y from the start tool, mailbox 1 along +x, mailbox 2 along -y; the
+    via areas lie 30 cm behind the tool, and the route has the mail and the orange area.
+    """
+    env = MailDeliveryEnv(
+        render_mode=None, robot_mode=1, human_mode=0, human_protocol="correct",
+        push_phase=(0.0, 0.0), motor_noise=0.0, start_std=0.0, **kw,
+    )  # fmt: skip
+    env.reset(seed=1)
+    p0 = env.tool_position.copy()
+    layout = np.repeat(p0[None], 6, 0)
+    layout[:, 0] -= 0.3
+    layout[1, 1] += 0.15
+    layout[2, 1] -= 0.15
+    layout[3] = p0 + (0.0, 0.3, 0.0)
+    layout[4] = p0 + (0.3, 0.0, 0.0)
+    layout[5] = p0 + (0.0, -0.3, 0.0)
+    env.reset(seed=1, options={"layout": layout})
+    return env, p0
+
+
+def _drive(env: MailDeliveryEnv, velocity: tuple[float, float, float], steps: int) -> list:
+    """Command the tool by ``velocity`` (m per step) by DLS IK; the infos of the steps."""
+    infos = []
+    for _ in range(steps):
+        q = torch.from_numpy(env.joints).unsqueeze(0)
+        target = torch.from_numpy(env.tool_position + np.asarray(velocity)).unsqueeze(0)
+        for _ in range(5):
+            q = env.arm.dls_ik_step(q, target, damping=1e-3, posture_gain=0.0, limit_gain=0.0)
+        infos.append(env.step(q[0].numpy().astype(np.float32))[4])
+    return infos
+
+
+def _past_orange(env: MailDeliveryEnv) -> None:
+    route = env._route
+    env._route = route._replace(picked=torch.tensor([True]), via=torch.tensor([[False, True]]))
+
+
+def test_corrective_human_pushes_while_the_robot_heads_elsewhere() -> None:
+    env, _ = _corrective_env()
+    _past_orange(env)
+    tool = [env.tool_position.copy()]
+    infos = []
+    for _ in range(18):  # the robot heads for mailbox 1 (+x), 1 cm per step
+        infos += _drive(env, (0.01, 0.0, 0.0), 1)
+        tool.append(env.tool_position.copy())
+    active = [t for t, info in enumerate(infos) if info["intervention_active"]]
+    # judged from step 3 (3 steps of motion), then after 2 pushed + 3 watched steps, 3 times
+    assert active == [3, 4, 8, 9, 13, 14]
+    assert infos[-1]["push_step"] == 3 and infos[-1]["push_end"] == 15
+    box0 = infos[0]["layout"][3]
+    for start in (3, 8, 13):  # each impulse: 5 cm horizontally towards mailbox 0
+        moved = tool[start + 2] - tool[start]
+        aim = box0[:2] - tool[start][:2]
+        assert abs(np.linalg.norm(moved) - 0.05) < 2e-3 and abs(moved[2]) < 1e-6
+        assert moved[:2] @ aim / (np.linalg.norm(moved[:2]) * np.linalg.norm(aim)) > 0.999
+
+
+def test_corrective_human_leaves_a_robot_alone_that_heads_right_or_is_not_past_the_via() -> None:
+    env, _ = _corrective_env()
+    _past_orange(env)
+    infos = _drive(env, (0.0, 0.01, 0.0), 15)  # heads for mailbox 0, the human's
+    assert infos[-1]["push_step"] == -1 and not any(i["intervention_active"] for i in infos)
+    assert env.heading_mailbox() == 0
+    env, _ = _corrective_env()
+    infos = _drive(env, (0.01, 0.0, 0.0), 15)  # heads for mailbox 1, but no via area yet
+    assert infos[-1]["push_step"] == -1 and env.heading_mailbox() == 1
+    env, _ = _corrective_env(min_heading_speed=0.02)
+    _past_orange(env)
+    infos = _drive(env, (0.01, 0.0, 0.0), 15)  # too slow to be judged
+    assert infos[-1]["push_step"] == -1 and env.heading_mailbox() == -1
+
+
+def test_corrective_human_arguments_are_validated() -> None:
+    with pytest.raises(ValueError, match="human_protocol"):
+        MailDeliveryEnv(human_protocol="shove")
+    with pytest.raises(ValueError, match="impulse_size"):
+        MailDeliveryEnv(impulse_size=0.0)
+    with pytest.raises(ValueError, match="max_impulses"):
+        MailDeliveryEnv(max_impulses=0)
+    with pytest.raises(ValueError, match="min_heading_speed"):
+        MailDeliveryEnv(min_heading_speed=-1.0)

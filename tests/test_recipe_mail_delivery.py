@@ -14,7 +14,10 @@ pytest.importorskip("lerobot.datasets")
 import numpy as np
 
 from recipes.mail_delivery import (
+    VARIANTS,
+    EvidenceVariant,
     MailRecipeConfig,
+    _VariantFilter,
     _arm,
     _clustering,
     _dataset,
@@ -22,11 +25,14 @@ from recipes.mail_delivery import (
     _Rollout,
     cluster_panel,
     diagnose_failures,
+    evidence_variants,
     load_report,
     main,
+    push_aim,
     quick_config,
     render_panel,
     render_table,
+    render_variants,
     rerun_eioc,
     transition_per_step,
 )
@@ -101,12 +107,14 @@ def test_cli_flags_reach_the_config():
     assert _parse(["--peers-only"])[1] == "peers"
     assert _parse(["--tempered-only"])[1] == "tempered"
     assert _parse(["--eioc-only"])[1] == "eioc"
+    assert _parse(["--evidence-variants"])[1] == "variants"
     assert _parse(["--cluster-panel", "3:2"])[1] == "panel:3:2"
     assert _parse(["--cluster-panel", "4"])[1] == "panel:4:0"
     for bad in (
         ["--cluster-panel", "abc"],
         ["--cluster-panel", "3:-1"],
         ["--eioc-only", "--peers-only"],
+        ["--evidence-variants", "--eioc-only"],
     ):
         with pytest.raises(SystemExit):
             _parse(bad)
@@ -199,3 +207,105 @@ def test_mail_notebook_is_saved_with_outputs_and_linked_from_the_readme():
     assert sum("image/png" in o.get("data", {}) for o in outputs) >= 4  # the recipe figures
     readme = (root / "README.md").read_text()
     assert "(notebooks/03_mail_delivery.ipynb)" in readme and "results/mail_delivery" in readme
+
+
+def test_push_aim_counts_a_scripted_case():
+    roll = _scripted_rollout()
+    # trial 0 (robot 1, human 0) at the push's first step: tool (1.2, 0.5), mailboxes at
+    # x = 0, 1, 2 (y = 0). Angles from the direction to mailbox 0, (-1.2, -0.5):
+    # mailbox 1 (-0.2, -0.5) and mailbox 2 (0.8, -0.5)
+    to = np.array([[-1.2, -0.5], [-0.2, -0.5], [0.8, -0.5]])
+    unit = to / np.linalg.norm(to, axis=-1, keepdims=True)
+    assert unit[2] @ unit[0] < unit[1] @ unit[0]  # mailbox 1's direction is nearer
+    robot, human = roll.robot.clone(), roll.human.clone()
+    human[1:] = 0  # trials 1, 2 become robot 2, human 0
+    roll = _Rollout(**{**roll.__dict__, "robot": robot, "human": human})
+    cells = push_aim(roll)
+    assert [(c["robot"], c["human"]) for c in cells] == [(1, 0), (2, 0)]
+    assert cells[0] == {"robot": 1, "human": 0, "trials": 1, "aimed_other": 0,
+                        "failed_aimed_other": 0, "failed_rest": 1}  # fmt: skip
+    # trial 1 (tool at x = 2 = mailbox 2's x, the robot's own): towards mailbox 0 is (-2, -0.5),
+    # mailbox 1 (-1, -0.5) is nearer in angle than mailbox 2 (0, -0.5): aimed nearer the other;
+    # trial 2 (tool at x = 1.8): (-1.8, -0.5) vs (-0.8, -0.5) and (0.2, -0.5): the same
+    assert cells[1]["trials"] == 2 and cells[1]["aimed_other"] == 2
+    assert cells[1]["failed_aimed_other"] == 2 and cells[1]["failed_rest"] == 0
+
+
+def _posterior(prior: np.ndarray, t: np.ndarray, likelihood: np.ndarray) -> np.ndarray:
+    post = (prior @ t) * likelihood
+    return post / post.sum(-1, keepdims=True)
+
+
+def test_variant_filter_evidence_matches_closed_forms():
+    t = np.array([[0.9, 0.05, 0.05], [0.1, 0.8, 0.1], [0.0, 0.3, 0.7]])
+    prior = np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]])
+    costs = np.array([[3.0, 60.0, 1.0], [70.0, 65.0, 80.0]])
+    kw = {"transition": torch.tensor(t), "learnable": False}
+    log_prior = torch.tensor(prior).log()
+    c = torch.tensor(costs)
+    for kind, param, like in (
+        ("outlier", 58.0, np.exp(-costs) + np.exp(-58.0)),
+        ("mixture", 0.1, 0.9 * np.exp(-costs) + 0.1 / 3 * np.exp(-costs).sum(-1, keepdims=True)),
+    ):
+        filt = _VariantFilter(3, EvidenceVariant(kind, param), (None, None), **kw)
+        want = _posterior(prior, t, like)
+        for got in (filt.update(log_prior, c), filt.step(log_prior, c)):
+            np.testing.assert_allclose(got.exp().numpy(), want, rtol=1e-10, atol=1e-14)
+        got = filt.correct(log_prior, c).exp().numpy()
+        np.testing.assert_allclose(got, _posterior(prior, np.eye(3), like), rtol=1e-10)
+    # the oracle holds the frozen rows, the others get eq. 13
+    filt = _VariantFilter(3, EvidenceVariant("oracle", 0.0), (None, None), **kw)
+    filt.frozen = torch.tensor([True, False])
+    got = filt.update(log_prior, c).exp().numpy()
+    np.testing.assert_allclose(got[0], prior[0], rtol=1e-12)
+    np.testing.assert_allclose(got[1], _posterior(prior, t, np.exp(-costs))[1], rtol=1e-10)
+    with pytest.raises(ValueError, match="variant.kind"):
+        _VariantFilter(3, EvidenceVariant("psychic", 0.0), (None, None), **kw)
+
+
+def test_variant_filter_transition_evidence_is_the_library_transition_likelihood():
+    from torch_eioc.belief import ModeBeliefFilter, transition_mode_costs
+    from torch_eioc.cost import QuadraticCostToGo
+    from torch_eioc.dynamics import LinearDynamics
+    from torch_eioc.ensemble import CostToGoEnsemble
+
+    f64 = torch.float64
+    comps = QuadraticCostToGo(  # 1-D, mode 0 with two components, mode 1 with one
+        torch.tensor([[-1.0], [0.5], [2.0]], dtype=f64),
+        torch.tensor([0.4, 0.8, 0.6], dtype=f64).view(3, 1, 1),
+        log_weights=torch.tensor([0.2, 0.5, 0.3], dtype=f64).log(),
+        mode_index=torch.tensor([0, 0, 1]),
+    )
+    ens = CostToGoEnsemble(comps)
+    eye = torch.eye(1, dtype=f64)
+    dyn = LinearDynamics(0.9 * eye, 0.7 * eye, eye, sigma2=0.3, floor=1e-9)
+    xs = torch.tensor([[0.3], [-0.4], [1.1], [2.5]], dtype=torch.float64)
+    kw = {"transition": torch.tensor([[0.9, 0.1], [0.2, 0.8]], dtype=torch.float64),
+          "learnable": False}  # fmt: skip
+    filt = _VariantFilter(2, EvidenceVariant("transition", 0.3), (ens, dyn), **kw)
+    plain = ModeBeliefFilter(2, **kw)
+    log_b = log_ref = plain.initial_log_belief()
+    for i, x in enumerate(xs):
+        filt.x = x
+        with torch.no_grad():
+            log_b = filt.update(log_b, ens.mode_costs(x), predict=i > 0)
+            ref = ens.mode_costs(x) if i == 0 else transition_mode_costs(ens, dyn, xs[i - 1], x)
+            log_ref = plain.update(log_ref, ref, predict=i > 0)
+        torch.testing.assert_close(log_b, log_ref, rtol=1e-12, atol=1e-12)
+
+
+def test_evidence_variants_stage_writes_its_table(tmp_path):
+    cfg = quick_config(out_dir=str(tmp_path), members=2)
+    rows = evidence_variants(cfg, ("eq13", "oracle"))
+    assert [r.key for r in rows] == ["eq13", "oracle"] and set(VARIANTS) >= {"corrective"}
+    eq13, oracle = rows
+    assert len(eq13.table3.cells) == 9 and all(c.trials == 1 for c in eq13.table3.cells)
+    assert eq13.table2 is not None and [c.trials for c in eq13.table2.cells] == [1, 1, 1]
+    assert oracle.table2 is None  # the oracle only acts on pushes
+    text = (tmp_path / "evidence_variants.md").read_text()
+    assert text == render_variants(rows, cfg) and "not run" in text
+    saved = json.loads((tmp_path / "evidence_variants.json").read_text())
+    assert [r["key"] for r in saved["rows"]] == ["eq13", "oracle"]
+    assert saved["dev_seeds"] == {"2": 92000, "3": 93000}
+    with pytest.raises(ValueError, match="keys"):
+        evidence_variants(cfg, ("eq14",))

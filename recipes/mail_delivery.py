@@ -55,6 +55,12 @@ Pipeline (everything seeded by ``cfg.seed``):
 Partial stages on an existing report (``--out-dir``): ``--clustering-only``, ``--peers-only``,
 ``--tempered-only`` (add a tempered-belief row) and ``--eioc-only`` (redo the EIOC and
 tempered rows, e.g. to record their diagnosis; seeded, so the counts are reproduced).
+``--evidence-variants`` (:func:`evidence_variants`, needs no report) runs the belief-evidence
+variants (:class:`EvidenceVariant`) and a second trial protocol, a corrective human
+(``MailDeliveryEnv(human_protocol="correct")``: impulses towards the human's mailbox while
+the robot does not head there), on *development* seeds disjoint from the report's, and writes
+``evidence_variants.md`` / ``.json`` with where the pushes to mailbox 0 were aimed
+(:func:`push_aim`).
 
 The transition ``T = [[1, 0, 0], [0, .8, .2], [0, .2, .8]]`` needs a time base, which the paper
 does not give: ``transition_period`` is the time (s) over which ``T`` applies, and the filter
@@ -119,6 +125,7 @@ __all__ = [
     "evidence_variants",
     "load_report",
     "main",
+    "push_aim",
     "quick_config",
     "render_panel",
     "render_table",

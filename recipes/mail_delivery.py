@@ -1054,7 +1054,10 @@ def diagnose_failures(roll: _Rollout, push_duration: int) -> list[dict[str, Any]
         (believed its own mode when the push began, another one at its end), ``kept_mode``
         (believed its own mode at the end of the push), ``delivered`` (counts per mailbox,
         ``"none"`` for no delivery) and ``push_nearer_other`` (orange modes only: failures whose
-        push passed closer to the other orange mailbox than to the robot's own).
+        push passed closer to the other orange mailbox than to the robot's own); the cells
+        ``(1, 0)`` and ``(2, 0)`` add :func:`push_aim`'s ``pushed`` (all pushed trials of the
+        cell), ``aimed_other`` (of them, aimed nearer the other orange mailbox) and
+        ``failed_aimed_other``.
     """
     out: dict[tuple[int, int], dict[str, Any]] = {}
     for i in (~roll.success).nonzero().flatten().tolist():
@@ -1084,6 +1087,12 @@ def diagnose_failures(roll: _Rollout, push_duration: int) -> list[dict[str, Any]
             boxes = layout[min(p, len(layout) - 1), 3:, :2]  # (3, 2) where they are at the push
             approach = np.linalg.norm(seg[:, None] - boxes[None], axis=-1).min(0)  # (3,)
             cell["push_nearer_other"] += int(approach[3 - r] < approach[r])
+    for aim in push_aim(roll):
+        key = (aim["robot"], aim["human"])
+        if key in out:
+            out[key]["aimed_other"] = aim["aimed_other"]
+            out[key]["failed_aimed_other"] = aim["failed_aimed_other"]
+            out[key]["pushed"] = aim["trials"]
     return [out[k] for k in sorted(out)]
 
 
@@ -1557,12 +1566,14 @@ def render_table(report: MailReport) -> str:
         lines += [
             "",
             "Table 3 failures of the EIOC rows, by what the belief (its argmax) did around the "
-            "push; last column: orange modes only, pushes that passed nearer the other orange "
-            "mailbox than the robot's own:",
+            "push; `pushed nearer the other`: orange modes only, pushes that passed nearer the "
+            "other orange mailbox than the robot's own; `aimed nearer the other`: pushes to "
+            "mailbox 0 whose direction at their start was nearer in angle to the other orange "
+            "mailbox than to the robot's own (`push_aim`), failed of all such trials in the cell:",
             "",
             "| method | cell | failed | lost its mode before | switched during | kept its mode "
-            "| delivered to | pushed nearer the other |",
-            "| --- " * 8 + "|",
+            "| delivered to | pushed nearer the other | aimed nearer the other: failed of |",
+            "| --- " * 9 + "|",
         ]
         lines += [_failure_row(row.name, cell) for row in diagnosed for cell in row.failures]
     notes = [f"- {r.name}: {r.notes}" for r in report.table2 if r.notes]
@@ -1580,10 +1591,15 @@ def _failure_row(method: str, cell: dict[str, Any]) -> str:
         for k, v in sorted(cell["delivered"].items())
     )
     nearer = str(cell["push_nearer_other"]) if cell["robot"] in (1, 2) else "-"
+    aimed = (
+        f"{cell['failed_aimed_other']} of {cell['aimed_other']} ({cell['pushed']} pushed)"
+        if "aimed_other" in cell
+        else "-"
+    )
     return (
         f"| {method} | R{cell['robot']} H{cell['human']} | {cell['failures']} "
         f"| {cell['lost_before_push']} | {cell['switched_in_push']} | {cell['kept_mode']} "
-        f"| {delivered} | {nearer} |"
+        f"| {delivered} | {nearer} | {aimed} |"
     )
 
 

@@ -301,9 +301,9 @@ def _corrective_env(**kw: object) -> tuple[MailDeliveryEnv, np.ndarray]:
     layout[:, 0] -= 0.3
     layout[1, 1] += 0.15
     layout[2, 1] -= 0.15
-    layout[3] = p0 + (0.0, 0.3, 0.0)
-    layout[4] = p0 + (0.3, 0.0, 0.0)
-    layout[5] = p0 + (0.0, -0.3, 0.0)
+    layout[3] = p0 + np.array([0.0, 0.3, 0.0])
+    layout[4] = p0 + np.array([0.3, 0.0, 0.0])
+    layout[5] = p0 + np.array([0.0, -0.3, 0.0])
     env.reset(seed=1, options={"layout": layout})
     return env, p0
 

@@ -17,12 +17,12 @@ from recipes.mail_delivery import (
     VARIANTS,
     EvidenceVariant,
     MailRecipeConfig,
-    _VariantFilter,
     _arm,
     _clustering,
     _dataset,
     _parse,
     _Rollout,
+    _VariantFilter,
     cluster_panel,
     diagnose_failures,
     evidence_variants,
@@ -190,6 +190,9 @@ def test_diagnose_failures_counts_a_scripted_case():
     assert r1h0["lost_before_push"] == 0 and r1h0["delivered"] == {"2": 1}
     # closest approaches (y = 0.5): mailbox 2 at x = 1.9, hypot(0.1, 0.5); mailbox 1 at 1.2
     assert r1h0["push_nearer_other"] == 1
+    # push_aim (see test_push_aim_counts_a_scripted_case): aimed nearer mailbox 1, the own
+    assert (r1h0["pushed"], r1h0["aimed_other"], r1h0["failed_aimed_other"]) == (1, 0, 0)
+    assert "aimed_other" not in r2h1  # a follow cell
     assert r2h1["failures"] == 2 and r2h1["lost_before_push"] == 1 and r2h1["kept_mode"] == 1
     assert r2h1["switched_in_push"] == 0 and r2h1["delivered"] == {"1": 1, "none": 1}
     # trial 2: hypot(0.1, 0.5) from mailbox 1 (x = 1.1) < hypot(0.2, 0.5) from mailbox 2 (1.8);
@@ -259,7 +262,7 @@ def test_variant_filter_evidence_matches_closed_forms():
     got = filt.update(log_prior, c).exp().numpy()
     np.testing.assert_allclose(got[0], prior[0], rtol=1e-12)
     np.testing.assert_allclose(got[1], _posterior(prior, t, np.exp(-costs))[1], rtol=1e-10)
-    with pytest.raises(ValueError, match="variant.kind"):
+    with pytest.raises(ValueError, match=r"variant\.kind"):
         _VariantFilter(3, EvidenceVariant("psychic", 0.0), (None, None), **kw)
 
 

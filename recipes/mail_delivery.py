@@ -1088,11 +1088,11 @@ def diagnose_failures(roll: _Rollout, push_duration: int) -> list[dict[str, Any]
             approach = np.linalg.norm(seg[:, None] - boxes[None], axis=-1).min(0)  # (3,)
             cell["push_nearer_other"] += int(approach[3 - r] < approach[r])
     for aim in push_aim(roll):
-        key = (aim["robot"], aim["human"])
-        if key in out:
-            out[key]["aimed_other"] = aim["aimed_other"]
-            out[key]["failed_aimed_other"] = aim["failed_aimed_other"]
-            out[key]["pushed"] = aim["trials"]
+        at = (aim["robot"], aim["human"])
+        if at in out:
+            out[at]["aimed_other"] = aim["aimed_other"]
+            out[at]["failed_aimed_other"] = aim["failed_aimed_other"]
+            out[at]["pushed"] = aim["trials"]
     return [out[k] for k in sorted(out)]
 
 

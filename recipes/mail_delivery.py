@@ -1000,7 +1000,21 @@ def _run_cli(args: list[str], log: Path) -> None:
         raise RuntimeError(f"{args[0]} failed ({proc.returncode}); see {log}")
 
 
+#: ``--policy.normalization_mapping`` of the peers. LeRobot's defaults normalise
+#: ``observation.state`` by the dataset's std (ACT) or range (Diffusion) plus ``eps = 1e-8``,
+#: and the demonstrations never turn the iiwa's last joint (its std is ~5e-18), so under the
+#: trials' motor noise that joint reached ~2.5e5 (ACT) and ~9e13 (Diffusion) after
+#: normalisation and both peers failed every trial; and they leave
+#: ``observation.environment_state`` (the layout) unnormalised. Here the joints (radians, O(1))
+#: pass unchanged and the environment state is normalised like the action.
+PEER_NORMALIZATION: dict[str, dict[str, str]] = {
+    "act": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"},
+    "diffusion": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"},
+}
+
+
 def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
+    norm = f"--policy.normalization_mapping={json.dumps(PEER_NORMALIZATION[peer])}"
     if peer == "act":
         return [
             "--policy.type=act",
@@ -1012,6 +1026,7 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
             "--policy.n_encoder_layers=2",
             "--policy.n_vae_encoder_layers=2",
             "--policy.optimizer_lr=1e-3",
+            norm,
             f"--steps={cfg.act_steps}",
         ]
     return [
@@ -1022,6 +1037,7 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
         "--policy.down_dims=[64,128]",
         "--policy.num_inference_steps=10",
         "--policy.scheduler_warmup_steps=20",
+        norm,
         f"--steps={cfg.diffusion_steps}",
     ]
 

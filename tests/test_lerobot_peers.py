@@ -155,3 +155,87 @@ def test_diffusion_takes_a_training_step_on_our_dataset(dataset_root):
     loss.backward()
     assert bool(torch.isfinite(loss))
     assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in policy.parameters())
+
+
+# ---------------------------------------------------------------------------- mail delivery
+@pytest.fixture(scope="module")
+def mail_stats(tmp_path_factory) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, object]]:
+    """Stats of a 3-demonstration mail dataset, its features and one noisy observation."""
+    pytest.importorskip("pytorch_kinematics")
+    from torch_eioc.sim import mail_delivery as md
+    from torch_eioc.sim.arm import KinematicArm
+
+    arm = KinematicArm.from_asset("iiwa7", dtype=torch.float64, dt=0.1)
+    gen = torch.Generator().manual_seed(5)
+    rec = md.record_demonstrations(
+        arm,
+        md.sample_layouts(3, generator=gen),
+        torch.arange(3),
+        config=md.DemonstratorConfig(horizon=20),
+        generator=gen,
+    )
+    root = tmp_path_factory.mktemp("mail") / "mail"
+    md.save_mail_dataset(rec, root, repo_id="local/mail")
+    meta = LeRobotDatasetMetadata("local/mail", root=root)
+    stats = {k: {s: torch.as_tensor(v) for s, v in d.items()} for k, d in meta.stats.items()}
+    # a trial's observation: a recorded frame with the env's motor noise (0.003 rad) on the joints
+    noisy = rec.joints[1, 10] + 0.003 * torch.randn(7, generator=gen, dtype=torch.float64)
+    obs = {
+        "observation.state": noisy.float().unsqueeze(0),
+        "observation.environment_state": rec.env_state[1, 10].float().unsqueeze(0),
+        "task": ["deliver"],
+    }
+    return stats, {"features": meta.features, "obs": obs}
+
+
+def _normalised(peer: str, mapping: dict[str, str] | None, stats, info) -> dict[str, torch.Tensor]:
+    from lerobot.configs import FeatureType
+    from lerobot.configs.types import NormalizationMode
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    if peer == "act":
+        from lerobot.policies.act.configuration_act import ACTConfig as Config
+    else:
+        pytest.importorskip("diffusers")
+        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig as Config
+    cfg = Config(device="cpu", push_to_hub=False)
+    if mapping is not None:
+        cfg.normalization_mapping = {k: NormalizationMode(v) for k, v in mapping.items()}
+    feats = dataset_to_policy_features(info["features"])
+    cfg.output_features = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
+    cfg.input_features = {
+        k: f for k, f in feats.items() if k.startswith("observation.") and k != "observation.mode"
+    }
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=stats)
+    return pre(dict(info["obs"]))
+
+
+@pytest.mark.parametrize("peer", ["act", "diffusion"])
+def test_mail_peers_normalise_a_noisy_trial_observation_to_order_one(peer, mail_stats):
+    from recipes.mail_delivery import MailRecipeConfig, _peer_args
+
+    stats, info = mail_stats
+    flag = [a for a in _peer_args(MailRecipeConfig(), peer) if "normalization_mapping" in a]
+    assert len(flag) == 1
+    mapping = json.loads(flag[0].split("=", 1)[1])
+    # LeRobot's defaults: the demonstrations never turn the last joint (it does not move the
+    # tool tip), its std / range is ~0, and the motor noise of a trial blows it up
+    std = stats["observation.state"]["std"]
+    assert float(std[-1]) < 1e-9 < float(std[:-1].min())
+    default = _normalised(peer, None, stats, info)
+    assert float(default["observation.state"].abs().max()) > 1e4
+    # the recipe's mapping: the joints pass unchanged, the environment state is standardised
+    # (ACT) or scaled to [-1, 1] by the dataset's range (Diffusion), computed here by hand
+    out = _normalised(peer, mapping, stats, info)
+    obs = info["obs"]
+    assert torch.equal(out["observation.state"], obs["observation.state"])
+    env = obs["observation.environment_state"].double()
+    s = {k: v.double() for k, v in stats["observation.environment_state"].items()}
+    if peer == "act":
+        want = (env - s["mean"]) / (s["std"] + 1e-8)
+    else:
+        want = 2 * (env - s["min"]) / (s["max"] - s["min"]) - 1
+    got = out["observation.environment_state"].double()
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert float(got.abs().max()) < 20

@@ -36,7 +36,8 @@ Pipeline (everything seeded by ``cfg.seed``):
    mode at every step (uniform ``T``). Both are fitted on the demonstrated modes (the paper's
    baseline is given perfect clusters; EIOC's own clustering is scored in step 2 and, in the
    full run, used for an extra row). LeRobot's *ACT* and *Diffusion* are trained by
-   ``lerobot-train`` on the same datasets and run by ``lerobot-eval``.
+   ``lerobot-train`` on the same datasets (normalisation :data:`PEER_NORMALIZATION`: the
+   joints unchanged, the environment state normalised) and run by ``lerobot-eval``.
 4. **Table 2.** Unseen random layouts, the arm's motor noise, the target mailbox moved on the
    fly; success (the mail, then the mode's via area only, then its mailbox) per commanded mode.
    **Table 3.** Every (robot mode, human mode) pair: after the via area a simulated human
@@ -105,6 +106,7 @@ from torch_eioc.sim.mail_delivery_env import MailDeliveryEnv
 from torch_eioc.sim.metrics import SuccessRate, success_rate
 
 __all__ = [
+    "PEER_NORMALIZATION",
     "MailRecipeConfig",
     "MailReport",
     "add_peers",
@@ -1171,7 +1173,8 @@ def _peer_rows(
             trials2[1],
             via="lerobot-eval",
             seconds=trained + time.perf_counter() - t0,
-            notes=f"{steps} training steps in {trained:.0f} s",
+            notes=f"{steps} training steps in {trained:.0f} s; normalisation "
+            + ", ".join(f"{k} {v}" for k, v in PEER_NORMALIZATION[peer].items() if k != "VISUAL"),
         )
     )
     if data is small:

@@ -36,7 +36,8 @@ Pipeline (everything seeded by ``cfg.seed``):
    mode at every step (uniform ``T``). Both are fitted on the demonstrated modes (the paper's
    baseline is given perfect clusters; EIOC's own clustering is scored in step 2 and, in the
    full run, used for an extra row). LeRobot's *ACT* and *Diffusion* are trained by
-   ``lerobot-train`` on the same datasets and run by ``lerobot-eval``.
+   ``lerobot-train`` on the same datasets (normalisation :data:`PEER_NORMALIZATION`: the
+   joints unchanged, the environment state normalised) and run by ``lerobot-eval``.
 4. **Table 2.** Unseen random layouts, the arm's motor noise, the target mailbox moved on the
    fly; success (the mail, then the mode's via area only, then its mailbox) per commanded mode.
    **Table 3.** Every (robot mode, human mode) pair: after the via area a simulated human
@@ -114,6 +115,7 @@ from torch_eioc.sim.metrics import SuccessRate, success_rate
 
 __all__ = [
     "DEV_SEEDS",
+    "PEER_NORMALIZATION",
     "VARIANTS",
     "EvidenceVariant",
     "MailRecipeConfig",
@@ -1207,7 +1209,21 @@ def _run_cli(args: list[str], log: Path) -> None:
         raise RuntimeError(f"{args[0]} failed ({proc.returncode}); see {log}")
 
 
+#: ``--policy.normalization_mapping`` of the peers. LeRobot's defaults normalise
+#: ``observation.state`` by the dataset's std (ACT) or range (Diffusion) plus ``eps = 1e-8``,
+#: and the demonstrations never turn the iiwa's last joint (its std is ~5e-18), so under the
+#: trials' motor noise that joint reached ~2.5e5 (ACT) and ~9e13 (Diffusion) after
+#: normalisation and both peers failed every trial; and they leave
+#: ``observation.environment_state`` (the layout) unnormalised. Here the joints (radians, O(1))
+#: pass unchanged and the environment state is normalised like the action.
+PEER_NORMALIZATION: dict[str, dict[str, str]] = {
+    "act": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"},
+    "diffusion": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"},
+}
+
+
 def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
+    norm = f"--policy.normalization_mapping={json.dumps(PEER_NORMALIZATION[peer])}"
     if peer == "act":
         return [
             "--policy.type=act",
@@ -1219,6 +1235,7 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
             "--policy.n_encoder_layers=2",
             "--policy.n_vae_encoder_layers=2",
             "--policy.optimizer_lr=1e-3",
+            norm,
             f"--steps={cfg.act_steps}",
         ]
     return [
@@ -1229,6 +1246,7 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
         "--policy.down_dims=[64,128]",
         "--policy.num_inference_steps=10",
         "--policy.scheduler_warmup_steps=20",
+        norm,
         f"--steps={cfg.diffusion_steps}",
     ]
 
@@ -1362,7 +1380,8 @@ def _peer_rows(
             trials2[1],
             via="lerobot-eval",
             seconds=trained + time.perf_counter() - t0,
-            notes=f"{steps} training steps in {trained:.0f} s",
+            notes=f"{steps} training steps in {trained:.0f} s; normalisation "
+            + ", ".join(f"{k} {v}" for k, v in PEER_NORMALIZATION[peer].items() if k != "VISUAL"),
         )
     )
     if data is small:

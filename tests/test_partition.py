@@ -135,6 +135,11 @@ _ACCUMULATIONS = [
 def _set_accumulation(accumulation: str, monkeypatch: pytest.MonkeyPatch) -> None:
     if "one_sample_chunks" in accumulation:
         monkeypatch.setattr(partition, "_CHUNK_ELEMENTS", 0)
+        monkeypatch.setattr(partition, "_DESCENT_ELEMENTS", 1)  # the descent's own chunks
+    if "table_descent" in accumulation:  # the per-pattern move table at every level
+        monkeypatch.setattr(partition, "_DESCENT_TABLE_RATIO", 0)
+    if "code_descent" in accumulation:  # the per-node code at every level
+        monkeypatch.setattr(partition, "_DESCENT_TABLE_RATIO", 1 << 62)
     if accumulation == "one_bit_patterns":  # one pattern group per candidate
         monkeypatch.setattr(partition, "_MAX_PATTERN_BITS", 1)
     if accumulation == "broadcast_nodes":  # test all samples against every node's candidates
@@ -527,6 +532,11 @@ def test_forest_bad_arguments() -> None:
         ("dense", 3),
         ("dense_one_sample_chunks", 3),
         ("sorted_member_search", 3),
+        ("table_descent", 3),
+        ("table_descent_one_sample_chunks", 3),
+        ("table_descent", 1),
+        ("code_descent", 3),
+        ("code_descent_one_sample_chunks", 3),
     ],
 )
 def test_fit_does_not_depend_on_chunking_or_member_search(
@@ -553,6 +563,36 @@ def test_fit_does_not_depend_on_chunking_or_member_search(
     other = fit()
     for name, buf in reference.state_dict().items():
         assert torch.equal(buf, other.state_dict()[name]), name
+
+
+@pytest.mark.parametrize("by_table", [True, False])
+@pytest.mark.parametrize("first", [3, 2**31 - 2])  # int32 and int64 move tables
+def test_descend_by_pattern_matches_brute_force(
+    by_table: bool, first: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(partition, "_DESCENT_ELEMENTS", 5)  # chunks of 2 samples (T = 2)
+    monkeypatch.setattr(partition, "_CHUNK_ELEMENTS", 5)
+    g = torch.Generator().manual_seed(21)
+    n, n_trees, n_nodes, n_cand = 37, 2, 4, 5
+    # ids first - 1 (a leaf above, stays) .. first + L - 1; id 0 also stays
+    node = first - 1 + torch.randint(0, n_nodes + 1, (n_trees, n), generator=g)
+    node[:, :3] = 0
+    pattern = torch.randint(0, 1 << n_cand, (n_trees, n), generator=g).to(torch.uint8)
+    best = torch.randint(-1, n_cand, (n_trees, n_nodes), generator=g)
+    best[:, 0] = -1  # not split
+    best[:, 1] = n_cand - 1  # the top bit
+    step = torch.where(best >= 0, first + torch.arange(n_nodes) + 1, 0)
+    expected = node.clone()
+    for t in range(n_trees):
+        for i in range(n):
+            local = int(node[t, i]) - first
+            if 0 <= local < n_nodes and int(best[t, local]) >= 0:
+                bit = (int(pattern[t, i]) >> int(best[t, local])) & 1
+                expected[t, i] += int(step[t, local]) + bit
+    got = node.clone()
+    partition._descend_by_pattern(got, first, pattern, best, step, n_cand, by_table=by_table)
+    assert torch.equal(got, expected)
+    assert not torch.equal(got, node)
 
 
 # ----------------------------------------------------------------------------- member search

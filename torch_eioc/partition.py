@@ -58,8 +58,12 @@ _LOG_2PIE = math.log(2.0 * math.pi * math.e)
 #: :data:`_CHUNK_ELEMENTS_ACCELERATOR`.
 _CHUNK_ELEMENTS = 1 << 19
 _CHUNK_ELEMENTS_ACCELERATOR = 1 << 26
-#: Elements of the two long buffers of the descent by patterns (1 MiB each, reused).
+#: Elements of each of the two reused buffers of the descent by a per-pattern table, per chunk
+#: of samples on CPU (1 MiB long); accelerators use :data:`_CHUNK_ELEMENTS_ACCELERATOR`.
 _DESCENT_ELEMENTS = 1 << 17
+#: The descent uses the per-pattern move table (``(L + 1) · 2 ** C`` entries per tree) only
+#: for at least this many samples per entry; below, the per-node code (measured crossover).
+_DESCENT_TABLE_RATIO = 4
 
 #: Most candidates packed into one bit pattern (``2 ** bits`` bins per node and pattern group).
 _MAX_PATTERN_BITS = 8
@@ -716,14 +720,18 @@ def _descend_by_pattern(
     best: torch.Tensor,
     step: torch.Tensor,
     n_cand: int,
+    by_table: bool | None = None,
 ) -> None:
     """One level of descent by the recorded outcomes of the candidates' tests, in place.
 
     Same moves as :func:`_descend` with the chosen candidates' features and thresholds: the
     outcomes were computed by the same comparisons when the candidates were scored
-    (:func:`_pattern_sums`), so one table lookup per (tree, sample) replaces the feature lookup:
-    the move of a sample at node ``first + l`` with pattern ``p`` is ``step[:, l] + bit
-    best[:, l] of p``, tabulated for the ``2 ** n_cand`` patterns of every node.
+    (:func:`_pattern_sums`), so one table lookup per (tree, sample) replaces the feature lookup.
+    Two equivalent lookups: a per-node code ``step · 256 + (bit mask of the chosen candidate)``
+    (``T × (L + 1)`` entries, two more passes per sample), or, when the table is small next to
+    the samples (``(L + 1) · 2 ** C <= N / _DESCENT_TABLE_RATIO``), the move of a sample at node
+    ``first + l`` with pattern ``p``, ``step[:, l] + bit best[:, l] of p``, tabulated for the
+    ``2 ** n_cand`` patterns of every node (one gather per sample).
 
     Args:
         node: Node id of each sample, shape ``(T, N)``, long; updated in place.
@@ -733,23 +741,46 @@ def _descend_by_pattern(
         best: Chosen candidate per node, shape ``(T, L)``, long; ``-1`` where not split.
         step: ``left child − node`` per split node, ``0`` elsewhere, shape ``(T, L)``, long.
         n_cand: Number of candidates ``C <= 8`` (the patterns are below ``2 ** C``).
+        by_table: Force the per-pattern table (``True``) or the per-node code (``False``);
+            ``None``: by the size rule above.
     """
-    n_trees = node.shape[0]
+    n_trees, n = node.shape
+    n_nodes = best.shape[1]
     codes = 1 << n_cand
+    if by_table is None:
+        by_table = (n_nodes + 1) * codes * _DESCENT_TABLE_RATIO <= n
+    if not by_table:
+        # code = step · 256 + (bit mask of the chosen candidate); column 0: other depths
+        mask = torch.where(best >= 0, torch.ones_like(best) << best.clamp_min(0), 0)  # (T, L)
+        code = torch.cat([step.new_zeros(n_trees, 1), (step << 8) + mask], 1)  # (T, L + 1)
+        for s, e in _chunks(n, n_trees, 1, node.device):
+            current = node[:, s:e]  # a view: updated in place
+            local = (current - (first - 1)).clamp_min_(0)  # (T, m)
+            move = code.gather(1, local)
+            current += move >> 8
+            current += (pattern[:, s:e].long() & move) != 0
+        return
+    # moves (T, L + 1, 2^C), row 0 for samples at other depths (no move); int32 while the
+    # steps (below first + L + 1) fit
+    small = first + n_nodes + 1 < 2**31
+    table = torch.zeros(
+        n_trees, n_nodes + 1, codes, dtype=torch.int32 if small else torch.long, device=node.device
+    )
     values = torch.arange(codes, device=node.device)  # (2^C,)
-    # moves (T, L, 2^C): bit best of every pattern (none where best = -1), plus the step
-    bit = (values[None, None, :] >> best.clamp_min(0)[..., None]) & 1
-    moves = torch.where(best[..., None] >= 0, bit, 0) + step[..., None]
-    # row 0 of the table: samples at other depths (no move)
-    table = torch.cat([moves.new_zeros(n_trees, 1, codes), moves], 1).reshape(n_trees, -1)
+    torch.add(
+        step[..., None],
+        (values >> best.clamp_min(0)[..., None]) & (best[..., None] >= 0),
+        out=table[:, 1:],
+    )
+    table = table.view(n_trees, -1)
     # small chunks and two buffers for all of them: fresh MiB-sized temporaries cost a page
     # fault per page on CPU (more than the arithmetic)
-    n = node.shape[1]
-    width = max(1, _DESCENT_ELEMENTS // n_trees) if node.device.type == "cpu" else n
-    chunks = [(s, min(n, s + width)) for s in range(0, n, width)]
-    size = n_trees * min(width, n)
-    index_buf, move_buf = node.new_empty(size), node.new_empty(size)
-    for s, e in chunks:
+    budget = _DESCENT_ELEMENTS if node.device.type == "cpu" else _CHUNK_ELEMENTS_ACCELERATOR
+    width = min(n, max(1, budget // n_trees))
+    index_buf = node.new_empty(n_trees * width)
+    move_buf = table.new_empty(n_trees * width)
+    for s in range(0, n, width):
+        e = min(n, s + width)
         current = node[:, s:e]  # a view: updated in place
         index = index_buf[: n_trees * (e - s)].view(n_trees, e - s)
         torch.sub(current, first - 1, out=index).clamp_min_(0).mul_(codes)

@@ -378,7 +378,9 @@ def test_tempering_finds_the_largest_grid_temperature_by_brute_force(dtype):
     slack = 1e-4 if dtype == torch.float32 else 1e-9  # float32 ESS near the crossing
     assert bool((at >= target[cols] * (1 - slack)).all())
     assert bool((after < target[cols] * (1 + slack)).all())
-    torch.testing.assert_close(ess.to(F64)[cols], at, rtol=100 * slack, atol=0.0)
+    # measured 7e-8 (float32) and 5e-16 (float64); one grid step moves the ESS by ~0.7 %
+    ess_rtol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(ess.to(F64)[cols], at, rtol=ess_rtol, atol=0.0)
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,7 @@ takes the slope from the posteriors and the derivatives of the quadratic forms.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -234,14 +235,18 @@ def test_form_tangent_equals_finite_differences_of_the_forms():
     torch.testing.assert_close(d_b, (b_hi - b_lo) / (2 * h), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize(
     ("with_dynamics", "two_modes"), [(False, False), (True, False), (True, True)]
 )
 def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
-    pendulum, with_dynamics, two_modes
+    pendulum, with_dynamics, two_modes, dtype
 ):
+    """Float64: the slopes to 1e-5; float32 (the fit's working dtype: responsibilities in
+    float32, copied into the float64 sums; the single-pass shift bound) to 2e-4."""
     train, dyn = pendulum
     dyn = dyn if with_dynamics else None
+    dyn_work = None if dyn is None else copy.deepcopy(dyn).to(dtype=dtype)
     cfg = EIOCConfig(state_trees=3, n_candidates=2, min_leaf=8, max_depth=2, em_iters=0)
     init, _ = EnsembleIOC(cfg).fit(train, dyn)
     comps = init.components
@@ -251,7 +256,7 @@ def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
     if two_modes:
         pair_member[: x.shape[0] // 2, 0] = False
         pair_member[x.shape[0] // 3 :, 2] = False
-    em = _EMState(x, x_next, pair_member, dyn)
+    em = _EMState(x.to(dtype), x_next.to(dtype), pair_member, dyn_work)
     em.layout = _SlotLayout(member, n_members)
     gen = torch.Generator().manual_seed(5)
     mean, chol = comps.mean.detach(), comps.scale_tril().detach()
@@ -267,23 +272,28 @@ def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
     # renormalises them): the direction sums to zero over each member
     d_within -= within * torch.zeros(n_members, dtype=F64).index_add(0, member, d_within)[member]
     ids = torch.tensor([2, 0]) if n_members > 2 else torch.arange(n_members)
-    forms = em.forms(mean, chol)
-    resp = x.new_empty(x.shape[0], em.layout.width * n_members)
-    shift = None if dyn is None else x.new_empty(resp.shape[1])
-    em.member_sums(forms, within.log(), torch.arange(n_members), resp, shift)  # the E-step
-    if shift is not None:  # bounds of max_n log r_nk + log p0_n, at most log L above
-        top = (resp.log() + dyn.passive_log_prob(x, x_next)[:, None]).amax(0)
+    forms = em.forms(mean.to(dtype), chol.to(dtype))
+    resp = em.x.new_empty(x.shape[0], em.layout.width * n_members)
+    shift = None if dyn_work is None else em.x.new_empty(resp.shape[1])
+    em.member_sums(forms, within.log().to(dtype), torch.arange(n_members), resp, shift)
+    if dyn_work is not None and shift is not None:  # bounds of max_n log r_nk + log p0_n
+        # (at most log L above)
+        top = (resp.log() + dyn_work.passive_log_prob(em.x, em.x_next)[:, None]).amax(0)
+        top, bound = top.to(F64), shift.to(F64)
         valid = (em.layout.table < member.numel()).reshape(-1)
-        assert bool((shift[valid] >= top[valid] - 1e-9).all())
-        assert bool((shift[valid] <= top[valid] + math.log(em.layout.width) + 1e-9).all())
+        # float32: a few roundings of log r + log p0 (measured: 1 ulp below)
+        tol = 1e-9 if dtype == F64 else 8 * torch.finfo(dtype).eps * (1.0 + top.abs())[valid]
+        assert bool((bound[valid] >= top[valid] - tol).all())
+        assert bool((bound[valid] <= top[valid] + math.log(em.layout.width) + tol).all())
     slopes = em.member_slopes(
         forms,
-        within.log(),
+        within.log().to(dtype),
         resp,
-        em.tangents(mean, chol, d_mean, d_cov),
-        d_within / within,
+        em.tangents(*(t.to(dtype) for t in (mean, chol, d_mean, d_cov))),
+        (d_within / within).to(dtype),
         ids,
     )
+    assert slopes.dtype == F64
 
     def ll(t):
         model = QuadraticCostToGo.from_moments(
@@ -293,7 +303,8 @@ def test_member_slopes_equal_finite_differences_of_the_dense_likelihood(
 
     h = 1e-6
     expected = ((ll(h) - ll(-h)) / (2 * h))[ids]
-    torch.testing.assert_close(slopes, expected, rtol=1e-5, atol=1e-5)
+    # float32: measured 1.2e-5 relative
+    torch.testing.assert_close(slopes, expected, rtol=1e-5 if dtype == F64 else 2e-4, atol=1e-5)
     assert bool((expected.abs() > 1e-2).all())  # a non-trivial comparison
 
 

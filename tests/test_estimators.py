@@ -99,6 +99,29 @@ def test_tempered_weights_match_their_formula_in_both_layouts():
     torch.testing.assert_close(dense_ess, ref.sum(0) ** 2 / (ref**2).sum(0), rtol=1e-12, atol=0)
 
 
+@pytest.mark.parametrize("layout", ["dense", "sparse"])
+@pytest.mark.parametrize("p0_dtype", [torch.float32, F64])
+def test_passive_weights_of_mixed_dtypes_are_the_promoted_dtype_ones(layout, p0_dtype):
+    """float32 with float64 computes in float64 (README "Dtypes"): the float64 result of the
+    float32 tensor's values, tempered columns included."""
+    g = torch.Generator().manual_seed(3)
+    log_p0 = -300.0 * torch.rand(120, dtype=F64, generator=g)
+    hard = torch.zeros(120, 4, dtype=F64)
+    hard[torch.arange(120), torch.randint(0, 4, (120,), generator=g)] = 1.0
+    member_dtype = torch.float32 if p0_dtype == F64 else F64
+    log_p0, member = log_p0.to(p0_dtype), hard.to(member_dtype)
+    arg = member.to_sparse() if layout == "sparse" else member
+    weights, ess, tau = passive_pair_weights(log_p0, arg, min_ess=1.0, max_ess=8.0)
+    ref_arg = member.double().to_sparse() if layout == "sparse" else member.double()
+    ref = passive_pair_weights(log_p0.double(), ref_arg, min_ess=1.0, max_ess=8.0)
+    assert bool((ref[2] < 1).any())  # tempered columns
+    for got, expected in zip((weights, ess, tau), ref, strict=True):
+        assert got.dtype == F64
+        got = got.to_dense() if got.layout != torch.strided else got
+        expected = expected.to_dense() if expected.layout != torch.strided else expected
+        torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
 def test_passive_weights_reject_bad_input():
     with pytest.raises(ValueError, match="log_p0"):
         passive_pair_weights(torch.tensor([0.0, math.nan]), torch.ones(2, 1))

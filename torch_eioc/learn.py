@@ -506,7 +506,8 @@ def passive_pair_weights(
     Returns:
         ``(weights, ess, tau)``: weights in the layout of ``membership`` (the normalisation
         within a component is left to the moments), the effective sample sizes ``(K,)`` and the
-        temperatures ``(K,)``.
+        temperatures ``(K,)``, in the promoted floating dtype of ``log_p0`` and ``membership``
+        (``torch.get_default_dtype()`` if neither is floating).
 
     Raises:
         ValueError: On mismatched shapes, non-finite ``log_p0`` or a bad ``min_ess``.
@@ -521,6 +522,11 @@ def passive_pair_weights(
     check_finite("log_p0", log_p0)
     if not 0.0 <= min_ess <= 1.0 or not max_ess > 0:
         raise ValueError(f"min_ess must be in [0, 1] and max_ess > 0, got {min_ess}, {max_ess}")
+    # no module: computed in the promoted floating dtype of the two (README, "Dtypes")
+    dtype = torch.promote_types(log_p0.dtype, membership.dtype)
+    if not dtype.is_floating_point:
+        dtype = torch.get_default_dtype()
+    log_p0, membership = log_p0.to(dtype), membership.to(dtype)
     weights, ess, tau, _ = _passive_pair_weights(log_p0, membership, min_ess, max_ess, iters)
     if weights.layout == torch.strided:  # a dense block comes back flattenable (L-BFGS)
         weights = weights.contiguous()

@@ -454,7 +454,7 @@ class _LogPairWeights:
         return _ess(first, second)
 
 
-def _exp_flushed(x: torch.Tensor, base2: bool = False) -> torch.Tensor:
+def _exp_flushed(x: torch.Tensor, *, base2: bool = False) -> torch.Tensor:
     """``exp(x)`` (``2^x`` with ``base2``) in place, results below the smallest normal zeroed.
 
     The weights ``exp(log a - top)`` span hundreds of nats, and on CPU the exponential of an

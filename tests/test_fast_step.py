@@ -277,3 +277,67 @@ def test_policy_compiled_path_checks_in_the_graph(monkeypatch):
     ]
     assert outs[0].shape == (3, DU) and calls == [(1, DIM), (1, DIM)]
     torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_policy_step_traced_by_dynamo_one_graph(dtype, monkeypatch):
+    """The graph as dynamo traces it (no inductor): the eager policy's actions, its checks,
+    and one graph for every step (flagged, non-contiguous and learnable-filter steps too)."""
+    graphs: list[object] = []
+
+    def backend(gm: torch.fx.GraphModule, example_inputs: object) -> object:
+        graphs.append(gm)
+        return gm.forward
+
+    torch._dynamo.reset()
+    fn = torch.compile(solver_module._fused_step, backend=backend, fullgraph=True, dynamic=False)
+    calls = []
+
+    def graph(*args, **kwargs):
+        calls.append(args[0].shape)
+        return fn(*args, **kwargs)
+
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: graph)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    try:
+        policy, x = _policy(13, dtype)
+        assert isinstance(policy.belief_filter.transition_logits, torch.nn.Parameter)
+        eager = EIOCPolicy(policy.ensemble, policy.dynamics)
+        policy.compile_step = True
+        tol = TOL[dtype]
+        with torch.no_grad():
+            out, ref = _rollout(policy, x), _rollout(eager, x)
+            torch.testing.assert_close(out, ref, rtol=10 * tol, atol=10 * tol)
+            assert len(calls) == 2 and len(graphs) == 1
+            # a state just outside the expansion's radius: flagged, the general path acts
+            solver = policy.solver
+            e = solver._expansion(solver._compile(), dtype)
+            far = x + 0.9  # the step after the rollout's last
+            direction = torch.tensor([0.6, 0.0, 0.8], dtype=dtype)
+            far[1] = e.center + 1.01 * math.sqrt(e.radius2 - 1.0) * direction
+            calls.clear()
+            torch.testing.assert_close(
+                policy.select_action(far), eager.select_action(far), rtol=10 * tol, atol=1e-3
+            )
+            assert len(calls) == 1 and len(graphs) == 1  # the graph ran once, not recompiled
+            torch.testing.assert_close(policy.log_belief, eager.log_belief, rtol=tol, atol=tol)
+            # a non-finite observation: ValueError naming obs, the belief unchanged
+            before = policy.log_belief.clone()
+            bad = x.clone()
+            bad[2, 1] = float("inf")
+            with pytest.raises(ValueError, match="obs"):
+                policy.select_action(bad)
+            torch.testing.assert_close(policy.log_belief, before, rtol=0, atol=0)
+            # a non-contiguous observation (a transposed layout): the same graph
+            obs_t = (x + 1.2).mT.contiguous().mT
+            assert not obs_t.is_contiguous()
+            calls.clear()
+            torch.testing.assert_close(
+                policy.select_action(obs_t),
+                eager.select_action(x + 1.2),
+                rtol=10 * tol,
+                atol=10 * tol,
+            )
+            assert len(calls) == 1 and len(graphs) == 1
+    finally:
+        torch._dynamo.reset()

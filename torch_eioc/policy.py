@@ -337,9 +337,9 @@ class EIOCPolicy(ValidatedModule):
         """One step; on any error the episode state (belief, batch shape) is left as it was."""
         episode = self.episode_state()
         try:
-            u = self._compiled_act(obs)
+            u, tried = self._compiled_act(obs)
             if u is None:
-                u = self._act_unchecked(obs)
+                u = self._act_unchecked(obs, fused=not tried)
                 if not bool(torch.isfinite(u).all()):
                     raise FloatingPointError(
                         "the controller produced a non-finite action for finite observations; "
@@ -363,13 +363,17 @@ class EIOCPolicy(ValidatedModule):
             and self.action_map is None
         )
 
-    def _compiled_act(self, obs: object) -> torch.Tensor | None:
-        """The compiled step without a feature map, its checks in the graph; else ``None``.
+    def _compiled_act(self, obs: object) -> tuple[torch.Tensor | None, bool]:
+        """The compiled step without a feature map, its checks in the graph.
 
         Only an observation that is already a tensor ``(B, D)`` / ``(D,)`` of the ensemble's
         dtype and device with the episode's batch shape is taken; anything else, and every
         state the graph flags (non-finite, far, re-solve failed), goes to the general path,
         which computes the step again with its checks and error messages.
+
+        Returns:
+            The action (``None``: take the general path) and whether the graph ran (then the
+            general path must not run it again).
         """
         if (
             self.feature_map_module is not None
@@ -377,7 +381,7 @@ class EIOCPolicy(ValidatedModule):
             or not isinstance(obs, torch.Tensor)
             or not self._fusable()
         ):
-            return None
+            return None, False
         ref = self.ensemble.components.mean
         dim, n_modes = self.ensemble.dim, self.n_modes
         if (
@@ -389,12 +393,13 @@ class EIOCPolicy(ValidatedModule):
             or obs.numel() > _COMPILE_MAX_BATCH * dim
             or self.belief_filter.prior_logits.dtype != obs.dtype
         ):
-            return None
+            return None, False
         bf = self.belief_filter
+        obs = obs.contiguous()  # the graph is specialised to contiguous inputs
         step = self.solver.belief_step(
             obs if obs.dim() == 2 else obs.unsqueeze(0),
             self.log_belief if obs.dim() == 2 else self.log_belief.unsqueeze(0),
-            bf.transition_logits,  # normalised in the graph
+            self._graph_transition(),
             tempering=bf.tempering,
             max_iter=self.max_iter,
             tol=self.tol,
@@ -402,14 +407,23 @@ class EIOCPolicy(ValidatedModule):
             compile=True,
         )
         if step is None:
-            return None
+            return None, True
         if obs.dim() == 1:
             self.log_belief = step.log_belief.view(n_modes)
-            return step.u.view(-1)
+            return step.u.view(-1), True
         self.log_belief = step.log_belief
-        return step.u
+        return step.u, True
 
-    def _act_unchecked(self, obs: torch.Tensor) -> torch.Tensor:
+    def _graph_transition(self) -> torch.Tensor:
+        """The transition logits as the fused graph takes them (normalised in the graph).
+
+        Always a plain contiguous tensor (the learnable filter's are an ``nn.Parameter``), so
+        that every call of the compiled graph meets the same guards and none recompiles.
+        """
+        return self.belief_filter.transition_logits.detach().contiguous()
+
+    def _act_unchecked(self, obs: torch.Tensor, *, fused: bool = True) -> torch.Tensor:
+        """The general step (``fused=False``: the compiled graph already ran and declined)."""
         x = self.features(obs)
         batch = tuple(x.shape[:-1])
         if self._started and batch != tuple(self.log_belief.shape[:-1]):
@@ -423,23 +437,23 @@ class EIOCPolicy(ValidatedModule):
             )
         solver = self.solver
         fused = (
-            self._fusable()
+            fused
+            and self._fusable()
             and x.numel() <= _COMPILE_MAX_BATCH * x.shape[-1]
             and self.belief_filter.prior_logits.dtype == x.dtype
         )
         if fused:  # evidence, belief and control as one compiled graph
             step = solver.belief_step(
-                x.reshape(-1, x.shape[-1]),
+                x.reshape(-1, x.shape[-1]).contiguous(),
                 self.log_belief.reshape(-1, self.n_modes),
-                self.belief_filter.log_transition(),
+                self._graph_transition(),
                 tempering=self.belief_filter.tempering,
                 max_iter=self.max_iter,
                 tol=self.tol,
                 n_starts=self.n_starts,
                 compile=True,
             )
-            if step is not None:
-                check_overflow("obs", step.costs, self.n_modes)
+            if step is not None:  # the graph checked the costs (non-finite: declined)
                 self.log_belief = step.log_belief.reshape(*batch, self.n_modes)
                 return step.u.reshape(*batch, -1).to(x.dtype)
         evidence = solver.evidence(x)

@@ -215,19 +215,43 @@ def test_policy_compiled_step_equals_eager(dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-def test_belief_step_one_start_matches_reference(dtype):
-    """``n_starts=1`` starts from the best-bounded optimum alone, as solve() does."""
-    ens, dyn, filt, x, log_belief = _problem(10, dtype, n=7)
-    kw = {"max_iter": 50, "tol": 1e-10 if dtype == F64 else None, "n_starts": 1}
-    with torch.no_grad():
-        step = MixtureSolver(ens, dyn).belief_step(
-            x, log_belief, filt.log_transition(), tempering=filt.tempering, **kw
-        )
-        _, belief, u = _reference(ens, dyn, filt, x, log_belief, **kw)
-    assert step is not None
+def test_fast_core_one_start_is_solves_start(dtype, monkeypatch):
+    """``n_starts=1``: the graph starts where solve() starts (the best-bounded optimum alone,
+    not ``v = 0``), on states where ``v = 0`` and the best of several optima are lower."""
+    ens, dyn, _, x, _ = _problem(15, dtype, n=16)
+    solver = MixtureSolver(ens, dyn)
+    c = solver._compile()
+    e, sd = solver._expansion(c, dtype), solver._step_data(c, dtype)
+    x1 = torch.nn.functional.pad(x - e.center, (0, 1), value=1.0)
+    phi = x1[:, e.tri[0]] * x1[:, e.tri[1]]
+    logits = e.bias_ev + phi @ e.w_ev  # lw_k - J_k(x), every mode's block
+    problems: list[tuple[object, object]] = []
+    real_start = solver_module._start
+
+    def capture(g, t, n_starts, v0):
+        problems.append((g, t))
+        return real_start(g, t, n_starts, v0)
+
+    monkeypatch.setattr(solver_module, "_start", capture)
+    zero_lower = several_lower = 0
     tol = TOL[dtype]
-    torch.testing.assert_close(step.log_belief, belief, rtol=tol, atol=tol)
-    torch.testing.assert_close(step.u, u, rtol=10 * tol, atol=10 * tol)
+    for s in range(S):
+        mode = torch.full((x.shape[0],), s)
+        start, redo = solver_module._fast_core(
+            x1, logits, mode, sd.ga, sd.mp, sd.h_inv, width=sd.width, n_starts=1, tol=1e-8,
+            iters=0,
+        )  # fmt: skip
+        assert bool(redo.all())  # no step taken: every state still to be solved
+        problems.clear()
+        with torch.no_grad():
+            solver.solve(x, mode=s, n_starts=1, max_iter=1)  # one problem: every state in mode s
+        assert len(problems) == 1
+        g, t = problems[0]
+        v1, ev1 = real_start(g, t, 1, None)
+        torch.testing.assert_close(start, v1.to(dtype), rtol=tol, atol=tol)
+        zero_lower += int((real_start(g, t, 0, None)[1].value < ev1.value).sum())
+        several_lower += int((real_start(g, t, 4, None)[1].value < ev1.value).sum())
+    assert zero_lower > 0 and several_lower > 0  # the one start is not the best candidate
 
 
 def test_belief_step_takes_transition_logits_and_flags_non_finite_states():

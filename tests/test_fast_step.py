@@ -46,7 +46,7 @@ def _reference(ens, dyn, filt, x, log_belief, **kw):
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize("n", [1, 7])
-@pytest.mark.parametrize("iters", [4, 1])  # 1: most states are re-solved by solve()
+@pytest.mark.parametrize("iters", [solver_module._FUSED_ITERS, 1])  # 1: most re-solved
 def test_belief_step_matches_reference(dtype, n, iters, monkeypatch):
     monkeypatch.setattr(solver_module, "_FUSED_ITERS", iters)
     ens, dyn, filt, x, log_belief = _problem(1, dtype, n=n)
@@ -260,7 +260,9 @@ def test_belief_step_takes_transition_logits_and_flags_non_finite_states():
     solver = MixtureSolver(ens, dyn)
     with torch.no_grad():
         ref = solver.belief_step(x, log_belief, filt.log_transition(), tempering=1.0)
-        raw = solver.belief_step(x, log_belief, filt.transition_logits, tempering=1.0)
+        # logits with a different shift per row: only row-normalised do they give log T
+        logits = filt.transition_logits + 2.0 * torch.arange(S, dtype=F64)[:, None]
+        raw = solver.belief_step(x, log_belief, logits, tempering=1.0)
         assert ref is not None and raw is not None
         torch.testing.assert_close(raw.log_belief, ref.log_belief, rtol=0, atol=1e-14)
         torch.testing.assert_close(raw.u, ref.u, rtol=0, atol=1e-12)

@@ -99,11 +99,14 @@ class EIOCPolicy(ValidatedModule):
     compiles (20–70 s on a 2-core machine), later calls are about 2.5x faster than the eager
     step for one environment. Without a feature map, an observation that is already a tensor
     of the ensemble's dtype and device goes to the graph unchecked: the graph checks it (and
-    the mode costs and the control) itself, so a step synchronises once; a flagged step is
-    computed again by the general path, with its checks and messages (the NaN policy below
-    holds). Its actions are the eager step's up to rounding (the states where the fixed graph
-    would differ are re-solved eagerly); if compiling fails, the same graph runs eagerly with
-    a warning. With autograd enabled (:meth:`forward`) the differentiable eager path is used.
+    the mode costs and the control) itself, so a step synchronises once. A step the graph
+    flags (a non-finite observation or mode cost, a state outside the expansion's accurate
+    radius, a non-finite control) is computed again by the general eager path, with its
+    checks and messages (the NaN policy below holds); the graph is not run a second time,
+    and no flagged or non-contiguous observation makes it recompile. Its actions are the
+    eager step's up to rounding (the states where the fixed graph would differ are re-solved
+    eagerly); if compiling fails, the same graph runs eagerly with a warning. With autograd
+    enabled (:meth:`forward`) the differentiable eager path is used.
 
     Args:
         ensemble: The cost-to-go ensemble over features of dimension ``D`` with ``S`` modes.

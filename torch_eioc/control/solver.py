@@ -875,7 +875,7 @@ def _fast_core(
     a = (ga[mode] * x1[:, :, None, None]).sum(1)  # (N, n, Kp)
     mp = mp_all[mode]  # (N, n, n, Kp)
     optima = -(h_inv_all[mode] * a[:, None]).sum(2)  # (N, n, Kp): v_k = -(M'_k)⁻¹ a_k
-    score = z0 - 0.5 * (a * optima).sum(1)  # -(q_k + ½ a_kᵀ v_k), -inf for padding
+    score = z0 - 0.5 * (a * optima).sum(1)  # lw_k - q_k - ½ a_kᵀ v_k, -inf for padding
     top = score.topk(min(n_starts, width), dim=-1).indices  # (N, ns), best bounds first
     cand = optima.gather(2, top.unsqueeze(1).expand(n_batch, n, top.shape[1])).mT  # (N, ns, n)
     if n_starts > 1:  # and v = 0
@@ -1486,9 +1486,10 @@ class MixtureSolver:
         and the controls of :meth:`solve` with ``mode`` its argmax, as one fixed graph on the
         expanded quadratics: the component costs ``J_k(x)`` are computed once for both (the
         passive map must be the identity), every state's mode block is gathered (no loop over
-        the modes), the best of ``v = 0`` and the ``n_starts`` single-component optima starts
-        exactly ``min(max_iter, 3)`` Newton steps of :meth:`solve`'s iteration, with no
-        data-dependent branch and no synchronisation.
+        the modes), and from :meth:`solve`'s start (the lowest ``F`` of ``v = 0`` and the
+        optima of the ``n_starts`` best-bounded components; for ``n_starts = 1`` the
+        best-bounded optimum alone) exactly ``min(max_iter, 3)`` Newton steps of
+        :meth:`solve`'s iteration run, with no data-dependent branch and no synchronisation.
         Then, eagerly, the states where :meth:`solve` would branch (an indefinite Hessian, a
         failed Armijo test) or that have not converged are re-solved by :meth:`solve`, so the
         controls are :meth:`solve`'s up to rounding.
@@ -1516,11 +1517,14 @@ class MixtureSolver:
             non-identity passive map, ``n_starts = 0``, states where the expanded
             quadratics are not accurate in ``x``'s dtype, non-finite states, mode costs or
             controls (the caller then takes the general path, with its checks:
-            :meth:`evidence`, its update, :meth:`solve_modes`). The results are finite.
+            :meth:`evidence`, its update, :meth:`solve_modes`). ``costs`` and ``u`` are
+            finite; ``log_belief`` may hold ``-inf`` (a mode the filter rules out).
 
         Raises:
             ValueError: If an option is out of range, ``x`` is not ``(N, D)``, ``log_belief`` not
-                ``(N, S)`` or ``log_transition`` not ``(S, S)``.
+                ``(N, S)`` or ``log_transition`` not ``(S, S)``; with ``validate_args=True``,
+                if a re-solved state's control is not finite (:meth:`solve`'s check, as the
+                general path would raise; without validation ``None`` is returned).
         """
         max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, x.dtype)
         check_bool("compile", compile)

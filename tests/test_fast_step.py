@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 
 import pytest
 import torch
@@ -367,3 +368,27 @@ def test_policy_step_traced_by_dynamo_one_graph(dtype, monkeypatch):
             assert len(calls) == 1 and len(graphs) == 1
     finally:
         torch._dynamo.reset()
+
+
+def test_belief_step_input_error_does_not_disable_compiling(monkeypatch):
+    """An error the eager graph raises too (inputs on another device) propagates, with no
+    warning, and compiling stays enabled; a compiler failure alone falls back (warned)."""
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: solver_module._fused_step)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    ens, dyn, filt, x, log_belief = _problem(14, F64)
+    solver = MixtureSolver(ens, dyn)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RuntimeError):
+            solver.belief_step(x, log_belief.to("meta"), filt.log_transition(), compile=True)
+        assert solver_module._COMPILE_FAILED == []
+        ref = solver.belief_step(x, log_belief, filt.log_transition())
+
+    def broken(*args: object, **kwargs: object) -> object:
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: broken)
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="no compiler"):
+        out = solver.belief_step(x, log_belief, filt.log_transition(), compile=True)
+    assert solver_module._COMPILE_FAILED == [True] and out is not None and ref is not None
+    torch.testing.assert_close(out.u, ref.u, rtol=0, atol=0)

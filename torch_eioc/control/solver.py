@@ -1497,7 +1497,8 @@ class MixtureSolver:
         ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
         wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
         seconds), later calls run the compiled kernels. If compiling fails the step runs
-        eagerly, with a warning.
+        eagerly, with a warning, and so do later steps (an error the eager graph raises too
+        is the inputs': it propagates, and compiling stays enabled).
 
         Args:
             x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).
@@ -1559,6 +1560,7 @@ class MixtureSolver:
         args += (sd.mp, sd.h_inv, log_belief, log_transition, e.radius2_t)
         iters = min(max_iter, _FUSED_ITERS)
         out = None
+        failed: Exception | None = None
         with torch.no_grad():
             if compile and not _COMPILE_FAILED:
                 try:
@@ -1567,20 +1569,22 @@ class MixtureSolver:
                         *args, tempering=tempering, n_modes=self.n_modes, width=sd.width,
                         n_starts=n_starts, tol=tol_, iters=iters,
                     )  # fmt: skip
-                except Exception as err:  # any compiler failure: run eagerly
-                    _COMPILE_FAILED.append(True)
-                    warnings.warn(
-                        f"torch.compile of the fused step failed ({type(err).__name__}: {err}); "
-                        "running it eagerly",
-                        RuntimeWarning,
-                        stacklevel=2,
-                    )
-            if out is None:
+                except Exception as err:  # the compiler's failure or the inputs' (see below)
+                    failed = err
+            if out is None:  # an error here is the inputs' (compiling stays enabled)
                 out = _fused_step(
                     *args,
                     tempering=tempering, n_modes=self.n_modes, width=sd.width,
                     n_starts=n_starts, tol=tol_, iters=iters,
                 )  # fmt: skip
+            if failed is not None:  # the graph runs eagerly: the compiler failed
+                _COMPILE_FAILED.append(True)
+                warnings.warn(
+                    f"torch.compile of the fused step failed ({type(failed).__name__}: "
+                    f"{failed}); running it eagerly",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
             costs, new_belief, v, redo, status = out
             code = int(status)  # the one synchronisation of the step
             if code == 1:  # non-finite or far states: the general path (its checks)

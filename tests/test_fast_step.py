@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 
 import pytest
 import torch
@@ -46,7 +47,7 @@ def _reference(ens, dyn, filt, x, log_belief, **kw):
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize("n", [1, 7])
-@pytest.mark.parametrize("iters", [4, 1])  # 1: most states are re-solved by solve()
+@pytest.mark.parametrize("iters", [solver_module._FUSED_ITERS, 1])  # 1: most re-solved
 def test_belief_step_matches_reference(dtype, n, iters, monkeypatch):
     monkeypatch.setattr(solver_module, "_FUSED_ITERS", iters)
     ens, dyn, filt, x, log_belief = _problem(1, dtype, n=n)
@@ -215,19 +216,43 @@ def test_policy_compiled_step_equals_eager(dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
-def test_belief_step_one_start_matches_reference(dtype):
-    """``n_starts=1`` starts from the best-bounded optimum alone, as solve() does."""
-    ens, dyn, filt, x, log_belief = _problem(10, dtype, n=7)
-    kw = {"max_iter": 50, "tol": 1e-10 if dtype == F64 else None, "n_starts": 1}
-    with torch.no_grad():
-        step = MixtureSolver(ens, dyn).belief_step(
-            x, log_belief, filt.log_transition(), tempering=filt.tempering, **kw
-        )
-        _, belief, u = _reference(ens, dyn, filt, x, log_belief, **kw)
-    assert step is not None
+def test_fast_core_one_start_is_solves_start(dtype, monkeypatch):
+    """``n_starts=1``: the graph starts where solve() starts (the best-bounded optimum alone,
+    not ``v = 0``), on states where ``v = 0`` and the best of several optima are lower."""
+    ens, dyn, _, x, _ = _problem(15, dtype, n=16)
+    solver = MixtureSolver(ens, dyn)
+    c = solver._compile()
+    e, sd = solver._expansion(c, dtype), solver._step_data(c, dtype)
+    x1 = torch.nn.functional.pad(x - e.center, (0, 1), value=1.0)
+    phi = x1[:, e.tri[0]] * x1[:, e.tri[1]]
+    logits = e.bias_ev + phi @ e.w_ev  # lw_k - J_k(x), every mode's block
+    problems: list[tuple[object, object]] = []
+    real_start = solver_module._start
+
+    def capture(g, t, n_starts, v0):
+        problems.append((g, t))
+        return real_start(g, t, n_starts, v0)
+
+    monkeypatch.setattr(solver_module, "_start", capture)
+    zero_lower = several_lower = 0
     tol = TOL[dtype]
-    torch.testing.assert_close(step.log_belief, belief, rtol=tol, atol=tol)
-    torch.testing.assert_close(step.u, u, rtol=10 * tol, atol=10 * tol)
+    for s in range(S):
+        mode = torch.full((x.shape[0],), s)
+        start, redo = solver_module._fast_core(
+            x1, logits, mode, sd.ga, sd.mp, sd.h_inv, width=sd.width, n_starts=1, tol=1e-8,
+            iters=0,
+        )  # fmt: skip
+        assert bool(redo.all())  # no step taken: every state still to be solved
+        problems.clear()
+        with torch.no_grad():
+            solver.solve(x, mode=s, n_starts=1, max_iter=1)  # one problem: every state in mode s
+        assert len(problems) == 1
+        g, t = problems[0]
+        v1, ev1 = real_start(g, t, 1, None)
+        torch.testing.assert_close(start, v1.to(dtype), rtol=tol, atol=tol)
+        zero_lower += int((real_start(g, t, 0, None)[1].value < ev1.value).sum())
+        several_lower += int((real_start(g, t, 4, None)[1].value < ev1.value).sum())
+    assert zero_lower > 0 and several_lower > 0  # the one start is not the best candidate
 
 
 def test_belief_step_takes_transition_logits_and_flags_non_finite_states():
@@ -236,7 +261,9 @@ def test_belief_step_takes_transition_logits_and_flags_non_finite_states():
     solver = MixtureSolver(ens, dyn)
     with torch.no_grad():
         ref = solver.belief_step(x, log_belief, filt.log_transition(), tempering=1.0)
-        raw = solver.belief_step(x, log_belief, filt.transition_logits, tempering=1.0)
+        # logits with a different shift per row: only row-normalised do they give log T
+        logits = filt.transition_logits + 2.0 * torch.arange(S, dtype=F64)[:, None]
+        raw = solver.belief_step(x, log_belief, logits, tempering=1.0)
         assert ref is not None and raw is not None
         torch.testing.assert_close(raw.log_belief, ref.log_belief, rtol=0, atol=1e-14)
         torch.testing.assert_close(raw.u, ref.u, rtol=0, atol=1e-12)
@@ -277,3 +304,91 @@ def test_policy_compiled_path_checks_in_the_graph(monkeypatch):
     ]
     assert outs[0].shape == (3, DU) and calls == [(1, DIM), (1, DIM)]
     torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_policy_step_traced_by_dynamo_one_graph(dtype, monkeypatch):
+    """The graph as dynamo traces it (no inductor): the eager policy's actions, its checks,
+    and one graph for every step (flagged, non-contiguous and learnable-filter steps too)."""
+    graphs: list[object] = []
+
+    def backend(gm: torch.fx.GraphModule, example_inputs: object) -> object:
+        graphs.append(gm)
+        return gm.forward
+
+    torch._dynamo.reset()
+    fn = torch.compile(solver_module._fused_step, backend=backend, fullgraph=True, dynamic=False)
+    calls = []
+
+    def graph(*args, **kwargs):
+        calls.append(args[0].shape)
+        return fn(*args, **kwargs)
+
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: graph)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    try:
+        policy, x = _policy(13, dtype)
+        assert isinstance(policy.belief_filter.transition_logits, torch.nn.Parameter)
+        eager = EIOCPolicy(policy.ensemble, policy.dynamics)
+        policy.compile_step = True
+        tol = TOL[dtype]
+        with torch.no_grad():
+            out, ref = _rollout(policy, x), _rollout(eager, x)
+            torch.testing.assert_close(out, ref, rtol=10 * tol, atol=10 * tol)
+            assert len(calls) == 2 and len(graphs) == 1
+            # a state just outside the expansion's radius: flagged, the general path acts
+            solver = policy.solver
+            e = solver._expansion(solver._compile(), dtype)
+            far = x + 0.9  # the step after the rollout's last
+            direction = torch.tensor([0.6, 0.0, 0.8], dtype=dtype)
+            far[1] = e.center + 1.01 * math.sqrt(e.radius2 - 1.0) * direction
+            calls.clear()
+            torch.testing.assert_close(
+                policy.select_action(far), eager.select_action(far), rtol=10 * tol, atol=1e-3
+            )
+            assert len(calls) == 1 and len(graphs) == 1  # the graph ran once, not recompiled
+            torch.testing.assert_close(policy.log_belief, eager.log_belief, rtol=tol, atol=tol)
+            # a non-finite observation: ValueError naming obs, the belief unchanged
+            before = policy.log_belief.clone()
+            bad = x.clone()
+            bad[2, 1] = float("inf")
+            with pytest.raises(ValueError, match="obs"):
+                policy.select_action(bad)
+            torch.testing.assert_close(policy.log_belief, before, rtol=0, atol=0)
+            # a non-contiguous observation (a transposed layout): the same graph
+            obs_t = (x + 1.2).mT.contiguous().mT
+            assert not obs_t.is_contiguous()
+            calls.clear()
+            torch.testing.assert_close(
+                policy.select_action(obs_t),
+                eager.select_action(x + 1.2),
+                rtol=10 * tol,
+                atol=10 * tol,
+            )
+            assert len(calls) == 1 and len(graphs) == 1
+    finally:
+        torch._dynamo.reset()
+
+
+def test_belief_step_input_error_does_not_disable_compiling(monkeypatch):
+    """An error the eager graph raises too (inputs on another device) propagates, with no
+    warning, and compiling stays enabled; a compiler failure alone falls back (warned)."""
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: solver_module._fused_step)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    ens, dyn, filt, x, log_belief = _problem(14, F64)
+    solver = MixtureSolver(ens, dyn)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RuntimeError):
+            solver.belief_step(x, log_belief.to("meta"), filt.log_transition(), compile=True)
+        assert solver_module._COMPILE_FAILED == []
+        ref = solver.belief_step(x, log_belief, filt.log_transition())
+
+    def broken(*args: object, **kwargs: object) -> object:
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: broken)
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="no compiler"):
+        out = solver.belief_step(x, log_belief, filt.log_transition(), compile=True)
+    assert solver_module._COMPILE_FAILED == [True] and out is not None and ref is not None
+    torch.testing.assert_close(out.u, ref.u, rtol=0, atol=0)

@@ -875,7 +875,7 @@ def _fast_core(
     a = (ga[mode] * x1[:, :, None, None]).sum(1)  # (N, n, Kp)
     mp = mp_all[mode]  # (N, n, n, Kp)
     optima = -(h_inv_all[mode] * a[:, None]).sum(2)  # (N, n, Kp): v_k = -(M'_k)⁻¹ a_k
-    score = z0 - 0.5 * (a * optima).sum(1)  # -(q_k + ½ a_kᵀ v_k), -inf for padding
+    score = z0 - 0.5 * (a * optima).sum(1)  # lw_k - q_k - ½ a_kᵀ v_k, -inf for padding
     top = score.topk(min(n_starts, width), dim=-1).indices  # (N, ns), best bounds first
     cand = optima.gather(2, top.unsqueeze(1).expand(n_batch, n, top.shape[1])).mT  # (N, ns, n)
     if n_starts > 1:  # and v = 0
@@ -1486,9 +1486,10 @@ class MixtureSolver:
         and the controls of :meth:`solve` with ``mode`` its argmax, as one fixed graph on the
         expanded quadratics: the component costs ``J_k(x)`` are computed once for both (the
         passive map must be the identity), every state's mode block is gathered (no loop over
-        the modes), the best of ``v = 0`` and the ``n_starts`` single-component optima starts
-        exactly ``min(max_iter, 3)`` Newton steps of :meth:`solve`'s iteration, with no
-        data-dependent branch and no synchronisation.
+        the modes), and from :meth:`solve`'s start (the lowest ``F`` of ``v = 0`` and the
+        optima of the ``n_starts`` best-bounded components; for ``n_starts = 1`` the
+        best-bounded optimum alone) exactly ``min(max_iter, 3)`` Newton steps of
+        :meth:`solve`'s iteration run, with no data-dependent branch and no synchronisation.
         Then, eagerly, the states where :meth:`solve` would branch (an indefinite Hessian, a
         failed Armijo test) or that have not converged are re-solved by :meth:`solve`, so the
         controls are :meth:`solve`'s up to rounding.
@@ -1496,7 +1497,8 @@ class MixtureSolver:
         ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
         wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
         seconds), later calls run the compiled kernels. If compiling fails the step runs
-        eagerly, with a warning.
+        eagerly, with a warning, and so do later steps (an error the eager graph raises too
+        is the inputs': it propagates, and compiling stays enabled).
 
         Args:
             x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).
@@ -1516,11 +1518,14 @@ class MixtureSolver:
             non-identity passive map, ``n_starts = 0``, states where the expanded
             quadratics are not accurate in ``x``'s dtype, non-finite states, mode costs or
             controls (the caller then takes the general path, with its checks:
-            :meth:`evidence`, its update, :meth:`solve_modes`). The results are finite.
+            :meth:`evidence`, its update, :meth:`solve_modes`). ``costs`` and ``u`` are
+            finite; ``log_belief`` may hold ``-inf`` (a mode the filter rules out).
 
         Raises:
             ValueError: If an option is out of range, ``x`` is not ``(N, D)``, ``log_belief`` not
-                ``(N, S)`` or ``log_transition`` not ``(S, S)``.
+                ``(N, S)`` or ``log_transition`` not ``(S, S)``; with ``validate_args=True``,
+                if a re-solved state's control is not finite (:meth:`solve`'s check, as the
+                general path would raise; without validation ``None`` is returned).
         """
         max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, x.dtype)
         check_bool("compile", compile)
@@ -1555,6 +1560,7 @@ class MixtureSolver:
         args += (sd.mp, sd.h_inv, log_belief, log_transition, e.radius2_t)
         iters = min(max_iter, _FUSED_ITERS)
         out = None
+        failed: Exception | None = None
         with torch.no_grad():
             if compile and not _COMPILE_FAILED:
                 try:
@@ -1563,20 +1569,22 @@ class MixtureSolver:
                         *args, tempering=tempering, n_modes=self.n_modes, width=sd.width,
                         n_starts=n_starts, tol=tol_, iters=iters,
                     )  # fmt: skip
-                except Exception as err:  # any compiler failure: run eagerly
-                    _COMPILE_FAILED.append(True)
-                    warnings.warn(
-                        f"torch.compile of the fused step failed ({type(err).__name__}: {err}); "
-                        "running it eagerly",
-                        RuntimeWarning,
-                        stacklevel=2,
-                    )
-            if out is None:
+                except Exception as err:  # the compiler's failure or the inputs' (see below)
+                    failed = err
+            if out is None:  # an error here is the inputs' (compiling stays enabled)
                 out = _fused_step(
                     *args,
                     tempering=tempering, n_modes=self.n_modes, width=sd.width,
                     n_starts=n_starts, tol=tol_, iters=iters,
                 )  # fmt: skip
+            if failed is not None:  # the graph runs eagerly: the compiler failed
+                _COMPILE_FAILED.append(True)
+                warnings.warn(
+                    f"torch.compile of the fused step failed ({type(failed).__name__}: "
+                    f"{failed}); running it eagerly",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
             costs, new_belief, v, redo, status = out
             code = int(status)  # the one synchronisation of the step
             if code == 1:  # non-finite or far states: the general path (its checks)

@@ -330,12 +330,14 @@ def test_corrective_human_pushes_while_the_robot_heads_elsewhere() -> None:
     _past_orange(env)
     tool = [env.tool_position.copy()]
     infos = []
-    for _ in range(18):  # the robot heads for mailbox 1 (+x), 1 cm per step
+    for _ in range(28):  # the robot heads for mailbox 1 (+x), 1 cm per step
         infos += _drive(env, (0.01, 0.0, 0.0), 1)
         tool.append(env.tool_position.copy())
     active = [t for t, info in enumerate(infos) if info["intervention_active"]]
     # judged from step 3 (3 steps of motion), then after 2 pushed + 3 watched steps, 3 times
+    # (max_impulses): nothing after step 14 although the robot still heads for mailbox 1
     assert active == [3, 4, 8, 9, 13, 14]
+    assert env.heading_mailbox() == 1 and infos[-1]["delivered"] == -1
     assert infos[-1]["push_step"] == 3 and infos[-1]["push_end"] == 15
     box0 = infos[0]["layout"][3]
     for start in (3, 8, 13):  # each impulse: 5 cm horizontally towards mailbox 0
@@ -343,6 +345,37 @@ def test_corrective_human_pushes_while_the_robot_heads_elsewhere() -> None:
         aim = box0[:2] - tool[start][:2]
         assert abs(np.linalg.norm(moved) - 0.05) < 2e-3 and abs(moved[2]) < 1e-6
         assert moved[:2] @ aim / (np.linalg.norm(moved[:2]) * np.linalg.norm(aim)) > 0.999
+
+
+@pytest.mark.parametrize(
+    ("cap", "expected"), [(2, [3, 4, 8, 9]), (100, [3, 4, 8, 9, 13, 14, 18, 19, 23, 24])]
+)
+def test_corrective_human_stops_after_max_impulses(cap: int, expected: list[int]) -> None:
+    env, _ = _corrective_env(max_impulses=cap)
+    _past_orange(env)
+    infos = _drive(env, (0.01, 0.0, 0.0), 28)
+    assert [t for t, info in enumerate(infos) if info["intervention_active"]] == expected
+    assert infos[-1]["push_end"] == expected[-1] + 1
+
+
+@pytest.mark.parametrize("seed", [0, 5, 11, 23])
+def test_protocol_does_not_change_the_draws(seed: int) -> None:
+    """``human_protocol`` changes the human's pushes only, not what a seed draws."""
+    kw = {"render_mode": None, "random_human": True, "move_magnitude": (0.05, 0.07)}
+    guide = MailDeliveryEnv(human_protocol="guide", **kw)
+    correct = MailDeliveryEnv(human_protocol="correct", **kw)
+    _, ig = guide.reset(seed=seed)
+    _, ic = correct.reset(seed=seed)
+    np.testing.assert_array_equal(ig["layout"], ic["layout"])
+    assert (ig["robot_mode"], ig["human_mode"]) == (ic["robot_mode"], ic["human_mode"])
+    assert guide._push_plan == correct._push_plan and guide._push_plan is not None
+    assert guide._next_judge == correct._next_judge == guide._push_plan[0]
+    assert guide._move is not None and correct._move is not None
+    assert guide._move[:2] == correct._move[:2]
+    np.testing.assert_array_equal(guide._move[3], correct._move[3])
+    np.testing.assert_array_equal(guide.joints, correct.joints)
+    _, other = guide.reset(seed=seed + 1)
+    assert not np.array_equal(other["layout"], ig["layout"])
 
 
 def test_corrective_human_leaves_a_robot_alone_that_heads_right_or_is_not_past_the_via() -> None:

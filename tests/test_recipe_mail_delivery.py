@@ -297,18 +297,42 @@ def test_variant_filter_transition_evidence_is_the_library_transition_likelihood
         torch.testing.assert_close(log_b, log_ref, rtol=1e-12, atol=1e-12)
 
 
-def test_evidence_variants_stage_writes_its_table(tmp_path):
+def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
+    import recipes.mail_delivery as recipe
+
+    envs: list[dict] = []
+    tables: list[dict] = []
+    rollout, variant_rows = recipe._rollout, recipe._variant_rows
+
+    def spy_rollout(cfg, method, env_kwargs, seeds):
+        envs.append(dict(env_kwargs))
+        return rollout(cfg, method, env_kwargs, seeds)
+
+    def spy_rows(*args):
+        tables.append(variant_rows(*args))
+        return tables[-1]
+
+    monkeypatch.setattr(recipe, "_rollout", spy_rollout)
+    monkeypatch.setattr(recipe, "_variant_rows", spy_rows)
     cfg = quick_config(out_dir=str(tmp_path), members=2)
-    rows = evidence_variants(cfg, ("eq13", "oracle"))
-    assert [r.key for r in rows] == ["eq13", "oracle"] and set(VARIANTS) >= {"corrective"}
-    eq13, oracle = rows
+    rows = evidence_variants(cfg, ("eq13", "corrective"))
+    assert [r.key for r in rows] == ["eq13", "corrective"]
+    assert list(tables[0]) == list(VARIANTS)  # every listed variant has a row, in order
+    eq13, corrective = rows
     assert len(eq13.table3.cells) == 9 and all(c.trials == 1 for c in eq13.table3.cells)
     assert eq13.table2 is not None and [c.trials for c in eq13.table2.cells] == [1, 1, 1]
-    assert oracle.table2 is None  # the oracle only acts on pushes
+    assert corrective.table2 is None  # a protocol of Table 3's human only
+    assert len(corrective.table3.cells) == 9
+    # rollouts: eq13's Table 3 (guide), its Table 2 (no human), the corrective Table 3
+    assert len(envs) == 3
+    assert envs[0].get("human_protocol", "guide") == "guide" and envs[0]["random_human"]
+    assert "human_protocol" not in envs[1] and "random_human" not in envs[1]
+    assert envs[2]["human_protocol"] == "correct" and envs[2]["random_human"]
+    assert {k: v for k, v in envs[2].items() if k != "human_protocol"} == envs[0]
     text = (tmp_path / "evidence_variants.md").read_text()
     assert text == render_variants(rows, cfg) and "not run" in text
     saved = json.loads((tmp_path / "evidence_variants.json").read_text())
-    assert [r["key"] for r in saved["rows"]] == ["eq13", "oracle"]
+    assert [r["key"] for r in saved["rows"]] == ["eq13", "corrective"]
     assert saved["dev_seeds"] == {"2": 92000, "3": 93000}
     with pytest.raises(ValueError, match="keys"):
         evidence_variants(cfg, ("eq14",))

@@ -94,6 +94,7 @@ from torch_eioc import (
     EIOCPolicy,
     EnsembleIOC,
     ModeBeliefFilter,
+    PassiveDynamics,
     adjusted_rand_index,
     kmeans,
     spectral_clustering,
@@ -801,12 +802,26 @@ class _VariantFilter(ModeBeliefFilter):
         return super().correct(log_predicted, self._evidence(mode_costs))
 
 
-def _evidence_dynamics(cfg: MailRecipeConfig, sigma2: float) -> Any:
-    """The phase-augmented frame dynamics of the fit with ``Σ0`` of ``σ² = sigma2``."""
-    from torch_eioc.features import phase_augmented_dynamics
+#: ``σ²`` of the fit's ``Σ0`` (:func:`_fit`'s :func:`~torch_eioc.features.frame_dynamics`).
+_FIT_SIGMA2 = 1.0
 
-    dyn = frame_dynamics(N_FRAMES, cfg.dt, control_weight=cfg.control_weight, sigma2=sigma2)
-    return phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=EIOCConfig().phase_noise)
+
+def _evidence_dynamics(dynamics: PassiveDynamics, sigma2: float) -> PassiveDynamics:
+    """The fit's dynamics with the ``σ² B R⁻¹ Bᵀ`` part of ``Σ0`` at ``σ² = sigma2``.
+
+    ``f``, ``B``, ``R``, the floor and the phase noise are the fit's: ``Σ0' = Σ0 + (σ² -
+    σ²_fit) B R⁻¹ Bᵀ`` (``B``'s phase row is zero, so the phase block is unchanged).
+
+    Args:
+        dynamics: The fit's phase-augmented frame dynamics (``Σ0`` of ``σ² = 1``).
+        sigma2: The evidence's ``σ²`` (positive).
+
+    Returns:
+        The dynamics with the swapped noise.
+    """
+    f = dynamics.f_module if dynamics.f_module is not None else dynamics.passive
+    noise = dynamics.noise_cov + (sigma2 - _FIT_SIGMA2) * dynamics.control_cov
+    return PassiveDynamics(f, dynamics.B, dynamics.R, noise_cov=noise)
 
 
 def demo_cost_ceiling(method: Any, data: Any) -> float:
@@ -935,7 +950,7 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
 def _variant_model(cfg: MailRecipeConfig, method: _Method) -> tuple[Any, Any]:
     variant = method.variant
     if variant is not None and variant.kind == "transition":
-        return method.ensemble, _evidence_dynamics(cfg, variant.param)
+        return method.ensemble, _evidence_dynamics(method.dynamics, variant.param)
     return method.ensemble, method.dynamics
 
 

@@ -297,11 +297,37 @@ def test_variant_filter_transition_evidence_is_the_library_transition_likelihood
         torch.testing.assert_close(log_b, log_ref, rtol=1e-12, atol=1e-12)
 
 
+def _check_evidence_dynamics(cfg, fit) -> None:
+    """``_evidence_dynamics`` is the fit's at ``σ² = 1`` and a hand-built one at other ``σ²``."""
+    from recipes.mail_delivery import N_FRAMES, _evidence_dynamics
+    from torch_eioc import EIOCConfig
+    from torch_eioc.features import frame_dynamics, phase_augmented_dynamics
+
+    def by_hand(sigma2):
+        dyn = frame_dynamics(N_FRAMES, cfg.dt, control_weight=cfg.control_weight, sigma2=sigma2)
+        return phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=EIOCConfig().phase_noise)
+
+    same = _evidence_dynamics(fit, 1.0)
+    assert torch.equal(same.noise_cov, fit.noise_cov) and torch.equal(same.B, fit.B)
+    assert torch.equal(same.R, fit.R)
+    torch.testing.assert_close(fit.noise_cov, by_hand(1.0).noise_cov, rtol=1e-12, atol=1e-15)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(4, fit.state_dim, dtype=torch.float64, generator=gen)
+    torch.testing.assert_close(same.passive(x), fit.passive(x), rtol=0, atol=0)
+    for sigma2 in (0.03, 0.003):
+        ref = by_hand(sigma2)
+        got = _evidence_dynamics(fit, sigma2)
+        torch.testing.assert_close(got.noise_cov, ref.noise_cov, rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(got.passive(x), ref.passive(x), rtol=1e-12, atol=1e-15)
+        assert not torch.allclose(got.noise_cov, fit.noise_cov)
+
+
 def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
     import recipes.mail_delivery as recipe
 
     envs: list[dict] = []
     tables: list[dict] = []
+    bases: list = []
     rollout, variant_rows = recipe._rollout, recipe._variant_rows
 
     def spy_rollout(cfg, method, env_kwargs, seeds):
@@ -310,6 +336,7 @@ def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
 
     def spy_rows(*args):
         tables.append(variant_rows(*args))
+        bases.append(args[1])
         return tables[-1]
 
     monkeypatch.setattr(recipe, "_rollout", spy_rollout)
@@ -334,5 +361,6 @@ def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
     saved = json.loads((tmp_path / "evidence_variants.json").read_text())
     assert [r["key"] for r in saved["rows"]] == ["eq13", "corrective"]
     assert saved["dev_seeds"] == {"2": 92000, "3": 93000}
+    _check_evidence_dynamics(cfg, bases[0].dynamics)
     with pytest.raises(ValueError, match="keys"):
         evidence_variants(cfg, ("eq14",))

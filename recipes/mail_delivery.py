@@ -743,6 +743,28 @@ class EvidenceVariant:
     kind: str
     param: float
 
+    def __post_init__(self) -> None:
+        """Check ``kind`` and the range of ``param`` for it.
+
+        Raises:
+            ValueError: If ``kind`` is unknown or ``param`` is not a finite number in its
+                range (``outlier``: any; ``mixture``: ``(0, 1]``; ``transition``: ``> 0``;
+                ``oracle``: an integer ``>= 0``).
+        """
+        if self.kind not in _VARIANT_KINDS:
+            raise ValueError(f"kind must be one of {_VARIANT_KINDS}, got {self.kind!r}")
+        p = self.param
+        if isinstance(p, bool) or not isinstance(p, int | float) or not math.isfinite(p):
+            raise ValueError(f"param must be a finite number, got {p!r}")
+        if self.kind == "mixture" and not 0 < p <= 1:
+            raise ValueError(f"param (the mixture's ε) must be in (0, 1], got {p!r}")
+        if self.kind == "transition" and not p > 0:
+            raise ValueError(f"param (the transition's σ²) must be > 0, got {p!r}")
+        if self.kind == "oracle" and not (p >= 0 and float(p).is_integer()):
+            raise ValueError(
+                f"param (the oracle's extra frozen steps) must be an int >= 0, got {p!r}"
+            )
+
 
 _VARIANT_KINDS = ("outlier", "mixture", "transition", "oracle")
 
@@ -758,8 +780,8 @@ class _VariantFilter(ModeBeliefFilter):
         self, n_modes: int, variant: EvidenceVariant, model: tuple[Any, Any], **kw: Any
     ) -> None:
         super().__init__(n_modes, **kw)
-        if variant.kind not in _VARIANT_KINDS:
-            raise ValueError(f"variant.kind must be one of {_VARIANT_KINDS}, got {variant.kind!r}")
+        if not isinstance(variant, EvidenceVariant):
+            raise TypeError(f"variant must be an EvidenceVariant, got {type(variant).__name__}")
         self.variant = variant
         self.model = model  # (ensemble, evidence dynamics)
         self.x: torch.Tensor | None = None

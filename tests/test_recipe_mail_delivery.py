@@ -262,8 +262,34 @@ def test_variant_filter_evidence_matches_closed_forms():
     got = filt.update(log_prior, c).exp().numpy()
     np.testing.assert_allclose(got[0], prior[0], rtol=1e-12)
     np.testing.assert_allclose(got[1], _posterior(prior, t, np.exp(-costs))[1], rtol=1e-10)
-    with pytest.raises(ValueError, match=r"variant\.kind"):
-        _VariantFilter(3, EvidenceVariant("psychic", 0.0), (None, None), **kw)
+    with pytest.raises(TypeError, match="variant"):
+        _VariantFilter(3, ("oracle", 0.0), (None, None), **kw)
+
+
+@pytest.mark.parametrize(
+    ("kind", "param", "match"),
+    [
+        ("psychic", 0.0, "kind"),
+        ("outlier", float("nan"), "param"),
+        ("outlier", "58", "param"),
+        ("outlier", True, "param"),
+        ("mixture", 0.0, r"param \(the mixture's ε\)"),
+        ("mixture", 1.5, r"param \(the mixture's ε\)"),
+        ("transition", 0.0, r"param \(the transition's σ²\)"),
+        ("transition", -0.03, r"param \(the transition's σ²\)"),
+        ("oracle", -1.0, r"param \(the oracle's"),
+        ("oracle", 2.5, r"param \(the oracle's"),
+    ],
+)
+def test_evidence_variant_rejects_bad_fields(kind, param, match):
+    with pytest.raises(ValueError, match=match):
+        EvidenceVariant(kind, param)
+
+
+def test_evidence_variant_accepts_the_range_ends():
+    for kind, param in (("outlier", -3.0), ("mixture", 1.0), ("mixture", 1e-9),
+                        ("transition", 1e-9), ("oracle", 0), ("oracle", 10.0)):  # fmt: skip
+        assert EvidenceVariant(kind, param).param == param
 
 
 def test_variant_filter_transition_evidence_is_the_library_transition_likelihood():

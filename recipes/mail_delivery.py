@@ -1247,11 +1247,12 @@ def _run_cli(args: list[str], log: Path) -> None:
 
 
 #: ``--policy.normalization_mapping`` of the peers. LeRobot's defaults normalise
-#: ``observation.state`` by the dataset's std (ACT) or range (Diffusion) plus ``eps = 1e-8``,
-#: and the demonstrations never turn the iiwa's last joint (its std is ~5e-18), so under the
-#: trials' motor noise that joint reached ~2.5e5 (ACT) and ~9e13 (Diffusion) after
-#: normalisation and both peers failed every trial; and they leave
-#: ``observation.environment_state`` (the layout) unnormalised. Here the joints (radians, O(1))
+#: ``observation.state`` by the dataset's ``std + eps`` (ACT, ``MEAN_STD``, ``eps = 1e-8``) or
+#: by its range ``max - min`` (Diffusion, ``MIN_MAX``, which substitutes ``eps`` only for a
+#: range of exactly 0), and the demonstrations never turn the iiwa's last joint (std ~5e-18,
+#: range ~6e-17: round-off, not 0), so under the trials' motor noise that joint reached ~2.5e5
+#: (ACT) and ~9e13 (Diffusion) after normalisation and both peers failed every trial; and they
+#: leave ``observation.environment_state`` (the layout) unnormalised. Here the joints (radians, O(1))
 #: pass unchanged and the environment state is normalised like the action.
 PEER_NORMALIZATION: dict[str, dict[str, str]] = {
     "act": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"},

@@ -1252,8 +1252,8 @@ def _run_cli(args: list[str], log: Path) -> None:
 #: range of exactly 0), and the demonstrations never turn the iiwa's last joint (std ~5e-18,
 #: range ~6e-17: round-off, not 0), so under the trials' motor noise that joint reached ~2.5e5
 #: (ACT) and ~9e13 (Diffusion) after normalisation and both peers failed every trial; and they
-#: leave ``observation.environment_state`` (the layout) unnormalised. Here the joints (radians, O(1))
-#: pass unchanged and the environment state is normalised like the action.
+#: leave ``observation.environment_state`` (the layout) unnormalised. Here the joints
+#: (radians, O(1)) pass unchanged and the environment state is normalised like the action.
 PEER_NORMALIZATION: dict[str, dict[str, str]] = {
     "act": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"},
     "diffusion": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"},
@@ -2251,11 +2251,18 @@ def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> 
         One row per variant, in the order of ``keys``.
 
     Raises:
-        ValueError: If a key is unknown.
+        ValueError: If a key is unknown, or ``cfg.contiguous_seeds`` is true or
+            ``cfg.reuse_peers`` set (the stage runs no peers; ``cfg.peers`` is ignored).
     """
     unknown = sorted(set(keys) - set(VARIANTS))
     if unknown:
         raise ValueError(f"keys must be among {VARIANTS}, got {unknown}")
+    if cfg.contiguous_seeds or cfg.reuse_peers:
+        raise ValueError(
+            "evidence_variants runs no peers and takes exactly the first seeds of every cell: "
+            f"cfg.contiguous_seeds must not be True (got {cfg.contiguous_seeds!r}) and "
+            f"cfg.reuse_peers must be False (got {cfg.reuse_peers!r})"
+        )
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     cfg = replace(cfg, contiguous_seeds=False)
@@ -2455,6 +2462,21 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
             "choose at most one of --clustering-only, --peers-only, --tempered-only, "
             "--eioc-only, --evidence-variants, --cluster-panel, --train-peer"
         )
+    if args.evidence_variants:
+        ignored = [
+            flag
+            for flag, given in (
+                ("--contiguous-seeds", args.contiguous_seeds),
+                ("--reuse-peers", args.reuse_peers),
+                ("--peers", args.peers is not None),
+            )
+            if given
+        ]
+        if ignored:
+            parser.error(
+                f"--evidence-variants runs no peers on its own (non-contiguous) development "
+                f"seeds; drop {', '.join(ignored)}"
+            )
     cfg = quick_config() if args.quick else MailRecipeConfig()
     changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
     if args.out_dir is not None:

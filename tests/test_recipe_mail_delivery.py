@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -98,7 +99,7 @@ def test_config_rejects_bad_fields():
         MailRecipeConfig(cluster_features="velocity")
 
 
-def test_cli_flags_reach_the_config():
+def test_cli_flags_reach_the_config(capsys):
     cfg, only = _parse(["--quick", "--reuse-peers", "--contiguous-seeds", "--peers", "act"])
     assert cfg.reuse_peers and cfg.contiguous_seeds and cfg.peers == ("act",) and only is None
     cfg, only = _parse(["--train-peer", "diffusion:large", "--diffusion-steps", "7"])
@@ -118,6 +119,15 @@ def test_cli_flags_reach_the_config():
     ):
         with pytest.raises(SystemExit):
             _parse(bad)
+    for flag in (
+        ["--contiguous-seeds"],
+        ["--reuse-peers"],
+        ["--peers", "act"],
+        ["--peers", "none"],
+    ):
+        with pytest.raises(SystemExit):
+            _parse(["--evidence-variants", *flag])
+        assert flag[0] in capsys.readouterr().err
     cfg = _parse(["--cluster-trees", "7", "--cluster-features", "position", "--cluster-gain",
                   "summed", "--cluster-candidates", "9"])[0]  # fmt: skip
     assert (cfg.cluster_trees, cfg.cluster_trees_large, cfg.cluster_candidates) == (7, 7, 9)
@@ -390,3 +400,7 @@ def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
     _check_evidence_dynamics(cfg, bases[0].dynamics)
     with pytest.raises(ValueError, match="keys"):
         evidence_variants(cfg, ("eq14",))
+    with pytest.raises(ValueError, match="contiguous_seeds"):
+        evidence_variants(replace(cfg, contiguous_seeds=True), ("eq13",))
+    with pytest.raises(ValueError, match="reuse_peers"):
+        evidence_variants(replace(cfg, reuse_peers=True), ("eq13",))

@@ -78,7 +78,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -983,6 +983,7 @@ def _rollout(
     envs = [MailDeliveryEnv(**env_kwargs) for _ in seeds]
     first = [env.reset(seed=int(seed)) for env, seed in zip(envs, seeds, strict=True)]
     obs = [o for o, _ in first]
+    infos = [info for _, info in first]  # each env's latest info
     robot = torch.tensor([info["robot_mode"] for _, info in first])
     human = torch.tensor([info["human_mode"] for _, info in first])
     arm = envs[0].arm
@@ -992,6 +993,7 @@ def _rollout(
     beliefs: list[list[NDArray[Any]]] = [[] for _ in range(b)]
     costs: list[list[NDArray[Any]]] = [[] for _ in range(b)]
     layouts: list[list[NDArray[Any]]] = [[env.layout.copy()] for env in envs]
+    tools: list[list[NDArray[Any]]] = [[env.tool_position.copy()] for env in envs]
     for mode in range(md.N_MODES):
         idx = (robot == mode).nonzero().flatten().tolist()
         if not idx:
@@ -1014,7 +1016,7 @@ def _rollout(
             if isinstance(bf, _VariantFilter):
                 bf.x = policy.features(o)
                 bf.frozen = torch.tensor(
-                    [_in_push(envs[i], envs[i].step_count, bf.variant) for i in idx]
+                    [_in_push(infos[i], envs[i].step_count, bf.variant) for i in idx]
                 )
             action = policy.select_action(o).numpy()
             belief = policy.belief.numpy()
@@ -1026,7 +1028,9 @@ def _rollout(
                 beliefs[i].append(belief[row])
                 costs[i].append(mode_costs[row])
                 obs[i], _, terminated, _, info = envs[i].step(action[row].astype(np.float32))
+                infos[i] = info
                 layouts[i].append(envs[i].layout.copy())
+                tools[i].append(envs[i].tool_position.copy())
                 if terminated:
                     done[i], success[i] = True, bool(info["is_success"])
     return _Rollout(
@@ -1034,21 +1038,24 @@ def _rollout(
         torch.tensor([env.delivered for env in envs]),
         robot,
         human,
-        [np.asarray(env._trail) for env in envs],
+        [np.stack(v) for v in tools],
         [np.stack(v) for v in beliefs],
         [np.stack(v) for v in costs],
         [np.stack(v) for v in layouts],
-        torch.tensor([env._push_step for env in envs]),
-        torch.tensor([env._moved_step for env in envs]),
+        torch.tensor([info["push_step"] for info in infos]),
+        torch.tensor([info["moved_step"] for info in infos]),
     )
 
 
-def _in_push(env: MailDeliveryEnv, step: int, variant: EvidenceVariant) -> bool:
-    """The observation after ``step`` steps comes from a pushed step (or ``param`` after)."""
-    p = env._push_step
+def _in_push(info: Mapping[str, Any], step: int, variant: EvidenceVariant) -> bool:
+    """The observation after ``step`` steps comes from a pushed step (or ``param`` after).
+
+    ``info`` is the env's latest (its ``push_step`` and ``push_end`` so far).
+    """
+    p = int(info["push_step"])
     if variant.kind != "oracle" or p < 0:
         return False
-    return p + 1 <= step <= env._push_end + int(variant.param)
+    return p + 1 <= step <= int(info["push_end"]) + int(variant.param)
 
 
 def _cells(

@@ -402,3 +402,35 @@ def test_corrective_human_arguments_are_validated() -> None:
         MailDeliveryEnv(max_impulses=0)
     with pytest.raises(ValueError, match="min_heading_speed"):
         MailDeliveryEnv(min_heading_speed=-1.0)
+    for name, bad in itertools.product(
+        ("impulse_size", "min_heading_speed"), ("0.05", True, None, float("nan"), float("inf"))
+    ):
+        with pytest.raises(ValueError, match=name):
+            MailDeliveryEnv(**{name: bad})
+    for name in ("impulse_steps", "reaction_steps", "max_impulses"):
+        for bad in (True, 2.0, 0):
+            with pytest.raises(ValueError, match=name):
+                MailDeliveryEnv(**{name: bad})
+    env = MailDeliveryEnv(impulse_size=1, min_heading_speed=0, max_impulses=np.int64(2))
+    assert env.impulse_size == 1.0 and isinstance(env.impulse_size, float)
+    assert env.min_heading_speed == 0.0 and env.max_impulses == 2
+
+
+def test_lerobot_env_config_passes_the_human_protocol() -> None:
+    pytest.importorskip("lerobot")
+    import gymnasium as gym
+
+    from torch_eioc.integrations.lerobot import EIOCMailDeliveryEnvConfig
+
+    fields = {"human_protocol": "correct", "impulse_size": 0.08, "impulse_steps": 3,
+              "reaction_steps": 4, "max_impulses": 5, "min_heading_speed": 0.002}  # fmt: skip
+    cfg = EIOCMailDeliveryEnvConfig(robot_mode=1, human_mode=0, **fields)
+    env = gym.make(cfg.gym_id, **cfg.gym_kwargs).unwrapped
+    assert {k: getattr(env, k) for k in fields} == fields
+    default = gym.make(cfg.gym_id, **EIOCMailDeliveryEnvConfig().gym_kwargs).unwrapped
+    assert default.human_protocol == "guide" and default.impulse_size == 0.05
+    for name, bad in (("human_protocol", "shove"), ("impulse_size", 0.0), ("impulse_size", True),
+                      ("impulse_steps", 0), ("reaction_steps", 1.5), ("max_impulses", 0),
+                      ("min_heading_speed", -0.1)):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            EIOCMailDeliveryEnvConfig(**{name: bad})

@@ -41,9 +41,11 @@ the route is the expected mode's: the human's if compatible with the robot's (eq
 1 and 2, which share the orange area), else the robot's own
 (:func:`~torch_eioc.sim.mail_delivery.expected_mode`). ``info`` adds ``layout`` ``(6, 3)``,
 ``robot_mode``, ``human_mode`` (``-1``: none), ``expected_mode``, ``picked``, ``via``
-(cyan/orange visited), ``delivered`` (``-1``: not yet), ``moved_step`` (``-1``: no move) and
-``push_step`` (``-1``: no push). ``reset(options=...)`` accepts ``layout``, ``robot_mode`` and
-``human_mode`` (``None`` for none) besides the base's ``intervention`` and ``q0``.
+(cyan/orange visited), ``delivered`` (``-1``: not yet), ``moved_step`` (``-1``: no move),
+``push_step`` (the first pushed step; ``-1``: no push) and ``push_end`` (the step after the
+last pushed one so far; ``-1``: no push). ``reset(options=...)`` accepts ``layout``,
+``robot_mode`` and ``human_mode`` (``None`` for none) besides the base's ``intervention`` and
+``q0``.
 
 Importing this module registers the environment as :data:`GYM_ID`; the LeRobot config is
 ``--env.type=eioc_mail_delivery``
@@ -79,13 +81,14 @@ from torch_eioc.sim.mail_delivery import (
     sample_layouts,
 )
 
-__all__ = ["GYM_ID", "MailDeliveryEnv", "register"]
+__all__ = ["GYM_ID", "PROTOCOLS", "MailDeliveryEnv", "check_human_protocol", "register"]
 
 #: The gymnasium id under which :class:`MailDeliveryEnv` is registered.
 GYM_ID = "torch_eioc/MailDelivery-v0"
 
 _F64 = torch.float64
-_PROTOCOLS = ("guide", "correct")
+#: The simulated human's protocols (``human_protocol``, see the module docs).
+PROTOCOLS = ("guide", "correct")
 _COLOURS = (
     (150, 110, 60),
     (0, 190, 200),
@@ -101,6 +104,61 @@ def _range(name: str, value: Sequence[float], lo: float, hi: float) -> tuple[flo
     if not lo <= a <= b <= hi:
         raise ValueError(f"{name} must be a range {lo} <= lo <= hi <= {hi}, got {tuple(value)}")
     return a, b
+
+
+def check_human_protocol(
+    human_protocol: str,
+    impulse_size: float,
+    impulse_steps: int,
+    reaction_steps: int,
+    max_impulses: int,
+    min_heading_speed: float,
+) -> tuple[str, float, int, int, int, float]:
+    """Check the simulated human's protocol arguments of :class:`MailDeliveryEnv`.
+
+    Args:
+        human_protocol: One of :data:`PROTOCOLS`.
+        impulse_size: Displacement (m) of one corrective impulse (a finite float ``> 0``).
+        impulse_steps: Steps of one impulse (an int ``>= 1``).
+        reaction_steps: Steps of the corrective human's wait and heading window (``>= 1``).
+        max_impulses: Largest number of impulses per episode (an int ``>= 1``).
+        min_heading_speed: Least mean tool speed (m per step) judged (a finite float ``>= 0``).
+
+    Returns:
+        The arguments, the floats as ``float``.
+
+    Raises:
+        ValueError: Naming the argument, if one is out of range or of the wrong type (bools
+            are rejected).
+    """
+    if human_protocol not in PROTOCOLS:
+        raise ValueError(f"human_protocol must be one of {PROTOCOLS}, got {human_protocol!r}")
+    for name, value in (
+        ("impulse_steps", impulse_steps),
+        ("reaction_steps", reaction_steps),
+        ("max_impulses", max_impulses),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    floats: list[float] = []
+    for name, x, low_open in (
+        ("impulse_size", impulse_size, True),
+        ("min_heading_speed", min_heading_speed, False),
+    ):
+        number = isinstance(x, int | float | np.integer | np.floating)
+        if isinstance(x, bool) or not number or not math.isfinite(x):
+            raise ValueError(f"{name} must be a finite float, got {x!r}")
+        if x < 0 or (low_open and x == 0):
+            raise ValueError(f"{name} must be {'> 0' if low_open else '>= 0'}, got {x!r}")
+        floats.append(float(x))
+    return (
+        human_protocol,
+        floats[0],
+        int(impulse_steps),
+        int(reaction_steps),
+        int(max_impulses),
+        floats[1],
+    )
 
 
 def _mode(name: str, value: object, allow_none: bool) -> int | None:
@@ -121,6 +179,12 @@ class MailDeliveryEnv(ArmEnv):
         robot_mode: The commanded mode of the episode.
         human_mode: The human's mode (``None``: no human).
         horizon: Nominal steps of the task (the phase reaches 1 there).
+        human_protocol: ``"guide"`` or ``"correct"`` (:data:`PROTOCOLS`, see the module docs).
+        impulse_size: Displacement (m) of one corrective impulse.
+        impulse_steps: Steps of one corrective impulse.
+        reaction_steps: Steps the corrective human waits and judges the heading over.
+        max_impulses: Largest number of corrective impulses per episode.
+        min_heading_speed: Least mean tool speed (m per step) the corrective human judges.
     """
 
     task_state_dim: ClassVar[int] = len(ENV_STATE_NAMES) - 3
@@ -194,27 +258,20 @@ class MailDeliveryEnv(ArmEnv):
         self.move_phase = _range("move_phase", move_phase, 0.0, math.inf)
         self.push_phase = _range("push_phase", push_phase, 0.0, math.inf)
         self.push_fraction = _range("push_fraction", push_fraction, 0.0, 1.0)
-        if human_protocol not in _PROTOCOLS:
-            raise ValueError(f"human_protocol must be one of {_PROTOCOLS}, got {human_protocol!r}")
-        for name, value in (
-            ("push_duration", push_duration),
-            ("move_duration", move_duration),
-            ("impulse_steps", impulse_steps),
-            ("reaction_steps", reaction_steps),
-            ("max_impulses", max_impulses),
-        ):
+        for name, value in (("push_duration", push_duration), ("move_duration", move_duration)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if not (math.isfinite(impulse_size) and impulse_size > 0):
-            raise ValueError(f"impulse_size must be a positive float, got {impulse_size!r}")
-        if not (math.isfinite(min_heading_speed) and min_heading_speed >= 0):
-            raise ValueError(f"min_heading_speed must be a float >= 0, got {min_heading_speed!r}")
-        self.human_protocol = human_protocol
-        self.impulse_size = float(impulse_size)
-        self.impulse_steps = impulse_steps
-        self.reaction_steps = reaction_steps
-        self.max_impulses = max_impulses
-        self.min_heading_speed = float(min_heading_speed)
+        (
+            self.human_protocol,
+            self.impulse_size,
+            self.impulse_steps,
+            self.reaction_steps,
+            self.max_impulses,
+            self.min_heading_speed,
+        ) = check_human_protocol(
+            human_protocol, impulse_size, impulse_steps, reaction_steps, max_impulses,
+            min_heading_speed,
+        )  # fmt: skip
         super().__init__(dt=dt, **kwargs)
         self.horizon = horizon
         self.push_duration = push_duration

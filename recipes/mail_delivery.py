@@ -78,7 +78,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -94,6 +94,7 @@ from torch_eioc import (
     EIOCPolicy,
     EnsembleIOC,
     ModeBeliefFilter,
+    PassiveDynamics,
     adjusted_rand_index,
     kmeans,
     spectral_clustering,
@@ -742,6 +743,28 @@ class EvidenceVariant:
     kind: str
     param: float
 
+    def __post_init__(self) -> None:
+        """Check ``kind`` and the range of ``param`` for it.
+
+        Raises:
+            ValueError: If ``kind`` is unknown or ``param`` is not a finite number in its
+                range (``outlier``: any; ``mixture``: ``(0, 1]``; ``transition``: ``> 0``;
+                ``oracle``: an integer ``>= 0``).
+        """
+        if self.kind not in _VARIANT_KINDS:
+            raise ValueError(f"kind must be one of {_VARIANT_KINDS}, got {self.kind!r}")
+        p = self.param
+        if isinstance(p, bool) or not isinstance(p, int | float) or not math.isfinite(p):
+            raise ValueError(f"param must be a finite number, got {p!r}")
+        if self.kind == "mixture" and not 0 < p <= 1:
+            raise ValueError(f"param (the mixture's ε) must be in (0, 1], got {p!r}")
+        if self.kind == "transition" and not p > 0:
+            raise ValueError(f"param (the transition's σ²) must be > 0, got {p!r}")
+        if self.kind == "oracle" and not (p >= 0 and float(p).is_integer()):
+            raise ValueError(
+                f"param (the oracle's extra frozen steps) must be an int >= 0, got {p!r}"
+            )
+
 
 _VARIANT_KINDS = ("outlier", "mixture", "transition", "oracle")
 
@@ -757,8 +780,8 @@ class _VariantFilter(ModeBeliefFilter):
         self, n_modes: int, variant: EvidenceVariant, model: tuple[Any, Any], **kw: Any
     ) -> None:
         super().__init__(n_modes, **kw)
-        if variant.kind not in _VARIANT_KINDS:
-            raise ValueError(f"variant.kind must be one of {_VARIANT_KINDS}, got {variant.kind!r}")
+        if not isinstance(variant, EvidenceVariant):
+            raise TypeError(f"variant must be an EvidenceVariant, got {type(variant).__name__}")
         self.variant = variant
         self.model = model  # (ensemble, evidence dynamics)
         self.x: torch.Tensor | None = None
@@ -801,12 +824,26 @@ class _VariantFilter(ModeBeliefFilter):
         return super().correct(log_predicted, self._evidence(mode_costs))
 
 
-def _evidence_dynamics(cfg: MailRecipeConfig, sigma2: float) -> Any:
-    """The phase-augmented frame dynamics of the fit with ``Σ0`` of ``σ² = sigma2``."""
-    from torch_eioc.features import phase_augmented_dynamics
+#: ``σ²`` of the fit's ``Σ0`` (:func:`_fit`'s :func:`~torch_eioc.features.frame_dynamics`).
+_FIT_SIGMA2 = 1.0
 
-    dyn = frame_dynamics(N_FRAMES, cfg.dt, control_weight=cfg.control_weight, sigma2=sigma2)
-    return phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=EIOCConfig().phase_noise)
+
+def _evidence_dynamics(dynamics: PassiveDynamics, sigma2: float) -> PassiveDynamics:
+    """The fit's dynamics with the ``σ² B R⁻¹ Bᵀ`` part of ``Σ0`` at ``σ² = sigma2``.
+
+    ``f``, ``B``, ``R``, the floor and the phase noise are the fit's: ``Σ0' = Σ0 + (σ² -
+    σ²_fit) B R⁻¹ Bᵀ`` (``B``'s phase row is zero, so the phase block is unchanged).
+
+    Args:
+        dynamics: The fit's phase-augmented frame dynamics (``Σ0`` of ``σ² = 1``).
+        sigma2: The evidence's ``σ²`` (positive).
+
+    Returns:
+        The dynamics with the swapped noise.
+    """
+    f = dynamics.f_module if dynamics.f_module is not None else dynamics.passive
+    noise = dynamics.noise_cov + (sigma2 - _FIT_SIGMA2) * dynamics.control_cov
+    return PassiveDynamics(f, dynamics.B, dynamics.R, noise_cov=noise)
 
 
 def demo_cost_ceiling(method: Any, data: Any) -> float:
@@ -935,7 +972,7 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
 def _variant_model(cfg: MailRecipeConfig, method: _Method) -> tuple[Any, Any]:
     variant = method.variant
     if variant is not None and variant.kind == "transition":
-        return method.ensemble, _evidence_dynamics(cfg, variant.param)
+        return method.ensemble, _evidence_dynamics(method.dynamics, variant.param)
     return method.ensemble, method.dynamics
 
 
@@ -946,6 +983,7 @@ def _rollout(
     envs = [MailDeliveryEnv(**env_kwargs) for _ in seeds]
     first = [env.reset(seed=int(seed)) for env, seed in zip(envs, seeds, strict=True)]
     obs = [o for o, _ in first]
+    infos = [info for _, info in first]  # each env's latest info
     robot = torch.tensor([info["robot_mode"] for _, info in first])
     human = torch.tensor([info["human_mode"] for _, info in first])
     arm = envs[0].arm
@@ -955,6 +993,7 @@ def _rollout(
     beliefs: list[list[NDArray[Any]]] = [[] for _ in range(b)]
     costs: list[list[NDArray[Any]]] = [[] for _ in range(b)]
     layouts: list[list[NDArray[Any]]] = [[env.layout.copy()] for env in envs]
+    tools: list[list[NDArray[Any]]] = [[env.tool_position.copy()] for env in envs]
     for mode in range(md.N_MODES):
         idx = (robot == mode).nonzero().flatten().tolist()
         if not idx:
@@ -977,7 +1016,7 @@ def _rollout(
             if isinstance(bf, _VariantFilter):
                 bf.x = policy.features(o)
                 bf.frozen = torch.tensor(
-                    [_in_push(envs[i], envs[i].step_count, bf.variant) for i in idx]
+                    [_in_push(infos[i], envs[i].step_count, bf.variant) for i in idx]
                 )
             action = policy.select_action(o).numpy()
             belief = policy.belief.numpy()
@@ -989,7 +1028,9 @@ def _rollout(
                 beliefs[i].append(belief[row])
                 costs[i].append(mode_costs[row])
                 obs[i], _, terminated, _, info = envs[i].step(action[row].astype(np.float32))
+                infos[i] = info
                 layouts[i].append(envs[i].layout.copy())
+                tools[i].append(envs[i].tool_position.copy())
                 if terminated:
                     done[i], success[i] = True, bool(info["is_success"])
     return _Rollout(
@@ -997,21 +1038,24 @@ def _rollout(
         torch.tensor([env.delivered for env in envs]),
         robot,
         human,
-        [np.asarray(env._trail) for env in envs],
+        [np.stack(v) for v in tools],
         [np.stack(v) for v in beliefs],
         [np.stack(v) for v in costs],
         [np.stack(v) for v in layouts],
-        torch.tensor([env._push_step for env in envs]),
-        torch.tensor([env._moved_step for env in envs]),
+        torch.tensor([info["push_step"] for info in infos]),
+        torch.tensor([info["moved_step"] for info in infos]),
     )
 
 
-def _in_push(env: MailDeliveryEnv, step: int, variant: EvidenceVariant) -> bool:
-    """The observation after ``step`` steps comes from a pushed step (or ``param`` after)."""
-    p = env._push_step
+def _in_push(info: Mapping[str, Any], step: int, variant: EvidenceVariant) -> bool:
+    """The observation after ``step`` steps comes from a pushed step (or ``param`` after).
+
+    ``info`` is the env's latest (its ``push_step`` and ``push_end`` so far).
+    """
+    p = int(info["push_step"])
     if variant.kind != "oracle" or p < 0:
         return False
-    return p + 1 <= step <= env._push_end + int(variant.param)
+    return p + 1 <= step <= int(info["push_end"]) + int(variant.param)
 
 
 def _cells(
@@ -1210,12 +1254,13 @@ def _run_cli(args: list[str], log: Path) -> None:
 
 
 #: ``--policy.normalization_mapping`` of the peers. LeRobot's defaults normalise
-#: ``observation.state`` by the dataset's std (ACT) or range (Diffusion) plus ``eps = 1e-8``,
-#: and the demonstrations never turn the iiwa's last joint (its std is ~5e-18), so under the
-#: trials' motor noise that joint reached ~2.5e5 (ACT) and ~9e13 (Diffusion) after
-#: normalisation and both peers failed every trial; and they leave
-#: ``observation.environment_state`` (the layout) unnormalised. Here the joints (radians, O(1))
-#: pass unchanged and the environment state is normalised like the action.
+#: ``observation.state`` by the dataset's ``std + eps`` (ACT, ``MEAN_STD``, ``eps = 1e-8``) or
+#: by its range ``max - min`` (Diffusion, ``MIN_MAX``, which substitutes ``eps`` only for a
+#: range of exactly 0), and the demonstrations never turn the iiwa's last joint (std ~5e-18,
+#: range ~6e-17: round-off, not 0), so under the trials' motor noise that joint reached ~2.5e5
+#: (ACT) and ~9e13 (Diffusion) after normalisation and both peers failed every trial; and they
+#: leave ``observation.environment_state`` (the layout) unnormalised. Here the joints
+#: (radians, O(1)) pass unchanged and the environment state is normalised like the action.
 PEER_NORMALIZATION: dict[str, dict[str, str]] = {
     "act": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"},
     "diffusion": {"VISUAL": "MEAN_STD", "STATE": "IDENTITY", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"},
@@ -2213,11 +2258,18 @@ def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> 
         One row per variant, in the order of ``keys``.
 
     Raises:
-        ValueError: If a key is unknown.
+        ValueError: If a key is unknown, or ``cfg.contiguous_seeds`` is true or
+            ``cfg.reuse_peers`` set (the stage runs no peers; ``cfg.peers`` is ignored).
     """
     unknown = sorted(set(keys) - set(VARIANTS))
     if unknown:
         raise ValueError(f"keys must be among {VARIANTS}, got {unknown}")
+    if cfg.contiguous_seeds or cfg.reuse_peers:
+        raise ValueError(
+            "evidence_variants runs no peers and takes exactly the first seeds of every cell: "
+            f"cfg.contiguous_seeds must not be True (got {cfg.contiguous_seeds!r}) and "
+            f"cfg.reuse_peers must be False (got {cfg.reuse_peers!r})"
+        )
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     cfg = replace(cfg, contiguous_seeds=False)
@@ -2417,6 +2469,21 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
             "choose at most one of --clustering-only, --peers-only, --tempered-only, "
             "--eioc-only, --evidence-variants, --cluster-panel, --train-peer"
         )
+    if args.evidence_variants:
+        ignored = [
+            flag
+            for flag, given in (
+                ("--contiguous-seeds", args.contiguous_seeds),
+                ("--reuse-peers", args.reuse_peers),
+                ("--peers", args.peers is not None),
+            )
+            if given
+        ]
+        if ignored:
+            parser.error(
+                f"--evidence-variants runs no peers on its own (non-contiguous) development "
+                f"seeds; drop {', '.join(ignored)}"
+            )
     cfg = quick_config() if args.quick else MailRecipeConfig()
     changes: dict[str, Any] = {"seed": args.seed, "threads": args.threads}
     if args.out_dir is not None:

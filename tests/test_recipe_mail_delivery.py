@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -98,7 +99,7 @@ def test_config_rejects_bad_fields():
         MailRecipeConfig(cluster_features="velocity")
 
 
-def test_cli_flags_reach_the_config():
+def test_cli_flags_reach_the_config(capsys):
     cfg, only = _parse(["--quick", "--reuse-peers", "--contiguous-seeds", "--peers", "act"])
     assert cfg.reuse_peers and cfg.contiguous_seeds and cfg.peers == ("act",) and only is None
     cfg, only = _parse(["--train-peer", "diffusion:large", "--diffusion-steps", "7"])
@@ -118,6 +119,15 @@ def test_cli_flags_reach_the_config():
     ):
         with pytest.raises(SystemExit):
             _parse(bad)
+    for flag in (
+        ["--contiguous-seeds"],
+        ["--reuse-peers"],
+        ["--peers", "act"],
+        ["--peers", "none"],
+    ):
+        with pytest.raises(SystemExit):
+            _parse(["--evidence-variants", *flag])
+        assert flag[0] in capsys.readouterr().err
     cfg = _parse(["--cluster-trees", "7", "--cluster-features", "position", "--cluster-gain",
                   "summed", "--cluster-candidates", "9"])[0]  # fmt: skip
     assert (cfg.cluster_trees, cfg.cluster_trees_large, cfg.cluster_candidates) == (7, 7, 9)
@@ -262,8 +272,34 @@ def test_variant_filter_evidence_matches_closed_forms():
     got = filt.update(log_prior, c).exp().numpy()
     np.testing.assert_allclose(got[0], prior[0], rtol=1e-12)
     np.testing.assert_allclose(got[1], _posterior(prior, t, np.exp(-costs))[1], rtol=1e-10)
-    with pytest.raises(ValueError, match=r"variant\.kind"):
-        _VariantFilter(3, EvidenceVariant("psychic", 0.0), (None, None), **kw)
+    with pytest.raises(TypeError, match="variant"):
+        _VariantFilter(3, ("oracle", 0.0), (None, None), **kw)
+
+
+@pytest.mark.parametrize(
+    ("kind", "param", "match"),
+    [
+        ("psychic", 0.0, "kind"),
+        ("outlier", float("nan"), "param"),
+        ("outlier", "58", "param"),
+        ("outlier", True, "param"),
+        ("mixture", 0.0, r"param \(the mixture's ε\)"),
+        ("mixture", 1.5, r"param \(the mixture's ε\)"),
+        ("transition", 0.0, r"param \(the transition's σ²\)"),
+        ("transition", -0.03, r"param \(the transition's σ²\)"),
+        ("oracle", -1.0, r"param \(the oracle's"),
+        ("oracle", 2.5, r"param \(the oracle's"),
+    ],
+)
+def test_evidence_variant_rejects_bad_fields(kind, param, match):
+    with pytest.raises(ValueError, match=match):
+        EvidenceVariant(kind, param)
+
+
+def test_evidence_variant_accepts_the_range_ends():
+    for kind, param in (("outlier", -3.0), ("mixture", 1.0), ("mixture", 1e-9),
+                        ("transition", 1e-9), ("oracle", 0), ("oracle", 10.0)):  # fmt: skip
+        assert EvidenceVariant(kind, param).param == param
 
 
 def test_variant_filter_transition_evidence_is_the_library_transition_likelihood():
@@ -297,18 +333,74 @@ def test_variant_filter_transition_evidence_is_the_library_transition_likelihood
         torch.testing.assert_close(log_b, log_ref, rtol=1e-12, atol=1e-12)
 
 
-def test_evidence_variants_stage_writes_its_table(tmp_path):
+def _check_evidence_dynamics(cfg, fit) -> None:
+    """``_evidence_dynamics`` is the fit's at ``σ² = 1`` and a hand-built one at other ``σ²``."""
+    from recipes.mail_delivery import N_FRAMES, _evidence_dynamics
+    from torch_eioc import EIOCConfig
+    from torch_eioc.features import frame_dynamics, phase_augmented_dynamics
+
+    def by_hand(sigma2):
+        dyn = frame_dynamics(N_FRAMES, cfg.dt, control_weight=cfg.control_weight, sigma2=sigma2)
+        return phase_augmented_dynamics(dyn, cfg.horizon, phase_noise=EIOCConfig().phase_noise)
+
+    same = _evidence_dynamics(fit, 1.0)
+    assert torch.equal(same.noise_cov, fit.noise_cov) and torch.equal(same.B, fit.B)
+    assert torch.equal(same.R, fit.R)
+    torch.testing.assert_close(fit.noise_cov, by_hand(1.0).noise_cov, rtol=1e-12, atol=1e-15)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(4, fit.state_dim, dtype=torch.float64, generator=gen)
+    torch.testing.assert_close(same.passive(x), fit.passive(x), rtol=0, atol=0)
+    for sigma2 in (0.03, 0.003):
+        ref = by_hand(sigma2)
+        got = _evidence_dynamics(fit, sigma2)
+        torch.testing.assert_close(got.noise_cov, ref.noise_cov, rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(got.passive(x), ref.passive(x), rtol=1e-12, atol=1e-15)
+        assert not torch.allclose(got.noise_cov, fit.noise_cov)
+
+
+def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
+    import recipes.mail_delivery as recipe
+
+    envs: list[dict] = []
+    tables: list[dict] = []
+    bases: list = []
+    rollout, variant_rows = recipe._rollout, recipe._variant_rows
+
+    def spy_rollout(cfg, method, env_kwargs, seeds):
+        envs.append(dict(env_kwargs))
+        return rollout(cfg, method, env_kwargs, seeds)
+
+    def spy_rows(*args):
+        tables.append(variant_rows(*args))
+        bases.append(args[1])
+        return tables[-1]
+
+    monkeypatch.setattr(recipe, "_rollout", spy_rollout)
+    monkeypatch.setattr(recipe, "_variant_rows", spy_rows)
     cfg = quick_config(out_dir=str(tmp_path), members=2)
-    rows = evidence_variants(cfg, ("eq13", "oracle"))
-    assert [r.key for r in rows] == ["eq13", "oracle"] and set(VARIANTS) >= {"corrective"}
-    eq13, oracle = rows
+    rows = evidence_variants(cfg, ("eq13", "corrective"))
+    assert [r.key for r in rows] == ["eq13", "corrective"]
+    assert list(tables[0]) == list(VARIANTS)  # every listed variant has a row, in order
+    eq13, corrective = rows
     assert len(eq13.table3.cells) == 9 and all(c.trials == 1 for c in eq13.table3.cells)
     assert eq13.table2 is not None and [c.trials for c in eq13.table2.cells] == [1, 1, 1]
-    assert oracle.table2 is None  # the oracle only acts on pushes
+    assert corrective.table2 is None  # a protocol of Table 3's human only
+    assert len(corrective.table3.cells) == 9
+    # rollouts: eq13's Table 3 (guide), its Table 2 (no human), the corrective Table 3
+    assert len(envs) == 3
+    assert envs[0].get("human_protocol", "guide") == "guide" and envs[0]["random_human"]
+    assert "human_protocol" not in envs[1] and "random_human" not in envs[1]
+    assert envs[2]["human_protocol"] == "correct" and envs[2]["random_human"]
+    assert {k: v for k, v in envs[2].items() if k != "human_protocol"} == envs[0]
     text = (tmp_path / "evidence_variants.md").read_text()
     assert text == render_variants(rows, cfg) and "not run" in text
     saved = json.loads((tmp_path / "evidence_variants.json").read_text())
-    assert [r["key"] for r in saved["rows"]] == ["eq13", "oracle"]
+    assert [r["key"] for r in saved["rows"]] == ["eq13", "corrective"]
     assert saved["dev_seeds"] == {"2": 92000, "3": 93000}
+    _check_evidence_dynamics(cfg, bases[0].dynamics)
     with pytest.raises(ValueError, match="keys"):
         evidence_variants(cfg, ("eq14",))
+    with pytest.raises(ValueError, match="contiguous_seeds"):
+        evidence_variants(replace(cfg, contiguous_seeds=True), ("eq13",))
+    with pytest.raises(ValueError, match="reuse_peers"):
+        evidence_variants(replace(cfg, reuse_peers=True), ("eq13",))

@@ -127,6 +127,10 @@ N_FRAMES = md.N_LANDMARKS
 #: The paper's latent transition (section 6.2.2).
 PAPER_T = ((1.0, 0.0, 0.0), (0.0, 0.8, 0.2), (0.0, 0.2, 0.8))
 _PEERS = ("act", "diffusion")
+#: Peers that may be asked for (``peers``): the default ones and ``"act_long"``, ACT with the
+#: same settings trained for ``act_long_steps`` instead of ``act_steps``, on the larger dataset
+#: only (it shows what ACT needs; the ``"act"`` rows stay those of ``act_steps``).
+_PEER_VARIANTS = (*_PEERS, "act_long")
 _CLUSTER_FEATURES = ("distance", "position")
 #: Trees of the clustering forest fitted at once (the affinity is averaged over the chunks).
 _TREE_CHUNK = 50
@@ -180,8 +184,10 @@ class MailRecipeConfig:
         cluster_subspace_gain: Score a clustering split by the entropy gain of the tested
             feature's group only (``True``) or of all groups (``False``, eq. (9) summed).
         kmeans_inits: k-means restarts.
-        peers: LeRobot peers (``"act"``, ``"diffusion"``).
+        peers: LeRobot peers (``"act"``, ``"diffusion"``, and ``"act_long"``: ACT trained
+            for ``act_long_steps`` on the larger dataset only; not in the default).
         act_steps: Training steps of ACT.
+        act_long_steps: Training steps of ``"act_long"``.
         diffusion_steps: Training steps of Diffusion.
         peer_batch: Training batch size of the peers.
         peer_eval_batch: ``--eval.batch_size`` of ``lerobot-eval``.
@@ -234,6 +240,7 @@ class MailRecipeConfig:
     kmeans_inits: int = 500
     peers: tuple[str, ...] = _PEERS
     act_steps: int = 2000
+    act_long_steps: int = 6000
     diffusion_steps: int = 1000
     peer_batch: int = 32
     peer_eval_batch: int = 10
@@ -247,7 +254,8 @@ class MailRecipeConfig:
         for name in ("n_per_mode", "fps", "ik_iters", "table2_layouts", "table3_trials",
                      "push_duration", "members", "min_leaf", "cluster_trees", "cluster_candidates",
                      "cluster_min_leaf", "cluster_stride", "kmeans_inits", "peer_batch",
-                     "peer_eval_batch", "act_steps", "diffusion_steps"):  # fmt: skip
+                     "peer_eval_batch", "act_steps", "act_long_steps",
+                     "diffusion_steps"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.large_per_mode < 0:
@@ -262,9 +270,9 @@ class MailRecipeConfig:
                 f"cluster_features must be one of {_CLUSTER_FEATURES}, got "
                 f"{self.cluster_features!r}"
             )
-        unknown = sorted(set(self.peers) - set(_PEERS))
+        unknown = sorted(set(self.peers) - set(_PEER_VARIANTS))
         if unknown:
-            raise ValueError(f"peers must be among {_PEERS}, got {unknown}")
+            raise ValueError(f"peers must be among {_PEER_VARIANTS}, got {unknown}")
         if not self.transition_period > 0:
             raise ValueError(f"transition_period must be positive, got {self.transition_period}")
         t = torch.tensor(self.transition, dtype=F64)
@@ -1015,9 +1023,21 @@ PEER_NORMALIZATION: dict[str, dict[str, str]] = {
 }
 
 
+def _peer_steps(cfg: MailRecipeConfig, peer: str) -> int:
+    """Training steps of a peer (``peer`` in :data:`_PEER_VARIANTS`)."""
+    if peer == "act_long":
+        return cfg.act_long_steps
+    return cfg.act_steps if peer == "act" else cfg.diffusion_steps
+
+
+def _peer_policy(peer: str) -> str:
+    """LeRobot policy type of a peer (``"act_long"`` is ACT)."""
+    return "act" if peer == "act_long" else peer
+
+
 def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
-    norm = f"--policy.normalization_mapping={json.dumps(PEER_NORMALIZATION[peer])}"
-    if peer == "act":
+    norm = f"--policy.normalization_mapping={json.dumps(PEER_NORMALIZATION[_peer_policy(peer)])}"
+    if _peer_policy(peer) == "act":
         return [
             "--policy.type=act",
             "--policy.chunk_size=10",
@@ -1029,7 +1049,7 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
             "--policy.n_vae_encoder_layers=2",
             "--policy.optimizer_lr=1e-3",
             norm,
-            f"--steps={cfg.act_steps}",
+            f"--steps={_peer_steps(cfg, peer)}",
         ]
     return [
         "--policy.type=diffusion",
@@ -1054,7 +1074,7 @@ def _train_peer(cfg: MailRecipeConfig, peer: str, data: _Data, out: Path) -> tup
     checkpoint = run / "checkpoints" / "last" / "pretrained_model"
     info_path = run.parent / f"{peer}_{data.name}_train.json"
     marker = run.parent / f"{peer}_{data.name}.RUNNING"
-    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
+    steps = _peer_steps(cfg, peer)
     settings = {"args": _peer_args(cfg, peer), "batch": cfg.peer_batch, "seed": cfg.seed}
     if cfg.reuse_peers:
         while marker.exists():
@@ -1159,11 +1179,16 @@ def _peer_rows(
     trials2: tuple[list[int], torch.Tensor],
     trials3: tuple[list[int], torch.Tensor, torch.Tensor],
 ) -> None:
-    """Train a peer on a dataset and add its Table 2 (and, on the main dataset, 3) rows."""
+    """Train a peer on a dataset and add its Table 2 and 3 rows (Table 3: main dataset only).
+
+    ``"act_long"``, which trains on the larger dataset only, gets both rows there.
+    """
     checkpoint, trained = _train_peer(cfg, peer, data, out)
-    label = "ACT" if peer == "act" else "Diffusion"
+    label = "ACT" if _peer_policy(peer) == "act" else "Diffusion"
+    steps = _peer_steps(cfg, peer)
+    if peer == "act_long":
+        label += f", {steps} steps"
     name = f"LeRobot {label} ({data.joints.shape[0]} demonstrations)"
-    steps = cfg.act_steps if peer == "act" else cfg.diffusion_steps
     t0 = time.perf_counter()
     s2 = _eval_peer(cfg, checkpoint, 2, trials2[0], out, f"{peer}_{data.name}")
     report.table2.append(
@@ -1174,10 +1199,14 @@ def _peer_rows(
             via="lerobot-eval",
             seconds=trained + time.perf_counter() - t0,
             notes=f"{steps} training steps in {trained:.0f} s; normalisation "
-            + ", ".join(f"{k} {v}" for k, v in PEER_NORMALIZATION[peer].items() if k != "VISUAL"),
+            + ", ".join(
+                f"{k} {v}"
+                for k, v in PEER_NORMALIZATION[_peer_policy(peer)].items()
+                if k != "VISUAL"
+            ),
         )
     )
-    if data is small:
+    if data is small or peer == "act_long":
         t0 = time.perf_counter()
         s3 = _eval_peer(cfg, checkpoint, 3, trials3[0], out, f"{peer}_{data.name}")
         report.table3.append(
@@ -1276,6 +1305,8 @@ def main(cfg: MailRecipeConfig) -> MailReport:
 
     for peer in cfg.peers:
         for data in datasets:
+            if peer == "act_long" and data is small:
+                continue
             try:
                 _peer_rows(
                     cfg, report, peer, data, small, out, (seeds2, robot2), (seeds3, robot3, human3)
@@ -1835,7 +1866,14 @@ def add_peers(cfg: MailRecipeConfig) -> MailReport:
         The updated report, also written to ``table.md`` and ``metrics.json``.
     """
     out, report = _open_report(cfg)
-    peer_fields = ("peers", "act_steps", "diffusion_steps", "peer_batch", "peer_eval_batch")
+    peer_fields = (
+        "peers",
+        "act_steps",
+        "act_long_steps",
+        "diffusion_steps",
+        "peer_batch",
+        "peer_eval_batch",
+    )
     cfg = replace(
         report.config, reuse_peers=cfg.reuse_peers, **{k: getattr(cfg, k) for k in peer_fields}
     )
@@ -1855,6 +1893,8 @@ def add_peers(cfg: MailRecipeConfig) -> MailReport:
     trials3 = (seeds3, torch.tensor([c[0] for c in cells3]), torch.tensor([c[1] for c in cells3]))
     for peer in cfg.peers:
         for data in datasets:
+            if peer == "act_long" and data is small:
+                continue
             try:
                 _peer_rows(cfg, report, peer, data, small, out, trials2, trials3)
             except (RuntimeError, FileNotFoundError, KeyError, ValueError) as err:
@@ -1871,17 +1911,20 @@ def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, flo
 
     Args:
         cfg: Settings (the same as the main run's).
-        peer: ``"act"`` or ``"diffusion"``.
+        peer: ``"act"``, ``"diffusion"`` or ``"act_long"`` (larger dataset only).
         large: Train on the larger dataset (``large_per_mode`` per mode).
 
     Returns:
         The checkpoint and the training time (s).
 
     Raises:
-        ValueError: If ``peer`` is unknown or ``large`` is set without a larger dataset.
+        ValueError: If ``peer`` is unknown, ``large`` is set without a larger dataset, or
+            ``peer`` is ``"act_long"`` without ``large``.
     """
-    if peer not in _PEERS:
-        raise ValueError(f"peer must be one of {_PEERS}, got {peer!r}")
+    if peer not in _PEER_VARIANTS:
+        raise ValueError(f"peer must be one of {_PEER_VARIANTS}, got {peer!r}")
+    if peer == "act_long" and not large:
+        raise ValueError("act_long is trained on the larger dataset only: use act_long:large")
     if large and cfg.large_per_mode < 1:
         raise ValueError(f"large needs large_per_mode >= 1, got {cfg.large_per_mode}")
     if cfg.threads is not None:
@@ -1914,10 +1957,13 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
     parser.add_argument("--out-dir", default=None, help="output directory")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--peers", default=None, help="comma-separated: act,diffusion (or none)")
+    parser.add_argument(
+        "--peers", default=None, help="comma-separated: act,diffusion,act_long (or none)"
+    )
     parser.add_argument("--table2-layouts", type=int, default=None)
     parser.add_argument("--table3-trials", type=int, default=None)
     parser.add_argument("--act-steps", type=int, default=None)
+    parser.add_argument("--act-long-steps", type=int, default=None, help="steps of act_long")
     parser.add_argument("--diffusion-steps", type=int, default=None)
     parser.add_argument(
         "--reuse-peers", action="store_true", help="use peer checkpoints trained with --train-peer"
@@ -1966,7 +2012,8 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         "--train-peer",
         default=None,
         metavar="PEER[:large]",
-        help="only train a peer (act or diffusion) on the main (or :large) dataset, then exit",
+        help="only train a peer (act, diffusion or act_long:large) on the main (or :large) "
+        "dataset, then exit",
     )
     args = parser.parse_args(argv)
     stages = [
@@ -1988,7 +2035,13 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         changes["out_dir"] = args.out_dir
     if args.peers is not None:
         changes["peers"] = tuple(p for p in args.peers.split(",") if p and p != "none")
-    for key in ("table2_layouts", "table3_trials", "act_steps", "diffusion_steps"):
+    for key in (
+        "table2_layouts",
+        "table3_trials",
+        "act_steps",
+        "act_long_steps",
+        "diffusion_steps",
+    ):
         value = getattr(args, key)
         if value is not None:
             changes[key] = value

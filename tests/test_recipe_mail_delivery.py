@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -13,12 +14,16 @@ pytest.importorskip("lerobot.datasets")
 
 import numpy as np
 
+import recipes.mail_delivery as recipe
 from recipes.mail_delivery import (
     MailRecipeConfig,
+    MailReport,
     _arm,
     _clustering,
+    _Data,
     _dataset,
     _parse,
+    _peer_args,
     _Rollout,
     cluster_panel,
     diagnose_failures,
@@ -28,6 +33,7 @@ from recipes.mail_delivery import (
     render_panel,
     render_table,
     rerun_eioc,
+    train_peer,
     transition_per_step,
 )
 
@@ -97,6 +103,9 @@ def test_cli_flags_reach_the_config():
     assert cfg.reuse_peers and cfg.contiguous_seeds and cfg.peers == ("act",) and only is None
     cfg, only = _parse(["--train-peer", "diffusion:large", "--diffusion-steps", "7"])
     assert only == "diffusion:large" and cfg.diffusion_steps == 7 and not cfg.reuse_peers
+    cfg, only = _parse(["--train-peer", "act_long:large", "--act-long-steps", "9"])
+    assert only == "act_long:large" and cfg.act_long_steps == 9 and cfg.act_steps == 2000
+    assert _parse(["--peers", "act,act_long"])[0].peers == ("act", "act_long")
     assert _parse(["--clustering-only"])[1] == "clustering"
     assert _parse(["--peers-only"])[1] == "peers"
     assert _parse(["--tempered-only"])[1] == "tempered"
@@ -115,6 +124,58 @@ def test_cli_flags_reach_the_config():
     assert (cfg.cluster_trees, cfg.cluster_trees_large, cfg.cluster_candidates) == (7, 7, 9)
     assert cfg.cluster_features == "position" and not cfg.cluster_subspace_gain
     assert MailRecipeConfig().cluster_subspace_gain and _parse([])[0].cluster_subspace_gain
+
+
+def test_act_long_is_act_with_its_own_steps_on_the_larger_dataset_only(tmp_path, monkeypatch):
+    cfg = quick_config(out_dir=str(tmp_path), large_per_mode=2, act_steps=3, act_long_steps=11)
+    act, long = _peer_args(cfg, "act"), _peer_args(cfg, "act_long")
+    assert act[-1] == "--steps=3" and long[-1] == "--steps=11" and act[:-1] == long[:-1]
+    assert "act_long" not in MailRecipeConfig().peers
+    with pytest.raises(ValueError, match="act_long:large"):
+        train_peer(cfg, "act_long", large=False)
+    with pytest.raises(ValueError, match="act_long_steps"):
+        MailRecipeConfig(act_long_steps=0)
+
+    # add_peers: act_long gets one row per table (the larger dataset), named by its steps; the
+    # ACT rows keep theirs; training and lerobot-eval are replaced by records of the calls
+    def data(n: int) -> _Data:
+        z = torch.zeros(n, 1)
+        return _Data(f"mail_{n}", tmp_path, f"r{n}", torch.zeros(n, 3, 7), z, z, z, z)
+
+    trained: list[tuple[str, str, list[str]]] = []
+
+    def fake_train(c, peer, d, out):
+        trained.append((peer, d.name, _peer_args(c, peer)))
+        return tmp_path / f"{peer}_{d.name}", 7.0
+
+    def fake_eval(c, checkpoint, table, seeds, out, tag):
+        return torch.arange(len(seeds)) == 0
+
+    report = MailReport(replace(cfg, peers=()))
+    monkeypatch.setattr(recipe, "_open_report", lambda c: (tmp_path, report))
+    monkeypatch.setattr(recipe, "_arm", lambda c: None)
+    monkeypatch.setattr(recipe, "_dataset", lambda c, arm, per_mode, *a: data(3 * per_mode))
+    monkeypatch.setattr(recipe, "_train_peer", fake_train)
+    monkeypatch.setattr(recipe, "_eval_peer", fake_eval)
+    out = recipe.add_peers(replace(cfg, peers=("act", "act_long"), reuse_peers=True))
+    assert [(p, n) for p, n, _ in trained] == [
+        ("act", "mail_12"),
+        ("act", "mail_6"),
+        ("act_long", "mail_6"),
+    ]
+    assert trained[2][2][-1] == "--steps=11" and trained[1][2][-1] == "--steps=3"
+    assert [r.name for r in out.table2] == [
+        "LeRobot ACT (12 demonstrations)",
+        "LeRobot ACT (6 demonstrations)",
+        "LeRobot ACT, 11 steps (6 demonstrations)",
+    ]
+    assert out.table2[2].notes.startswith("11 training steps in 7 s")
+    assert [r.name for r in out.table3] == [
+        "LeRobot ACT (12 demonstrations)",
+        "LeRobot ACT, 11 steps (6 demonstrations)",
+    ]
+    assert out.config.act_long_steps == 11 and out.config.peers == ("act", "act_long")
+    assert out.table2[2].overall.successes == 1
 
 
 def test_cluster_panel_rows_and_files(tmp_path):

@@ -37,7 +37,9 @@ Pipeline (everything seeded by ``cfg.seed``):
    baseline is given perfect clusters; EIOC's own clustering is scored in step 2 and, in the
    full run, used for an extra row). LeRobot's *ACT* and *Diffusion* are trained by
    ``lerobot-train`` on the same datasets (normalisation :data:`PEER_NORMALIZATION`: the
-   joints unchanged, the environment state normalised) and run by ``lerobot-eval``.
+   joints unchanged, the environment state normalised) and run by ``lerobot-eval``; the
+   optional ``"act_long"`` peer (``--peers act,diffusion,act_long``) is the same ACT trained
+   for ``act_long_steps`` on the larger dataset, to show what ACT needs.
 4. **Table 2.** Unseen random layouts, the arm's motor noise, the target mailbox moved on the
    fly; success (the mail, then the mode's via area only, then its mailbox) per commanded mode.
    **Table 3.** Every (robot mode, human mode) pair: after the via area a simulated human

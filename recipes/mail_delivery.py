@@ -1181,9 +1181,10 @@ def _peer_rows(
     trials2: tuple[list[int], torch.Tensor],
     trials3: tuple[list[int], torch.Tensor, torch.Tensor],
 ) -> None:
-    """Train a peer on a dataset and add its Table 2 and 3 rows (Table 3: main dataset only).
+    """Train a peer on a dataset and add its Table 2 and 3 rows.
 
-    ``"act_long"``, which trains on the larger dataset only, gets both rows there.
+    Table 3 is run on the main dataset, and for ACT (``"act"``, ``"act_long"``) also on the
+    larger one (the 2,000- and 6,000-step ACT on the same data and seeds).
     """
     checkpoint, trained = _train_peer(cfg, peer, data, out)
     label = "ACT" if _peer_policy(peer) == "act" else "Diffusion"
@@ -1208,7 +1209,7 @@ def _peer_rows(
             ),
         )
     )
-    if data is small or peer == "act_long":
+    if data is small or _peer_policy(peer) == "act":
         t0 = time.perf_counter()
         s3 = _eval_peer(cfg, checkpoint, 3, trials3[0], out, f"{peer}_{data.name}")
         report.table3.append(

@@ -136,8 +136,9 @@ def test_act_long_is_act_with_its_own_steps_on_the_larger_dataset_only(tmp_path,
     with pytest.raises(ValueError, match="act_long_steps"):
         MailRecipeConfig(act_long_steps=0)
 
-    # add_peers: act_long gets one row per table (the larger dataset), named by its steps; the
-    # ACT rows keep theirs; training and lerobot-eval are replaced by records of the calls
+    # add_peers: act_long gets one row per table (the larger dataset only), named by its steps;
+    # ACT keeps its names and gets Table 3 on both datasets; training and lerobot-eval are
+    # replaced by records of the calls
     def data(n: int) -> _Data:
         z = torch.zeros(n, 1)
         return _Data(f"mail_{n}", tmp_path, f"r{n}", torch.zeros(n, 3, 7), z, z, z, z)
@@ -172,6 +173,7 @@ def test_act_long_is_act_with_its_own_steps_on_the_larger_dataset_only(tmp_path,
     assert out.table2[2].notes.startswith("11 training steps in 7 s")
     assert [r.name for r in out.table3] == [
         "LeRobot ACT (12 demonstrations)",
+        "LeRobot ACT (6 demonstrations)",
         "LeRobot ACT, 11 steps (6 demonstrations)",
     ]
     assert out.config.act_long_steps == 11 and out.config.peers == ("act", "act_long")

@@ -265,20 +265,20 @@ class _Expansion(NamedTuple):
     bias_ev: torch.Tensor  # (S Kp,), -inf for padding
     n_modes: int
     radius2: float  # the largest admitted ‖x1‖² (negative: never accurate)
+    radius2_t: torch.Tensor  # () the same, a tensor (a graph input: no recompile per value)
 
 
 class _StepData(NamedTuple):
-    """Parameter-only data of :meth:`MixtureSolver.solve_modes`, every mode in the slot layout.
+    """Parameter-only data of :meth:`MixtureSolver.belief_step`, every mode in the slot layout.
 
-    ``S Kp`` components (mode ``s`` in the slots ``s Kp ... s Kp + Kp - 1``, padding with
-    ``-inf`` log-weight); the expanded weights are those of :class:`_Group`.
+    ``S`` modes of ``Kp`` slots (mode ``s`` in the slots ``s Kp ... s Kp + Kp - 1``, padding
+    with ``-inf`` log-weight and zero ``a_k``), the component index last, so that the fused
+    graph's per-state loops run over contiguous components.
     """
 
-    w_s: torch.Tensor  # (F, S Kp): lw_k - (single-component bound) with bias_s
-    bias_s: torch.Tensor  # (S Kp,)
-    g1: torch.Tensor  # (S Kp, n, D+1): a_k = g1_k x1 (zero for padding)
-    mp: torch.Tensor  # (S Kp, n, n): M'_k = M_k + P
-    h_inv: torch.Tensor  # (S Kp, n, n): (M'_k)⁻¹
+    ga: torch.Tensor  # (S, D+1, n, Kp): a_k = Σ_d ga[s, d, :, k] x1_d (zero for padding)
+    mp: torch.Tensor  # (S, n, n, Kp): M'_k = M_k + P
+    h_inv: torch.Tensor  # (S, n, n, Kp): (M'_k)⁻¹
     width: int  # Kp
 
 
@@ -756,7 +756,7 @@ def _minimise_one(
 
 
 # ---------------------------------------------------------------------- the fast step
-_FUSED_ITERS = 4  # Newton steps of the fused step (states still moving are re-solved)
+_FUSED_ITERS = 3  # Newton steps of the fused step (states still moving are re-solved)
 
 
 def _neg_lse(z: torch.Tensor) -> torch.Tensor:
@@ -783,17 +783,18 @@ def _eval_kept(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Value ``(N,)``, gradient ``(N, n)`` and Hessian ``(N, n, n)`` of ``F`` (one group).
 
-    ``z0`` ``(N, m)`` (``lw_k - q_k``), ``a`` ``(N, m, n)`` and ``M'_k`` ``(N, m, n, n)`` hold
-    each state's own ``m`` components; ``v`` ``(N, n)``. The formulas of :func:`_evaluate`,
-    written as broadcast products and sums (``torch.compile`` fuses them into a few loops).
+    ``z0`` ``(N, m)`` (``lw_k - q_k``), ``a`` ``(N, n, m)`` and ``M'_k`` ``(N, n, n, m)`` hold
+    each state's own ``m`` components, last; ``v`` ``(N, n)``. The formulas of
+    :func:`_evaluate`, written as broadcast products and sums (``torch.compile`` fuses them into
+    a few loops over the contiguous components).
     """
-    h = a + (mp * v[:, None, None, :]).sum(-1)  # (N, m, n), a_k + M'_k v
-    z = z0 - 0.5 * ((h + a) * v[:, None, :]).sum(-1)  # (N, m)
+    h = a + (mp * v[:, None, :, None]).sum(2)  # (N, n, m), a_k + M'_k v
+    z = z0 - 0.5 * ((h + a) * v[:, :, None]).sum(1)  # (N, m)
     r = torch.softmax(z, dim=-1)
     value = r.amax(-1).log() - z.amax(-1)  # -LSE(z)
-    hr = h * r[..., None]
-    grad = hr.sum(1)  # (N, n)
-    hess = (r[..., None, None] * mp).sum(1) - (hr[..., :, None] * h[..., None, :]).sum(1)
+    hr = h * r[:, None]
+    grad = hr.sum(-1)  # (N, n)
+    hess = (mp * r[:, None, None]).sum(-1) - (hr[:, :, None] * h[:, None]).sum(-1)
     return value, grad, hess + grad[:, :, None] * grad[:, None, :]
 
 
@@ -839,12 +840,9 @@ def _unrolled_newton(hess: torch.Tensor, grad: torch.Tensor) -> tuple[torch.Tens
 
 def _fast_core(
     x1: torch.Tensor,
-    phi: torch.Tensor,
     z0_all: torch.Tensor,
     mode: torch.Tensor,
-    w_s: torch.Tensor,
-    bias_s: torch.Tensor,
-    g1: torch.Tensor,
+    ga: torch.Tensor,
     mp_all: torch.Tensor,
     h_inv_all: torch.Tensor,
     *,
@@ -853,15 +851,16 @@ def _fast_core(
     tol: float,
     iters: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The fused per-state Newton solve of :meth:`MixtureSolver.solve_modes` (a fixed graph).
+    """The fused per-state Newton solve of :meth:`MixtureSolver.belief_step` (a fixed graph).
 
-    Gathers each state's mode block (``width`` slots) of the logits ``z0_all`` ``(N, S Kp)``,
-    of the single-component bounds ``phi @ w_s + bias_s`` and of the per-component ``a_k``
-    (``g1``), ``M'_k`` and ``(M'_k)⁻¹`` ``(S Kp, n, ...)``, starts from the best (lowest
-    ``F``) of ``v = 0`` and the optima of the ``n_starts`` best-bounded components and runs
+    Gathers each state's mode block (``width`` slots) of the logits ``z0_all`` ``(N, S Kp)``
+    and of the per-component ``a_k`` (``ga``), ``M'_k`` and ``(M'_k)⁻¹`` (``(S, ..., Kp)``,
+    components last), computes every component's optimum ``v_k = -(M'_k)⁻¹ a_k`` and bound,
+    starts as :func:`_start` (the best, lowest ``F``, of ``v = 0`` and the optima of the
+    ``n_starts`` best-bounded components; the best optimum alone for ``n_starts = 1``) and runs
     exactly ``iters`` Newton steps of :func:`_minimise` (the direction by an unrolled Cholesky
-    factorisation). A state whose step meets the tolerance takes it and is frozen, as in
-    :func:`_minimise`. No data-dependent branch and no synchronisation, so that
+    factorisation when compiling). A state whose step meets the tolerance takes it and is
+    frozen, as in :func:`_minimise`. No data-dependent branch and no synchronisation, so that
     ``torch.compile`` turns it into one fixed graph.
 
     Returns:
@@ -870,26 +869,21 @@ def _fast_core(
         test) or that did not converge within ``iters`` steps.
     """
     n_batch = x1.shape[0]
-    n = mp_all.shape[-1]
-    score_all = torch.addmm(bias_s, phi, w_s)  # (N, S Kp): lw_k - bound_k
+    n = mp_all.shape[1]
     block = (mode * width).unsqueeze(-1) + torch.arange(width, device=mode.device)  # (N, Kp)
-    z0 = z0_all.gather(1, block)
-    score = score_all.gather(1, block)
-    flat = block.reshape(-1)
-    dim1 = x1.shape[-1]
-    a = (g1.index_select(0, flat).view(n_batch, width, n, dim1) * x1[:, None, None, :]).sum(-1)
-    mp = mp_all.index_select(0, flat).view(n_batch, width, n, n)  # (N, Kp, n, n)
-    ns = min(n_starts, width)
-    top = block.gather(1, score.topk(ns, dim=-1).indices)  # (N, ns) slots, best bounds first
-    top_flat = top.reshape(-1)
-    a_top = (g1.index_select(0, top_flat).view(n_batch, ns, n, dim1) * x1[:, None, None, :]).sum(-1)
-    h_inv = h_inv_all.index_select(0, top_flat).view(n_batch, ns, n, n)
-    optima = -(h_inv * a_top[..., None, :]).sum(-1)  # (N, ns, n): v_k = -(M'_k)⁻¹ a_k
-    cand = torch.cat([optima, optima.new_zeros(n_batch, 1, n)], dim=1)  # and v = 0
+    z0 = z0_all.gather(1, block)  # (N, Kp)
+    a = (ga[mode] * x1[:, :, None, None]).sum(1)  # (N, n, Kp)
+    mp = mp_all[mode]  # (N, n, n, Kp)
+    optima = -(h_inv_all[mode] * a[:, None]).sum(2)  # (N, n, Kp): v_k = -(M'_k)⁻¹ a_k
+    score = z0 - 0.5 * (a * optima).sum(1)  # lw_k - q_k - ½ a_kᵀ v_k, -inf for padding
+    top = score.topk(min(n_starts, width), dim=-1).indices  # (N, ns), best bounds first
+    cand = optima.gather(2, top.unsqueeze(1).expand(n_batch, n, top.shape[1])).mT  # (N, ns, n)
+    if n_starts > 1:  # and v = 0
+        cand = torch.cat([cand, cand.new_zeros(n_batch, 1, n)], dim=1)
     # F at every candidate: z_k = z0_k - a_kᵀ v - ½ vᵀ M'_k v, per state
-    c4 = cand[:, :, None, :]  # (N, C, 1, n)
-    lin = (c4 * a[:, None]).sum(-1)  # (N, C, Kp)
-    quad = ((mp[:, None] * c4[..., None, :]).sum(-1) * c4).sum(-1)  # (N, C, Kp)
+    c4 = cand[:, :, :, None]  # (N, C, n, 1)
+    lin = (c4 * a[:, None]).sum(2)  # (N, C, Kp)
+    quad = ((mp[:, None] * cand[:, :, None, :, None]).sum(3) * c4).sum(2)  # (N, C, Kp)
     best = _neg_lse(z0[:, None] - lin - 0.5 * quad).argmin(-1)  # (N,)
     v = cand.gather(1, best.view(n_batch, 1, 1).expand(n_batch, 1, n)).view(n_batch, n)
     value, grad, hess = _eval_kept(z0, a, mp, v)
@@ -924,13 +918,12 @@ def _fused_step(
     tri1: torch.Tensor,
     w_ev: torch.Tensor,
     bias_ev: torch.Tensor,
-    w_s: torch.Tensor,
-    bias_s: torch.Tensor,
-    g1: torch.Tensor,
+    ga: torch.Tensor,
     mp: torch.Tensor,
     h_inv: torch.Tensor,
     log_belief: torch.Tensor,
     log_transition: torch.Tensor,
+    radius2: torch.Tensor,
     *,
     tempering: float | None,
     n_modes: int,
@@ -941,10 +934,17 @@ def _fused_step(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The graph of :meth:`MixtureSolver.belief_step` (no branch, no synchronisation).
 
+    The checks are part of the graph, so that the caller synchronises once: ``status`` is
+    ``1`` where the general path must run instead (a state or a mode cost not finite, a state
+    outside the expansion's accurate radius, ``‖x1‖² > radius2`` (a 0-d tensor, so that a new
+    value after a parameter change does not recompile), or a non-finite control of a
+    state that is not re-solved), else ``2`` where some states are to be re-solved, else ``0``.
+
     Returns:
         Mode costs ``(N, S)``, the new log-belief ``(N, S)``, ``v (N, n)``, ``redo (N,)`` and
-        the largest ``‖x1‖²`` ``()`` (for the accuracy test of the expansion).
+        ``status`` ``()`` (int64).
     """
+    log_transition = torch.log_softmax(log_transition, dim=-1)  # logits or log T: log T
     x1 = torch.constant_pad_nd(x - center, (0, 1), 1.0)  # (N, D+1)
     phi = x1.index_select(-1, tri0) * x1.index_select(-1, tri1)  # (N, F)
     logits = torch.addmm(bias_ev, phi, w_ev)  # (N, S Kp): lw_k - J_k(x)
@@ -952,10 +952,13 @@ def _fused_step(
     log_belief = filter_update(log_belief, costs, log_transition, tempering=tempering)
     mode = log_belief.argmax(-1)
     v, redo = _fast_core(
-        x1, phi, logits, mode, w_s, bias_s, g1, mp, h_inv,
-        width=width, n_starts=n_starts, tol=tol, iters=iters,
-    )  # fmt: skip
-    return costs, log_belief, v, redo, x1.square().sum(-1).amax()
+        x1, logits, mode, ga, mp, h_inv, width=width, n_starts=n_starts, tol=tol, iters=iters
+    )
+    finite = torch.isfinite(x).all(-1) & torch.isfinite(costs).all(-1)  # (N,)
+    accurate = x1.square().sum(-1) <= radius2  # False for NaN
+    general = ~(finite & accurate & (torch.isfinite(v).all(-1) | redo)).all()
+    status = torch.where(general, 1, torch.where(redo.any(), 2, 0))
+    return costs, log_belief, v, redo, status
 
 
 _StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
@@ -964,11 +967,17 @@ _COMPILE_FAILED: list[bool] = []  # set once compiling failed: the fused step ru
 
 
 def _compiled_step() -> _StepFn:
-    """``torch.compile(_fused_step)`` (inductor, C++ wrapper), built once per process."""
+    """``torch.compile(_fused_step)`` (inductor, C++ wrapper), built once per process.
+
+    Inductor's memory planning (one pool for the graph's buffers instead of an allocation
+    each) takes about a tenth off a one-state step.
+    """
     if not _COMPILED_STEP:
-        fn = torch.compile(
-            _fused_step, fullgraph=True, dynamic=False, options={"cpp_wrapper": True}
-        )
+        options: dict[str, str | int | bool | Callable[..., object]] = {
+            "cpp_wrapper": True,
+            "memory_planning": True,
+        }
+        fn = torch.compile(_fused_step, fullgraph=True, dynamic=False, options=options)
         _COMPILED_STEP.append(fn)
     return _COMPILED_STEP[0]
 
@@ -1266,6 +1275,7 @@ class MixtureSolver:
             bias.to(dtype),
             self.n_modes,
             radius2,
+            torch.tensor(radius2, dtype=dtype, device=dev),
         )
         c.expansions[dtype] = e
         return e
@@ -1476,9 +1486,10 @@ class MixtureSolver:
         and the controls of :meth:`solve` with ``mode`` its argmax, as one fixed graph on the
         expanded quadratics: the component costs ``J_k(x)`` are computed once for both (the
         passive map must be the identity), every state's mode block is gathered (no loop over
-        the modes), the best of ``v = 0`` and the ``n_starts`` single-component optima starts
-        exactly ``min(max_iter, 4)`` Newton steps of :meth:`solve`'s iteration, with no
-        data-dependent branch and no synchronisation.
+        the modes), and from :meth:`solve`'s start (the lowest ``F`` of ``v = 0`` and the
+        optima of the ``n_starts`` best-bounded components; for ``n_starts = 1`` the
+        best-bounded optimum alone) exactly ``min(max_iter, 3)`` Newton steps of
+        :meth:`solve`'s iteration run, with no data-dependent branch and no synchronisation.
         Then, eagerly, the states where :meth:`solve` would branch (an indefinite Hessian, a
         failed Armijo test) or that have not converged are re-solved by :meth:`solve`, so the
         controls are :meth:`solve`'s up to rounding.
@@ -1486,12 +1497,15 @@ class MixtureSolver:
         ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
         wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
         seconds), later calls run the compiled kernels. If compiling fails the step runs
-        eagerly, with a warning.
+        eagerly, with a warning, and so do later steps (an error the eager graph raises too
+        is the inputs': it propagates, and compiling stays enabled).
 
         Args:
-            x: States ``(N, D)`` in the cost's dtype, finite (not checked).
+            x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).
             log_belief: The current normalised log-belief ``(N, S)``.
-            log_transition: The filter's ``log T`` ``(S, S)``.
+            log_transition: The filter's ``log T`` ``(S, S)``, or its transition logits (the
+                rows are normalised by ``log_softmax`` in the graph, which leaves ``log T``
+                as it is).
             tempering: The filter's ``τ`` (``None``: the plain update).
             max_iter: See :meth:`solve`.
             tol: See :meth:`solve`.
@@ -1501,13 +1515,17 @@ class MixtureSolver:
         Returns:
             A :class:`BeliefStep` (``costs``, ``log_belief``, ``u``), or ``None`` where the
             fused step does not apply: under autograd, for ``decision="next_state"``, a
-            non-identity passive map, ``n_starts = 0``, or states where the expanded
-            quadratics are not accurate in ``x``'s dtype (the caller then takes the general
-            path: :meth:`evidence`, its update, :meth:`solve_modes`).
+            non-identity passive map, ``n_starts = 0``, states where the expanded
+            quadratics are not accurate in ``x``'s dtype, non-finite states, mode costs or
+            controls (the caller then takes the general path, with its checks:
+            :meth:`evidence`, its update, :meth:`solve_modes`). ``costs`` and ``u`` are
+            finite; ``log_belief`` may hold ``-inf`` (a mode the filter rules out).
 
         Raises:
             ValueError: If an option is out of range, ``x`` is not ``(N, D)``, ``log_belief`` not
-                ``(N, S)`` or ``log_transition`` not ``(S, S)``.
+                ``(N, S)`` or ``log_transition`` not ``(S, S)``; with ``validate_args=True``,
+                if a re-solved state's control is not finite (:meth:`solve`'s check, as the
+                general path would raise; without validation ``None`` is returned).
         """
         max_iter, tol_, n_starts = check_solver_options(max_iter, tol, n_starts, x.dtype)
         check_bool("compile", compile)
@@ -1538,10 +1556,11 @@ class MixtureSolver:
         if e.radius2 < 0:
             return None
         sd = self._step_data(c, x.dtype)
-        args: tuple[torch.Tensor, ...] = (x, e.center, *e.tri, e.w_ev, e.bias_ev, sd.w_s)
-        args += (sd.bias_s, sd.g1, sd.mp, sd.h_inv, log_belief, log_transition)
+        args: tuple[torch.Tensor, ...] = (x, e.center, *e.tri, e.w_ev, e.bias_ev, sd.ga)
+        args += (sd.mp, sd.h_inv, log_belief, log_transition, e.radius2_t)
         iters = min(max_iter, _FUSED_ITERS)
         out = None
+        failed: Exception | None = None
         with torch.no_grad():
             if compile and not _COMPILE_FAILED:
                 try:
@@ -1550,31 +1569,36 @@ class MixtureSolver:
                         *args, tempering=tempering, n_modes=self.n_modes, width=sd.width,
                         n_starts=n_starts, tol=tol_, iters=iters,
                     )  # fmt: skip
-                except Exception as err:  # any compiler failure: run eagerly
-                    _COMPILE_FAILED.append(True)
-                    warnings.warn(
-                        f"torch.compile of the fused step failed ({type(err).__name__}: {err}); "
-                        "running it eagerly",
-                        RuntimeWarning,
-                        stacklevel=2,
-                    )
-            if out is None:
+                except Exception as err:  # the compiler's failure or the inputs' (see below)
+                    failed = err
+            if out is None:  # an error here is the inputs' (compiling stays enabled)
                 out = _fused_step(
                     *args,
                     tempering=tempering, n_modes=self.n_modes, width=sd.width,
                     n_starts=n_starts, tol=tol_, iters=iters,
                 )  # fmt: skip
-            costs, new_belief, v, redo, radius2 = out
-            if e.radius2 != float("inf") and float(radius2) > e.radius2:
-                return None  # far states: the general path (float64 or exact terms)
-            if bool(redo.any()):  # the states where solve() branches or needs more steps
+            if failed is not None:  # the graph runs eagerly: the compiler failed
+                _COMPILE_FAILED.append(True)
+                warnings.warn(
+                    f"torch.compile of the fused step failed ({type(failed).__name__}: "
+                    f"{failed}); running it eagerly",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            costs, new_belief, v, redo, status = out
+            code = int(status)  # the one synchronisation of the step
+            if code == 1:  # non-finite or far states: the general path (its checks)
+                return None
+            if code == 2:  # the states where solve() branches or needs more steps
                 rows = redo.nonzero().squeeze(-1)
                 sub = self.solve(
                     x[rows], mode=new_belief[rows].argmax(-1), max_iter=max_iter, tol=tol_,
                     n_starts=n_starts,
                 )  # fmt: skip
+                if not all_finite(sub.v):
+                    return None
                 v = v.index_put((rows,), sub.v.to(v.dtype))
-        return BeliefStep(costs, new_belief, self.check_result(v, x))
+        return BeliefStep(costs, new_belief, v)  # finite: checked in the graph
 
     def _step_data(self, c: _Compiled, dtype: torch.dtype) -> _StepData:
         """The cached :class:`_StepData` in ``dtype`` (built in float64 off MPS)."""
@@ -1585,17 +1609,18 @@ class MixtureSolver:
         work = dtype if (dev.type == "mps" or dtype == torch.float64) else torch.float64
         p = _Params(*(t.to(work) for t in c.params))
         g = self._group(p, c.slots.reshape(-1), self.n_modes, "belief")
-        w_f, bias_f, w_av = self._expanded_weights(p, g)
+        w_av = self._expanded_weights(p, g)[2]
         kk, n = g.idx.shape[0], p.P.shape[0]
         dim1 = w_av.shape[0]
-        g1 = w_av[:, : n * kk].reshape(dim1, n, kk).permute(2, 1, 0)  # (S Kp, n, D+1)
+        s, width = self.n_modes, c.slots.shape[1]
+        ga = w_av[:, : n * kk].reshape(dim1, n, s, width).permute(2, 0, 1, 3)  # (S, D+1, n, Kp)
+        mp = g.mp_flat.reshape(s, width, n, n).permute(0, 2, 3, 1)  # (S, n, n, Kp)
+        h_inv = g.h_inv.reshape(s, width, n, n).permute(0, 2, 3, 1)
         sd = _StepData(
-            w_f[:, kk : 2 * kk].to(dtype).contiguous(),
-            bias_f[kk : 2 * kk].to(dtype).contiguous(),
-            g1.to(dtype).contiguous(),
-            g.mp_flat.reshape(kk, n, n).to(dtype).contiguous(),
-            g.h_inv.to(dtype).contiguous(),
-            c.slots.shape[1],
+            ga.to(dtype).contiguous(),
+            mp.to(dtype).contiguous(),
+            h_inv.to(dtype).contiguous(),
+            width,
         )
         c.steps[dtype] = sd
         return sd

@@ -14,6 +14,7 @@ takes the slope from the posteriors and the derivatives of the quadratic forms.
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 
 import pytest
@@ -165,7 +166,11 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
         ("passive_weighted", True, True),
     ],
 )
-def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, two_modes):
+def test_chunked_em_equals_dense_reference(
+    pendulum, estimator, with_dynamics, two_modes, monkeypatch
+):
+    """The reference re-evaluates every member in every iteration; the learner freezes the
+    members that kept their parameters (it evaluates only the others): the same fit."""
     train, dyn = pendulum
     dyn = dyn if with_dynamics else None
     base = dict(
@@ -183,6 +188,14 @@ def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, t
     init, _ = EnsembleIOC(EIOCConfig(**{**base, "em_iters": 0})).fit(  # type: ignore[arg-type]
         train, dyn, mode_labels=labels
     )
+    evaluated: list[tuple[int, list[int]]] = []  # (members the layout holds, members evaluated)
+    member_sums = _EMState.member_sums
+
+    def spy(self, forms, log_within, ids, *args, **kwargs):
+        evaluated.append((self.layout.n_members, self.layout.members[ids].tolist()))
+        return member_sums(self, forms, log_within, ids, *args, **kwargs)
+
+    monkeypatch.setattr(_EMState, "member_sums", spy)
     fitted, report = EnsembleIOC(cfg).fit(train, dyn, mode_labels=labels)
 
     x, x_next = train.state_pairs()
@@ -206,8 +219,18 @@ def test_chunked_em_equals_dense_reference(pendulum, estimator, with_dynamics, t
     fitted_within = (log_w - torch.logsumexp(log_w, 0)).exp()
     totals = torch.zeros(comps.n_members, dtype=F64).index_add(0, member, fitted_within)
     torch.testing.assert_close(fitted_within / totals[member], within, rtol=1e-8, atol=1e-12)
+    # the full evaluations (the initial one and every iteration's first, none once every
+    # member is frozen): the members still active, never one that was frozen
+    full = [ids for held, ids in evaluated if len(ids) == held]
+    assert 2 <= len(full) <= 1 + cfg.em_iters
+    for before, after in itertools.pairwise(full):
+        assert set(after) <= set(before)
+    for i, (_, ids) in enumerate(evaluated):
+        later = [m for _, idx in evaluated[i + 1 :] for m in idx]
+        assert all(m in full[0] for m in ids) and set(later) <= set(full[0])
     if estimator == "passive_weighted":
         assert sum(backtracks) > 0 and gated > 0  # both paths after a rejection are exercised
+        assert len(full[-1]) < len(full[0])  # some members were frozen and not re-evaluated
 
 
 def test_form_tangent_equals_finite_differences_of_the_forms():
@@ -331,6 +354,34 @@ def test_slot_layout_places_every_component_once_in_its_member():
     ids = torch.tensor([2, 3])
     sub = layout.padded(values, -1.0, ids).reshape(4, 2)
     torch.testing.assert_close(sub, padded.reshape(4, 4)[:, ids])
+
+
+def test_slot_layout_subset_holds_the_members_in_order():
+    """The layout of some members: their columns, in order, and positions into them."""
+    member = torch.tensor([2, 0, 0, 1, 2, 2, 0, 1, 2, 3])
+    layout = _SlotLayout(member, 4)
+    members = torch.tensor([0, 2, 3])
+    sub = layout.subset(members)
+    assert sub.n_members == 3 and sub.width == layout.width and sub.n_comp == layout.n_comp
+    assert sub.members.tolist() == [0, 2, 3]
+    flat = sub.table.reshape(-1).tolist()
+    for comp in range(member.numel()):
+        if int(member[comp]) in (0, 2, 3):
+            # exactly one slot holds it, in the column of its member
+            assert flat.count(comp) == 1
+            where = int(sub.position[comp])
+            assert flat[where] == comp
+            assert where % 3 == [0, 2, 3].index(int(member[comp]))
+        else:
+            assert comp not in flat and int(sub.position[comp]) == 0
+    values = torch.arange(member.numel(), dtype=F64)
+    torch.testing.assert_close(
+        sub.padded(values, -1.0), layout.padded(values, -1.0, members), rtol=0, atol=0
+    )
+    # a subset of a subset: columns are numbered within the layout it is taken from
+    subsub = sub.subset(torch.tensor([1, 2]))
+    assert subsub.members.tolist() == [2, 3]
+    torch.testing.assert_close(subsub.table, layout.table[:, [2, 3]], rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("base2", [False, True])

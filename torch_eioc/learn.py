@@ -848,9 +848,15 @@ class _SlotLayout:
     over a member's components runs over the middle axis, vectorised over the members (several
     times faster on CPU than gathering every member's components into a contiguous last axis).
 
+    A layout may hold only some of the members (:meth:`subset`): its columns are then the
+    members :attr:`members`, and the methods of :class:`_EMState` take *column* numbers as
+    member ids (``members[ids]`` are the global ones).
+
     Attributes:
         table: ``(L, M)`` component in every slot (``K`` marks padding).
-        position: ``(K,)`` flat position ``l M + m`` of every component in the table.
+        position: ``(K,)`` flat position ``l M + m`` of every component in the table (``0``
+            for the components of members the layout does not hold).
+        members: ``(M,)`` global member of every column.
     """
 
     def __init__(self, member_index: torch.Tensor, n_members: int) -> None:
@@ -866,6 +872,24 @@ class _SlotLayout:
         self.table[slot, member] = order
         self.position = torch.empty_like(order)
         self.position[order] = slot * n_members + member
+        self.members = torch.arange(n_members, device=member_index.device)
+
+    def subset(self, members: torch.Tensor) -> _SlotLayout:
+        """The layout of the members ``members`` ``(M',)`` (global ids, sorted) only.
+
+        The columns are those members in order, the width is kept; the components of the
+        other members get position ``0`` (a valid column, whose values are not theirs).
+        """
+        sub = object.__new__(_SlotLayout)
+        sub.width, sub.n_comp, sub.n_members = self.width, self.n_comp, int(members.numel())
+        sub.members = self.members[members]
+        sub.table = self.table[:, members]  # (L, M')
+        slots = torch.arange(self.width, device=members.device)[:, None] * sub.n_members
+        flat = (slots + torch.arange(sub.n_members, device=members.device)).reshape(-1)
+        held = sub.table.reshape(-1) < self.n_comp
+        sub.position = torch.zeros_like(self.position)
+        sub.position[sub.table.reshape(-1)[held]] = flat[held]
+        return sub
 
     def padded(
         self, values: torch.Tensor, fill: float, ids: torch.Tensor | None = None
@@ -1064,7 +1088,7 @@ class _EMState:
             resp: ``(P, L M)`` responsibilities at the current parameters (slot layout).
             tangents: :meth:`tangents` of the step.
             d_log_within: ``(K,)`` derivative of ``log_within`` along the step.
-            ids: ``(M',)`` members to evaluate.
+            ids: ``(M',)`` members to evaluate (columns of :attr:`layout`).
 
         Returns:
             ``(M',)`` float64 slopes, summed over each member's pairs.
@@ -1078,7 +1102,7 @@ class _EMState:
         sums_g = self.feats_next.new_zeros(self.feats_next.shape[1], width * m)
         log_w = layout.padded(log_within, -math.inf, ids)  # (L M',)
         gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
-        mask = None if self.everywhere else self.pair_member[:, ids]
+        mask = None if self.everywhere else self.pair_member[:, layout.members[ids]]
         # only the members' columns l M + m of the responsibilities, gathered chunk by chunk
         # into a float64 buffer (a few members: far less than a product over all columns)
         cols = (torch.arange(width, device=ids.device)[:, None] * n_members + ids[None, :]).reshape(
@@ -1138,7 +1162,7 @@ class _EMState:
             form: A form of :meth:`forms` (``K`` rows).
             log_w: ``(L M',)`` padded log-weights (``-inf`` on padding).
             sign: ``-1`` for the costs' logits, ``+1`` for the gates'.
-            ids: ``(M',)`` members.
+            ids: ``(M',)`` members (columns of :attr:`layout`).
         """
         assert self.layout is not None
         _, weights, bias = form
@@ -1203,7 +1227,7 @@ class _EMState:
         Args:
             forms: :meth:`forms` of every component (``K`` rows).
             log_within: ``(K,)`` log-weights normalised within each member.
-            ids: ``(M',)`` members to evaluate.
+            ids: ``(M',)`` members to evaluate (columns of :attr:`layout`).
             resp: ``(P, L M)`` buffer of responsibilities in slot layout (padding: 0); the
                 columns of the members ``ids`` are overwritten. ``None``: not computed.
             shift: With ``resp``, an ``(L M,)`` buffer for upper bounds of
@@ -1219,7 +1243,8 @@ class _EMState:
         log_w = self.layout.padded(log_within, -math.inf, ids)  # (L M',)
         cost = self._logit_weights(forms[0], log_w, -1.0, ids)  # log w_k - J_k(x')
         gate = None if forms[1] is None else self._logit_weights(forms[1], log_w, 1.0, ids)
-        mask = None if self.everywhere else self.pair_member[:, ids]
+        members = self.layout.members[ids]  # global ids
+        mask = None if self.everywhere else self.pair_member[:, members]
         total = torch.zeros(m, dtype=torch.float64, device=self.x.device)
         wide, work = self._buffers(width * m)
         floor = _slot_floor(self.work_dtype)  # bits, as _slot_logsumexp2
@@ -1274,7 +1299,7 @@ class _EMState:
             total += ll.sum(0, dtype=torch.float64)
         if shift is not None and top is not None:
             shift.view(width, self.layout.n_members)[:, ids] = top * _LN2  # nats
-        return total * _LN2 + self.passive[ids].to(torch.float64)
+        return total * _LN2 + self.passive[members].to(torch.float64)
 
 
 class EnsembleIOC:
@@ -1590,20 +1615,35 @@ class EnsembleIOC:
         # Every evaluation below runs in row chunks over the members' components laid out
         # (rows, L, M): no (P, K) tensor is formed but the responsibilities (two buffers:
         # the current ones and those of the trial steps).
-        em.layout = layout = _SlotLayout(member_index, n_members)
+        em.layout = layout = full_layout = _SlotLayout(member_index, n_members)
         everyone = torch.arange(n_members, device=member_index.device)
-        slot_member = everyone.repeat(layout.width)  # (L M,) member of every slot
+        width, n_pairs = layout.width, em.x.shape[0]
+        # A member that keeps its parameters in an iteration is frozen: its proposal depends
+        # only on its own responsibilities (and shifts), which it keeps, so every later
+        # iteration would propose, evaluate and reject the same step. Frozen members are not
+        # evaluated again: the layout, the responsibilities and the shifts hold the members
+        # still active only (compacted when some freeze, in place of merging back the kept
+        # members' columns). A frozen member that was halved counts in every later iteration's
+        # backtracks, as its re-evaluation would.
+        frozen = torch.zeros(n_members, dtype=torch.bool, device=member_index.device)
+        halved_frozen = torch.zeros_like(frozen)
+        # two flat buffers each for the responsibilities (current, trial) and the shifts; the
+        # current ones live in flats[cur] (viewed at the active width)
+        flats: list[torch.Tensor] = []
+        shift_flats: list[torch.Tensor] = []
+        cur = 0
         resp: torch.Tensor | None = None
         resp_trial: torch.Tensor | None = None
         # with the passive weights, the E-step also bounds log r + log p0 per component
         shift: torch.Tensor | None = None
         shift_trial: torch.Tensor | None = None
         if cfg.em_iters > 0:
-            resp = em.x.new_empty(em.x.shape[0], layout.width * n_members)
-            resp_trial = torch.empty_like(resp)
+            cols = width * n_members
+            flats = [em.x.new_empty(n_pairs * cols) for _ in range(2)]
+            resp, resp_trial = (flat.view(n_pairs, cols) for flat in flats)
             if estimator != "maxent":
-                shift = resp.new_empty(resp.shape[1])
-                shift_trial = torch.empty_like(shift)
+                shift_flats = [resp.new_empty(cols) for _ in range(2)]
+                shift, shift_trial = shift_flats
         forms = em.forms(mean, chol)
         # The evaluation of the current parameters also gives their E-step: I_k ∝ w_k e^{-J_k(x')}
         # within each member, on the member's pairs (eq. 12), (P, L M) in slot layout.
@@ -1613,10 +1653,22 @@ class EnsembleIOC:
         for _ in _progress(range(cfg.em_iters), cfg.progress, "EM"):
             n_iter += 1
             assert resp is not None and resp_trial is not None
+            m_active = layout.n_members
+            if m_active == 0:  # every member frozen: nothing changes any more
+                backtracks.append(int(halved_frozen.sum()))
+                history.append(em.mean(ll))
+                if history[-1] - history[-2] < cfg.tol:
+                    converged = True
+                    break
+                continue
             # The trial steps write their E-steps (for the next iteration) into resp_trial.
             out = resp_trial if n_iter < cfg.em_iters else None
             out_shift = shift_trial if out is not None else None
-            pos = layout.position  # (K,) slot of every component
+            pos = layout.position  # (K,) slot of every component (of the active members)
+            slot_member = torch.arange(m_active, device=pos.device).repeat(width)  # (L M',)
+            # column of every active member in the layout (-1: frozen)
+            column = torch.full_like(everyone, -1)
+            column[layout.members] = torch.arange(m_active, device=pos.device)
             # M-step proposal: weighted MaxEnt fit of means, covariances (+ reg I) and weights;
             # the passive-weighted estimator weights the pairs of every component by p0^τ.
             if estimator == "maxent":
@@ -1632,20 +1684,28 @@ class EnsembleIOC:
                 _, mean_new, cov_new = weighted_moments(em.x_next, pair_weights, check=False)
                 mean_new, cov_new = mean_new[pos], cov_new[pos]
                 assert log_mass is not None  # dense responsibilities
-                within_new = _within_from_mass(log_mass, slot_member, n_members)[pos]
-                em_stats = (ess[pos], tau[pos])
+                within_new = _within_from_mass(log_mass, slot_member, m_active)[pos]
+                if em_stats is None:
+                    em_stats = (ess[pos], tau[pos])
+                else:  # the frozen members' components keep theirs
+                    live = (~frozen)[member_index]
+                    em_stats = (
+                        torch.where(live, ess[pos], em_stats[0]),
+                        torch.where(live, tau[pos], em_stats[1]),
+                    )
             if cfg.shrinkage > 0:
                 cov_new = shrink_covariance(cov_new, cfg.shrinkage, blocks=comps.blocks)
             cov_new = cov_new + cfg.reg * eye
             # Generalised EM: accept per member if its exact log-likelihood does not decrease,
             # otherwise halve the step towards the old parameters (only pending members are
             # re-evaluated).
-            pending = torch.ones(n_members, dtype=torch.bool, device=ll.device)
+            pending = ~frozen
             accepted = torch.zeros_like(pending)
-            alpha, halved = 1.0, 0
+            halving = torch.zeros_like(pending)  # members halved in this iteration
+            alpha = 1.0
             sym = torch.where(cov_mask, 0.5 * (cov_new + cov_new.mT), torch.zeros_like(cov_new))
             for attempt in range(cfg.max_backtracks + 1):
-                ids = pending.nonzero().squeeze(-1)  # (M',)
+                ids = pending.nonzero().squeeze(-1)  # (M',) global ids
                 sel = pending[member_index]  # (K,)
                 trial_mean = torch.where(sel[:, None], mean + alpha * (mean_new - mean), mean)
                 trial_cov = torch.where(sel[:, None, None], cov + alpha * (cov_new - cov), cov)
@@ -1654,7 +1714,7 @@ class EnsembleIOC:
                     trial_mean, trial_cov, blocks=comps.blocks, scale_floor=comps.scale_floor
                 ).scale_tril()
                 t_forms = em.forms(trial_mean, trial_chol)
-                t_ll = em.member_sums(t_forms, trial_within.log(), ids, out, out_shift)
+                t_ll = em.member_sums(t_forms, trial_within.log(), column[ids], out, out_shift)
                 slack = 1e-12 * ll[ids].abs().clamp_min(1.0)
                 ok = (t_ll >= ll[ids] - slack) & torch.isfinite(t_ll)
                 if bool(ok.any()):
@@ -1678,23 +1738,45 @@ class EnsembleIOC:
                     ids = pending.nonzero().squeeze(-1)
                     tangents = em.tangents(mean, chol, mean_new - mean, sym - cov)
                     slope = em.member_slopes(
-                        forms, within.log(), resp, tangents, (within_new - within) / within, ids
+                        forms,
+                        within.log(),
+                        resp,
+                        tangents,
+                        (within_new - within) / within,
+                        column[ids],
                     )
                     pending[ids[slope <= 0]] = False
                     if not bool(pending.any()):
                         break
                 if attempt == 0:
-                    halved = int(pending.sum())
+                    halving = pending.clone()
                 alpha *= 0.5
+            newly = ~frozen & ~accepted  # kept their parameters: frozen from now on
+            halved = int(halving.sum()) + int(halved_frozen.sum())
+            halved_frozen |= newly & halving
+            frozen |= newly
             if out is not None:
-                # members that kept their parameters keep their responsibilities
-                if not bool(accepted.all()):
-                    kept = (~accepted)[slot_member]  # (L M,) columns of the kept members
-                    torch.where(kept, resp, out, out=out)
-                    if shift is not None and out_shift is not None:
-                        torch.where(kept, shift, out_shift, out=out_shift)
-                resp, resp_trial = out, resp
-                shift, shift_trial = out_shift, shift
+                live_cols = (~frozen)[layout.members]  # (M',) columns that stay active
+                if bool(live_cols.all()):
+                    resp, resp_trial = out, resp
+                    shift, shift_trial = out_shift, shift
+                    cur = 1 - cur
+                else:
+                    # the next iteration's E-step: the trial's columns of the members still
+                    # active, compacted into the free buffer (the kept members' are not needed)
+                    keep = live_cols.nonzero().squeeze(-1)  # (M'',)
+                    cols = width * int(keep.numel())
+                    kept = (
+                        torch.arange(width, device=keep.device)[:, None] * m_active + keep
+                    ).reshape(-1)  # (L M'',) columns of the trial buffers
+                    resp = torch.index_select(
+                        out, 1, kept, out=flats[cur][: n_pairs * cols].view(n_pairs, cols)
+                    )
+                    resp_trial = flats[1 - cur][: n_pairs * cols].view(n_pairs, cols)
+                    if out_shift is not None:
+                        shift = torch.index_select(out_shift, 0, kept, out=shift_flats[cur][:cols])
+                        shift_trial = shift_flats[1 - cur][:cols]
+                    em.layout = layout = full_layout.subset((~frozen).nonzero().squeeze(-1))
             backtracks.append(halved)
             history.append(em.mean(ll))
             if history[-1] - history[-2] < cfg.tol:

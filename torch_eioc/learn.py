@@ -14,34 +14,36 @@ Algorithm 2, as implemented here:
    MaxEnt fit — weighted mean and covariance plus ``reg·I``, applied once — in one batched,
    sparse computation, and the weight ``|leaf| / (M_x Σ_s |D_s|)`` (eq. 10's
    ``card(D_k) / (card(D) M)``; for one mode it is ``|leaf| / (|D| M_x)``).
-3. **EM refinement (eq. 12)** *from that initialisation* (it never re-initialises). Each
-   ensemble member — one tree of one mode — is a mixture over its leaves, fitted to the pairs of
-   its mode. With passive dynamics the exact likelihood of eq. (3) with the member's cost
-   ``-log Σ_k w_k e^{-J_k}`` is a mixture of experts, ``Σ_k π_k(x) P_k(x'|x)`` with gates
-   ``π_k(x) ∝ w_k N(f(x); μ_k, Σ0 + S_k)`` and experts ``P_k`` of eq. (7). The membership of
-   eq. (12) including the gates is the posterior ``I_k ∝ π_k(x) P_k(x'|x) ∝ w_k e^{-J_k(x')}``
-   (the passive term cancels), normalised within the member. Because the gates depend on
-   ``x``, the M-step has no closed form: the weighted MaxEnt fit the paper uses (means,
-   covariances + ``reg·I`` **and** weights) is the *proposal*, and the step is a *generalised*
-   EM step — it is accepted for a member only if that member's exact log-likelihood does not
-   decrease; otherwise, if that likelihood increases along the step at ``α = 0`` (its
-   directional derivative is positive), the step is halved towards the old parameters (convex
-   combinations of means, covariances and weights) up to ``max_backtracks`` times, and the
-   member keeps its old parameters if no step is accepted (at once if the derivative is not
-   positive: a step that is not an ascent direction is not searched). The mean exact
-   log-likelihood is therefore non-decreasing. Without dynamics (the MaxEnt, "MEIOC",
-   variant) the proposal is the exact GMM EM step and is always accepted. EM stops when the
-   mean log-likelihood improves by less than ``tol``. *Implementation*: no ``(P, K)`` cost or
-   log-partition matrix is formed. The components sit in a padded slot table, member ``m`` in
-   column ``m``, so that every per-pair quantity is a ``(rows, L, M)`` block reduced over the
-   ``L`` slots of each member; the exact log-likelihoods of the trial steps (only of the
-   members still pending) run in row chunks of a few MiB on the quadratic features of the
-   points, formed once, and the same pass writes the E-step of the trial parameters (the
-   next iteration's responsibilities: no separate E-step pass); the derivatives along the
-   step come from the posterior-weighted feature sums and the derivatives of the quadratic
-   forms. The only ``(P, L M)`` tensors are the responsibilities (current and trial), buffers
-   kept for all iterations; the passive pair weights live in the trial buffer until the
-   evaluation of the trial steps overwrites it. The result equals the dense
+3. **EM refinement (eq. 12)** *from that initialisation* (it never re-initialises). Each ensemble
+   member — one tree of one mode — is a mixture over its leaves, fitted to the pairs of its mode.
+   With passive dynamics the exact likelihood of eq. (3) with the member's cost ``-log Σ_k w_k
+   e^{-J_k}`` is a mixture of experts, ``Σ_k π_k(x) P_k(x'|x)`` with gates ``π_k(x) ∝ w_k N(f(x);
+   μ_k, Σ0 + S_k)`` and experts ``P_k`` of eq. (7). The membership of eq. (12) including the gates
+   is the posterior ``I_k ∝ π_k(x) P_k(x'|x) ∝ w_k e^{-J_k(x')}`` (the passive term cancels),
+   normalised within the member. Because the gates depend on ``x``, the M-step has no closed form:
+   the weighted MaxEnt fit the paper uses (means, covariances + ``reg·I`` **and** weights) is the
+   *proposal*, and the step is a *generalised* EM step — it is accepted for a member only if that
+   member's exact log-likelihood does not decrease; otherwise, if that likelihood increases along
+   the step at ``α = 0`` (its directional derivative is positive), the step is halved towards the
+   old parameters (convex combinations of means, covariances and weights) up to ``max_backtracks``
+   times, and the member keeps its old parameters if no step is accepted (at once if the derivative
+   is not positive: a step that is not an ascent direction is not searched). The mean exact
+   log-likelihood is therefore non-decreasing. A member that keeps its old parameters is *frozen*:
+   its proposal depends only on its own responsibilities, which it keeps, so every later iteration
+   would propose and reject the same step; it is not evaluated again (the fit is the one that
+   re-evaluates it, and its halvings still count in ``FitReport.backtracks``). Without dynamics (the
+   MaxEnt, "MEIOC", variant) the proposal is the exact GMM EM step and is always accepted. EM stops
+   when the mean log-likelihood improves by less than ``tol``. *Implementation*: no ``(P, K)`` cost
+   or log-partition matrix is formed. The components sit in a padded slot table, member ``m`` in
+   column ``m``, so that every per-pair quantity is a ``(rows, L, M)`` block reduced over the ``L``
+   slots of each member; the exact log-likelihoods of the trial steps (only of the members still
+   pending) run in row chunks of a few MiB on the quadratic features of the points, formed once, and
+   the same pass writes the E-step of the trial parameters (the next iteration's responsibilities:
+   no separate E-step pass); the derivatives along the step come from the posterior-weighted feature
+   sums and the derivatives of the quadratic forms. The only ``(P, L M)`` tensors are the
+   responsibilities (current and trial), buffers kept for all iterations, over the columns of the
+   members not frozen (compacted when members freeze); the passive pair weights live in the trial
+   buffer until the evaluation of the trial steps overwrites it. The result equals the dense
    computation up to rounding (see ``tests/test_em_reference.py``).
 **Estimators** (:attr:`EIOCConfig.estimator`). ``"maxent"`` is the weighted Gaussian fit above.
 ``"passive_weighted"`` (the default when ``fit`` is given dynamics) is the original study's
@@ -270,7 +272,8 @@ class FitReport:
         converged: Whether EM stopped on ``tol`` (rather than ``em_iters``).
         backtracks: Per EM iteration, the number of members whose step was halved at least once
             (full step rejected, likelihood increasing along it; with ``max_backtracks = 0``,
-            every member whose full step was rejected).
+            every member whose full step was rejected); a member frozen after its halvings
+            failed counts in every later iteration too (its step would be halved again).
         components_per_mode: Number of local models of every mode.
         mode_membership: ``(N, S)`` bool, which modes each demonstration belongs to.
         timings: Seconds spent in ``"modes"``, ``"trees"``, ``"init"``, ``"em"``, ``"total"``.

@@ -100,6 +100,7 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
     ll = _member_ll(current, within, dyn, x, x_next, pair_member)
     history, backtracks = [float(ll.sum() / count.sum())], []
     gated = 0  # members whose full step was rejected and which were not halved
+    ess = tau = None  # the last iteration's passive weights' (K,) statistics
     for _ in range(cfg.em_iters):
         model = QuadraticCostToGo(
             mean, current.scale_tril(), log_weights=within.log(), member_index=member
@@ -110,7 +111,7 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
             total, mean_new, cov_new = weighted_moments(x_next, resp)
             within_new = total / count[member]
         else:
-            pair_w, _, _ = passive_pair_weights(
+            pair_w, ess, tau = passive_pair_weights(
                 log_p0, resp, min_ess=cfg.passive_ess, max_ess=float(cfg.min_leaf)
             )
             _, mean_new, cov_new = weighted_moments(x_next, pair_w)
@@ -154,7 +155,7 @@ def _reference_em(init, x, x_next, dyn, pair_member, cfg, estimator):
         current = build(mean, cov)
         backtracks.append(halved)
         history.append(float(ll.sum() / count.sum()))
-    return mean, cov, within, history, backtracks, gated
+    return mean, cov, within, history, backtracks, gated, ess, tau
 
 
 @pytest.mark.parametrize(
@@ -206,11 +207,14 @@ def test_chunked_em_equals_dense_reference(
         else torch.ones(x.shape[0], 1, dtype=torch.bool)
     )
     pair_member = pair_mode[:, init.components.member_index.unique() // cfg.state_trees]
-    mean, cov, within, history, backtracks, gated = _reference_em(
+    mean, cov, within, history, backtracks, gated, ess, tau = _reference_em(
         init, x, x_next, dyn, pair_member, cfg, estimator
     )
     comps = fitted.components
     assert report.backtracks == backtracks
+    if estimator != "maxent":  # a frozen member keeps the statistics of its last proposal
+        torch.testing.assert_close(report.effective_sample_size, ess, rtol=1e-8, atol=1e-9)
+        torch.testing.assert_close(report.passive_temperature, tau, rtol=1e-8, atol=1e-9)
     assert report.log_likelihood == pytest.approx(history, rel=1e-10, abs=1e-10)
     torch.testing.assert_close(comps.mean, mean, rtol=1e-8, atol=1e-9)
     torch.testing.assert_close(comps.covariance(), cov, rtol=1e-8, atol=1e-9)

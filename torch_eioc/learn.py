@@ -878,7 +878,10 @@ class _SlotLayout:
         self.members = torch.arange(n_members, device=member_index.device)
 
     def subset(self, members: torch.Tensor) -> _SlotLayout:
-        """The layout of the members ``members`` ``(M',)`` (global ids, sorted) only.
+        """The layout of the columns ``members`` ``(M',)`` of this layout (sorted) only.
+
+        On the full layout the columns are the global member ids; on a subset they are that
+        subset's columns (``self.members`` maps them back to global ids).
 
         The columns are those members in order, the width is kept; the components of the
         other members get position ``0`` (a valid column, whose values are not theirs).

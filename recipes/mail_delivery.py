@@ -148,8 +148,18 @@ PAPER_T = ((1.0, 0.0, 0.0), (0.0, 0.8, 0.2), (0.0, 0.2, 0.8))
 _PEERS = ("act", "diffusion")
 #: Peers that may be asked for (``peers``): the default ones and ``"act_long"``, ACT with the
 #: same settings trained for ``act_long_steps`` instead of ``act_steps``, on the larger dataset
-#: only (it shows what ACT needs; the ``"act"`` rows stay those of ``act_steps``).
-_PEER_VARIANTS = (*_PEERS, "act_long")
+#: only (it shows what ACT needs; the ``"act"`` rows stay those of ``act_steps``), and
+#: ``"diffusion_long"``, Diffusion with the same network trained for ``diffusion_long_steps``
+#: at a higher learning rate (:data:`DIFFUSION_LONG_LR`, warm-up
+#: :data:`DIFFUSION_LONG_WARMUP`) with one data-loading worker, on the larger dataset only.
+_PEER_VARIANTS = (*_PEERS, "act_long", "diffusion_long")
+#: Peers trained on the larger dataset only.
+_LARGE_ONLY = ("act_long", "diffusion_long")
+#: ``--policy.optimizer_lr`` of ``"diffusion_long"`` (LeRobot's Diffusion default: 1e-4, whose
+#: cosine schedule left the 1,000-step run at loss 0.115 with the loss still falling).
+DIFFUSION_LONG_LR = 5e-4
+#: ``--policy.scheduler_warmup_steps`` of ``"diffusion_long"``.
+DIFFUSION_LONG_WARMUP = 100
 _CLUSTER_FEATURES = ("distance", "position")
 #: Trees of the clustering forest fitted at once (the affinity is averaged over the chunks).
 _TREE_CHUNK = 50
@@ -203,11 +213,14 @@ class MailRecipeConfig:
         cluster_subspace_gain: Score a clustering split by the entropy gain of the tested
             feature's group only (``True``) or of all groups (``False``, eq. (9) summed).
         kmeans_inits: k-means restarts.
-        peers: LeRobot peers (``"act"``, ``"diffusion"``, and ``"act_long"``: ACT trained
-            for ``act_long_steps`` on the larger dataset only; not in the default).
+        peers: LeRobot peers (``"act"``, ``"diffusion"``, ``"act_long"``: ACT trained
+            for ``act_long_steps`` on the larger dataset only, and ``"diffusion_long"``:
+            Diffusion trained for ``diffusion_long_steps`` at :data:`DIFFUSION_LONG_LR` on
+            the larger dataset only; the last two not in the default).
         act_steps: Training steps of ACT.
         act_long_steps: Training steps of ``"act_long"``.
         diffusion_steps: Training steps of Diffusion.
+        diffusion_long_steps: Training steps of ``"diffusion_long"``.
         peer_batch: Training batch size of the peers.
         peer_eval_batch: ``--eval.batch_size`` of ``lerobot-eval``.
         contiguous_seeds: Trial seeds as one contiguous range (what ``lerobot-eval`` runs);
@@ -261,6 +274,7 @@ class MailRecipeConfig:
     act_steps: int = 2000
     act_long_steps: int = 6000
     diffusion_steps: int = 1000
+    diffusion_long_steps: int = 2500
     peer_batch: int = 32
     peer_eval_batch: int = 10
     contiguous_seeds: bool | None = None
@@ -274,7 +288,7 @@ class MailRecipeConfig:
                      "push_duration", "members", "min_leaf", "cluster_trees", "cluster_candidates",
                      "cluster_min_leaf", "cluster_stride", "kmeans_inits", "peer_batch",
                      "peer_eval_batch", "act_steps", "act_long_steps",
-                     "diffusion_steps"):  # fmt: skip
+                     "diffusion_steps", "diffusion_long_steps"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.large_per_mode < 0:
@@ -1281,12 +1295,19 @@ def _peer_steps(cfg: MailRecipeConfig, peer: str) -> int:
     """Training steps of a peer (``peer`` in :data:`_PEER_VARIANTS`)."""
     if peer == "act_long":
         return cfg.act_long_steps
+    if peer == "diffusion_long":
+        return cfg.diffusion_long_steps
     return cfg.act_steps if peer == "act" else cfg.diffusion_steps
 
 
 def _peer_policy(peer: str) -> str:
-    """LeRobot policy type of a peer (``"act_long"`` is ACT)."""
-    return "act" if peer == "act_long" else peer
+    """LeRobot policy type of a peer (``"act_long"`` is ACT, ``"diffusion_long"`` Diffusion)."""
+    return peer.removesuffix("_long")
+
+
+def _peer_workers(peer: str) -> int:
+    """``--num_workers`` of a peer's training (Diffusion's batches are data-loading bound)."""
+    return 1 if peer == "diffusion_long" else 0
 
 
 def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
@@ -1312,9 +1333,16 @@ def _peer_args(cfg: MailRecipeConfig, peer: str) -> list[str]:
         "--policy.n_obs_steps=2",
         "--policy.down_dims=[64,128]",
         "--policy.num_inference_steps=10",
-        "--policy.scheduler_warmup_steps=20",
+        *(
+            [
+                f"--policy.optimizer_lr={DIFFUSION_LONG_LR}",
+                f"--policy.scheduler_warmup_steps={DIFFUSION_LONG_WARMUP}",
+            ]
+            if peer == "diffusion_long"
+            else ["--policy.scheduler_warmup_steps=20"]
+        ),
         norm,
-        f"--steps={cfg.diffusion_steps}",
+        f"--steps={_peer_steps(cfg, peer)}",
     ]
 
 
@@ -1329,7 +1357,13 @@ def _train_peer(cfg: MailRecipeConfig, peer: str, data: _Data, out: Path) -> tup
     info_path = run.parent / f"{peer}_{data.name}_train.json"
     marker = run.parent / f"{peer}_{data.name}.RUNNING"
     steps = _peer_steps(cfg, peer)
-    settings = {"args": _peer_args(cfg, peer), "batch": cfg.peer_batch, "seed": cfg.seed}
+    settings: dict[str, Any] = {
+        "args": _peer_args(cfg, peer),
+        "batch": cfg.peer_batch,
+        "seed": cfg.seed,
+    }
+    if _peer_workers(peer):
+        settings["workers"] = _peer_workers(peer)
     if cfg.reuse_peers:
         while marker.exists():
             time.sleep(30)
@@ -1364,7 +1398,7 @@ def _train_cli(cfg: MailRecipeConfig, peer: str, data: _Data, run: Path, steps: 
             f"--batch_size={cfg.peer_batch}",
             f"--save_freq={steps}",
             f"--log_freq={max(steps // 10, 1)}",
-            "--num_workers=0",
+            f"--num_workers={_peer_workers(peer)}",
             "--wandb.enable=false",
             f"--seed={cfg.seed}",
         ],
@@ -1435,14 +1469,17 @@ def _peer_rows(
 ) -> None:
     """Train a peer on a dataset and add its Table 2 and 3 rows.
 
-    Table 3 is run on the main dataset, and for ACT (``"act"``, ``"act_long"``) also on the
-    larger one (the 2,000- and 6,000-step ACT on the same data and seeds).
+    Table 3 is run on the main dataset, and for ACT (``"act"``, ``"act_long"``) and
+    ``"diffusion_long"`` also on the larger one (the 2,000- and 6,000-step ACT on the same data
+    and seeds).
     """
     checkpoint, trained = _train_peer(cfg, peer, data, out)
     label = "ACT" if _peer_policy(peer) == "act" else "Diffusion"
     steps = _peer_steps(cfg, peer)
     if peer == "act_long":
         label += f", {steps} steps"
+    elif peer == "diffusion_long":
+        label += f", {steps} steps, lr {DIFFUSION_LONG_LR:g}"
     name = f"LeRobot {label} ({data.joints.shape[0]} demonstrations)"
     t0 = time.perf_counter()
     s2 = _eval_peer(cfg, checkpoint, 2, trials2[0], out, f"{peer}_{data.name}")
@@ -1461,7 +1498,7 @@ def _peer_rows(
             ),
         )
     )
-    if data is small or _peer_policy(peer) == "act":
+    if data is small or _peer_policy(peer) == "act" or peer in _LARGE_ONLY:
         t0 = time.perf_counter()
         s3 = _eval_peer(cfg, checkpoint, 3, trials3[0], out, f"{peer}_{data.name}")
         report.table3.append(
@@ -1560,7 +1597,7 @@ def main(cfg: MailRecipeConfig) -> MailReport:
 
     for peer in cfg.peers:
         for data in datasets:
-            if peer == "act_long" and data is small:
+            if peer in _LARGE_ONLY and data is small:
                 continue
             try:
                 _peer_rows(
@@ -2133,6 +2170,7 @@ def add_peers(cfg: MailRecipeConfig) -> MailReport:
         "act_steps",
         "act_long_steps",
         "diffusion_steps",
+        "diffusion_long_steps",
         "peer_batch",
         "peer_eval_batch",
     )
@@ -2155,7 +2193,7 @@ def add_peers(cfg: MailRecipeConfig) -> MailReport:
     trials3 = (seeds3, torch.tensor([c[0] for c in cells3]), torch.tensor([c[1] for c in cells3]))
     for peer in cfg.peers:
         for data in datasets:
-            if peer == "act_long" and data is small:
+            if peer in _LARGE_ONLY and data is small:
                 continue
             try:
                 _peer_rows(cfg, report, peer, data, small, out, trials2, trials3)
@@ -2173,7 +2211,8 @@ def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, flo
 
     Args:
         cfg: Settings (the same as the main run's).
-        peer: ``"act"``, ``"diffusion"`` or ``"act_long"`` (larger dataset only).
+        peer: ``"act"``, ``"diffusion"``, ``"act_long"`` or ``"diffusion_long"`` (the last
+            two on the larger dataset only).
         large: Train on the larger dataset (``large_per_mode`` per mode).
 
     Returns:
@@ -2181,12 +2220,12 @@ def train_peer(cfg: MailRecipeConfig, peer: str, large: bool) -> tuple[Path, flo
 
     Raises:
         ValueError: If ``peer`` is unknown, ``large`` is set without a larger dataset, or
-            ``peer`` is ``"act_long"`` without ``large``.
+            ``peer`` is ``"act_long"`` or ``"diffusion_long"`` without ``large``.
     """
     if peer not in _PEER_VARIANTS:
         raise ValueError(f"peer must be one of {_PEER_VARIANTS}, got {peer!r}")
-    if peer == "act_long" and not large:
-        raise ValueError("act_long is trained on the larger dataset only: use act_long:large")
+    if peer in _LARGE_ONLY and not large:
+        raise ValueError(f"{peer} is trained on the larger dataset only: use {peer}:large")
     if large and cfg.large_per_mode < 1:
         raise ValueError(f"large needs large_per_mode >= 1, got {cfg.large_per_mode}")
     if cfg.threads is not None:
@@ -2441,13 +2480,18 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
-        "--peers", default=None, help="comma-separated: act,diffusion,act_long (or none)"
+        "--peers",
+        default=None,
+        help="comma-separated: act,diffusion,act_long,diffusion_long (or none)",
     )
     parser.add_argument("--table2-layouts", type=int, default=None)
     parser.add_argument("--table3-trials", type=int, default=None)
     parser.add_argument("--act-steps", type=int, default=None)
     parser.add_argument("--act-long-steps", type=int, default=None, help="steps of act_long")
     parser.add_argument("--diffusion-steps", type=int, default=None)
+    parser.add_argument(
+        "--diffusion-long-steps", type=int, default=None, help="steps of diffusion_long"
+    )
     parser.add_argument(
         "--reuse-peers", action="store_true", help="use peer checkpoints trained with --train-peer"
     )
@@ -2501,7 +2545,8 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         "--train-peer",
         default=None,
         metavar="PEER[:large]",
-        help="only train a peer (act, diffusion or act_long:large) on the main (or :large) "
+        help="only train a peer (act, diffusion, act_long:large or diffusion_long:large) on the "
+        "main (or :large) "
         "dataset, then exit",
     )
     args = parser.parse_args(argv)
@@ -2546,6 +2591,7 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         "act_steps",
         "act_long_steps",
         "diffusion_steps",
+        "diffusion_long_steps",
     ):
         value = getattr(args, key)
         if value is not None:

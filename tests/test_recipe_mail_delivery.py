@@ -197,6 +197,83 @@ def test_act_long_is_act_with_its_own_steps_on_the_larger_dataset_only(tmp_path,
     assert out.table2[2].overall.successes == 1
 
 
+def test_diffusion_long_is_diffusion_with_its_own_steps_lr_and_worker(tmp_path, monkeypatch):
+    cfg = quick_config(
+        out_dir=str(tmp_path), large_per_mode=2, diffusion_steps=3, diffusion_long_steps=13
+    )
+    base, long = _peer_args(cfg, "diffusion"), _peer_args(cfg, "diffusion_long")
+    assert base[-1] == "--steps=3" and long[-1] == "--steps=13"
+    # the same network and normalisation; only the learning rate and warm-up differ
+    changed = {"--policy.scheduler_warmup_steps=20", "--steps=3"}
+    assert [a for a in base if a not in changed] == [
+        a
+        for a in long
+        if not a.startswith(("--policy.optimizer_lr=", "--policy.scheduler_warmup_steps="))
+        and a != "--steps=13"
+    ]
+    assert f"--policy.optimizer_lr={recipe.DIFFUSION_LONG_LR}" in long
+    assert f"--policy.scheduler_warmup_steps={recipe.DIFFUSION_LONG_WARMUP}" in long
+    assert not any(a.startswith("--policy.optimizer_lr=") for a in base)
+    assert "diffusion_long" not in MailRecipeConfig().peers
+    with pytest.raises(ValueError, match="diffusion_long:large"):
+        train_peer(cfg, "diffusion_long", large=False)
+    with pytest.raises(ValueError, match="diffusion_long_steps"):
+        MailRecipeConfig(diffusion_long_steps=0)
+    cfg_cli, only = _parse(["--train-peer", "diffusion_long:large", "--diffusion-long-steps", "5"])
+    assert only == "diffusion_long:large" and cfg_cli.diffusion_long_steps == 5
+    assert cfg_cli.diffusion_steps == MailRecipeConfig().diffusion_steps
+
+    # lerobot-train gets one data-loading worker for diffusion_long only, and the worker count
+    # is part of the recorded settings (so reuse only matches a run trained with it)
+    calls: list[list[str]] = []
+    monkeypatch.setattr(recipe, "_cli", lambda name: name)
+    monkeypatch.setattr(recipe, "_run_cli", lambda args, log: calls.append(args))
+    d = _Data("mail_6", tmp_path, "r6", *(torch.zeros(1),) * 5)
+    _, _ = recipe._train_peer(cfg, "diffusion_long", d, tmp_path)
+    _, _ = recipe._train_peer(cfg, "diffusion", d, tmp_path)
+    assert "--num_workers=1" in calls[0] and "--num_workers=0" in calls[1]
+    info = json.loads(
+        (tmp_path / "work" / "peers" / "diffusion_long_mail_6_train.json").read_text()
+    )
+    assert info["settings"]["workers"] == 1 and info["steps"] == 13
+    plain = json.loads((tmp_path / "work" / "peers" / "diffusion_mail_6_train.json").read_text())
+    assert "workers" not in plain["settings"]
+
+    # add_peers: diffusion_long gets one row per table (the larger dataset only), named by its
+    # steps and learning rate
+    def data(n: int) -> _Data:
+        z = torch.zeros(n, 1)
+        return _Data(f"mail_{n}", tmp_path, f"r{n}", torch.zeros(n, 3, 7), z, z, z, z)
+
+    trained: list[tuple[str, str]] = []
+
+    def fake_train(c, peer, dd, out):
+        trained.append((peer, dd.name))
+        return tmp_path / f"{peer}_{dd.name}", 9.0
+
+    report = MailReport(replace(cfg, peers=()))
+    monkeypatch.setattr(recipe, "_open_report", lambda c: (tmp_path, report))
+    monkeypatch.setattr(recipe, "_arm", lambda c: None)
+    monkeypatch.setattr(recipe, "_dataset", lambda c, arm, per_mode, *a: data(3 * per_mode))
+    monkeypatch.setattr(recipe, "_train_peer", fake_train)
+    monkeypatch.setattr(
+        recipe, "_eval_peer", lambda c, ck, table, seeds, o, tag: torch.arange(len(seeds)) < 2
+    )
+    out = recipe.add_peers(replace(cfg, peers=("diffusion", "diffusion_long"), reuse_peers=True))
+    assert trained == [("diffusion", "mail_12"), ("diffusion", "mail_6"),
+                       ("diffusion_long", "mail_6")]  # fmt: skip
+    long_name = f"LeRobot Diffusion, 13 steps, lr {recipe.DIFFUSION_LONG_LR:g} (6 demonstrations)"
+    assert [r.name for r in out.table2] == [
+        "LeRobot Diffusion (12 demonstrations)",
+        "LeRobot Diffusion (6 demonstrations)",
+        long_name,
+    ]
+    assert [r.name for r in out.table3] == ["LeRobot Diffusion (12 demonstrations)", long_name]
+    assert out.table2[2].notes.startswith("13 training steps in 9 s")
+    assert out.config.diffusion_long_steps == 13
+    assert out.table2[2].overall.successes == 2
+
+
 def test_cluster_panel_rows_and_files(tmp_path):
     cfg = quick_config(out_dir=str(tmp_path), cluster_trees=10, large_per_mode=2)
     rows = cluster_panel(cfg, [0, 5], [1])

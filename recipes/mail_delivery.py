@@ -39,7 +39,9 @@ Pipeline (everything seeded by ``cfg.seed``):
    ``lerobot-train`` on the same datasets (normalisation :data:`PEER_NORMALIZATION`: the
    joints unchanged, the environment state normalised) and run by ``lerobot-eval``; the
    optional ``"act_long"`` peer (``--peers act,diffusion,act_long``) is the same ACT trained
-   for ``act_long_steps`` on the larger dataset, to show what ACT needs.
+   for ``act_long_steps`` on the larger dataset, to show what ACT needs, and the optional
+   ``"diffusion_long"`` peer is Diffusion trained for ``diffusion_long_steps`` at a higher
+   learning rate on the larger dataset.
 4. **Table 2.** Unseen random layouts, the arm's motor noise, the target mailbox moved on the
    fly; success (the mail, then the mode's via area only, then its mailbox) per commanded mode.
    **Table 3.** Every (robot mode, human mode) pair: after the via area a simulated human
@@ -1498,6 +1500,7 @@ def _peer_rows(
             ),
         )
     )
+    _write(report, out)  # the Table 2 row is kept should the Table 3 evaluation be stopped
     if data is small or _peer_policy(peer) == "act" or peer in _LARGE_ONLY:
         t0 = time.perf_counter()
         s3 = _eval_peer(cfg, checkpoint, 3, trials3[0], out, f"{peer}_{data.name}")

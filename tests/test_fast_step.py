@@ -392,3 +392,64 @@ def test_belief_step_input_error_does_not_disable_compiling(monkeypatch):
         out = solver.belief_step(x, log_belief, filt.log_transition(), compile=True)
     assert solver_module._COMPILE_FAILED == [True] and out is not None and ref is not None
     torch.testing.assert_close(out.u, ref.u, rtol=0, atol=0)
+
+
+def test_compiled_step_calls_its_graphs_without_dynamo(monkeypatch):
+    """After the first call per signature the compiled graph is called directly (dynamo's
+    frame evaluation skipped), with the graph's inputs in its order, giving the eager graph's
+    outputs; another batch size, option or layout gets its own graph, never another's."""
+    compiled: list[torch.fx.GraphModule] = []
+    runs: list[int] = []
+
+    def compile_graph(gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]) -> object:
+        compiled.append(gm)
+
+        def run(*inputs: torch.Tensor) -> object:
+            runs.append(len(inputs))
+            return gm.forward(*inputs)
+
+        return run
+
+    torch._dynamo.reset()
+    step = solver_module._CompiledStep(compile_graph)
+    dynamo_calls: list[int] = []
+    dynamo_fn = step._fn
+
+    def counting(*args: object, **kwargs: object) -> object:
+        dynamo_calls.append(1)
+        return dynamo_fn(*args, **kwargs)
+
+    step._fn = counting
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: step)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    try:
+        ens, dyn, filt, x, log_belief = _problem(16, F64)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        with torch.no_grad():
+            for shift in (0.0, 0.4, 0.8):
+                xs = x + shift
+                out = solver.belief_step(xs, log_belief, log_t, tempering=1.0, compile=True)
+                ref = solver.belief_step(xs, log_belief, log_t, tempering=1.0)
+                assert out is not None and ref is not None
+                for a, b in zip(out, ref, strict=True):
+                    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+            assert len(compiled) == 1 and len(dynamo_calls) == 1  # one trace, then direct
+            assert len(runs) == 3 and runs[0] == runs[-1] > 0
+            # another batch size and another option: their own graphs
+            solver.belief_step(x[:3], log_belief[:3], log_t, tempering=1.0, compile=True)
+            solver.belief_step(x, log_belief, log_t, tempering=0.5, compile=True)
+            assert len(compiled) == 3 and len(dynamo_calls) == 3
+            x3, b3 = x[:3] + 0.1, log_belief[:3]
+            out = solver.belief_step(x3, b3, log_t, tempering=1.0, compile=True)
+            ref = solver.belief_step(x3, b3, log_t, tempering=1.0)
+            assert out is not None and ref is not None and len(dynamo_calls) == 3
+            torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
+            # a new layout of the same shape (a transposed x): not the graph of the old one
+            x_t = (x + 0.2).mT.contiguous().mT
+            out = solver.belief_step(x_t, log_belief, log_t, tempering=1.0, compile=True)
+            ref = solver.belief_step(x + 0.2, log_belief, log_t, tempering=1.0)
+            assert out is not None and ref is not None and len(dynamo_calls) == 4
+            torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
+    finally:
+        torch._dynamo.reset()

@@ -961,24 +961,109 @@ def _fused_step(
     return costs, log_belief, v, redo, status
 
 
-_StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-_COMPILED_STEP: list[_StepFn] = []  # the torch.compile'd _fused_step, built on first use
+_StepOut = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+_StepFn = Callable[..., _StepOut]
+_STEP_OPTIONS: dict[str, object] = {"cpp_wrapper": True, "memory_planning": True}
+
+
+def _meta(t: torch.Tensor) -> tuple[object, ...]:
+    return (t.shape, t.stride(), t.dtype, t.device)
+
+
+class _DirectGraph(NamedTuple):
+    """A compiled graph of :class:`_CompiledStep` and the arguments it was compiled for."""
+
+    fn: Callable[..., object] | None  # None: call through torch.compile
+    order: tuple[int, ...]  # the positions of the graph's inputs among the arguments
+    refs: tuple[torch.Tensor, ...]  # the arguments of the compiling call
+    metas: tuple[tuple[object, ...], ...]  # their shapes, strides, dtypes and devices
+
+    def matches(self, args: tuple[torch.Tensor, ...]) -> bool:
+        """Whether the graph is specialised to ``args`` (the same tensors or their layout)."""
+        for a, ref, meta in zip(args, self.refs, self.metas, strict=True):
+            if a is not ref and _meta(a) != meta:
+                return False
+        return True
+
+
+class _CompiledStep:
+    """``torch.compile(_fused_step)`` whose compiled graphs are then called without dynamo.
+
+    The first call per signature (the shapes, strides, dtypes and devices of the tensor
+    arguments and the values of the keyword options: what dynamo guards on here) goes through
+    ``torch.compile`` with a backend that compiles the captured FX graph with inductor
+    (``torch._inductor.compile``, C++ wrapper, memory planning) and records the compiled
+    callable with the graph's example inputs. Later calls with the same signature call that
+    callable directly with the graph's inputs in its order, which skips dynamo's frame
+    evaluation and guard checks (about a quarter of a one-state step). A signature whose
+    first call compiled nothing (dynamo reused a graph) or whose graph inputs cannot be
+    matched to the arguments keeps going through ``torch.compile``.
+
+    Args:
+        compile_graph: Compiles a captured FX graph for its example inputs; inductor
+            (``torch._inductor.compile`` with :data:`_STEP_OPTIONS`) if ``None``.
+    """
+
+    def __init__(
+        self,
+        compile_graph: Callable[[torch.fx.GraphModule, list[torch.Tensor]], Callable[..., object]]
+        | None = None,
+    ) -> None:
+        self._compile_graph = compile_graph
+        self._captured: list[tuple[list[object], Callable[..., object]]] = []
+        self._fn: _StepFn = torch.compile(
+            _fused_step, backend=self._backend, fullgraph=True, dynamic=False
+        )
+        # (options, the states' shape) -> the graphs compiled for them
+        self._direct: dict[tuple[object, ...], list[_DirectGraph]] = {}
+
+    def _backend(
+        self, gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]
+    ) -> Callable[..., object]:
+        compiled: Callable[..., object]
+        if self._compile_graph is None:
+            compiled = torch._inductor.compile(gm, list(example_inputs), options=_STEP_OPTIONS)
+        else:
+            compiled = self._compile_graph(gm, example_inputs)
+        self._captured.append((list(example_inputs), compiled))
+        return compiled
+
+    def __call__(self, *args: torch.Tensor, **kwargs: object) -> _StepOut:
+        key = (*kwargs.items(), args[0].shape)
+        graphs = self._direct.setdefault(key, [])
+        for graph in graphs:
+            if graph.matches(args):
+                if graph.fn is None:
+                    return self._fn(*args, **kwargs)
+                out = graph.fn(*[args[i] for i in graph.order])
+                assert isinstance(out, (tuple, list))
+                return tuple(out)
+        self._captured.clear()
+        result = self._fn(*args, **kwargs)
+        fn: Callable[..., object] | None = None
+        order: tuple[int, ...] = ()
+        if len(self._captured) == 1:  # the graph compiled for these arguments
+            inputs, compiled = self._captured[0]
+            found = tuple(next((i for i, a in enumerate(args) if a is t), -1) for t in inputs)
+            if all(i >= 0 for i in found):
+                fn, order = compiled, found
+        self._captured.clear()
+        graphs.append(_DirectGraph(fn, order, args, tuple(_meta(a) for a in args)))
+        return result
+
+
+_COMPILED_STEP: list[_StepFn] = []  # the compiled _fused_step, built on first use
 _COMPILE_FAILED: list[bool] = []  # set once compiling failed: the fused step runs eagerly
 
 
 def _compiled_step() -> _StepFn:
-    """``torch.compile(_fused_step)`` (inductor, C++ wrapper), built once per process.
+    """The compiled :func:`_fused_step` (:class:`_CompiledStep`), built once per process.
 
     Inductor's memory planning (one pool for the graph's buffers instead of an allocation
     each) takes about a tenth off a one-state step.
     """
     if not _COMPILED_STEP:
-        options: dict[str, str | int | bool | Callable[..., object]] = {
-            "cpp_wrapper": True,
-            "memory_planning": True,
-        }
-        fn = torch.compile(_fused_step, fullgraph=True, dynamic=False, options=options)
-        _COMPILED_STEP.append(fn)
+        _COMPILED_STEP.append(_CompiledStep())
     return _COMPILED_STEP[0]
 
 

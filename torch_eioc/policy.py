@@ -96,9 +96,11 @@ class EIOCPolicy(ValidatedModule):
     (not belief-weighted, no action map, at most 16 environments, after the first step of an
     episode) as one graph compiled by ``torch.compile``,
     :meth:`~torch_eioc.control.MixtureSolver.belief_step`: the first such call per batch size
-    compiles (20–70 s on a 2-core machine), later calls are about 2.5x faster than the eager
-    step for one environment. Without a feature map, an observation that is already a tensor
-    of the ensemble's dtype and device goes to the graph unchecked: the graph checks it (and
+    compiles (20–70 s on a 2-core machine), later calls run the compiled graph directly (no
+    dynamo guard evaluation, ``_CompiledStep`` in :mod:`torch_eioc.control.solver`) and are
+    about 4x faster than the eager step for one environment. Without a feature map, an
+    observation that is already a tensor of the ensemble's dtype and device goes to the graph
+    unchecked: the graph checks it (and
     the mode costs and the control) itself, so a step synchronises once. A step the graph
     flags (a non-finite observation or mode cost, a state outside the expansion's accurate
     radius, a non-finite control) is computed again by the general eager path, with its

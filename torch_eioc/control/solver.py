@@ -74,6 +74,7 @@ cost of one iteration.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Callable
@@ -1581,7 +1582,8 @@ class MixtureSolver:
 
         ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
         wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
-        seconds), later calls run the compiled kernels. If compiling fails the step runs
+        seconds), later calls run the compiled kernels, called directly (without dynamo's
+        frame evaluation and guards, ``_CompiledStep``). If compiling fails the step runs
         eagerly, with a warning, and so do later steps (an error the eager graph raises too
         is the inputs': it propagates, and compiling stays enabled).
 
@@ -1646,7 +1648,7 @@ class MixtureSolver:
         iters = min(max_iter, _FUSED_ITERS)
         out = None
         failed: Exception | None = None
-        with torch.no_grad():
+        with torch.no_grad() if torch.is_grad_enabled() else contextlib.nullcontext():
             if compile and not _COMPILE_FAILED:
                 try:
                     fn = _compiled_step()

@@ -387,23 +387,24 @@ class EIOCPolicy(ValidatedModule):
             or not self._fusable()
         ):
             return None, False
-        ref = self.ensemble.components.mean
-        dim, n_modes = self.ensemble.dim, self.n_modes
+        ensemble, bf, log_belief = self.ensemble, self.belief_filter, self.log_belief
+        ref = ensemble.components.mean
+        dim, n_modes = ensemble.dim, ensemble.n_modes
         if (
             obs.dtype != ref.dtype
             or obs.device != ref.device
             or obs.dim() not in (1, 2)
             or obs.shape[-1] != dim
-            or obs.shape[:-1] != self.log_belief.shape[:-1]
+            or obs.shape[:-1] != log_belief.shape[:-1]
             or obs.numel() > _COMPILE_MAX_BATCH * dim
-            or self.belief_filter.prior_logits.dtype != obs.dtype
+            or bf.prior_logits.dtype != obs.dtype
         ):
             return None, False
-        bf = self.belief_filter
         obs = obs.contiguous()  # the graph is specialised to contiguous inputs
+        batched = obs.dim() == 2
         step = self.solver.belief_step(
-            obs if obs.dim() == 2 else obs.unsqueeze(0),
-            self.log_belief if obs.dim() == 2 else self.log_belief.unsqueeze(0),
+            obs if batched else obs.unsqueeze(0),
+            log_belief if batched else log_belief.unsqueeze(0),
             self._graph_transition(),
             tempering=bf.tempering,
             max_iter=self.max_iter,
@@ -413,11 +414,10 @@ class EIOCPolicy(ValidatedModule):
         )
         if step is None:
             return None, True
-        if obs.dim() == 1:
-            self.log_belief = step.log_belief.view(n_modes)
-            return step.u.view(-1), True
-        self.log_belief = step.log_belief
-        return step.u, True
+        # the buffer replaced as Module.__setattr__ would, without its checks (the graph's
+        # output has the buffer's dtype and device): a few microseconds of a step
+        self._buffers["log_belief"] = step.log_belief if batched else step.log_belief.view(n_modes)
+        return (step.u if batched else step.u.view(-1)), True
 
     def _graph_transition(self) -> torch.Tensor:
         """The transition logits as the fused graph takes them (normalised in the graph).

@@ -453,3 +453,189 @@ def test_compiled_step_calls_its_graphs_without_dynamo(monkeypatch):
             torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
     finally:
         torch._dynamo.reset()
+
+
+def _injected_step(monkeypatch, compile_graph):
+    """A fresh :class:`_CompiledStep` with an injected graph compiler, used by belief_step;
+    returns the list its dynamo calls are counted in."""
+    torch._dynamo.reset()
+    step = solver_module._CompiledStep(compile_graph)
+    dynamo_calls: list[int] = []
+    dynamo_fn = step._fn
+
+    def counting(*args: object, **kwargs: object) -> object:
+        dynamo_calls.append(1)
+        return dynamo_fn(*args, **kwargs)
+
+    step._fn = counting
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: step)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    return dynamo_calls
+
+
+def _eager_graph(runs: list[int]):
+    def compile_graph(gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]) -> object:
+        def run(*inputs: torch.Tensor) -> object:
+            runs.append(len(inputs))
+            return gm.forward(*inputs)
+
+        return run
+
+    return compile_graph
+
+
+def test_compiled_step_aliased_arguments_never_run_a_merged_graph(monkeypatch):
+    """Dynamo merges arguments that are the same tensor into one graph input: a first call
+    with log_belief and log_transition the same tensor (N = S) must not give a graph that a
+    later call with distinct tensors runs with the wrong inputs (and the other way round)."""
+    runs: list[int] = []
+    dynamo_calls = _injected_step(monkeypatch, _eager_graph(runs))
+    try:
+        ens, dyn, filt, x, log_belief = _problem(17, F64, n=S)  # N = S: (N, S) == (S, S)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        with torch.no_grad():
+            shared = log_t.clone()
+            out = solver.belief_step(x, shared, shared, tempering=1.0, compile=True)
+            ref = solver.belief_step(x, shared, shared.clone(), tempering=1.0)
+            assert out is not None and ref is not None
+            torch.testing.assert_close(out.log_belief, ref.log_belief, rtol=0, atol=1e-12)
+            for shift in (0.0, 0.3):  # distinct tensors: their own graph, called directly
+                xs = x + shift
+                out = solver.belief_step(xs, log_belief, log_t, tempering=1.0, compile=True)
+                ref = solver.belief_step(xs, log_belief, log_t, tempering=1.0)
+                assert out is not None and ref is not None
+                for a, b in zip(out, ref, strict=True):
+                    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+            assert runs and runs[-1] == 12  # every argument its own graph input
+            n_runs = len(runs)
+            out = solver.belief_step(x, shared, shared, tempering=1.0, compile=True)
+            assert len(dynamo_calls) == 3 and runs[n_runs:] == [11]  # dynamo's merged graph
+            ref = solver.belief_step(x, shared, shared.clone(), tempering=1.0)
+            assert out is not None and ref is not None
+            torch.testing.assert_close(out.log_belief, ref.log_belief, rtol=0, atol=1e-12)
+    finally:
+        torch._dynamo.reset()
+
+
+def test_compiled_step_concurrent_first_calls_record_their_own_graphs(monkeypatch):
+    """Two threads compiling at once (tempering 1.0 and 0.5): each signature records the
+    graph compiled for it, never the other thread's."""
+    import threading
+
+    a_running, b_compiled = threading.Event(), threading.Event()
+    n_compiled = [0]
+
+    def compile_graph(gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]) -> object:
+        n_compiled[0] += 1
+        idx, first = n_compiled[0], [True]
+        if idx == 2:
+            b_compiled.set()
+
+        def run(*inputs: torch.Tensor) -> object:
+            if idx == 1 and first[0]:  # thread A's first run waits for B's compile
+                first[0] = False
+                a_running.set()
+                b_compiled.wait(30)
+            return gm.forward(*inputs)
+
+        return run
+
+    _injected_step(monkeypatch, compile_graph)
+    try:
+        ens, dyn, filt, x, log_belief = _problem(16, F64)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        errors: list[BaseException] = []
+
+        def call(tempering: float) -> None:
+            try:
+                with torch.no_grad():
+                    solver.belief_step(x, log_belief, log_t, tempering=tempering, compile=True)
+            except BaseException as err:  # surfaced below
+                errors.append(err)
+
+        a = threading.Thread(target=call, args=(1.0,))
+        a.start()
+        assert a_running.wait(60)
+        b = threading.Thread(target=call, args=(0.5,))
+        b.start()
+        a.join(60)
+        b.join(60)
+        assert not errors and b_compiled.is_set() and n_compiled[0] == 2
+        with torch.no_grad():
+            for tempering in (1.0, 0.5):
+                xs = x + 0.1
+                out = solver.belief_step(xs, log_belief, log_t, tempering=tempering, compile=True)
+                ref = solver.belief_step(xs, log_belief, log_t, tempering=tempering)
+                assert out is not None and ref is not None
+                for u, v in zip(out, ref, strict=True):
+                    torch.testing.assert_close(u, v, rtol=0, atol=1e-12)
+    finally:
+        torch._dynamo.reset()
+
+
+def test_compiled_step_keeps_no_argument_alive(monkeypatch):
+    """The process-wide step keeps no tensor of a call: deleting the solver, the ensemble and
+    the states frees them (the recorded graphs hold their inputs' layouts only)."""
+    import gc
+    import weakref
+
+    runs: list[int] = []
+    dynamo_calls = _injected_step(monkeypatch, _eager_graph(runs))
+    try:
+        ens, dyn, filt, x, log_belief = _problem(16, F64)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        with torch.no_grad():
+            for shift in (0.0, 0.2):
+                assert solver.belief_step(x + shift, log_belief, log_t, compile=True) is not None
+        assert len(runs) == 2 and len(dynamo_calls) == 1  # recorded, then called directly
+        sd = solver._step_data(solver._compile(), F64)
+        refs = [weakref.ref(t) for t in (sd.ga, sd.mp, x, log_belief, log_t)]
+        del solver, ens, dyn, filt, x, log_belief, log_t, sd
+        gc.collect()
+        assert [r() is None for r in refs] == [True] * len(refs)
+    finally:
+        torch._dynamo.reset()
+
+
+def test_compiled_step_follows_autocast(monkeypatch):
+    """Under autocast the compiled step gives what the eager step gives under autocast, and
+    outside it what it gives outside: a graph is called directly only in the global state
+    (autocast, grad mode, ...) it was compiled in. The injected compiler freezes the autocast
+    state of its compile, as inductor's kernels do."""
+    runs: list[int] = []
+
+    def compile_graph(gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]) -> object:
+        enabled = torch.is_autocast_enabled("cpu")
+
+        def run(*inputs: torch.Tensor) -> object:
+            runs.append(len(inputs))
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled):
+                return gm.forward(*inputs)
+
+        return run
+
+    dynamo_calls = _injected_step(monkeypatch, compile_graph)
+    try:
+        ens, dyn, filt, x, log_belief = _problem(18, torch.float32)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+
+        def both(xs: torch.Tensor, autocast: bool) -> tuple[object, object]:
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+                out = solver.belief_step(xs, log_belief, log_t, tempering=1.0, compile=True)
+                ref = solver.belief_step(xs, log_belief, log_t, tempering=1.0)
+            assert out is not None and ref is not None
+            return out, ref
+
+        for autocast in (False, True, True, False):
+            out, ref = both(x + 0.1 * len(runs), autocast)
+            for a, b in zip(out, ref, strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+        off, on = both(x, False)[1], both(x, True)[1]
+        assert (off.costs - on.costs).abs().max() > 1e-3  # autocast changes the step
+        assert len(dynamo_calls) == 2 and len(runs) == 6  # a graph per state, called directly
+    finally:
+        torch._dynamo.reset()

@@ -76,11 +76,13 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import warnings
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
+from torch._C._dynamo.guards import GlobalStateGuard, TensorGuards
 from torch.nn import functional as F
 
 from torch_eioc._math import LOG_2PI
@@ -967,38 +969,62 @@ _StepFn = Callable[..., _StepOut]
 _STEP_OPTIONS: dict[str, object] = {"cpp_wrapper": True, "memory_planning": True}
 
 
-def _meta(t: torch.Tensor) -> tuple[object, ...]:
-    return (t.shape, t.stride(), t.dtype, t.device)
+def _bypass_direct() -> bool:
+    """Whether a state dynamo guards on but a graph's direct call cannot see is active.
+
+    Torch function and dispatch modes, functorch transforms and an enclosing compile change
+    what the step computes: such a call goes through ``torch.compile``.
+    """
+    return (
+        torch._C._len_torch_function_stack() > 0
+        or torch._C._len_torch_dispatch_stack() > 0
+        or torch._C._functorch.peek_interpreter_stack() is not None
+        or torch.compiler.is_compiling()
+    )
 
 
 class _DirectGraph(NamedTuple):
-    """A compiled graph of :class:`_CompiledStep` and the arguments it was compiled for."""
+    """A compiled graph of :class:`_CompiledStep` and what it was compiled for (no tensor)."""
 
     fn: Callable[..., object] | None  # None: call through torch.compile
     order: tuple[int, ...]  # the positions of the graph's inputs among the arguments
-    refs: tuple[torch.Tensor, ...]  # the arguments of the compiling call
-    metas: tuple[tuple[object, ...], ...]  # their shapes, strides, dtypes and devices
+    tensors: TensorGuards  # the arguments' dtypes, devices, shapes, strides, dispatch keys
+    state: GlobalStateGuard  # the global state of the compile (grad mode, autocast, ...)
 
     def matches(self, args: tuple[torch.Tensor, ...]) -> bool:
-        """Whether the graph is specialised to ``args`` (the same tensors or their layout)."""
-        for a, ref, meta in zip(args, self.refs, self.metas, strict=True):
-            if a is not ref and _meta(a) != meta:
-                return False
-        return True
+        """Whether the graph is specialised to ``args`` and the current global state."""
+        return self.tensors.check(*args) and self.state.check()
+
+
+_Captured = list[tuple[tuple[object, ...], list[torch.Tensor], Callable[..., object]]]
+
+
+class _Capture(threading.local):
+    """The graphs the backend compiled during this thread's recording call (per thread)."""
+
+    def __init__(self) -> None:
+        self.key: tuple[object, ...] | None = None  # the recording call's signature
+        self.graphs: _Captured | None = None  # (its signature, example inputs, graph)
 
 
 class _CompiledStep:
     """``torch.compile(_fused_step)`` whose compiled graphs are then called without dynamo.
 
-    The first call per signature (the shapes, strides, dtypes and devices of the tensor
-    arguments and the values of the keyword options: what dynamo guards on here) goes through
-    ``torch.compile`` with a backend that compiles the captured FX graph with inductor
-    (``torch._inductor.compile``, C++ wrapper, memory planning) and records the compiled
-    callable with the graph's example inputs. Later calls with the same signature call that
-    callable directly with the graph's inputs in its order, which skips dynamo's frame
-    evaluation and guard checks (about a quarter of a one-state step). A signature whose
-    first call compiled nothing (dynamo reused a graph) or whose graph inputs cannot be
-    matched to the arguments keeps going through ``torch.compile``.
+    The first call per signature goes through ``torch.compile`` with a backend that compiles
+    the captured FX graph with inductor (``torch._inductor.compile``, C++ wrapper, memory
+    planning) and records the compiled callable. The signature is what dynamo guards on
+    here: the keyword options' values, the tensor arguments' dtypes, devices, shapes,
+    strides, dispatch keys and ``requires_grad`` (dynamo's own ``TensorGuards``) and the
+    global state (grad mode, autocast, default dtype, deterministic algorithms, ...: dynamo's
+    ``GlobalStateGuard``). Later calls with the same signature call that callable directly
+    with the graph's inputs in its order, which skips dynamo's frame evaluation and guard
+    checks. A recording keeps no tensor (the layouts only) and is per thread (a concurrent
+    first call cannot record another call's graph). These calls go through ``torch.compile``
+    instead (with dynamo's guards): arguments that are the same tensor (dynamo merges them
+    into one graph input), an active torch function or dispatch mode, a functorch transform
+    or an enclosing compile, and a signature whose first call compiled nothing (dynamo reused
+    a graph) or whose graph inputs are not the arguments one to one. Tensors that merely
+    share storage (``tri0``, ``tri1``) are distinct graph inputs: the graph only reads them.
 
     Args:
         compile_graph: Compiles a captured FX graph for its example inputs; inductor
@@ -1011,11 +1037,12 @@ class _CompiledStep:
         | None = None,
     ) -> None:
         self._compile_graph = compile_graph
-        self._captured: list[tuple[list[object], Callable[..., object]]] = []
+        self._capture = _Capture()
+        self._lock = threading.Lock()
         self._fn: _StepFn = torch.compile(
             _fused_step, backend=self._backend, fullgraph=True, dynamic=False
         )
-        # (options, the states' shape) -> the graphs compiled for them
+        # (options, number of arguments, the states' shape) -> the graphs compiled for them
         self._direct: dict[tuple[object, ...], list[_DirectGraph]] = {}
 
     def _backend(
@@ -1026,30 +1053,50 @@ class _CompiledStep:
             compiled = torch._inductor.compile(gm, list(example_inputs), options=_STEP_OPTIONS)
         else:
             compiled = self._compile_graph(gm, example_inputs)
-        self._captured.append((list(example_inputs), compiled))
+        capture = self._capture
+        if capture.graphs is not None and capture.key is not None:
+            capture.graphs.append((capture.key, list(example_inputs), compiled))
         return compiled
 
     def __call__(self, *args: torch.Tensor, **kwargs: object) -> _StepOut:
-        key = (*kwargs.items(), args[0].shape)
-        graphs = self._direct.setdefault(key, [])
-        for graph in graphs:
+        if len({id(a) for a in args}) != len(args) or _bypass_direct():
+            return self._fn(*args, **kwargs)
+        key = (*((k, type(v), v) for k, v in kwargs.items()), len(args), args[0].shape)
+        for graph in self._direct.get(key, ()):
             if graph.matches(args):
                 if graph.fn is None:
                     return self._fn(*args, **kwargs)
                 out = graph.fn(*[args[i] for i in graph.order])
                 assert isinstance(out, (tuple, list))
                 return tuple(out)
-        self._captured.clear()
-        result = self._fn(*args, **kwargs)
+        return self._record(key, args, kwargs)
+
+    def _record(
+        self, key: tuple[object, ...], args: tuple[torch.Tensor, ...], kwargs: dict[str, object]
+    ) -> _StepOut:
+        """Calls through ``torch.compile`` and records the graph compiled for ``args``."""
+        state = GlobalStateGuard()
+        # static sizes and strides per argument (the stub's element type is wrong)
+        sizes: list[Any] = [list(a.shape) for a in args]
+        strides: list[Any] = [list(a.stride()) for a in args]
+        tensors = TensorGuards(*args, dynamic_dims_sizes=sizes, dynamic_dims_strides=strides)
+        capture = self._capture
+        captured: _Captured = []
+        capture.key, capture.graphs = key, captured
+        try:
+            result = self._fn(*args, **kwargs)
+        finally:
+            capture.key, capture.graphs = None, None
         fn: Callable[..., object] | None = None
         order: tuple[int, ...] = ()
-        if len(self._captured) == 1:  # the graph compiled for these arguments
-            inputs, compiled = self._captured[0]
+        if len(captured) == 1 and captured[0][0] == key:  # the graph compiled for this call
+            inputs, compiled = captured[0][1], captured[0][2]
             found = tuple(next((i for i, a in enumerate(args) if a is t), -1) for t in inputs)
-            if all(i >= 0 for i in found):
+            if sorted(found) == list(range(len(args))):  # each argument its own graph input
                 fn, order = compiled, found
-        self._captured.clear()
-        graphs.append(_DirectGraph(fn, order, args, tuple(_meta(a) for a in args)))
+        captured.clear()  # no reference to the arguments is kept
+        with self._lock:
+            self._direct.setdefault(key, []).append(_DirectGraph(fn, order, tensors, state))
         return result
 
 

@@ -639,3 +639,27 @@ def test_compiled_step_follows_autocast(monkeypatch):
         assert len(dynamo_calls) == 2 and len(runs) == 6  # a graph per state, called directly
     finally:
         torch._dynamo.reset()
+
+
+def test_compiled_step_checks_the_layout_of_the_same_tensor(monkeypatch):
+    """A tensor given again after an in-place change of its layout (``set_``) is checked like
+    any other: the graph of the old layout is not called with it."""
+    runs: list[int] = []
+    dynamo_calls = _injected_step(monkeypatch, _eager_graph(runs))
+    try:
+        ens, dyn, filt, x, log_belief = _problem(19, F64)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        with torch.no_grad():
+            xs = x.clone()
+            for _ in range(2):
+                assert solver.belief_step(xs, log_belief, log_t, compile=True) is not None
+            assert len(dynamo_calls) == 1 and len(runs) == 2  # recorded, then called directly
+            xs.set_((x + 0.3).mT.contiguous().mT)  # the same object, transposed strides
+            out = solver.belief_step(xs, log_belief, log_t, compile=True)
+            ref = solver.belief_step(x + 0.3, log_belief, log_t)
+        assert len(dynamo_calls) == 2  # a new layout: through dynamo, its own graph
+        assert out is not None and ref is not None
+        torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
+    finally:
+        torch._dynamo.reset()

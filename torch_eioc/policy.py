@@ -96,12 +96,14 @@ class EIOCPolicy(ValidatedModule):
     (not belief-weighted, no action map, at most 16 environments, after the first step of an
     episode) as one graph compiled by ``torch.compile``,
     :meth:`~torch_eioc.control.MixtureSolver.belief_step`: the first such call per batch size
-    compiles (20–70 s on a 2-core machine), later calls run the compiled graph directly (no
-    dynamo guard evaluation, ``_CompiledStep`` in :mod:`torch_eioc.control.solver`) and are
-    about 4x faster than the eager step for one environment. Without a feature map, an
-    observation that is already a tensor of the ensemble's dtype and device goes to the graph
-    unchecked: the graph checks it (and
-    the mode costs and the control) itself, so a step synchronises once. A step the graph
+    compiles (20–70 s on a 2-core machine; what else starts a compile, and dynamo's recompile
+    limit, are in its docstring), later calls run the compiled graph directly (no dynamo
+    guard evaluation, ``_CompiledStep`` in :mod:`torch_eioc.control.solver`). Measured for one
+    environment in one process at a load average of about 6 (2 cores): the direct call 260
+    dispatch floors median, the same graph through dynamo's guards 315 floors, the eager step
+    1,127 floors. Without a feature map, an observation that is already a tensor of the
+    ensemble's dtype and device goes to the graph unchecked: the graph checks it (and the mode
+    costs and the control) itself, so a step synchronises once. A step the graph
     flags (a non-finite observation or mode cost, a state outside the expansion's accurate
     radius, a non-finite control) is computed again by the general eager path, with its
     checks and messages (the NaN policy below holds); the graph is not run a second time,

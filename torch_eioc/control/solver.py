@@ -1018,13 +1018,15 @@ class _CompiledStep:
     global state (grad mode, autocast, default dtype, deterministic algorithms, ...: dynamo's
     ``GlobalStateGuard``). Later calls with the same signature call that callable directly
     with the graph's inputs in its order, which skips dynamo's frame evaluation and guard
-    checks. A recording keeps no tensor (the layouts only) and is per thread (a concurrent
-    first call cannot record another call's graph). These calls go through ``torch.compile``
-    instead (with dynamo's guards): arguments that are the same tensor (dynamo merges them
-    into one graph input), an active torch function or dispatch mode, a functorch transform
-    or an enclosing compile, and a signature whose first call compiled nothing (dynamo reused
-    a graph) or whose graph inputs are not the arguments one to one. Tensors that merely
-    share storage (``tri0``, ``tri1``) are distinct graph inputs: the graph only reads them.
+    checks (the policy's one-environment step, measured in one process at a load average of
+    about 6: 260 dispatch floors median against 315 through dynamo). A recording keeps no
+    tensor (the layouts only) and is per thread (a concurrent first call cannot record
+    another call's graph). These calls go through ``torch.compile`` instead (with dynamo's
+    guards): arguments that are the same tensor (dynamo merges them into one graph input),
+    an active torch function or dispatch mode, a functorch transform or an enclosing
+    compile, and a signature whose first call compiled nothing (dynamo reused a graph) or
+    whose graph inputs are not the arguments one to one. Tensors that merely share storage
+    (``tri0``, ``tri1``) are distinct graph inputs: the graph only reads them.
 
     Args:
         compile_graph: Compiles a captured FX graph for its example inputs; inductor
@@ -1628,11 +1630,20 @@ class MixtureSolver:
         controls are :meth:`solve`'s up to rounding.
 
         ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
-        wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
-        seconds), later calls run the compiled kernels, called directly (without dynamo's
-        frame evaluation and guards, ``_CompiledStep``). If compiling fails the step runs
-        eagerly, with a warning, and so do later steps (an error the eager graph raises too
-        is the inputs': it propagates, and compiling stays enabled).
+        wrapper, static shapes): the first call per signature compiles (tens of seconds),
+        later calls with it run the compiled kernels, called directly (without dynamo's
+        frame evaluation and guards, ``_CompiledStep``). A new compile is started by a new
+        batch size ``N``, dtype or device, new strides of ``x``, ``log_belief`` or
+        ``log_transition`` (a non-contiguous state), a new value of ``tempering``, ``tol``,
+        ``n_starts`` or ``min(max_iter, 3)``, new solver parameters of another shape (the
+        number of components per mode), a new global state (autocast, grad mode, default
+        dtype, ...) and ``log_belief`` and ``log_transition`` given as the same tensor; a
+        tempering schedule compiles once per value. After dynamo's recompile limit
+        (``torch._dynamo.config.recompile_limit`` graphs of the step, 8 by default) the next
+        new signature fails to compile and compiling is disabled for the process: that step
+        and all later ones run eagerly (with one warning). If compiling fails otherwise the
+        same holds (an error the eager graph raises too is the inputs': it propagates, and
+        compiling stays enabled).
 
         Args:
             x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).

@@ -663,3 +663,33 @@ def test_compiled_step_checks_the_layout_of_the_same_tensor(monkeypatch):
         torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
     finally:
         torch._dynamo.reset()
+
+
+def test_compiled_step_under_a_torch_function_mode_goes_through_dynamo(monkeypatch):
+    """An active torch function mode (which dynamo traces, the direct call could not see) is
+    not skipped: the recorded graph is not called directly under it."""
+    from torch.overrides import TorchFunctionMode
+
+    class PassThrough(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            return func(*args, **(kwargs or {}))
+
+    runs: list[int] = []
+    dynamo_calls = _injected_step(monkeypatch, _eager_graph(runs))
+    try:
+        ens, dyn, filt, x, log_belief = _problem(20, F64)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        with torch.no_grad():
+            for _ in range(2):
+                assert solver.belief_step(x, log_belief, log_t, compile=True) is not None
+            assert len(dynamo_calls) == 1 and len(runs) == 2
+            with PassThrough():
+                out = solver.belief_step(x + 0.1, log_belief, log_t, compile=True)
+            ref = solver.belief_step(x + 0.1, log_belief, log_t)
+        assert len(dynamo_calls) == 2 and not solver_module._COMPILE_FAILED
+        assert len(runs) == 3  # dynamo's graph of the mode, not the direct one
+        assert out is not None and ref is not None
+        torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
+    finally:
+        torch._dynamo.reset()

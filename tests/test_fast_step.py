@@ -693,3 +693,34 @@ def test_compiled_step_under_a_torch_function_mode_goes_through_dynamo(monkeypat
         torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
     finally:
         torch._dynamo.reset()
+
+
+def test_compiled_step_without_dynamos_guard_objects_goes_through_dynamo(monkeypatch):
+    """A torch without ``torch._C._dynamo.guards`` (private API): every call through dynamo,
+    still the eager graph's outputs."""
+    torch._dynamo.reset()
+    monkeypatch.setattr(solver_module, "_HAVE_GUARDS", False)
+    step = solver_module._CompiledStep(lambda gm, example_inputs: gm.forward)
+    dynamo_calls: list[int] = []
+    dynamo_fn = step._fn
+
+    def counting(*args: object, **kwargs: object) -> object:
+        dynamo_calls.append(1)
+        return dynamo_fn(*args, **kwargs)
+
+    step._fn = counting
+    monkeypatch.setattr(solver_module, "_compiled_step", lambda: step)
+    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    try:
+        ens, dyn, filt, x, log_belief = _problem(4, F64)
+        solver = MixtureSolver(ens, dyn)
+        log_t = filt.log_transition()
+        with torch.no_grad():
+            for shift in (0.0, 0.3):
+                out = solver.belief_step(x + shift, log_belief, log_t, compile=True)
+                ref = solver.belief_step(x + shift, log_belief, log_t)
+                assert out is not None and ref is not None
+                torch.testing.assert_close(out.u, ref.u, rtol=0, atol=1e-12)
+        assert len(dynamo_calls) == 2 and not step._direct
+    finally:
+        torch._dynamo.reset()

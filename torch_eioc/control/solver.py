@@ -82,7 +82,6 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import torch
-from torch._C._dynamo.guards import GlobalStateGuard, TensorGuards
 from torch.nn import functional as F
 
 from torch_eioc._math import LOG_2PI
@@ -101,6 +100,13 @@ from torch_eioc.belief import filter_update
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, check_dynamics
 from torch_eioc.ensemble import CostToGoEnsemble, cost_components
+
+try:  # dynamo's own guards (private API; present in the pinned torch, 2.11)
+    from torch._C._dynamo.guards import GlobalStateGuard, TensorGuards
+
+    _HAVE_GUARDS = True
+except ImportError:  # pragma: no cover - another torch: every call goes through dynamo
+    _HAVE_GUARDS = False
 
 __all__ = [
     "DECISIONS",
@@ -1046,6 +1052,7 @@ class _CompiledStep:
         )
         # (options, number of arguments, the states' shape) -> the graphs compiled for them
         self._direct: dict[tuple[object, ...], list[_DirectGraph]] = {}
+        self._direct_ok = _HAVE_GUARDS  # dynamo's guard objects are available
 
     def _backend(
         self, gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]
@@ -1061,7 +1068,7 @@ class _CompiledStep:
         return compiled
 
     def __call__(self, *args: torch.Tensor, **kwargs: object) -> _StepOut:
-        if len({id(a) for a in args}) != len(args) or _bypass_direct():
+        if not self._direct_ok or len({id(a) for a in args}) != len(args) or _bypass_direct():
             return self._fn(*args, **kwargs)
         key = (*((k, type(v), v) for k, v in kwargs.items()), len(args), args[0].shape)
         for graph in self._direct.get(key, ()):
@@ -1077,11 +1084,15 @@ class _CompiledStep:
         self, key: tuple[object, ...], args: tuple[torch.Tensor, ...], kwargs: dict[str, object]
     ) -> _StepOut:
         """Calls through ``torch.compile`` and records the graph compiled for ``args``."""
-        state = GlobalStateGuard()
         # static sizes and strides per argument (the stub's element type is wrong)
         sizes: list[Any] = [list(a.shape) for a in args]
         strides: list[Any] = [list(a.stride()) for a in args]
-        tensors = TensorGuards(*args, dynamic_dims_sizes=sizes, dynamic_dims_strides=strides)
+        try:
+            state = GlobalStateGuard()
+            tensors = TensorGuards(*args, dynamic_dims_sizes=sizes, dynamic_dims_strides=strides)
+        except (TypeError, RuntimeError):  # pragma: no cover - another torch's signatures
+            self._direct_ok = False  # every call goes through dynamo from now on
+            return self._fn(*args, **kwargs)
         capture = self._capture
         captured: _Captured = []
         capture.key, capture.graphs = key, captured

@@ -96,10 +96,14 @@ class EIOCPolicy(ValidatedModule):
     (not belief-weighted, no action map, at most 16 environments, after the first step of an
     episode) as one graph compiled by ``torch.compile``,
     :meth:`~torch_eioc.control.MixtureSolver.belief_step`: the first such call per batch size
-    compiles (20–70 s on a 2-core machine), later calls are about 2.5x faster than the eager
-    step for one environment. Without a feature map, an observation that is already a tensor
-    of the ensemble's dtype and device goes to the graph unchecked: the graph checks it (and
-    the mode costs and the control) itself, so a step synchronises once. A step the graph
+    compiles (20–70 s on a 2-core machine; what else starts a compile, and dynamo's recompile
+    limit, are in its docstring), later calls run the compiled graph directly (no dynamo
+    guard evaluation, ``_CompiledStep`` in :mod:`torch_eioc.control.solver`). Measured for one
+    environment in one process at a load average of about 6 (2 cores): the direct call 260
+    dispatch floors median, the same graph through dynamo's guards 315 floors, the eager step
+    1,127 floors. Without a feature map, an observation that is already a tensor of the
+    ensemble's dtype and device goes to the graph unchecked: the graph checks it (and the mode
+    costs and the control) itself, so a step synchronises once. A step the graph
     flags (a non-finite observation or mode cost, a state outside the expansion's accurate
     radius, a non-finite control) is computed again by the general eager path, with its
     checks and messages (the NaN policy below holds); the graph is not run a second time,
@@ -385,23 +389,24 @@ class EIOCPolicy(ValidatedModule):
             or not self._fusable()
         ):
             return None, False
-        ref = self.ensemble.components.mean
-        dim, n_modes = self.ensemble.dim, self.n_modes
+        ensemble, bf, log_belief = self.ensemble, self.belief_filter, self.log_belief
+        ref = ensemble.components.mean
+        dim, n_modes = ensemble.dim, ensemble.n_modes
         if (
             obs.dtype != ref.dtype
             or obs.device != ref.device
             or obs.dim() not in (1, 2)
             or obs.shape[-1] != dim
-            or obs.shape[:-1] != self.log_belief.shape[:-1]
+            or obs.shape[:-1] != log_belief.shape[:-1]
             or obs.numel() > _COMPILE_MAX_BATCH * dim
-            or self.belief_filter.prior_logits.dtype != obs.dtype
+            or bf.prior_logits.dtype != obs.dtype
         ):
             return None, False
-        bf = self.belief_filter
         obs = obs.contiguous()  # the graph is specialised to contiguous inputs
+        batched = obs.dim() == 2
         step = self.solver.belief_step(
-            obs if obs.dim() == 2 else obs.unsqueeze(0),
-            self.log_belief if obs.dim() == 2 else self.log_belief.unsqueeze(0),
+            obs if batched else obs.unsqueeze(0),
+            log_belief if batched else log_belief.unsqueeze(0),
             self._graph_transition(),
             tempering=bf.tempering,
             max_iter=self.max_iter,
@@ -411,11 +416,10 @@ class EIOCPolicy(ValidatedModule):
         )
         if step is None:
             return None, True
-        if obs.dim() == 1:
-            self.log_belief = step.log_belief.view(n_modes)
-            return step.u.view(-1), True
-        self.log_belief = step.log_belief
-        return step.u, True
+        # the buffer replaced as Module.__setattr__ would, without its checks (the graph's
+        # output has the buffer's dtype and device): a few microseconds of a step
+        self._buffers["log_belief"] = step.log_belief if batched else step.log_belief.view(n_modes)
+        return (step.u if batched else step.u.view(-1)), True
 
     def _graph_transition(self) -> torch.Tensor:
         """The transition logits as the fused graph takes them (normalised in the graph).

@@ -74,10 +74,12 @@ cost of one iteration.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 import warnings
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch.nn import functional as F
@@ -98,6 +100,13 @@ from torch_eioc.belief import filter_update
 from torch_eioc.cost import QuadraticCostToGo
 from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, check_dynamics
 from torch_eioc.ensemble import CostToGoEnsemble, cost_components
+
+try:  # dynamo's own guards (private API; present in the pinned torch, 2.11)
+    from torch._C._dynamo.guards import GlobalStateGuard, TensorGuards
+
+    _HAVE_GUARDS = True
+except ImportError:  # pragma: no cover - another torch: every call goes through dynamo
+    _HAVE_GUARDS = False
 
 __all__ = [
     "DECISIONS",
@@ -961,24 +970,161 @@ def _fused_step(
     return costs, log_belief, v, redo, status
 
 
-_StepFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-_COMPILED_STEP: list[_StepFn] = []  # the torch.compile'd _fused_step, built on first use
+_StepOut = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+_StepFn = Callable[..., _StepOut]
+_STEP_OPTIONS: dict[str, object] = {"cpp_wrapper": True, "memory_planning": True}
+
+
+def _bypass_direct() -> bool:
+    """Whether a state dynamo guards on but a graph's direct call cannot see is active.
+
+    Torch function and dispatch modes, functorch transforms and an enclosing compile change
+    what the step computes: such a call goes through ``torch.compile``.
+    """
+    return (
+        torch._C._len_torch_function_stack() > 0
+        or torch._C._len_torch_dispatch_stack() > 0
+        or torch._C._functorch.peek_interpreter_stack() is not None
+        or torch.compiler.is_compiling()
+    )
+
+
+class _DirectGraph(NamedTuple):
+    """A compiled graph of :class:`_CompiledStep` and what it was compiled for (no tensor)."""
+
+    fn: Callable[..., object] | None  # None: call through torch.compile
+    order: tuple[int, ...]  # the positions of the graph's inputs among the arguments
+    tensors: TensorGuards  # the arguments' dtypes, devices, shapes, strides, dispatch keys
+    state: GlobalStateGuard  # the global state of the compile (grad mode, autocast, ...)
+
+    def matches(self, args: tuple[torch.Tensor, ...]) -> bool:
+        """Whether the graph is specialised to ``args`` and the current global state."""
+        return self.tensors.check(*args) and self.state.check()
+
+
+_Captured = list[tuple[tuple[object, ...], list[torch.Tensor], Callable[..., object]]]
+
+
+class _Capture(threading.local):
+    """The graphs the backend compiled during this thread's recording call (per thread)."""
+
+    def __init__(self) -> None:
+        self.key: tuple[object, ...] | None = None  # the recording call's signature
+        self.graphs: _Captured | None = None  # (its signature, example inputs, graph)
+
+
+class _CompiledStep:
+    """``torch.compile(_fused_step)`` whose compiled graphs are then called without dynamo.
+
+    The first call per signature goes through ``torch.compile`` with a backend that compiles
+    the captured FX graph with inductor (``torch._inductor.compile``, C++ wrapper, memory
+    planning) and records the compiled callable. The signature is what dynamo guards on
+    here: the keyword options' values, the tensor arguments' dtypes, devices, shapes,
+    strides, dispatch keys and ``requires_grad`` (dynamo's own ``TensorGuards``) and the
+    global state (grad mode, autocast, default dtype, deterministic algorithms, ...: dynamo's
+    ``GlobalStateGuard``). Later calls with the same signature call that callable directly
+    with the graph's inputs in its order, which skips dynamo's frame evaluation and guard
+    checks (the policy's one-environment step, measured in one process at a load average of
+    about 6: 260 dispatch floors median against 315 through dynamo). A recording keeps no
+    tensor (the layouts only) and is per thread (a concurrent first call cannot record
+    another call's graph). These calls go through ``torch.compile`` instead (with dynamo's
+    guards): arguments that are the same tensor (dynamo merges them into one graph input),
+    an active torch function or dispatch mode, a functorch transform or an enclosing
+    compile, and a signature whose first call compiled nothing (dynamo reused a graph) or
+    whose graph inputs are not the arguments one to one. Tensors that merely share storage
+    (``tri0``, ``tri1``) are distinct graph inputs: the graph only reads them.
+
+    Args:
+        compile_graph: Compiles a captured FX graph for its example inputs; inductor
+            (``torch._inductor.compile`` with :data:`_STEP_OPTIONS`) if ``None``.
+    """
+
+    def __init__(
+        self,
+        compile_graph: Callable[[torch.fx.GraphModule, list[torch.Tensor]], Callable[..., object]]
+        | None = None,
+    ) -> None:
+        self._compile_graph = compile_graph
+        self._capture = _Capture()
+        self._lock = threading.Lock()
+        self._fn: _StepFn = torch.compile(
+            _fused_step, backend=self._backend, fullgraph=True, dynamic=False
+        )
+        # (options, number of arguments, the states' shape) -> the graphs compiled for them
+        self._direct: dict[tuple[object, ...], list[_DirectGraph]] = {}
+        self._direct_ok = _HAVE_GUARDS  # dynamo's guard objects are available
+
+    def _backend(
+        self, gm: torch.fx.GraphModule, example_inputs: list[torch.Tensor]
+    ) -> Callable[..., object]:
+        compiled: Callable[..., object]
+        if self._compile_graph is None:
+            compiled = torch._inductor.compile(gm, list(example_inputs), options=_STEP_OPTIONS)
+        else:
+            compiled = self._compile_graph(gm, example_inputs)
+        capture = self._capture
+        if capture.graphs is not None and capture.key is not None:
+            capture.graphs.append((capture.key, list(example_inputs), compiled))
+        return compiled
+
+    def __call__(self, *args: torch.Tensor, **kwargs: object) -> _StepOut:
+        if not self._direct_ok or len({id(a) for a in args}) != len(args) or _bypass_direct():
+            return self._fn(*args, **kwargs)
+        key = (*((k, type(v), v) for k, v in kwargs.items()), len(args), args[0].shape)
+        for graph in self._direct.get(key, ()):
+            if graph.matches(args):
+                if graph.fn is None:
+                    return self._fn(*args, **kwargs)
+                out = graph.fn(*[args[i] for i in graph.order])
+                assert isinstance(out, (tuple, list))
+                return tuple(out)
+        return self._record(key, args, kwargs)
+
+    def _record(
+        self, key: tuple[object, ...], args: tuple[torch.Tensor, ...], kwargs: dict[str, object]
+    ) -> _StepOut:
+        """Calls through ``torch.compile`` and records the graph compiled for ``args``."""
+        # static sizes and strides per argument (the stub's element type is wrong)
+        sizes: list[Any] = [list(a.shape) for a in args]
+        strides: list[Any] = [list(a.stride()) for a in args]
+        try:
+            state = GlobalStateGuard()
+            tensors = TensorGuards(*args, dynamic_dims_sizes=sizes, dynamic_dims_strides=strides)
+        except (TypeError, RuntimeError):  # pragma: no cover - another torch's signatures
+            self._direct_ok = False  # every call goes through dynamo from now on
+            return self._fn(*args, **kwargs)
+        capture = self._capture
+        captured: _Captured = []
+        capture.key, capture.graphs = key, captured
+        try:
+            result = self._fn(*args, **kwargs)
+        finally:
+            capture.key, capture.graphs = None, None
+        fn: Callable[..., object] | None = None
+        order: tuple[int, ...] = ()
+        if len(captured) == 1 and captured[0][0] == key:  # the graph compiled for this call
+            inputs, compiled = captured[0][1], captured[0][2]
+            found = tuple(next((i for i, a in enumerate(args) if a is t), -1) for t in inputs)
+            if sorted(found) == list(range(len(args))):  # each argument its own graph input
+                fn, order = compiled, found
+        captured.clear()  # no reference to the arguments is kept
+        with self._lock:
+            self._direct.setdefault(key, []).append(_DirectGraph(fn, order, tensors, state))
+        return result
+
+
+_COMPILED_STEP: list[_StepFn] = []  # the compiled _fused_step, built on first use
 _COMPILE_FAILED: list[bool] = []  # set once compiling failed: the fused step runs eagerly
 
 
 def _compiled_step() -> _StepFn:
-    """``torch.compile(_fused_step)`` (inductor, C++ wrapper), built once per process.
+    """The compiled :func:`_fused_step` (:class:`_CompiledStep`), built once per process.
 
     Inductor's memory planning (one pool for the graph's buffers instead of an allocation
     each) takes about a tenth off a one-state step.
     """
     if not _COMPILED_STEP:
-        options: dict[str, str | int | bool | Callable[..., object]] = {
-            "cpp_wrapper": True,
-            "memory_planning": True,
-        }
-        fn = torch.compile(_fused_step, fullgraph=True, dynamic=False, options=options)
-        _COMPILED_STEP.append(fn)
+        _COMPILED_STEP.append(_CompiledStep())
     return _COMPILED_STEP[0]
 
 
@@ -1495,10 +1641,20 @@ class MixtureSolver:
         controls are :meth:`solve`'s up to rounding.
 
         ``compile=True`` runs the graph through ``torch.compile`` (inductor with its C++
-        wrapper): the first call per batch size, dtype and ``tempering`` compiles (tens of
-        seconds), later calls run the compiled kernels. If compiling fails the step runs
-        eagerly, with a warning, and so do later steps (an error the eager graph raises too
-        is the inputs': it propagates, and compiling stays enabled).
+        wrapper, static shapes): the first call per signature compiles (tens of seconds),
+        later calls with it run the compiled kernels, called directly (without dynamo's
+        frame evaluation and guards, ``_CompiledStep``). A new compile is started by a new
+        batch size ``N``, dtype or device, new strides of ``x``, ``log_belief`` or
+        ``log_transition`` (a non-contiguous state), a new value of ``tempering``, ``tol``,
+        ``n_starts`` or ``min(max_iter, 3)``, new solver parameters of another shape (the
+        number of components per mode), a new global state (autocast, grad mode, default
+        dtype, ...) and ``log_belief`` and ``log_transition`` given as the same tensor; a
+        tempering schedule compiles once per value. After dynamo's recompile limit
+        (``torch._dynamo.config.recompile_limit`` graphs of the step, 8 by default) the next
+        new signature fails to compile and compiling is disabled for the process: that step
+        and all later ones run eagerly (with one warning). If compiling fails otherwise the
+        same holds (an error the eager graph raises too is the inputs': it propagates, and
+        compiling stays enabled).
 
         Args:
             x: States ``(N, D)`` in the cost's dtype (a non-finite state gives ``None``).
@@ -1561,7 +1717,7 @@ class MixtureSolver:
         iters = min(max_iter, _FUSED_ITERS)
         out = None
         failed: Exception | None = None
-        with torch.no_grad():
+        with torch.no_grad() if torch.is_grad_enabled() else contextlib.nullcontext():
             if compile and not _COMPILE_FAILED:
                 try:
                     fn = _compiled_step()

@@ -167,8 +167,8 @@ class HandwritingRecipeConfig:
     reuse_peers: bool = False
     size_stress: float = 0.3
     peers: tuple[str, ...] = ("act", "diffusion")
-    act_steps: int = 1000
-    diffusion_steps: int = 300
+    act_steps: int = 3000
+    diffusion_steps: int = 2000
     peer_batch: int = 32
     peer_eval_batch: int = 10
     seed: int = 0

@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -239,3 +240,67 @@ def test_mail_peers_normalise_a_noisy_trial_observation_to_order_one(peer, mail_
     got = out["observation.environment_state"].double()
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     assert float(got.abs().max()) < 20
+
+
+# ---------------------------------------------------------------------------- handwriting
+def test_handwriting_trials_stay_order_one_under_lerobots_default_normalisation(tmp_path):
+    """Why the handwriting recipe keeps LeRobot's default normalisation (the mail one cannot).
+
+    As in mail delivery, the demonstrations never turn the last joint and keep the pen on the
+    canvas plane, so that joint's and the tool tip's ``x`` spread is round-off; but the
+    handwriting env has no motor noise and a push moves the pen in the plane, so a pushed
+    trial driven by a demonstration's actions stays at O(1) through LeRobot's own ACT
+    (``MEAN_STD``) and Diffusion (``MIN_MAX``) pre-processors.
+    """
+    pytest.importorskip("pytorch_kinematics")
+    from recipes.handwriting import HandwritingRecipeConfig, _env_kwargs
+    from torch_eioc.sim import handwriting as hw
+    from torch_eioc.sim.arm import KinematicArm
+    from torch_eioc.sim.handwriting_env import HandwritingEnv
+
+    cfg = HandwritingRecipeConfig()
+    arm = KinematicArm.from_asset(
+        "iiwa7", dtype=torch.float64, dt=1 / cfg.fps, tool_offset=(0, 0, 0.1)
+    )
+    gen = torch.Generator().manual_seed(3)
+    task = hw.HandwritingConfig(n_writers=4, horizon=40, fps=cfg.fps)
+    rec = hw.record_on_arm(arm, hw.letter_demonstrations(task, generator=gen))
+    hw.save_handwriting_dataset(rec, arm, tmp_path / "hw", repo_id="local/hw")
+    meta = LeRobotDatasetMetadata("local/hw", root=tmp_path / "hw")
+    stats = {k: {s: torch.as_tensor(v) for s, v in d.items()} for k, d in meta.stats.items()}
+    span = {
+        k: stats[k]["max"] - stats[k]["min"]
+        for k in ("observation.state", "observation.environment_state")
+    }
+    assert float(span["observation.state"][-1]) < 1e-12  # the last joint: round-off only
+    assert float(span["observation.environment_state"][0]) < 1e-6  # the tip's x: the plane
+
+    kw = _env_kwargs(cfg, 0.018, success_style=None, pushed=True)
+    kw.update(push_start=(3, 6), push_duration=10, episode_steps=40)
+
+    def trials(push: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        env = HandwritingEnv(**{**kw, "push_magnitude": push})
+        states, envs = [], []
+        for seed in (0, 1):
+            obs, _ = env.reset(seed=seed)
+            for action in rec.actions[seed].numpy():
+                obs, *_ = env.step(action)
+                states.append(obs["agent_pos"])
+                envs.append(obs["environment_state"])
+        return np.array(states), np.array(envs)
+
+    states, envs = trials(cfg.push_magnitude)
+    _, unpushed = trials((0.0, 0.0))  # the same trials without the push
+    assert float(np.linalg.norm(envs[:, 3:] - unpushed[:, 3:], axis=-1).max()) > 0.01
+    info = {
+        "features": meta.features,
+        "obs": {
+            "observation.state": torch.as_tensor(states).float(),
+            "observation.environment_state": torch.as_tensor(envs).float(),
+            "task": ["write"] * len(states),
+        },
+    }
+    for peer in ("act", "diffusion"):
+        out = _normalised(peer, None, stats, info)
+        for key in ("observation.state", "observation.environment_state"):
+            assert float(out[key].abs().max()) < 5.0, (peer, key)

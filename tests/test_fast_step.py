@@ -410,18 +410,7 @@ def test_compiled_step_calls_its_graphs_without_dynamo(monkeypatch):
 
         return run
 
-    torch._dynamo.reset()
-    step = solver_module._CompiledStep(compile_graph)
-    dynamo_calls: list[int] = []
-    dynamo_fn = step._fn
-
-    def counting(*args: object, **kwargs: object) -> object:
-        dynamo_calls.append(1)
-        return dynamo_fn(*args, **kwargs)
-
-    step._fn = counting
-    monkeypatch.setattr(solver_module, "_compiled_step", lambda: step)
-    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    dynamo_calls = _injected_step(monkeypatch, compile_graph)
     try:
         ens, dyn, filt, x, log_belief = _problem(16, F64)
         solver = MixtureSolver(ens, dyn)
@@ -698,19 +687,9 @@ def test_compiled_step_under_a_torch_function_mode_goes_through_dynamo(monkeypat
 def test_compiled_step_without_dynamos_guard_objects_goes_through_dynamo(monkeypatch):
     """A torch without ``torch._C._dynamo.guards`` (private API): every call through dynamo,
     still the eager graph's outputs."""
-    torch._dynamo.reset()
     monkeypatch.setattr(solver_module, "_HAVE_GUARDS", False)
-    step = solver_module._CompiledStep(lambda gm, example_inputs: gm.forward)
-    dynamo_calls: list[int] = []
-    dynamo_fn = step._fn
-
-    def counting(*args: object, **kwargs: object) -> object:
-        dynamo_calls.append(1)
-        return dynamo_fn(*args, **kwargs)
-
-    step._fn = counting
-    monkeypatch.setattr(solver_module, "_compiled_step", lambda: step)
-    monkeypatch.setattr(solver_module, "_COMPILE_FAILED", [])
+    dynamo_calls = _injected_step(monkeypatch, lambda gm, example_inputs: gm.forward)
+    step = solver_module._compiled_step()
     try:
         ens, dyn, filt, x, log_belief = _problem(4, F64)
         solver = MixtureSolver(ens, dyn)

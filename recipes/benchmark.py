@@ -567,12 +567,12 @@ def _unfused_step(policy: EIOCPolicy, obs: torch.Tensor) -> torch.Tensor:
     solver, bf = policy.solver, policy.belief_filter
     x = policy.features(obs)
     costs = solver.mode_costs(x)
-    log_belief, started, batch, log_z = policy.episode_state()
+    log_belief, started, batch, log_z, gate = policy.episode_state()
     if started:
         log_belief = bf.step(log_belief, costs)
     else:
         log_belief = bf.correct(bf.initial_log_belief(tuple(x.shape[:-1])), costs)
-    policy.set_episode_state((log_belief, True, batch, log_z))
+    policy.set_episode_state((log_belief, True, batch, log_z, gate))
     mode = log_belief.argmax(-1)
     return solver.solve(
         x, mode=mode, max_iter=policy.max_iter, tol=policy.tol, n_starts=policy.n_starts

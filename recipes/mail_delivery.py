@@ -95,6 +95,7 @@ from torch_eioc import (
     EIOCConfig,
     EIOCPolicy,
     EnsembleIOC,
+    IntentGate,
     ModeBeliefFilter,
     PassiveDynamics,
     adjusted_rand_index,
@@ -586,6 +587,7 @@ class _Method:
     tempering: float | None = None  # the belief filter's tempered evidence (None: eq. 13)
     evidence: str = "state"  # the filter's evidence: "state" (eq. 13) or "transition"
     variant: EvidenceVariant | None = None  # a development-seed evidence variant (None: none)
+    gate: IntentGate | None = None  # EIOCPolicy's intent gate (None: none)
 
 
 def transition_per_step(transition: torch.Tensor, dt: float, period: float) -> torch.Tensor:
@@ -724,6 +726,28 @@ def _tempered(cfg: MailRecipeConfig, eioc: _Method) -> _Method:
         notes=f"the same ensembles and T; evidence tempered by the modes' cost spread, "
         f"tau = {tau:g}",
         tempering=tau,
+    )
+
+
+# ---------------------------------------------------------------------------- intent gate
+#: Push detection level of the intent gate (m/s of unexplained tool velocity), chosen on the
+#: development seeds: the largest unpushed disturbance there was 0.11 m/s (1 step of 17,132
+#: above 0.1), 96% of the pushed steps are above it.
+INTENT_THRESHOLD = 0.1
+#: Steps the gate's window stays open after the last pushed step (development seeds).
+INTENT_HOLD = 5
+
+
+def _gated(eioc: _Method, hold: int, compatible: str) -> _Method:
+    """The proposed policy with an intent-gated belief (:class:`~torch_eioc.IntentGate`)."""
+    gate = IntentGate(threshold=INTENT_THRESHOLD, hold=hold, goal_phase=1.0, compatible=compatible)
+    return replace(
+        eioc,
+        name="EIOC, intent-gated belief",
+        notes=f"the same ensembles and T; eq. 13 except inside a detected push (unexplained "
+        f"tool velocity > {INTENT_THRESHOLD:g} m/s, + {hold} steps) towards a mode's goal that "
+        f"T forbids: prediction only",
+        gate=gate,
     )
 
 
@@ -976,6 +1000,7 @@ def _policy(cfg: MailRecipeConfig, method: _Method, arm: KinematicArm, mode: int
         feature_map=features,
         action_map=action,
         evidence=method.evidence,
+        intent_gate=method.gate,
     )
 
 
@@ -2220,6 +2245,9 @@ VARIANTS = (
     "corrective",
     "corrective-tempered",
     "corrective-0.08",
+    "intent",
+    "intent-follow",
+    "intent-hold10",
 )
 
 
@@ -2283,6 +2311,13 @@ def _variant_rows(
                                 replace(base, tempering=1.0), False, correct),
         "corrective-0.08": ("the same protocol with 8 cm impulses (5 cm above), eq. 13", base,
                             False, {**correct, "impulse_size": 0.08}),
+        "intent": (f"intent-gated belief (`EIOCPolicy(intent_gate=...)`), threshold "
+                   f"{INTENT_THRESHOLD:g} m/s, hold {INTENT_HOLD}, compatible pushes as eq. 13",
+                   _gated(base, INTENT_HOLD, "evidence"), True, {}),
+        "intent-follow": ("the same, a compatible push moves the belief to the intent",
+                          _gated(base, INTENT_HOLD, "follow"), True, {}),
+        "intent-hold10": ("the same as `intent`, hold 10", _gated(base, 10, "evidence"),
+                          False, {}),
     }  # fmt: skip
 
 

@@ -52,6 +52,7 @@ from torch_eioc.features import (
     task_parameterised_ensemble,
 )
 from torch_eioc.ilqr import ILQRSolution, RecedingHorizonMPC, ilqr
+from torch_eioc.intent import IntentGate
 from torch_eioc.learn import EIOCConfig, EnsembleIOC, FinetuneReport, FitReport
 from torch_eioc.lqr import BoxQPSolution, FiniteHorizonLQR, LQRSolution, box_qp, solve_lqr
 from torch_eioc.partition import RandomSubspaceForest
@@ -72,6 +73,7 @@ __all__ = [
     "FitReport",
     "FrameToJointAction",
     "ILQRSolution",
+    "IntentGate",
     "LQRSolution",
     "LinearDynamics",
     "MixtureSolver",

@@ -865,16 +865,28 @@ class FrameToJointAction(nn.Module):
         self.posture_gain = float(posture_gain)
         self.max_speed = None if max_speed is None else float(max_speed)
 
-    def tool_target(self, obs: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
-        """The tool target ``fk(q) + dt · u`` ``(..., 3)`` (speed-limited)."""
+    def applied_control(self, obs: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """The tool velocity the targets command: ``control`` speed-limited ``(..., 3)``.
+
+        Args:
+            obs: Observations ``(..., D_obs)`` (their dtype is the result's).
+            control: Tool velocities ``(..., 3)``.
+
+        Returns:
+            ``u · min(1, max_speed / ‖u‖)`` (``u`` itself without a ``max_speed``).
+        """
         check_last_dim("control", control, 3)
-        arm = self.features.arm
-        q = obs[..., : arm.n_joints]
-        u = control.to(q)
+        u = control.to(obs)
         if self.max_speed is not None:
             speed = u.norm(dim=-1, keepdim=True)
             u = u * (self.max_speed / speed.clamp_min(self.max_speed))
-        return arm.fk(q) + self.dt * u
+        return u
+
+    def tool_target(self, obs: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """The tool target ``fk(q) + dt · u`` ``(..., 3)`` (speed-limited)."""
+        arm = self.features.arm
+        q = obs[..., : arm.n_joints]
+        return arm.fk(q) + self.dt * self.applied_control(q, control)
 
     def forward(
         self, obs: torch.Tensor, features: torch.Tensor, control: torch.Tensor

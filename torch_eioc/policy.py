@@ -27,13 +27,17 @@ from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.solver import MixtureSolver, check_solver_options
 from torch_eioc.dynamics import PassiveDynamics, check_dynamics
 from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.intent import GateState, IntentGate
 
 __all__ = ["EIOCPolicy"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
 _EVIDENCE = ("state", "transition")
-# (log-belief, started, batch shape, log Z_s of the previous features or None)
-_EpisodeState = tuple[torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None]
+# (log-belief, started, batch shape, log Z_s of the previous features or None, the intent
+# gate's state or None)
+_EpisodeState = tuple[
+    torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None, GateState | None
+]
 _COMPILE_MAX_BATCH = 16  # larger batches: the eager step is faster than inductor's CPU code
 
 
@@ -140,10 +144,20 @@ class EIOCPolicy(ValidatedModule):
             :func:`~torch_eioc.belief.transition_mode_costs`; the first call of an episode,
             which has no previous state, corrects the prior with ``J_s(x)``). The fused
             compiled step applies to ``"state"`` only.
+        intent_gate: An :class:`~torch_eioc.intent.IntentGate`: a disturbance observer
+            (the previous features, the control applied there, the dynamics) detects pushes,
+            estimates the pushing person's intended mode from the modes' goals, and, inside a
+            push window, replaces the filter's update by the prediction step alone where
+            ``T`` forbids the intent from the believed mode (or by the intent, with its
+            ``compatible="follow"``). The applied control is the action map's
+            ``applied_control(obs, u)`` where it has one (e.g. the speed limit of
+            :class:`~torch_eioc.features.FrameToJointAction`), else ``u``. ``None``: eq. (13)
+            as written. With a gate the step is the eager one (``compile_step`` is ignored);
+            :attr:`gate_decision` holds the last step's decisions.
 
     Raises:
-        TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
-            ``action_map`` has the wrong type.
+        TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map``,
+            ``action_map`` or ``intent_gate`` has the wrong type.
         ValueError: If ``controller`` or ``evidence`` is unknown, ``mode`` is missing for
             ``"fixed"`` or out of range, the filter's ``n_modes`` differs from the ensemble's,
             the dynamics' state dimension differs from the ensemble's, a solver option is out
@@ -172,6 +186,7 @@ class EIOCPolicy(ValidatedModule):
         u_upper: torch.Tensor | None = None,
         compile_step: bool = False,
         evidence: str = "state",
+        intent_gate: IntentGate | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -181,6 +196,10 @@ class EIOCPolicy(ValidatedModule):
         check_bool("belief_weighted", belief_weighted)
         check_bool("compile_step", compile_step)
         check_choice("evidence", evidence, _EVIDENCE)
+        if intent_gate is not None and not isinstance(intent_gate, IntentGate):
+            raise TypeError(
+                f"intent_gate must be an IntentGate or None, got {type(intent_gate).__name__}"
+            )
         n_modes = ensemble.n_modes
         if mode is not None and (
             isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode < n_modes
@@ -226,6 +245,11 @@ class EIOCPolicy(ValidatedModule):
         self.n_starts = n_starts
         self.compile_step = bool(compile_step)
         self.evidence = evidence
+        self.intent_gate = intent_gate
+        self._gate: GateState | None = None  # the intent gate's state
+        #: The intent gate's decisions at the last step ``(B,)`` (``0``: no push window,
+        #: ``1``: a compatible push, ``2``: an incompatible one), or ``None``.
+        self.gate_decision: torch.Tensor | None = None
         self._log_partition: torch.Tensor | None = None  # log Z_s of the previous features
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
@@ -267,6 +291,8 @@ class EIOCPolicy(ValidatedModule):
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
         self._log_partition = None
+        self._gate = None
+        self.gate_decision = None
         if self.lqr is not None:
             self.lqr.reset()
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
@@ -292,7 +318,7 @@ class EIOCPolicy(ValidatedModule):
         Returns:
             An opaque tuple; the log-belief tensor is not copied (steps replace it).
         """
-        return self.log_belief, self._started, self._batch_shape, self._log_partition
+        return self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate
 
     def set_episode_state(self, state: _EpisodeState) -> None:
         """Restore an episode state saved by :meth:`episode_state` (e.g. after a look-ahead).
@@ -300,7 +326,7 @@ class EIOCPolicy(ValidatedModule):
         Args:
             state: The tuple returned by :meth:`episode_state`.
         """
-        self.log_belief, self._started, self._batch_shape, self._log_partition = state
+        self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate = state
 
     # ------------------------------------------------------------------ acting
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -364,6 +390,7 @@ class EIOCPolicy(ValidatedModule):
             and self.evidence == "state"
             and not self.belief_weighted
             and self.action_map is None
+            and self.intent_gate is None
         )
 
     def _compiled_act(self, obs: object) -> tuple[torch.Tensor | None, bool]:
@@ -470,15 +497,32 @@ class EIOCPolicy(ValidatedModule):
             self._log_partition = log_z
         bf = self.belief_filter
         trusted = bf.prior_logits.dtype == costs.dtype  # costs checked, the belief is ours
+        gate = self.intent_gate
         if self._started:
             log_belief = (
                 bf.update(self.log_belief, costs) if trusted else bf.step(self.log_belief, costs)
             )
+            if gate is not None:
+                state = self._gate
+                if state is None or state.x.shape != x.shape:  # restored without a gate state
+                    state = gate.initial_state(x, self.dynamics.control_dim, self.n_modes)
+                log_belief, self._gate, self.gate_decision = gate.step(
+                    self.ensemble,
+                    self.dynamics,
+                    bf.log_transition(),
+                    state,
+                    x,
+                    self.log_belief.to(log_belief),
+                    log_belief,
+                )
         else:
             prior = bf.initial_log_belief(batch).to(x.device)
             log_belief = (
                 bf.update(prior, costs, predict=False) if trusted else bf.correct(prior, costs)
             )
+            if gate is not None:
+                self._gate = gate.initial_state(x, self.dynamics.control_dim, self.n_modes)
+                self.gate_decision = torch.zeros(batch, dtype=torch.long, device=x.device)
         self.log_belief = log_belief
         self._started = True
         self._batch_shape = batch
@@ -517,6 +561,12 @@ class EIOCPolicy(ValidatedModule):
 
     def _to_action(self, obs: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The action map's output for the control ``u`` at features ``x``, or ``u``."""
+        if self.intent_gate is not None and self._gate is not None:
+            applied = getattr(self.action_map, "applied_control", None)
+            used = applied(obs, u) if callable(applied) else u
+            self._gate = self._gate._replace(
+                u=used.detach().to(self._gate.x).reshape(self._gate.u.shape)
+            )
         if self.action_map is None:
             return u
         action = self.action_map(obs, x, u)

@@ -125,6 +125,7 @@ __all__ = [
     "MailRecipeConfig",
     "MailReport",
     "VariantRow",
+    "add_intent",
     "add_peers",
     "cluster_panel",
     "demo_cost_ceiling",
@@ -248,6 +249,7 @@ class MailRecipeConfig:
     transition_period: float = 1.0
     per_step_row: bool = True
     tempered_row: float | None = 1.0
+    intent_row: bool = True
     own_clustering_row: bool = True
     cluster_trees: int = 1000
     cluster_trees_large: int = 1000
@@ -326,6 +328,7 @@ def quick_config(**overrides: Any) -> MailRecipeConfig:
         members=4,
         per_step_row=False,
         own_clustering_row=False,
+        intent_row=False,
         cluster_trees=20,
         cluster_trees_large=20,
         kmeans_inits=20,
@@ -685,6 +688,8 @@ def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> li
         )
     if cfg.tempered_row is not None:
         methods.append(_tempered(cfg, methods[0]))
+    if cfg.intent_row:
+        methods.append(_gated(methods[0], INTENT_HOLD, INTENT_COMPATIBLE))
     if own is not None:
         own_eioc, own_raw, own_dyn = _fit(cfg, data, own, members=cfg.members, gmm=False)
         methods.append(
@@ -736,6 +741,8 @@ def _tempered(cfg: MailRecipeConfig, eioc: _Method) -> _Method:
 INTENT_THRESHOLD = 0.1
 #: Steps the gate's window stays open after the last pushed step (development seeds).
 INTENT_HOLD = 5
+#: What a compatible push does to the belief (``IntentGate(compatible=...)``, development seeds).
+INTENT_COMPATIBLE = "evidence"
 
 
 def _gated(eioc: _Method, hold: int, compatible: str) -> _Method:
@@ -2111,16 +2118,38 @@ def rerun_eioc(cfg: MailRecipeConfig) -> MailReport:
     return _redo_eioc_rows(cfg, proposed=True)
 
 
-def _redo_eioc_rows(cfg: MailRecipeConfig, *, proposed: bool) -> MailReport:
+def add_intent(cfg: MailRecipeConfig) -> MailReport:
+    """Add (or redo) only the intent-gated EIOC rows of the report in ``cfg.out_dir``.
+
+    As :func:`add_tempered`, for the policy with :data:`INTENT_THRESHOLD`,
+    :data:`INTENT_HOLD` and :data:`INTENT_COMPATIBLE` (chosen on the development seeds of
+    :func:`evidence_variants`); the report's other rows are kept.
+
+    Args:
+        cfg: Settings (the report's are used).
+
+    Returns:
+        The updated report, also written to ``table.md`` and ``metrics.json``.
+    """
+    return _redo_eioc_rows(cfg, proposed=False, tempered=False, intent=True)
+
+
+def _redo_eioc_rows(
+    cfg: MailRecipeConfig, *, proposed: bool, tempered: bool = True, intent: bool = False
+) -> MailReport:
     out, report = _open_report(cfg)
     cfg = replace(report.config, tempered_row=cfg.tempered_row)
+    if intent:
+        cfg = replace(cfg, intent_row=True)
     report.config = cfg
     arm = _arm(cfg)
     small = _dataset(cfg, arm, cfg.n_per_mode, cfg.seed, out, f"mail_{md.N_MODES * cfg.n_per_mode}")
     base = _proposed(cfg, small)
     methods = [base] if proposed else []
-    if cfg.tempered_row is not None:
+    if tempered and cfg.tempered_row is not None:
         methods.append(_tempered(cfg, base))
+    if intent:
+        methods.append(_gated(base, INTENT_HOLD, INTENT_COMPATIBLE))
     seeds2, _ = _trial_seeds(cfg, 2, cfg.seed + 20_000, cfg.table2_layouts)
     seeds3, _ = _trial_seeds(cfg, 3, cfg.seed + 30_000, cfg.table3_trials)
     for method in methods:
@@ -2248,6 +2277,7 @@ VARIANTS = (
     "intent",
     "intent-follow",
     "intent-hold10",
+    "intent-tempered",
 )
 
 
@@ -2311,13 +2341,16 @@ def _variant_rows(
                                 replace(base, tempering=1.0), False, correct),
         "corrective-0.08": ("the same protocol with 8 cm impulses (5 cm above), eq. 13", base,
                             False, {**correct, "impulse_size": 0.08}),
-        "intent": (f"intent-gated belief (`EIOCPolicy(intent_gate=...)`), threshold "
-                   f"{INTENT_THRESHOLD:g} m/s, hold {INTENT_HOLD}, compatible pushes as eq. 13",
-                   _gated(base, INTENT_HOLD, "evidence"), True, {}),
+        "intent": (f"intent-gated belief (`EIOCPolicy(intent_gate=IntentGate(...))`), "
+                   f"threshold {INTENT_THRESHOLD:g} m/s, hold 5, compatible pushes as eq. 13",
+                   _gated(base, 5, "evidence"), True, {}),
         "intent-follow": ("the same, a compatible push moves the belief to the intent",
-                          _gated(base, INTENT_HOLD, "follow"), True, {}),
+                          _gated(base, 5, "follow"), True, {}),
         "intent-hold10": ("the same as `intent`, hold 10", _gated(base, 10, "evidence"),
                           False, {}),
+        "intent-tempered": ("the same as `intent` on the tempered belief (tau = 1)",
+                            _gated(replace(base, tempering=1.0), 5, "evidence"),
+                            True, {}),
     }  # fmt: skip
 
 
@@ -2329,7 +2362,8 @@ def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> 
     and, where it differs from eq. 13 without a push, ``cfg.table2_layouts`` Table 2 layouts
     per mode from ``cfg.seed + 92_000`` (exactly the first seeds of every cell; disjoint from
     the report's). Writes ``evidence_variants.md`` and ``evidence_variants.json`` to
-    ``cfg.out_dir``.
+    ``cfg.out_dir``; the rows of other variants already in its ``evidence_variants.json``
+    (run with the same settings) are kept, so a variant can be added without rerunning the rest.
 
     Args:
         cfg: Settings.
@@ -2362,6 +2396,7 @@ def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> 
     table = _variant_rows(cfg, base, demo_cost_ceiling(base, small))
     seeds2, _ = _trial_seeds(cfg, 2, cfg.seed + DEV_SEEDS[2], cfg.table2_layouts)
     seeds3, _ = _trial_seeds(cfg, 3, cfg.seed + DEV_SEEDS[3], cfg.table3_trials)
+    kept = _kept_variant_rows(out / "evidence_variants.json", cfg, keys)
     rows: list[VariantRow] = []
     for key in keys:
         name, method, with2, env3 = table[key]
@@ -2376,15 +2411,61 @@ def evidence_variants(cfg: MailRecipeConfig, keys: Sequence[str] = VARIANTS) -> 
             row2 = _table_row(name, roll2.success, roll2.robot, via="env loop",
                               seconds=time.perf_counter() - t0)  # fmt: skip
         rows.append(VariantRow(key, name, row3, row2, push_aim(roll)))
-        (out / "evidence_variants.md").write_text(render_variants(rows, cfg))
+        every = {**kept, **{r.key: r for r in rows}}
+        ordered = [every[k] for k in VARIANTS if k in every]
+        (out / "evidence_variants.md").write_text(render_variants(ordered, cfg))
         (out / "evidence_variants.json").write_text(
             json.dumps(
                 {"config": jsonable(asdict(cfg)), "dev_seeds": DEV_SEEDS,
-                 "rows": [jsonable(asdict(r)) for r in rows]},
+                 "rows": [jsonable(asdict(r)) for r in ordered]},
                 indent=2,
             )
         )  # fmt: skip
     return rows
+
+
+#: Settings :func:`evidence_variants` does not use (a file's rows are kept whatever they were).
+_UNUSED_BY_VARIANTS = (
+    "out_dir", "threads", "intent_row", "peers", "act_steps", "act_long_steps", "diffusion_steps",
+    "peer_batch", "peer_eval_batch", "reuse_peers", "contiguous_seeds",
+)  # fmt: skip
+
+
+def _kept_variant_rows(
+    path: Path, cfg: MailRecipeConfig, keys: Sequence[str]
+) -> dict[str, VariantRow]:
+    """The rows of ``evidence_variants.json`` at ``path`` that ``keys`` do not redo.
+
+    Only rows of a file written with the same settings (those of ``cfg`` both files have,
+    but for the output, threads and the peers' settings, which the stage does not use) and the
+    same development seeds are kept.
+    """
+    if not path.exists():
+        return {}
+    raw = json.loads(path.read_text())
+    theirs = raw.get("config", {})
+    mine = {
+        k: v
+        for k, v in jsonable(asdict(cfg)).items()
+        if k in theirs and k not in _UNUSED_BY_VARIANTS
+    }
+    theirs = {k: v for k, v in theirs.items() if k in mine}
+    if mine != theirs or raw.get("dev_seeds") != {str(k): v for k, v in DEV_SEEDS.items()}:
+        return {}
+
+    def row(r: dict[str, Any] | None) -> TableRow | None:
+        if r is None:
+            return None
+        cells = [SuccessRate(**c) for c in r["cells"]]
+        return TableRow(**{**r, "cells": cells, "overall": SuccessRate(**r["overall"])})
+
+    out: dict[str, VariantRow] = {}
+    for r in raw.get("rows", []):
+        if r["key"] in VARIANTS and r["key"] not in keys:
+            t3 = row(r["table3"])
+            assert t3 is not None
+            out[r["key"]] = VariantRow(r["key"], r["name"], t3, row(r["table2"]), r["aim"])
+    return out
 
 
 def render_variants(rows: Sequence[VariantRow], cfg: MailRecipeConfig) -> str:
@@ -2505,6 +2586,16 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         help="redo only the EIOC (proposed) and tempered-belief rows of the report in --out-dir",
     )
     parser.add_argument(
+        "--intent-only",
+        action="store_true",
+        help="add (or redo) only the intent-gated EIOC rows of the report in --out-dir",
+    )
+    parser.add_argument(
+        "--variants",
+        default=None,
+        help="with --evidence-variants: comma-separated keys to run (the file keeps the others)",
+    )
+    parser.add_argument(
         "--clustering-only",
         action="store_true",
         help="redo only the clustering rows of the report in --out-dir",
@@ -2545,6 +2636,7 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         args.peers_only,
         args.tempered_only,
         args.eioc_only,
+        args.intent_only,
         args.evidence_variants,
         args.cluster_panel is not None,
         args.train_peer is not None,
@@ -2552,8 +2644,14 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
     if sum(stages) > 1:
         parser.error(
             "choose at most one of --clustering-only, --peers-only, --tempered-only, "
-            "--eioc-only, --evidence-variants, --cluster-panel, --train-peer"
+            "--eioc-only, --intent-only, --evidence-variants, --cluster-panel, --train-peer"
         )
+    if args.variants is not None:
+        if not args.evidence_variants:
+            parser.error("--variants needs --evidence-variants")
+        bad = sorted(set(args.variants.split(",")) - set(VARIANTS))
+        if bad:
+            parser.error(f"--variants must be among {', '.join(VARIANTS)}; got {bad}")
     if args.evidence_variants:
         ignored = [
             flag
@@ -2608,7 +2706,9 @@ def _parse(argv: Sequence[str] | None = None) -> tuple[MailRecipeConfig, str | N
         if args.tempered_only
         else "eioc"
         if args.eioc_only
-        else "variants"
+        else "intent"
+        if args.intent_only
+        else f"variants:{args.variants or ''}"
         if args.evidence_variants
         else None
     )
@@ -2633,8 +2733,12 @@ if __name__ == "__main__":
         print(render_table(add_tempered(config)))
     elif only_peer == "eioc":
         print(render_table(rerun_eioc(config)))
-    elif only_peer == "variants":
-        print(render_variants(evidence_variants(config), config))
+    elif only_peer == "intent":
+        print(render_table(add_intent(config)))
+    elif only_peer is not None and only_peer.startswith("variants:"):
+        chosen = [k for k in only_peer.removeprefix("variants:").split(",") if k] or VARIANTS
+        evidence_variants(config, chosen)
+        print((Path(config.out_dir) / "evidence_variants.md").read_text())
     elif only_peer is not None:
         name, _, which = only_peer.partition(":")
         ckpt, secs = train_peer(config, name, which == "large")

@@ -28,6 +28,7 @@ from recipes.mail_delivery import (
     _peer_args,
     _Rollout,
     _VariantFilter,
+    add_intent,
     cluster_panel,
     diagnose_failures,
     evidence_variants,
@@ -79,6 +80,13 @@ def test_quick_recipe_writes_both_tables(tmp_path):
     failed = eioc3.overall.trials - eioc3.overall.successes
     assert sum(f["failures"] for f in eioc3.failures) == failed
     assert load_report(tmp_path / "metrics.json").table3[0].failures == eioc3.failures
+    # --intent-only adds the intent-gated rows after them, the other rows unchanged
+    gated = add_intent(quick_config(out_dir=str(tmp_path)))
+    assert gated.config.intent_row
+    for table, before in ((gated.table2, again.table2), (gated.table3, again.table3)):
+        assert [r.name for r in table] == [*(r.name for r in before), "EIOC, intent-gated belief"]
+        assert table[:-1] == before and all(c.trials >= 1 for c in table[-1].cells)
+    assert "EIOC, intent-gated belief" in (tmp_path / "table.md").read_text()
 
 
 def test_transition_per_step_is_a_matrix_root():
@@ -116,7 +124,9 @@ def test_cli_flags_reach_the_config(capsys):
     assert _parse(["--peers-only"])[1] == "peers"
     assert _parse(["--tempered-only"])[1] == "tempered"
     assert _parse(["--eioc-only"])[1] == "eioc"
-    assert _parse(["--evidence-variants"])[1] == "variants"
+    assert _parse(["--evidence-variants"])[1] == "variants:"
+    assert _parse(["--evidence-variants", "--variants", "intent,eq13"])[1] == "variants:intent,eq13"
+    assert _parse(["--intent-only"])[1] == "intent"
     assert _parse(["--cluster-panel", "3:2"])[1] == "panel:3:2"
     assert _parse(["--cluster-panel", "4"])[1] == "panel:4:0"
     for bad in (
@@ -124,6 +134,9 @@ def test_cli_flags_reach_the_config(capsys):
         ["--cluster-panel", "3:-1"],
         ["--eioc-only", "--peers-only"],
         ["--evidence-variants", "--eioc-only"],
+        ["--intent-only", "--eioc-only"],
+        ["--variants", "intent"],
+        ["--evidence-variants", "--variants", "intent,eq14"],
     ):
         with pytest.raises(SystemExit):
             _parse(bad)
@@ -460,6 +473,14 @@ def test_evidence_variants_stage_writes_its_table(tmp_path, monkeypatch):
     assert [r["key"] for r in saved["rows"]] == ["eq13", "corrective"]
     assert saved["dev_seeds"] == {"2": 92000, "3": 93000}
     _check_evidence_dynamics(cfg, bases[0].dynamics)
+    # a later run of another variant keeps the rows already in the file, in VARIANTS order
+    (gated,) = evidence_variants(cfg, ("intent",))
+    assert gated.table2 is not None and len(gated.table3.cells) == 9
+    saved = json.loads((tmp_path / "evidence_variants.json").read_text())
+    assert [r["key"] for r in saved["rows"]] == ["eq13", "corrective", "intent"]
+    assert (tmp_path / "evidence_variants.md").read_text() == render_variants(
+        [eq13, corrective, gated], cfg
+    )
     with pytest.raises(ValueError, match="keys"):
         evidence_variants(cfg, ("eq14",))
     with pytest.raises(ValueError, match="contiguous_seeds"):

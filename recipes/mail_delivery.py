@@ -745,9 +745,11 @@ INTENT_HOLD = 5
 INTENT_COMPATIBLE = "evidence"
 
 
-def _gated(eioc: _Method, hold: int, compatible: str) -> _Method:
+def _gated(eioc: _Method, hold: int, compatible: str, own: str = "evidence") -> _Method:
     """The proposed policy with an intent-gated belief (:class:`~torch_eioc.IntentGate`)."""
-    gate = IntentGate(threshold=INTENT_THRESHOLD, hold=hold, goal_phase=1.0, compatible=compatible)
+    gate = IntentGate(
+        threshold=INTENT_THRESHOLD, hold=hold, goal_phase=1.0, compatible=compatible, own=own
+    )
     return replace(
         eioc,
         name="EIOC, intent-gated belief",
@@ -2278,6 +2280,8 @@ VARIANTS = (
     "intent-follow",
     "intent-hold10",
     "intent-tempered",
+    "intent-own",
+    "intent-switch",
 )
 
 
@@ -2351,6 +2355,12 @@ def _variant_rows(
         "intent-tempered": ("the same as `intent` on the tempered belief (tau = 1)",
                             _gated(replace(base, tempering=1.0), 5, "evidence"),
                             True, {}),
+        "intent-own": ("the same as `intent`, a push towards the believed mode is prediction "
+                       "only too (`own=\"predict\"`)", _gated(base, 5, "evidence", "predict"),
+                       False, {}),
+        "intent-switch": ("the same, a compatible push towards another mode moves the belief "
+                          "to it (`own=\"predict\", compatible=\"follow\"`)",
+                          _gated(base, 5, "follow", "predict"), False, {}),
     }  # fmt: skip
 
 

@@ -135,12 +135,14 @@ def _towards(ens: CostToGoEnsemble, dyn: LinearDynamics, x: torch.Tensor, s: int
     return 2.0 * v / gate.norm(dyn, v).unsqueeze(-1)
 
 
-@pytest.mark.parametrize("compatible", ["evidence", "follow"])
-def test_gate_step_against_a_brute_force_decision(compatible: str) -> None:
+@pytest.mark.parametrize(
+    "compatible, own", [("evidence", "evidence"), ("follow", "evidence"), ("follow", "predict")]
+)
+def test_gate_step_against_a_brute_force_decision(compatible: str, own: str) -> None:
     """Per environment: detected or not, intent by the largest cosine, ``T`` compatibility,
     then prediction only / eq. 13 / the intent, computed independently with the filter."""
     ens, dyn, bf = _ensemble(), _dynamics(), _filter()
-    gate = IntentGate(threshold=0.5, hold=0, goal_phase=None, compatible=compatible)
+    gate = IntentGate(threshold=0.5, hold=0, goal_phase=None, compatible=compatible, own=own)
     gen = torch.Generator().manual_seed(1)
     x = torch.randn(6, 2, generator=gen, dtype=F64)
     u = 0.3 * torch.randn(6, 2, generator=gen, dtype=F64)
@@ -169,7 +171,7 @@ def test_gate_step_against_a_brute_force_decision(compatible: str) -> None:
         cos = [motion @ rm @ v / math.sqrt((motion @ rm @ motion) * (v @ rm @ v)) for v in goals]
         intent = int(np.argmax(cos))
         current = int(prior[i].argmax())
-        if t[current, intent] == 0:
+        if t[current, intent] == 0 or (own == "predict" and intent == current):
             assert int(decision[i]) == 2
             torch.testing.assert_close(out[i], bf.predict(prior[i]))
         else:
@@ -182,7 +184,7 @@ def test_gate_step_against_a_brute_force_decision(compatible: str) -> None:
                 torch.testing.assert_close(out[i].exp(), want.exp(), atol=1e-300, rtol=0)
         np.testing.assert_allclose(_np(new.score[i]), cos, atol=1e-12)
     # the pushes: towards 0 from mode 1 (incompatible), 1 and 2 (compatible), none, ...
-    assert decision.tolist() == [2, 1, 1, 0, 2, 1]
+    assert decision.tolist() == ([2, 2, 1, 0, 2, 2] if own == "predict" else [2, 1, 1, 0, 2, 1])
 
 
 def test_window_holds_and_accumulates_then_closes() -> None:
@@ -286,6 +288,7 @@ def test_compile_step_falls_back_to_the_eager_step() -> None:
         ({"threshold": 1.0, "hold": -1}, "hold"),
         ({"threshold": 1.0, "goal_phase": math.inf}, "goal_phase"),
         ({"threshold": 1.0, "compatible": "copy"}, "compatible"),
+        ({"threshold": 1.0, "own": "follow"}, "own"),
     ],
 )
 def test_bad_arguments(kwargs: dict[str, object], match: str) -> None:

@@ -31,8 +31,10 @@ then picks whichever allowed mode the pushed state resembles most, which is the 
    ``m = argmax s``. An incompatible push is not evidence of the task mode: the belief takes
    the prediction step only, ``s⁺ = sᵀ T``. A compatible one is: with
    ``compatible="evidence"`` the belief is eq. (13)'s (or whatever update the filter makes),
-   with ``compatible="follow"`` it is moved to the intent, ``s⁺ = e_intent``. Outside a
-   window the belief is the filter's update.
+   with ``compatible="follow"`` it is moved to the intent, ``s⁺ = e_intent``. A push towards
+   the believed mode itself (``intent = m``) is compatible; with ``own="predict"`` it is
+   treated as an incompatible one (prediction only: a push that confirms the mode is no
+   reason to change it). Outside a window the belief is the filter's update.
 
 :class:`~torch_eioc.policy.EIOCPolicy` takes it as ``intent_gate=``; the methods below are the
 pure, batched steps it runs (any leading batch shape, the ensemble's dtype and device).
@@ -52,6 +54,7 @@ from torch_eioc.ensemble import CostToGoEnsemble
 __all__ = ["GateState", "IntentGate"]
 
 _COMPATIBLE = ("evidence", "follow")
+_OWN = ("evidence", "predict")
 
 
 class GateState(NamedTuple):
@@ -81,6 +84,8 @@ class IntentGate:
             end of a phase-conditioned task), or ``None`` to use the state as it is.
         compatible: ``"evidence"`` (a compatible push is evidence as usual) or ``"follow"``
             (the belief moves to the intended mode).
+        own: A push towards the believed mode: ``"evidence"`` (compatible) or ``"predict"``
+            (the prediction step only, as an incompatible push).
 
     Raises:
         TypeError: If an argument has the wrong type.
@@ -94,6 +99,7 @@ class IntentGate:
         hold: int = 0,
         goal_phase: float | None = 1.0,
         compatible: str = "evidence",
+        own: str = "evidence",
     ) -> None:
         self.threshold = check_float("threshold", threshold, low=0.0, low_open=True)
         self.hold = check_int("hold", hold, 0)
@@ -101,12 +107,15 @@ class IntentGate:
         if not isinstance(compatible, str) or compatible not in _COMPATIBLE:
             raise ValueError(f"compatible must be one of {_COMPATIBLE}, got {compatible!r}")
         self.compatible = compatible
+        if not isinstance(own, str) or own not in _OWN:
+            raise ValueError(f"own must be one of {_OWN}, got {own!r}")
+        self.own = own
 
     def __repr__(self) -> str:
         """Summary of the settings."""
         return (
             f"IntentGate(threshold={self.threshold:g}, hold={self.hold}, "
-            f"goal_phase={self.goal_phase}, compatible={self.compatible!r})"
+            f"goal_phase={self.goal_phase}, compatible={self.compatible!r}, own={self.own!r})"
         )
 
     # ------------------------------------------------------------------ observer
@@ -234,7 +243,8 @@ class IntentGate:
         Returns:
             The gated log-belief ``(..., S)``, the new state (its ``x`` is ``x_next``; the
             caller sets ``u`` after acting) and the gate's decision ``(...)`` (long: ``0``
-            outside a window, ``1`` compatible, ``2`` incompatible).
+            outside a window, ``1`` compatible, ``2`` incompatible, or towards the believed
+            mode with ``own="predict"``).
         """
         d, motion = self.disturbance(dynamics, state.x, state.u, x_next)
         pushed = self.norm(dynamics, d) > self.threshold
@@ -249,6 +259,8 @@ class IntentGate:
         log_t = log_transition.to(log_belief)
         tiny = math.log(torch.finfo(log_t.dtype).tiny)
         compat = log_t[current, intent] > tiny + 1.0
+        if self.own == "predict":
+            compat = compat & (intent != current)
         predicted = torch.logsumexp(log_belief.unsqueeze(-1) + log_t, dim=-2)
         if self.compatible == "follow":
             follow = torch.full_like(log_updated, tiny)

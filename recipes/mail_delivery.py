@@ -2282,6 +2282,7 @@ VARIANTS = (
     "intent-tempered",
     "intent-own",
     "intent-switch",
+    "intent-switch-tempered",
 )
 
 
@@ -2361,6 +2362,10 @@ def _variant_rows(
         "intent-switch": ("the same, a compatible push towards another mode moves the belief "
                           "to it (`own=\"predict\", compatible=\"follow\"`)",
                           _gated(base, 5, "follow", "predict"), False, {}),
+        "intent-switch-tempered": ("the same as `intent-switch` on the tempered belief "
+                                   "(tau = 1)",
+                                   _gated(replace(base, tempering=1.0), 5, "follow", "predict"),
+                                   True, {}),
     }  # fmt: skip
 
 

@@ -56,10 +56,14 @@ Pipeline (everything seeded by ``cfg.seed``):
    arrangement); the variants tried on development seeds are listed in the README.
 
 Partial stages on an existing report (``--out-dir``): ``--clustering-only``, ``--peers-only``,
-``--tempered-only`` (add a tempered-belief row) and ``--eioc-only`` (redo the EIOC and
+``--tempered-only`` (add a tempered-belief row), ``--intent-only`` (add the intent-gated row,
+:func:`add_intent`: :class:`~torch_eioc.IntentGate` with the constants chosen on the
+development seeds) and ``--eioc-only`` (redo the EIOC and
 tempered rows, e.g. to record their diagnosis; seeded, so the counts are reproduced).
-``--evidence-variants`` (:func:`evidence_variants`, needs no report) runs the belief-evidence
-variants (:class:`EvidenceVariant`) and a second trial protocol, a corrective human
+``--evidence-variants`` (:func:`evidence_variants`, needs no report; ``--variants KEYS`` runs
+only some, keeping the others' rows in the file) runs the belief-evidence
+variants (:class:`EvidenceVariant`, the intent gates) and a second trial protocol, a
+corrective human
 (``MailDeliveryEnv(human_protocol="correct")``: impulses towards the human's mailbox while
 the robot does not head there), on *development* seeds disjoint from the report's, and writes
 ``evidence_variants.md`` / ``.json`` with where the pushes to mailbox 0 were aimed
@@ -689,7 +693,7 @@ def _methods(cfg: MailRecipeConfig, data: _Data, own: torch.Tensor | None) -> li
     if cfg.tempered_row is not None:
         methods.append(_tempered(cfg, methods[0]))
     if cfg.intent_row:
-        methods.append(_gated(methods[0], INTENT_HOLD, INTENT_COMPATIBLE))
+        methods.append(_report_gated(methods[0]))
     if own is not None:
         own_eioc, own_raw, own_dyn = _fit(cfg, data, own, members=cfg.members, gmm=False)
         methods.append(
@@ -743,19 +747,36 @@ INTENT_THRESHOLD = 0.1
 INTENT_HOLD = 5
 #: What a compatible push does to the belief (``IntentGate(compatible=...)``, development seeds).
 INTENT_COMPATIBLE = "evidence"
+#: What a push towards the believed mode does (``IntentGate(own=...)``, development seeds).
+INTENT_OWN = "evidence"
+#: The tempering of the belief the report's intent-gated row gates (development seeds).
+INTENT_TEMPERING: float | None = 1.0
+
+
+def _report_gated(eioc: _Method) -> _Method:
+    """The report's intent-gated row: the constants above on the proposed policy's fit."""
+    return _gated(replace(eioc, tempering=INTENT_TEMPERING), INTENT_HOLD, INTENT_COMPATIBLE,
+                  INTENT_OWN)  # fmt: skip
 
 
 def _gated(eioc: _Method, hold: int, compatible: str, own: str = "evidence") -> _Method:
-    """The proposed policy with an intent-gated belief (:class:`~torch_eioc.IntentGate`)."""
+    """The proposed policy with an intent-gated belief (:class:`~torch_eioc.IntentGate`).
+
+    The name says the belief it gates (``eioc.tempering``: the tempered one).
+    """
     gate = IntentGate(
         threshold=INTENT_THRESHOLD, hold=hold, goal_phase=1.0, compatible=compatible, own=own
     )
+    tau = eioc.tempering
+    belief = "belief" if tau is None else f"tempered belief (tau = {tau:g})"
+    own_text = ", towards its own mode too" if own == "predict" else ""
+    follow = "moves the belief to it" if compatible == "follow" else "is evidence (eq. 13)"
     return replace(
         eioc,
-        name="EIOC, intent-gated belief",
-        notes=f"the same ensembles and T; eq. 13 except inside a detected push (unexplained "
-        f"tool velocity > {INTENT_THRESHOLD:g} m/s, + {hold} steps) towards a mode's goal that "
-        f"T forbids: prediction only",
+        name=f"EIOC, intent-gated {belief}",
+        notes=f"the same ensembles and T; inside a detected push (unexplained tool velocity > "
+        f"{INTENT_THRESHOLD:g} m/s, + {hold} steps) towards a mode's goal that T forbids"
+        f"{own_text}: prediction only; towards another allowed mode: {follow}",
         gate=gate,
     )
 
@@ -2124,8 +2145,9 @@ def add_intent(cfg: MailRecipeConfig) -> MailReport:
     """Add (or redo) only the intent-gated EIOC rows of the report in ``cfg.out_dir``.
 
     As :func:`add_tempered`, for the policy with :data:`INTENT_THRESHOLD`,
-    :data:`INTENT_HOLD` and :data:`INTENT_COMPATIBLE` (chosen on the development seeds of
-    :func:`evidence_variants`); the report's other rows are kept.
+    :data:`INTENT_HOLD`, :data:`INTENT_COMPATIBLE`, :data:`INTENT_OWN` and
+    :data:`INTENT_TEMPERING` (chosen on the development seeds of :func:`evidence_variants`);
+    the report's other rows are kept.
 
     Args:
         cfg: Settings (the report's are used).
@@ -2151,7 +2173,7 @@ def _redo_eioc_rows(
     if tempered and cfg.tempered_row is not None:
         methods.append(_tempered(cfg, base))
     if intent:
-        methods.append(_gated(base, INTENT_HOLD, INTENT_COMPATIBLE))
+        methods.append(_report_gated(base))
     seeds2, _ = _trial_seeds(cfg, 2, cfg.seed + 20_000, cfg.table2_layouts)
     seeds3, _ = _trial_seeds(cfg, 3, cfg.seed + 30_000, cfg.table3_trials)
     for method in methods:

@@ -83,10 +83,11 @@ def test_quick_recipe_writes_both_tables(tmp_path):
     # --intent-only adds the intent-gated rows after them, the other rows unchanged
     gated = add_intent(quick_config(out_dir=str(tmp_path)))
     assert gated.config.intent_row
+    name = "EIOC, intent-gated tempered belief (tau = 1)"
     for table, before in ((gated.table2, again.table2), (gated.table3, again.table3)):
-        assert [r.name for r in table] == [*(r.name for r in before), "EIOC, intent-gated belief"]
+        assert [r.name for r in table] == [*(r.name for r in before), name]
         assert table[:-1] == before and all(c.trials >= 1 for c in table[-1].cells)
-    assert "EIOC, intent-gated belief" in (tmp_path / "table.md").read_text()
+    assert name in (tmp_path / "table.md").read_text()
 
 
 def test_transition_per_step_is_a_matrix_root():

@@ -2300,9 +2300,7 @@ VARIANTS = (
     "corrective-0.08",
     "intent",
     "intent-follow",
-    "intent-hold10",
     "intent-tempered",
-    "intent-own",
     "intent-switch",
     "intent-switch-tempered",
 )
@@ -2371,18 +2369,15 @@ def _variant_rows(
         "intent": (f"intent-gated belief (`EIOCPolicy(intent_gate=IntentGate(...))`), "
                    f"threshold {INTENT_THRESHOLD:g} m/s, hold 5, compatible pushes as eq. 13",
                    _gated(base, 5, "evidence"), True, {}),
-        "intent-follow": ("the same, a compatible push moves the belief to the intent",
+        "intent-follow": ("the same as `intent`, a compatible push moves the belief to the "
+                          "intent (`compatible=\"follow\"`)",
                           _gated(base, 5, "follow"), True, {}),
-        "intent-hold10": ("the same as `intent`, hold 10", _gated(base, 10, "evidence"),
-                          False, {}),
         "intent-tempered": ("the same as `intent` on the tempered belief (tau = 1)",
                             _gated(replace(base, tempering=1.0), 5, "evidence"),
                             True, {}),
-        "intent-own": ("the same as `intent`, a push towards the believed mode is prediction "
-                       "only too (`own=\"predict\"`)", _gated(base, 5, "evidence", "predict"),
-                       False, {}),
-        "intent-switch": ("the same, a compatible push towards another mode moves the belief "
-                          "to it (`own=\"predict\", compatible=\"follow\"`)",
+        "intent-switch": ("the same as `intent`, but a push towards another allowed mode moves "
+                          "the belief to it and one towards the believed mode is prediction "
+                          "only (`own=\"predict\", compatible=\"follow\"`)",
                           _gated(base, 5, "follow", "predict"), False, {}),
         "intent-switch-tempered": ("the same as `intent-switch` on the tempered belief "
                                    "(tau = 1)",

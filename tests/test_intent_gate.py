@@ -305,3 +305,22 @@ def test_bad_types() -> None:
         IntentGate(threshold=1.0, hold=1.5)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="intent_gate"):
         EIOCPolicy(_ensemble(), _dynamics(), intent_gate="gate")  # type: ignore[arg-type]
+
+
+def test_bad_tensors_name_the_argument() -> None:
+    """Wrong shapes or non-finite values raise ``ValueError`` naming the argument."""
+    ens, dyn = _ensemble(), _dynamics()
+    gate = IntentGate(threshold=1.0, goal_phase=None)
+    x = torch.zeros(2, 2, dtype=F64)
+    with pytest.raises(ValueError, match="x_next"):
+        gate.disturbance(dyn, x, torch.zeros(2, 2, dtype=F64), torch.zeros(2, 3, dtype=F64))
+    with pytest.raises(ValueError, match="u"):
+        gate.disturbance(dyn, x, torch.zeros(2, 1, dtype=F64), x)
+    with pytest.raises(ValueError, match="x"):
+        gate.disturbance(dyn, torch.full((2, 2), math.nan, dtype=F64), x[:, :2], x)
+    with pytest.raises(ValueError, match="x"):
+        gate.goal_controls(ens, dyn, torch.zeros(2, 3, dtype=F64))
+    state = gate.initial_state(x, 2, 3)
+    log_b = torch.log_softmax(torch.zeros(2, 3, dtype=F64), -1)
+    with pytest.raises(ValueError, match="log_transition"):
+        gate.step(ens, dyn, torch.zeros(2, 2, dtype=F64), state, x, log_b, log_b)

@@ -47,7 +47,7 @@ from typing import NamedTuple
 
 import torch
 
-from torch_eioc._validation import check_float, check_int
+from torch_eioc._validation import check_float, check_int, check_last_dim, float_data
 from torch_eioc.dynamics import PassiveDynamics
 from torch_eioc.ensemble import CostToGoEnsemble
 
@@ -145,7 +145,18 @@ class IntentGate:
         Returns:
             ``d = G (x' - f(x) - B u)`` and ``w = G (x' - f(x))``, each ``(..., Du)``, with
             ``G = (Bᵀ Σ0⁻¹ B)⁻¹ Bᵀ Σ0⁻¹``.
+
+        Raises:
+            TypeError: If an argument is not a real tensor.
+            ValueError: If a last dimension is not ``D`` (``Du`` for ``u``) or a value is not
+                finite.
         """
+        for name, value, size in (
+            ("x", x, dynamics.state_dim),
+            ("u", u, dynamics.control_dim),
+            ("x_next", x_next, dynamics.state_dim),
+        ):
+            check_last_dim(name, float_data(name, value)[0], size)
         g = self._projector(dynamics).to(x_next)
         motion = (x_next - dynamics.passive(x)) @ g.T
         return motion - u.to(motion) @ (g @ dynamics.B.to(motion)).T, motion
@@ -168,7 +179,18 @@ class IntentGate:
 
         Returns:
             ``v_s`` ``(..., S, Du)``: ``x + B v_s`` minimises mode ``s``'s best component.
+
+        Raises:
+            TypeError: If ``x`` is not a real tensor.
+            ValueError: If ``x`` is not ``(..., D)`` of the ensemble's ``D``, is not finite, or
+                the dynamics' state dimension is not ``D``.
         """
+        if dynamics.state_dim != ensemble.dim:
+            raise ValueError(
+                f"dynamics must have the ensemble's state dimension {ensemble.dim}, "
+                f"got {dynamics.state_dim}"
+            )
+        check_last_dim("x", float_data("x", x)[0], ensemble.dim)
         comps = ensemble.components
         xs = x.to(comps.mean.dtype)
         if self.goal_phase is not None:
@@ -246,6 +268,12 @@ class IntentGate:
             outside a window, ``1`` compatible, ``2`` incompatible, or towards the believed
             mode with ``own="predict"``).
         """
+        s = ensemble.n_modes
+        if tuple(log_transition.shape) != (s, s):
+            raise ValueError(
+                f"log_transition must have shape (S, S) = {(s, s)}, got "
+                f"{tuple(log_transition.shape)}"
+            )
         d, motion = self.disturbance(dynamics, state.x, state.u, x_next)
         pushed = self.norm(dynamics, d) > self.threshold
         left = state.left

@@ -289,6 +289,9 @@ def test_compile_step_falls_back_to_the_eager_step() -> None:
         ({"threshold": 1.0, "goal_phase": math.inf}, "goal_phase"),
         ({"threshold": 1.0, "compatible": "copy"}, "compatible"),
         ({"threshold": 1.0, "own": "follow"}, "own"),
+        ({"threshold": 1.0, "min_transition": 0.0}, "min_transition"),
+        ({"threshold": 1.0, "min_transition": 1.0}, "min_transition"),
+        ({"threshold": 1.0, "min_transition": math.nan}, "min_transition"),
     ],
 )
 def test_bad_arguments(kwargs: dict[str, object], match: str) -> None:
@@ -303,6 +306,10 @@ def test_bad_types() -> None:
         IntentGate(threshold="1")  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="hold"):
         IntentGate(threshold=1.0, hold=1.5)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="compatible must be a str, got int"):
+        IntentGate(threshold=1.0, compatible=3)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="own must be a str, got NoneType"):
+        IntentGate(threshold=1.0, own=None)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="intent_gate"):
         EIOCPolicy(_ensemble(), _dynamics(), intent_gate="gate")  # type: ignore[arg-type]
 
@@ -312,15 +319,160 @@ def test_bad_tensors_name_the_argument() -> None:
     ens, dyn = _ensemble(), _dynamics()
     gate = IntentGate(threshold=1.0, goal_phase=None)
     x = torch.zeros(2, 2, dtype=F64)
-    with pytest.raises(ValueError, match="x_next"):
+    with pytest.raises(ValueError, match=r"x_next must have shape \(\.\.\., 2\), got \(2, 3\)"):
         gate.disturbance(dyn, x, torch.zeros(2, 2, dtype=F64), torch.zeros(2, 3, dtype=F64))
-    with pytest.raises(ValueError, match="u"):
+    with pytest.raises(ValueError, match=r"^u must have shape \(\.\.\., 2\), got \(2, 1\)"):
         gate.disturbance(dyn, x, torch.zeros(2, 1, dtype=F64), x)
-    with pytest.raises(ValueError, match="x"):
+    with pytest.raises(ValueError, match=r"^x must be finite, found nan"):
         gate.disturbance(dyn, torch.full((2, 2), math.nan, dtype=F64), x[:, :2], x)
-    with pytest.raises(ValueError, match="x"):
+    with pytest.raises(ValueError, match=r"^x must have shape \(\.\.\., 2\), got \(2, 3\)"):
         gate.goal_controls(ens, dyn, torch.zeros(2, 3, dtype=F64))
     state = gate.initial_state(x, 2, 3)
     log_b = torch.log_softmax(torch.zeros(2, 3, dtype=F64), -1)
-    with pytest.raises(ValueError, match="log_transition"):
+    with pytest.raises(
+        ValueError, match=r"log_transition must have shape \(S, S\) = \(3, 3\), got \(2, 2\)"
+    ):
         gate.step(ens, dyn, torch.zeros(2, 2, dtype=F64), state, x, log_b, log_b)
+
+
+def _floored_filter(floor: float) -> ModeBeliefFilter:
+    """The test ``T`` with its zeros replaced by ``floor`` (a fitted or learnable ``T``)."""
+    t = torch.tensor(T, dtype=F64)
+    t = torch.where(t == 0, floor, t)
+    return ModeBeliefFilter(3, transition=t / t.sum(-1, keepdim=True), learnable=False).to(F64)
+
+
+@pytest.mark.parametrize("min_transition, want", [(1e-3, 2), (1e-8, 1)])
+def test_min_transition_forbids_a_floored_transition(min_transition: float, want: int) -> None:
+    """``T[1, 0] = 1e-6`` (no exact zero): below ``min_transition`` the push from mode 1
+    towards mode 0 is forbidden (prediction only), above it it is compatible (eq. 13)."""
+    ens, dyn, bf = _ensemble(), _dynamics(), _floored_filter(1e-6)
+    gate = IntentGate(threshold=0.5, goal_phase=None, min_transition=min_transition)
+    x = torch.tensor([[0.5, 0.2]], dtype=F64)
+    u = torch.tensor([[0.3, -0.1]], dtype=F64)
+    x_next = _push(dyn, x, u, _towards(ens, dyn, x[0], 0).unsqueeze(0))
+    prior = torch.log_softmax(torch.tensor([[-30.0, 0.0, -30.0]], dtype=F64), -1)
+    updated = bf.step(prior, ens.mode_costs(x_next))
+    state = gate.initial_state(x, 2, 3)._replace(u=u)
+    out, new, decision = gate.step(ens, dyn, bf.log_transition(), state, x_next, prior, updated)
+    assert int(new.score.argmax()) == 0 and decision.tolist() == [want]
+    torch.testing.assert_close(out, bf.predict(prior) if want == 2 else updated)
+
+
+def test_a_window_without_intent_is_not_gated() -> None:
+    """A person holding the agent still (``x' = f(x)`` while ``u != 0``): pushed, but no motion,
+    all cosines ``0``: no intent, so the filter's update (decision ``3``), not mode 0's gate."""
+    ens, dyn, bf = _ensemble(), _dynamics(), _filter()
+    gate = IntentGate(threshold=0.5, goal_phase=None)
+    x = torch.tensor([[0.5, 0.2], [0.5, 0.2]], dtype=F64)
+    u = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=F64)
+    x_next = dyn.passive(x)
+    x_next[1] = _push(dyn, x[1], u[1], _towards(ens, dyn, x[1], 0))  # a real push to mode 0
+    d, motion = gate.disturbance(dyn, x, u, x_next)
+    assert float(gate.norm(dyn, d)[0].detach()) > 0.5
+    assert float(gate.norm(dyn, motion)[0].detach()) < 1e-12
+    prior = torch.log_softmax(torch.tensor([[-30.0, 0.0, -30.0]] * 2, dtype=F64), -1)
+    updated = bf.step(prior, ens.mode_costs(x_next))
+    state = gate.initial_state(x, 2, 3)._replace(u=u)
+    out, new, decision = gate.step(ens, dyn, bf.log_transition(), state, x_next, prior, updated)
+    assert new.score[0].tolist() == [0.0, 0.0, 0.0] and new.left.tolist() == [1, 1]
+    assert decision.tolist() == [3, 2]
+    torch.testing.assert_close(out[0], updated[0], rtol=0, atol=0)
+    torch.testing.assert_close(out[1], bf.predict(prior[1]))
+
+
+def test_goal_phase_defaults_to_none() -> None:
+    """Without ``goal_phase`` the last feature is the state's own (no silent phase)."""
+    ens, dyn = _ensemble(), _dynamics()
+    x = torch.tensor([[0.5, 0.2]], dtype=F64)
+    gate = IntentGate(threshold=1.0)
+    assert gate.goal_phase is None
+    want = IntentGate(threshold=1.0, goal_phase=None).goal_controls(ens, dyn, x)
+    torch.testing.assert_close(gate.goal_controls(ens, dyn, x), want, rtol=0, atol=0)
+    assert not torch.equal(
+        IntentGate(threshold=1.0, goal_phase=1.0).goal_controls(ens, dyn, x), want
+    )
+
+
+@pytest.mark.parametrize("old_tuple", [False, True])
+def test_restored_without_a_gate_state_skips_one_step(old_tuple: bool) -> None:
+    """An episode state without the gate's (``None``, or the older 4-tuple): the next step is
+    the filter's (decision ``3``, no push faked from ``x - f(x)``), then the gate restarts."""
+    gate = IntentGate(threshold=0.05, goal_phase=None)
+    dyn = _dynamics()
+    pol, plain = _policy(gate), _policy(None)
+    x = torch.tensor([[0.5, 0.2]], dtype=F64)
+    pol.select_action(x)
+    plain.select_action(x)
+    saved = pol.episode_state()
+    assert len(saved) == 5 and saved[4] is not None
+    pol.set_episode_state(saved[:4] if old_tuple else (*saved[:4], None))
+    x1 = dyn.passive(x)  # with u = 0 unpushed; with the real u it is a push
+    u1 = pol.select_action(x1)
+    torch.testing.assert_close(u1, plain.select_action(x1))
+    assert pol.gate_decision is not None and pol.gate_decision.tolist() == [3]
+    torch.testing.assert_close(pol.log_belief, plain.log_belief)
+    pol.select_action(dyn.step(x1, u1))  # exactly the commanded step from x1
+    assert pol.gate_decision.tolist() == [0]
+    with pytest.raises(ValueError, match="4-tuple"):
+        pol.set_episode_state(saved[:3])  # type: ignore[arg-type]
+
+
+def test_gate_state_is_detached() -> None:
+    """The gate is not differentiable: its state carries no autograd history."""
+    gate = IntentGate(threshold=0.5, hold=2, goal_phase=None)
+    ens, dyn = _ensemble(), _dynamics()
+    pol = _policy(gate)
+    x = torch.tensor([[0.5, 0.2]], dtype=F64, requires_grad=True)
+    u = pol(x)
+    pol(_push(dyn, x, u, _towards(ens, dyn, x[0].detach(), 0).unsqueeze(0)))
+    state = pol._gate
+    assert state is not None and pol.gate_decision is not None
+    assert pol.gate_decision.tolist() == [2]
+    assert not any(t.requires_grad for t in (state.x, state.u, state.score))
+
+
+def test_the_gate_records_the_speed_limited_control() -> None:
+    """With ``FrameToJointAction(max_speed=...)`` the gate's ``u`` is the commanded, speed-limited
+    tool velocity, not the controller's (so unexecuted motion counts as a disturbance)."""
+    pytest.importorskip("pytorch_kinematics")
+    from torch_eioc.features import FrameToJointAction, TaskFrameFeatures, frame_dynamics
+    from torch_eioc.sim.arm import KinematicArm
+
+    arm = KinematicArm.from_asset("iiwa7", dtype=F64, dt=0.1)
+    features = TaskFrameFeatures(arm, 1, frames_at=7)
+    action = FrameToJointAction(features, ik_iters=2, max_speed=0.05)
+    tril = 0.2 * torch.eye(3, dtype=F64).expand(3, 3, 3)
+    means = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=F64)
+    ens = CostToGoEnsemble(QuadraticCostToGo(means, tril, mode_index=torch.arange(3))).to(F64)
+    dyn = frame_dynamics(1, 0.1)
+    gate = IntentGate(threshold=1.0, goal_phase=None)
+    kwargs = {"belief_filter": _filter(), "feature_map": features}
+    pol = EIOCPolicy(ens, dyn, action_map=action, intent_gate=gate, **kwargs)  # type: ignore[arg-type]
+    raw = EIOCPolicy(ens, dyn, intent_gate=IntentGate(threshold=1.0), **kwargs)  # type: ignore[arg-type]
+    obs = torch.cat([arm.q_home, torch.zeros(3, dtype=F64)]).unsqueeze(0)
+    pol.select_action(obs)
+    u = raw.select_action(obs)
+    assert float(u.norm()) > 0.05  # the limit binds
+    assert pol._gate is not None and raw._gate is not None
+    torch.testing.assert_close(raw._gate.u, u)
+    want = u * (0.05 / u.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(pol._gate.u, want)
+
+
+def test_projector_cache_follows_the_dynamics() -> None:
+    """The cached ``(Bᵀ Σ0⁻¹ B)⁻¹ Bᵀ Σ0⁻¹`` is the closed form, and is recomputed after ``B`` is
+    edited in place or the dynamics are moved to another dtype."""
+    dyn = _dynamics(du=1)
+    gate = IntentGate(threshold=1.0)
+
+    def closed_form() -> np.ndarray:
+        b, s_inv = _np(dyn.B), np.linalg.inv(_np(dyn.noise_cov))
+        return np.linalg.solve(b.T @ s_inv @ b, b.T @ s_inv)
+
+    np.testing.assert_allclose(_np(gate._projector(dyn)), closed_form(), rtol=1e-12)
+    assert gate._projector(dyn) is gate._projector(dyn)
+    with torch.no_grad():
+        dyn.B[0, 0] = 0.7
+    np.testing.assert_allclose(_np(gate._projector(dyn)), closed_form(), rtol=1e-12)
+    assert gate._projector(dyn.to(torch.float32)).dtype == torch.float32

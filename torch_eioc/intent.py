@@ -27,14 +27,25 @@ then picks whichever allowed mode the pushed state resembles most, which is the 
    sum of the cosines ``⟨w, v_s⟩_R / (‖w‖_R ‖v_s‖_R)``; the intent is its argmax ("which
    mode's goal does the push head for").
 3. **Gate.** Inside a window (the pushed steps and ``hold`` steps after the last one) the
-   intent is *compatible* when ``T[m, intent] > 0`` for the currently believed mode
-   ``m = argmax s``. An incompatible push is not evidence of the task mode: the belief takes
+   intent is *compatible* when ``T[m, intent] >= min_transition`` for the currently believed
+   mode ``m = argmax s`` (a switch is *forbidden* when ``T[m, intent] < min_transition``, so a
+   fitted or learnable ``T`` with a small floor still forbids it). A window whose best score is
+   not positive (no observed motion, e.g. a person holding the agent still, or a motion heading
+   for no mode's goal) has no intent: the belief is the filter's update (decision ``3``).
+   An incompatible push is not evidence of the task mode: the belief takes
    the prediction step only, ``s⁺ = sᵀ T``. A compatible one is: with
    ``compatible="evidence"`` the belief is eq. (13)'s (or whatever update the filter makes),
    with ``compatible="follow"`` it is moved to the intent, ``s⁺ = e_intent``. A push towards
    the believed mode itself (``intent = m``) is compatible; with ``own="predict"`` it is
    treated as an incompatible one (prediction only: a push that confirms the mode is no
    reason to change it). Outside a window the belief is the filter's update.
+
+The detector compares the observed motion with the control the agent *commanded* (after its
+action map's speed limit, ``applied_control``), so whatever the robot's own actuation fails
+to execute (IK residuals, joint-limit saturation) counts as a disturbance too.
+
+The gate is not differentiable: its decisions are argmaxes and its state is detached (the
+belief it passes on keeps the filter update's autograd history where it is not gated).
 
 :class:`~torch_eioc.policy.EIOCPolicy` takes it as ``intent_gate=``; the methods below are the
 pure, batched steps it runs (any leading batch shape, the ensemble's dtype and device).
@@ -63,7 +74,8 @@ class GateState(NamedTuple):
     Attributes:
         x: The previous features ``(..., D)``.
         u: The control applied at them ``(..., Du)``.
-        score: The window's intent scores ``(..., S)`` (zeros outside a window).
+        score: The window's summed intent scores ``(..., S)`` (kept after a window closes;
+            reset when the next window opens).
         left: Steps left in the window ``(...)`` (long; ``0``: outside).
     """
 
@@ -81,15 +93,18 @@ class IntentGate:
             positive; e.g. above the largest disturbance of unpushed steps).
         hold: Steps the window stays open after the last pushed step (``>= 0``).
         goal_phase: The value the last feature takes for the modes' goals (e.g. ``1.0``, the
-            end of a phase-conditioned task), or ``None`` to use the state as it is.
+            end of a phase-conditioned task; only for ensembles whose last feature is a
+            phase), or ``None`` (default) to use the state as it is.
         compatible: ``"evidence"`` (a compatible push is evidence as usual) or ``"follow"``
             (the belief moves to the intended mode).
         own: A push towards the believed mode: ``"evidence"`` (compatible) or ``"predict"``
             (the prediction step only, as an incompatible push).
+        min_transition: A switch ``m -> intent`` is forbidden when ``T[m, intent]`` is below
+            this (in ``(0, 1)``).
 
     Raises:
-        TypeError: If an argument has the wrong type.
-        ValueError: If an argument is out of range or ``compatible`` is unknown.
+        TypeError: If an argument has the wrong type (``compatible``, ``own`` not ``str``).
+        ValueError: If an argument is out of range or ``compatible``/``own`` is unknown.
     """
 
     def __init__(
@@ -97,34 +112,58 @@ class IntentGate:
         *,
         threshold: float,
         hold: int = 0,
-        goal_phase: float | None = 1.0,
+        goal_phase: float | None = None,
         compatible: str = "evidence",
         own: str = "evidence",
+        min_transition: float = 1e-3,
     ) -> None:
         self.threshold = check_float("threshold", threshold, low=0.0, low_open=True)
         self.hold = check_int("hold", hold, 0)
         self.goal_phase = None if goal_phase is None else check_float("goal_phase", goal_phase)
-        if not isinstance(compatible, str) or compatible not in _COMPATIBLE:
-            raise ValueError(f"compatible must be one of {_COMPATIBLE}, got {compatible!r}")
+        for name, value, allowed in (("compatible", compatible, _COMPATIBLE), ("own", own, _OWN)):
+            if not isinstance(value, str):
+                raise TypeError(f"{name} must be a str, got {type(value).__name__}")
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         self.compatible = compatible
-        if not isinstance(own, str) or own not in _OWN:
-            raise ValueError(f"own must be one of {_OWN}, got {own!r}")
         self.own = own
+        self.min_transition = check_float(
+            "min_transition", min_transition, low=0.0, high=1.0, low_open=True, high_open=True
+        )
+        self._projectors: dict[
+            tuple[int, torch.dtype, torch.device],
+            tuple[torch.Tensor, torch.Tensor, tuple[int, int], torch.Tensor],
+        ] = {}
 
     def __repr__(self) -> str:
         """Summary of the settings."""
         return (
             f"IntentGate(threshold={self.threshold:g}, hold={self.hold}, "
-            f"goal_phase={self.goal_phase}, compatible={self.compatible!r}, own={self.own!r})"
+            f"goal_phase={self.goal_phase}, compatible={self.compatible!r}, own={self.own!r}, "
+            f"min_transition={self.min_transition:g})"
         )
 
     # ------------------------------------------------------------------ observer
-    @staticmethod
-    def _projector(dynamics: PassiveDynamics) -> torch.Tensor:
-        """``(Bᵀ Σ0⁻¹ B)⁻¹ Bᵀ Σ0⁻¹`` ``(Du, D)``."""
+    def _projector(self, dynamics: PassiveDynamics) -> torch.Tensor:
+        """``(Bᵀ Σ0⁻¹ B)⁻¹ Bᵀ Σ0⁻¹`` ``(Du, D)`` (cached per dynamics, dtype and device)."""
+        b = dynamics.B
         chol = dynamics.noise_scale_tril
-        sb = torch.cholesky_solve(dynamics.B, chol)  # Σ0⁻¹ B (D, Du)
-        out: torch.Tensor = torch.linalg.solve(dynamics.B.T @ sb, sb.T)
+        if b.requires_grad or chol.requires_grad:  # a trainable model changes: no cache
+            return self._solve_projector(b, chol)
+        key = (id(dynamics), b.dtype, b.device)
+        cached = self._projectors.get(key)
+        # the cache holds the tensors it was computed from: a replaced or edited B or Σ0
+        # recomputes it
+        version = (b._version, chol._version)  # in-place edits bump it
+        if cached is None or cached[0] is not b or cached[1] is not chol or cached[2] != version:
+            cached = (b, chol, version, self._solve_projector(b, chol))
+            self._projectors[key] = cached
+        return cached[3]
+
+    @staticmethod
+    def _solve_projector(b: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+        sb = torch.cholesky_solve(b, chol)  # Σ0⁻¹ B (D, Du)
+        out: torch.Tensor = torch.linalg.solve(b.T @ sb, sb.T)
         return out
 
     def disturbance(
@@ -266,7 +305,8 @@ class IntentGate:
             The gated log-belief ``(..., S)``, the new state (its ``x`` is ``x_next``; the
             caller sets ``u`` after acting) and the gate's decision ``(...)`` (long: ``0``
             outside a window, ``1`` compatible, ``2`` incompatible, or towards the believed
-            mode with ``own="predict"``).
+            mode with ``own="predict"``, ``3`` a window without intent: not gated). Not
+            differentiable: the state and the decisions are detached.
         """
         s = ensemble.n_modes
         if tuple(log_transition.shape) != (s, s):
@@ -274,11 +314,14 @@ class IntentGate:
                 f"log_transition must have shape (S, S) = {(s, s)}, got "
                 f"{tuple(log_transition.shape)}"
             )
-        d, motion = self.disturbance(dynamics, state.x, state.u, x_next)
+        x_next = x_next.detach()
+        d, motion = self.disturbance(dynamics, state.x.detach(), state.u.detach(), x_next)
         pushed = self.norm(dynamics, d) > self.threshold
         left = state.left
         score = torch.where((pushed & (left == 0)).unsqueeze(-1), 0.0, state.score)
-        cos = self.intent_scores(ensemble, dynamics, state.x, motion).to(score)
+        with torch.no_grad():
+            cos = self.intent_scores(ensemble, dynamics, state.x.detach(), motion).to(score)
+        score = score.detach()
         score = score + torch.where(pushed.unsqueeze(-1), cos, 0.0)
         left = torch.where(pushed, self.hold + 1, (left - 1).clamp_min(0))
         window = left > 0
@@ -286,7 +329,8 @@ class IntentGate:
         current = log_belief.argmax(-1)
         log_t = log_transition.to(log_belief)
         tiny = math.log(torch.finfo(log_t.dtype).tiny)
-        compat = log_t[current, intent] > tiny + 1.0
+        compat = log_t[current, intent] >= math.log(self.min_transition)
+        intended = score.amax(-1) > 0.0  # else no intent (no motion, or towards no goal)
         if self.own == "predict":
             compat = compat & (intent != current)
         predicted = torch.logsumexp(log_belief.unsqueeze(-1) + log_t, dim=-2)
@@ -297,8 +341,8 @@ class IntentGate:
         else:
             follow = log_updated
         gated = torch.where(compat.unsqueeze(-1), follow, predicted.to(log_updated))
-        out = torch.where(window.unsqueeze(-1), gated, log_updated)
-        decision = torch.where(window, torch.where(compat, 1, 2), 0)
+        out = torch.where((window & intended).unsqueeze(-1), gated, log_updated)
+        decision = torch.where(window, torch.where(intended, torch.where(compat, 1, 2), 3), 0)
         return out, GateState(x_next, state.u, score, left), decision
 
     def initial_state(self, x: torch.Tensor, control_dim: int, n_modes: int) -> GateState:

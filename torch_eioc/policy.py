@@ -38,6 +38,8 @@ _EVIDENCE = ("state", "transition")
 _EpisodeState = tuple[
     torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None, GateState | None
 ]
+# the same without the gate's state (saved before the intent gate existed)
+_OldEpisodeState = tuple[torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None]
 _COMPILE_MAX_BATCH = 16  # larger batches: the eager step is faster than inductor's CPU code
 
 
@@ -153,7 +155,10 @@ class EIOCPolicy(ValidatedModule):
             ``applied_control(obs, u)`` where it has one (e.g. the speed limit of
             :class:`~torch_eioc.features.FrameToJointAction`), else ``u``. ``None``: eq. (13)
             as written. With a gate the step is the eager one (``compile_step`` is ignored);
-            :attr:`gate_decision` holds the last step's decisions.
+            :attr:`gate_decision` holds the last step's decisions (``0`` outside a window,
+            ``1`` compatible, ``2`` gated, ``3`` not gated: a window without intent, or a step
+            after an episode state restored without the gate's state). The gate is not
+            differentiable (its state is detached).
 
     Raises:
         TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map``,
@@ -320,13 +325,31 @@ class EIOCPolicy(ValidatedModule):
         """
         return self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate
 
-    def set_episode_state(self, state: _EpisodeState) -> None:
+    def set_episode_state(self, state: _EpisodeState | _OldEpisodeState) -> None:
         """Restore an episode state saved by :meth:`episode_state` (e.g. after a look-ahead).
 
         Args:
-            state: The tuple returned by :meth:`episode_state`.
+            state: The tuple returned by :meth:`episode_state`, or the older 4-tuple without
+                the gate's state. Without a gate state (or with one of another batch shape) a
+                started episode's next step is not gated (decision ``3``) and the gate
+                restarts from that step's features.
+
+        Raises:
+            ValueError: If ``state`` is not a 4- or 5-tuple.
         """
-        self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate = state
+        if not isinstance(state, tuple) or len(state) not in (4, 5):
+            got = len(state) if isinstance(state, tuple) else type(state).__name__
+            raise ValueError(
+                f"state must be the 5-tuple of episode_state() (or its older 4-tuple "
+                f"without the gate's state), got {got}"
+            )
+        if len(state) == 4:  # saved before the intent gate: no gate state
+            self.log_belief, self._started, self._batch_shape, self._log_partition = state
+            self._gate = None
+        else:
+            (self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate) = (
+                state
+            )
 
     # ------------------------------------------------------------------ acting
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -504,24 +527,30 @@ class EIOCPolicy(ValidatedModule):
             )
             if gate is not None:
                 state = self._gate
-                if state is None or state.x.shape != x.shape:  # restored without a gate state
-                    state = gate.initial_state(x, self.dynamics.control_dim, self.n_modes)
-                log_belief, self._gate, self.gate_decision = gate.step(
-                    self.ensemble,
-                    self.dynamics,
-                    bf.log_transition(),
-                    state,
-                    x,
-                    self.log_belief.to(log_belief),
-                    log_belief,
-                )
+                if state is None or state.x.shape != x.shape:
+                    # restored without a gate state: the previous features and control are
+                    # unknown, so this step is not gated and the gate restarts from x
+                    self._gate = gate.initial_state(
+                        x.detach(), self.dynamics.control_dim, self.n_modes
+                    )
+                    self.gate_decision = torch.full(batch, 3, dtype=torch.long, device=x.device)
+                else:
+                    log_belief, self._gate, self.gate_decision = gate.step(
+                        self.ensemble,
+                        self.dynamics,
+                        bf.log_transition(),
+                        state,
+                        x,
+                        self.log_belief.to(log_belief),
+                        log_belief,
+                    )
         else:
             prior = bf.initial_log_belief(batch).to(x.device)
             log_belief = (
                 bf.update(prior, costs, predict=False) if trusted else bf.correct(prior, costs)
             )
             if gate is not None:
-                self._gate = gate.initial_state(x, self.dynamics.control_dim, self.n_modes)
+                self._gate = gate.initial_state(x.detach(), self.dynamics.control_dim, self.n_modes)
                 self.gate_decision = torch.zeros(batch, dtype=torch.long, device=x.device)
         self.log_belief = log_belief
         self._started = True

@@ -27,13 +27,19 @@ from torch_eioc.control.phase_lqr import PhaseLQRController
 from torch_eioc.control.solver import MixtureSolver, check_solver_options
 from torch_eioc.dynamics import PassiveDynamics, check_dynamics
 from torch_eioc.ensemble import CostToGoEnsemble
+from torch_eioc.intent import GateState, IntentGate
 
 __all__ = ["EIOCPolicy"]
 
 _CONTROLLERS = ("belief", "mixture", "fixed", "lqr")
 _EVIDENCE = ("state", "transition")
-# (log-belief, started, batch shape, log Z_s of the previous features or None)
-_EpisodeState = tuple[torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None]
+# (log-belief, started, batch shape, log Z_s of the previous features or None, the intent
+# gate's state or None)
+_EpisodeState = tuple[
+    torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None, GateState | None
+]
+# the same without the gate's state (saved before the intent gate existed)
+_OldEpisodeState = tuple[torch.Tensor, bool, tuple[int, ...] | None, torch.Tensor | None]
 _COMPILE_MAX_BATCH = 16  # larger batches: the eager step is faster than inductor's CPU code
 
 
@@ -144,10 +150,23 @@ class EIOCPolicy(ValidatedModule):
             :func:`~torch_eioc.belief.transition_mode_costs`; the first call of an episode,
             which has no previous state, corrects the prior with ``J_s(x)``). The fused
             compiled step applies to ``"state"`` only.
+        intent_gate: An :class:`~torch_eioc.intent.IntentGate`: a disturbance observer
+            (the previous features, the control applied there, the dynamics) detects pushes,
+            estimates the pushing person's intended mode from the modes' goals, and, inside a
+            push window, replaces the filter's update by the prediction step alone where
+            ``T`` forbids the intent from the believed mode (or by the intent, with its
+            ``compatible="follow"``). The applied control is the action map's
+            ``applied_control(obs, u)`` where it has one (e.g. the speed limit of
+            :class:`~torch_eioc.features.FrameToJointAction`), else ``u``. ``None``: eq. (13)
+            as written. With a gate the step is the eager one (``compile_step`` is ignored);
+            :attr:`gate_decision` holds the last step's decisions (``0`` outside a window,
+            ``1`` compatible, ``2`` gated, ``3`` not gated: a window without intent, or a step
+            after an episode state restored without the gate's state). The gate is not
+            differentiable (its state is detached).
 
     Raises:
-        TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map`` or
-            ``action_map`` has the wrong type.
+        TypeError: If ``ensemble``, ``dynamics``, ``belief_filter``, ``feature_map``,
+            ``action_map`` or ``intent_gate`` has the wrong type.
         ValueError: If ``controller`` or ``evidence`` is unknown, ``mode`` is missing for
             ``"fixed"`` or out of range, the filter's ``n_modes`` differs from the ensemble's,
             the dynamics' state dimension differs from the ensemble's, a solver option is out
@@ -176,6 +195,7 @@ class EIOCPolicy(ValidatedModule):
         u_upper: torch.Tensor | None = None,
         compile_step: bool = False,
         evidence: str = "state",
+        intent_gate: IntentGate | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(ensemble, CostToGoEnsemble):
@@ -185,6 +205,10 @@ class EIOCPolicy(ValidatedModule):
         check_bool("belief_weighted", belief_weighted)
         check_bool("compile_step", compile_step)
         check_choice("evidence", evidence, _EVIDENCE)
+        if intent_gate is not None and not isinstance(intent_gate, IntentGate):
+            raise TypeError(
+                f"intent_gate must be an IntentGate or None, got {type(intent_gate).__name__}"
+            )
         n_modes = ensemble.n_modes
         if mode is not None and (
             isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode < n_modes
@@ -230,6 +254,11 @@ class EIOCPolicy(ValidatedModule):
         self.n_starts = n_starts
         self.compile_step = bool(compile_step)
         self.evidence = evidence
+        self.intent_gate = intent_gate
+        self._gate: GateState | None = None  # the intent gate's state
+        #: The intent gate's decisions at the last step ``(B,)`` (``0``: no push window,
+        #: ``1``: a compatible push, ``2``: an incompatible one), or ``None``.
+        self.gate_decision: torch.Tensor | None = None
         self._log_partition: torch.Tensor | None = None  # log Z_s of the previous features
         self._started = False
         self._batch_shape: tuple[int, ...] | None = None
@@ -271,6 +300,8 @@ class EIOCPolicy(ValidatedModule):
         self._batch_shape = None if batch_size is None else (batch_size,)
         self._started = False
         self._log_partition = None
+        self._gate = None
+        self.gate_decision = None
         if self.lqr is not None:
             self.lqr.reset()
         prior = self.belief_filter.initial_log_belief(self._batch_shape or ())
@@ -296,15 +327,33 @@ class EIOCPolicy(ValidatedModule):
         Returns:
             An opaque tuple; the log-belief tensor is not copied (steps replace it).
         """
-        return self.log_belief, self._started, self._batch_shape, self._log_partition
+        return self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate
 
-    def set_episode_state(self, state: _EpisodeState) -> None:
+    def set_episode_state(self, state: _EpisodeState | _OldEpisodeState) -> None:
         """Restore an episode state saved by :meth:`episode_state` (e.g. after a look-ahead).
 
         Args:
-            state: The tuple returned by :meth:`episode_state`.
+            state: The tuple returned by :meth:`episode_state`, or the older 4-tuple without
+                the gate's state. Without a gate state (or with one of another batch shape) a
+                started episode's next step is not gated (decision ``3``) and the gate
+                restarts from that step's features.
+
+        Raises:
+            ValueError: If ``state`` is not a 4- or 5-tuple.
         """
-        self.log_belief, self._started, self._batch_shape, self._log_partition = state
+        if not isinstance(state, tuple) or len(state) not in (4, 5):
+            got = len(state) if isinstance(state, tuple) else type(state).__name__
+            raise ValueError(
+                f"state must be the 5-tuple of episode_state() (or its older 4-tuple "
+                f"without the gate's state), got {got}"
+            )
+        if len(state) == 4:  # saved before the intent gate: no gate state
+            self.log_belief, self._started, self._batch_shape, self._log_partition = state
+            self._gate = None
+        else:
+            (self.log_belief, self._started, self._batch_shape, self._log_partition, self._gate) = (
+                state
+            )
 
     # ------------------------------------------------------------------ acting
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -368,6 +417,7 @@ class EIOCPolicy(ValidatedModule):
             and self.evidence == "state"
             and not self.belief_weighted
             and self.action_map is None
+            and self.intent_gate is None
         )
 
     def _compiled_act(self, obs: object) -> tuple[torch.Tensor | None, bool]:
@@ -474,15 +524,38 @@ class EIOCPolicy(ValidatedModule):
             self._log_partition = log_z
         bf = self.belief_filter
         trusted = bf.prior_logits.dtype == costs.dtype  # costs checked, the belief is ours
+        gate = self.intent_gate
         if self._started:
             log_belief = (
                 bf.update(self.log_belief, costs) if trusted else bf.step(self.log_belief, costs)
             )
+            if gate is not None:
+                state = self._gate
+                if state is None or state.x.shape != x.shape:
+                    # restored without a gate state: the previous features and control are
+                    # unknown, so this step is not gated and the gate restarts from x
+                    self._gate = gate.initial_state(
+                        x.detach(), self.dynamics.control_dim, self.n_modes
+                    )
+                    self.gate_decision = torch.full(batch, 3, dtype=torch.long, device=x.device)
+                else:
+                    log_belief, self._gate, self.gate_decision = gate.step(
+                        self.ensemble,
+                        self.dynamics,
+                        bf.log_transition(),
+                        state,
+                        x,
+                        self.log_belief.to(log_belief),
+                        log_belief,
+                    )
         else:
             prior = bf.initial_log_belief(batch).to(x.device)
             log_belief = (
                 bf.update(prior, costs, predict=False) if trusted else bf.correct(prior, costs)
             )
+            if gate is not None:
+                self._gate = gate.initial_state(x.detach(), self.dynamics.control_dim, self.n_modes)
+                self.gate_decision = torch.zeros(batch, dtype=torch.long, device=x.device)
         self.log_belief = log_belief
         self._started = True
         self._batch_shape = batch
@@ -521,6 +594,12 @@ class EIOCPolicy(ValidatedModule):
 
     def _to_action(self, obs: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The action map's output for the control ``u`` at features ``x``, or ``u``."""
+        if self.intent_gate is not None and self._gate is not None:
+            applied = getattr(self.action_map, "applied_control", None)
+            used = applied(obs, u) if callable(applied) else u
+            self._gate = self._gate._replace(
+                u=used.detach().to(self._gate.x).reshape(self._gate.u.shape)
+            )
         if self.action_map is None:
             return u
         action = self.action_map(obs, x, u)

@@ -35,6 +35,7 @@ from torch_eioc.integrations.lerobot import (
     LeRobotEIOCConfig,
     LeRobotEIOCPolicy,
 )
+from torch_eioc.intent import IntentGate
 from torch_eioc.learn import EnsembleIOC
 from torch_eioc.sim.point_mass import PointMassConfig, point_mass_demonstrations
 
@@ -104,6 +105,26 @@ def test_types_are_registered():
         ({"control_cost": "manual"}, "control_cost must be a positive float or 'auto'"),
         ({"control_cost": -1.0}, "control_cost must be positive"),
         ({"belief_tempering": 0.0}, "belief_tempering must be positive"),
+        ({"intent_gate": True}, "intent_threshold must be a positive float with intent_gate"),
+        ({"intent_threshold": 0.0}, "intent_threshold must be positive"),
+        ({"intent_hold": -1}, "intent_hold must be at least 0"),
+        ({"intent_min_transition": 1.0}, r"intent_min_transition must lie in \(0, 1\)"),
+        ({"intent_min_transition": 0.0}, r"intent_min_transition must lie in \(0, 1\)"),
+        ({"intent_compatible": "switch"}, "intent_compatible must be one of"),
+        ({"intent_own": "follow"}, "intent_own must be one of"),
+        (
+            {"intent_gate": True, "intent_threshold": 0.1, "compile_step": True},
+            "intent_gate=True runs the eager step: it needs compile_step=False",
+        ),
+        (
+            {
+                "intent_gate": True,
+                "intent_threshold": 0.1,
+                "intent_goal_phase": 1.0,
+                "phase_feature": False,
+            },
+            "intent_goal_phase=1.0 needs phase_feature=True",
+        ),
     ],
 )
 def test_config_rejects_bad_fields(overrides, match):
@@ -250,6 +271,89 @@ def test_belief_evidence_reaches_the_model(policy, tmp_path):
     for _ in range(loaded.config.horizon + 1):
         x = x + loaded.config.dt * loaded.select_action({"observation.state": x})
     assert float((x - torch.tensor([1.0, 0.0])).norm(dim=-1).max()) < 0.1
+
+
+def test_intent_gate_fields_are_type_checked():
+    with pytest.raises(TypeError, match=r"intent_gate must be a bool \(True or False\), got str"):
+        _config(intent_gate="yes")
+    with pytest.raises(TypeError, match="intent_hold must be an int, got float"):
+        _config(intent_hold=2.5)
+
+
+def _gated(policy, tmp_path, overrides):
+    policy.save_pretrained(tmp_path / "ckpt")
+    cfg = PreTrainedConfig.from_pretrained(tmp_path / "ckpt", cli_overrides=overrides)
+    return LeRobotEIOCPolicy.from_pretrained(tmp_path / "ckpt", config=cfg)
+
+
+def test_intent_gate_reaches_the_model_with_the_configured_values(policy, tmp_path):
+    assert policy.config.intent_gate is False and policy.model.intent_gate is None
+    overrides = [
+        "--intent_gate=true",
+        "--intent_threshold=0.25",
+        "--intent_hold=4",
+        "--intent_goal_phase=1.0",
+        "--intent_min_transition=0.01",
+        "--intent_compatible=follow",
+        "--intent_own=predict",
+    ]
+    gate = _gated(policy, tmp_path, overrides).model.intent_gate
+    assert isinstance(gate, IntentGate)
+    assert (gate.threshold, gate.hold, gate.goal_phase, gate.min_transition) == (0.25, 4, 1.0, 0.01)
+    assert (gate.compatible, gate.own) == ("follow", "predict")
+    defaults = _gated(policy, tmp_path, ["--intent_gate=true", "--intent_threshold=0.5"])
+    gate = defaults.model.intent_gate  # IntentGate's own defaults
+    reference = IntentGate(threshold=0.5)
+    assert isinstance(gate, IntentGate) and repr(gate) == repr(reference)
+
+
+def test_disabled_intent_gate_leaves_the_actions_bit_identical(policy, tmp_path):
+    """An older checkpoint (no intent fields) and one with unused intent fields act alike."""
+    policy.save_pretrained(tmp_path / "old")
+    config_file = tmp_path / "old" / "config.json"
+    fields = json.loads(config_file.read_text())
+    assert "intent_gate" in fields
+    old = {k: v for k, v in fields.items() if not k.startswith("intent_")}
+    config_file.write_text(json.dumps(old))
+    before = LeRobotEIOCPolicy.from_pretrained(tmp_path / "old")
+    unused = ["--intent_gate=false", "--intent_threshold=1e-6", "--intent_hold=3"]
+    after = _gated(policy, tmp_path, unused)
+    assert before.model.intent_gate is None and after.model.intent_gate is None
+    before.reset()
+    after.reset()
+    x = 0.02 * torch.randn(3, 2, generator=torch.Generator().manual_seed(2))
+    for t in range(8):
+        a = before.select_action({"observation.state": x})
+        b = after.select_action({"observation.state": x})
+        assert torch.equal(a, b), t
+        x = x + before.config.dt * a + (0.1 if t == 3 else 0.0)  # a push: no gate either way
+    assert torch.equal(before.model.belief, after.model.belief)
+
+
+def test_intent_gate_gates_a_push_the_transition_forbids(policy, tmp_path):
+    """With ``T = I`` a push away from the believed mode is gated, one along it is compatible.
+
+    Both rows follow the believed mode (the upper path) to step 6, then one is pushed up (its
+    own mode: compatible, decision 1) and one down (the lower mode, which ``T = I`` forbids:
+    gated, decision 2) for ``1 + hold`` steps; unpushed steps have no disturbance (0).
+    """
+    hold = 2
+    overrides = ["--belief_transition=identity", "--intent_gate=true"]
+    gated = _gated(
+        policy, tmp_path, [*overrides, "--intent_threshold=0.05", f"--intent_hold={hold}"]
+    )
+    gated.reset()
+    x = torch.zeros(2, 2)
+    decisions = []
+    for t in range(12):
+        a = gated.select_action({"observation.state": x})
+        decisions.append(gated.model.gate_decision.tolist())
+        x = x + gated.config.dt * a
+        if t == 6:
+            x = x + torch.tensor([[0.0, 0.15], [0.0, -0.15]])
+    believed = int(gated.model.belief.argmax(-1)[0])
+    assert believed == 1 and float(x[0, 1]) > 0.2  # the upper path
+    assert decisions == [[0, 0]] * 7 + [[1, 2]] * (1 + hold) + [[0, 0]] * (12 - 8 - hold)
 
 
 def test_lqr_controller_override_reaches_the_goal(policy, tmp_path):

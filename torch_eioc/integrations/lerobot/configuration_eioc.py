@@ -18,6 +18,7 @@ from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from torch_eioc._validation import Spec, validate_fields
+from torch_eioc.intent import _COMPATIBLE, _OWN
 from torch_eioc.learn import CONFIG_SPECS, EIOCConfig
 
 __all__ = ["LeRobotEIOCConfig"]
@@ -141,6 +142,26 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
             (``EIOCPolicy(compile_step=True)``: no action map, not belief-weighted, at most
             16 environments; the first step compiles, 20-70 s on 2 cores; the actions are the
             eager step's up to rounding).
+        intent_gate: Gate the mode belief by a push detector and the pushing person's intended
+            mode (``EIOCPolicy(intent_gate=IntentGate(...))``, see
+            :class:`~torch_eioc.intent.IntentGate`): a disturbance observer on the policy's
+            dynamics and the control it applied (with ``"arm_task"`` the IK action map's
+            ``applied_control``, the speed-limited task velocity) detects pushes; inside a push
+            window a push towards a mode that the transition forbids from the believed mode is
+            not evidence (the prediction step only). Off by default (eq. 13 as written); with
+            it the step is the eager one, so it needs ``compile_step=False``.
+        intent_threshold: The gate's push detection level of ``‖d‖_R`` in the units of the
+            ensemble's controls (the velocity of the normalised state, or the task-space tool
+            velocity in m/s with ``"arm_task"``; positive). Needed with ``intent_gate``.
+        intent_hold: Steps the gate's window stays open after the last pushed step (``>= 0``).
+        intent_goal_phase: The phase the modes' goals are evaluated at (e.g. ``1.0``, the end
+            of the task; needs ``phase_feature``), or ``None`` to use the state as it is.
+        intent_min_transition: A switch ``m -> intent`` is forbidden when ``T[m, intent]`` is
+            below this (in ``(0, 1)``).
+        intent_compatible: ``"evidence"`` (a compatible push is evidence as usual) or
+            ``"follow"`` (the belief moves to the intended mode).
+        intent_own: A push towards the believed mode: ``"evidence"`` (compatible) or
+            ``"predict"`` (the prediction step only).
         chunk_size: Actions returned by :meth:`LeRobotEIOCPolicy.predict_action_chunk` (a
             look-ahead in the model that leaves the policy's episode state unchanged).
         mode_names: Optional names of the modes, in the fitted mode order (set them after
@@ -225,6 +246,15 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
     belief_evidence: str = "state"
     compile_step: bool = False
     chunk_size: int = 1
+
+    # Intent gate of the mode belief (torch_eioc.intent.IntentGate; off by default).
+    intent_gate: bool = False
+    intent_threshold: float | None = None
+    intent_hold: int = 0
+    intent_goal_phase: float | None = None
+    intent_min_transition: float = 1e-3
+    intent_compatible: str = "evidence"
+    intent_own: str = "evidence"
 
     # Mode bookkeeping (filled by the fit, saved in config.json).
     mode_names: list[str] | None = None
@@ -316,6 +346,22 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
                 row.check(f"{name}[{i}]", value)
         if self.mode_names is not None and len(set(self.mode_names)) != len(self.mode_names):
             raise ValueError(f"mode_names must not repeat a name, got {self.mode_names}")
+        if self.intent_gate:
+            if self.intent_threshold is None:
+                raise ValueError(
+                    "intent_threshold must be a positive float with intent_gate=True (the push "
+                    "detection level in control units), got None"
+                )
+            if self.compile_step:
+                raise ValueError(
+                    "intent_gate=True runs the eager step: it needs compile_step=False, got "
+                    "compile_step=True"
+                )
+            if self.intent_goal_phase is not None and not self.phase_feature:
+                raise ValueError(
+                    f"intent_goal_phase={self.intent_goal_phase} needs phase_feature=True (the "
+                    "ensemble's last feature is then the phase), got phase_feature=False"
+                )
         if self.nll_weight + self.action_weight == 0:
             raise ValueError(
                 "nll_weight and action_weight must be non-negative and not both zero, got "
@@ -538,6 +584,13 @@ _SPECS: dict[str, Spec] = {
     "belief_evidence": Spec("choice", choices=_EVIDENCE),
     "compile_step": Spec("bool"),
     "chunk_size": Spec("int", low=1),
+    "intent_gate": Spec("bool"),
+    "intent_threshold": Spec("float", low=0, low_open=True, optional=True),
+    "intent_hold": Spec("int", low=0),
+    "intent_goal_phase": Spec("float", optional=True),
+    "intent_min_transition": Spec("float", low=0, high=1, low_open=True, high_open=True),
+    "intent_compatible": Spec("choice", choices=_COMPATIBLE),
+    "intent_own": Spec("choice", choices=_OWN),
     "nll_weight": Spec("float", low=0),
     "action_weight": Spec("float", low=0),
     "optimizer_lr": Spec("float", low=0, low_open=True),

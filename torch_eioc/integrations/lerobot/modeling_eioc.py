@@ -54,6 +54,7 @@ from torch_eioc.dynamics import LinearDynamics, PassiveDynamics, transition_log_
 from torch_eioc.ensemble import CostToGoEnsemble
 from torch_eioc.features import phase_augmented_dynamics
 from torch_eioc.integrations.lerobot.configuration_eioc import LeRobotEIOCConfig
+from torch_eioc.intent import IntentGate
 from torch_eioc.learn import EnsembleIOC, FitReport
 from torch_eioc.policy import EIOCPolicy
 from torch_eioc.tuning import control_cost_for_gain, warn_if_small_gain
@@ -331,6 +332,20 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
                 device=ref.device,
                 phase_paths=paths,
             )
+        gate = None
+        if cfg.intent_gate:
+            if cfg.intent_threshold is None:  # checked by the config unless edited since
+                raise ValueError(
+                    "intent_threshold must be a positive float with intent_gate=True, got None"
+                )
+            gate = IntentGate(
+                threshold=cfg.intent_threshold,
+                hold=cfg.intent_hold,
+                goal_phase=cfg.intent_goal_phase,
+                compatible=cfg.intent_compatible,
+                own=cfg.intent_own,
+                min_transition=cfg.intent_min_transition,
+            )
         self.model = EIOCPolicy(
             ensemble,
             dynamics,
@@ -345,6 +360,7 @@ class LeRobotEIOCPolicy(PreTrainedPolicy):  # type: ignore[misc]
             action_map=action_map,
             evidence=cfg.belief_evidence,
             compile_step=cfg.compile_step,
+            intent_gate=gate,
         )
         self._step = 0
 

@@ -145,8 +145,9 @@ class LeRobotEIOCConfig(PreTrainedConfig):  # type: ignore[misc]
         intent_gate: Gate the mode belief by a push detector and the pushing person's intended
             mode (``EIOCPolicy(intent_gate=IntentGate(...))``, see
             :class:`~torch_eioc.intent.IntentGate`): a disturbance observer on the policy's
-            dynamics and the control it applied (with ``"arm_task"`` the IK action map's
-            ``applied_control``, the speed-limited task velocity) detects pushes; inside a push
+            dynamics and the control ``u`` it applied (with ``"arm_task"`` the task-space
+            ``u``: the IK action map has no ``applied_control``, so the IK's tracking error and
+            an ``ik_max_step`` clip count as disturbance) detects pushes; inside a push
             window a push towards a mode that the transition forbids from the believed mode is
             not evidence (the prediction step only). Off by default (eq. 13 as written); with
             it the step is the eager one, so it needs ``compile_step=False``.

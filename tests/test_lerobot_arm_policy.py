@@ -22,6 +22,7 @@ import torch
 pytest.importorskip("pytorch_kinematics")
 pytest.importorskip("lerobot.policies")
 
+from lerobot.configs import PreTrainedConfig
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 
@@ -214,6 +215,28 @@ def test_batched_joint_targets_drive_the_arm_to_the_goal(policy):
     distances = [float(np.linalg.norm(env.tool_position - env.goal)) for env in envs]
     assert all(done), distances
     assert max(distances) <= 0.01
+
+
+def test_intent_gate_runs_in_task_space(policy, tmp_path):
+    """The gate observes the task-space control; one mode: it cannot move the belief."""
+    policy.save_pretrained(tmp_path / "ckpt")
+    overrides = ["--intent_gate=true", "--intent_threshold=0.05", "--intent_goal_phase=1.0"]
+    cfg = PreTrainedConfig.from_pretrained(tmp_path / "ckpt", cli_overrides=overrides)
+    gated = LeRobotEIOCPolicy.from_pretrained(tmp_path / "ckpt", config=cfg)
+    assert gated.model.intent_gate is not None and gated.model.intent_gate.goal_phase == 1.0
+    envs = [ArmReachEnv(start_std=0.05, dt=1.0 / FPS) for _ in range(2)]
+    obs = [env.reset(seed=200 + i)[0] for i, env in enumerate(envs)]
+    policy.reset()
+    gated.reset()
+    for _ in range(6):
+        batch = _batch(envs, obs)
+        action = gated.select_action(batch)
+        assert torch.equal(action, policy.select_action(batch))
+        assert gated.model.gate_decision.shape == (2,)
+        for i, env in enumerate(envs):
+            obs[i] = env.step(action[i].double().numpy())[0]
+    gate_state = gated.model.episode_state()[4]
+    assert gate_state is not None and gate_state.u.shape == (2, 3)  # the task-space control
 
 
 def test_chunk_leaves_the_episode_state(policy, recorded):

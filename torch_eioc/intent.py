@@ -130,10 +130,9 @@ class IntentGate:
         self.min_transition = check_float(
             "min_transition", min_transition, low=0.0, high=1.0, low_open=True, high_open=True
         )
-        self._projectors: dict[
-            tuple[int, torch.dtype, torch.device],
-            tuple[torch.Tensor, torch.Tensor, tuple[int, int], torch.Tensor],
-        ] = {}
+        # the last projector with the B, Σ0 factor and their versions it was computed from
+        self._projector_of: tuple[torch.Tensor, torch.Tensor, tuple[int, int], torch.Tensor] | None
+        self._projector_of = None
 
     def __repr__(self) -> str:
         """Summary of the settings."""
@@ -145,19 +144,18 @@ class IntentGate:
 
     # ------------------------------------------------------------------ observer
     def _projector(self, dynamics: PassiveDynamics) -> torch.Tensor:
-        """``(Bᵀ Σ0⁻¹ B)⁻¹ Bᵀ Σ0⁻¹`` ``(Du, D)`` (cached per dynamics, dtype and device)."""
+        """``(Bᵀ Σ0⁻¹ B)⁻¹ Bᵀ Σ0⁻¹`` ``(Du, D)`` (cached for the last ``B`` and ``Σ0``)."""
         b = dynamics.B
         chol = dynamics.noise_scale_tril
         if b.requires_grad or chol.requires_grad:  # a trainable model changes: no cache
             return self._solve_projector(b, chol)
-        key = (id(dynamics), b.dtype, b.device)
-        cached = self._projectors.get(key)
-        # the cache holds the tensors it was computed from: a replaced or edited B or Σ0
-        # recomputes it
-        version = (b._version, chol._version)  # in-place edits bump it
+        # the cache holds the tensors it was computed from: other dynamics, a replaced or an
+        # in-place edited B or Σ0 (edits bump the versions) recompute it
+        version = (b._version, chol._version)
+        cached = self._projector_of
         if cached is None or cached[0] is not b or cached[1] is not chol or cached[2] != version:
             cached = (b, chol, version, self._solve_projector(b, chol))
-            self._projectors[key] = cached
+            self._projector_of = cached
         return cached[3]
 
     @staticmethod
